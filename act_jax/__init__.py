@@ -1,0 +1,1 @@
+"""act-jax: act_jax."""

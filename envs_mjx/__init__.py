@@ -1,0 +1,1 @@
+"""act-jax: envs_mjx."""
