@@ -1,0 +1,644 @@
+"""In-graph batched camera renderer for MJX scenes: a JAX ray caster over primitive geoms.
+
+MJX's own batch renderer needs MuJoCo Warp, which this project does not use, so images are made by
+casting one ray per pixel against every visible geom with vectorised per-primitive intersection
+(plane, sphere, capsule, ellipsoid, cylinder, box). Everything is a pure JAX function of
+(mjx.Model, mjx.Data): jittable, vmappable over environments and over camera ids, deterministic.
+
+Camera model (the same as mujoco.Renderer): the camera looks along its local -z with y up; the
+vertical field of view is `mx.cam_fovy` (degrees); pixel (i, j) is sampled at its centre, row 0 at
+the top of the image. Rays are cast with camera-frame direction (x, y, -1), so the ray parameter of a
+hit is directly its depth along the camera axis, the quantity MuJoCo's depth buffer returns; hits
+closer than the near plane (`znear * extent`, as in MuJoCo) are clipped away.
+
+Shading follows MuJoCo's fixed-function OpenGL model: per light ambient + Lambertian diffuse +
+Blinn-Phong specular (default material: specular 0.5, shininess 0.5 -> exponent 64), the headlight as
+a directional light from the camera, optional hard shadows (one shadow ray per light that casts
+shadows) that remove a light's diffuse and specular terms as MuJoCo's shadow maps do.
+
+Memory: pixels are processed in blocks of `block_size` rays with `lax.map`; inside a block all geoms
+of one primitive type are intersected at once as (block, n_geoms_of_type) elementwise arithmetic that
+XLA fuses into its min-reduction, so no (envs x pixels x geoms) array is ever built.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any, Sequence
+
+import jax
+import jax.numpy as jnp
+import mujoco
+from mujoco import mjx
+import numpy as np
+
+PLANE = int(mujoco.mjtGeom.mjGEOM_PLANE)
+SPHERE = int(mujoco.mjtGeom.mjGEOM_SPHERE)
+CAPSULE = int(mujoco.mjtGeom.mjGEOM_CAPSULE)
+ELLIPSOID = int(mujoco.mjtGeom.mjGEOM_ELLIPSOID)
+CYLINDER = int(mujoco.mjtGeom.mjGEOM_CYLINDER)
+BOX = int(mujoco.mjtGeom.mjGEOM_BOX)
+SUPPORTED_TYPES = (PLANE, SPHERE, CAPSULE, ELLIPSOID, CYLINDER, BOX)
+_TYPE_NAMES = {int(v): k.replace("mjGEOM_", "").lower() for k, v in mujoco.mjtGeom.__members__.items()}
+
+_LIGHT_DIRECTIONAL = int(mujoco.mjtLightType.mjLIGHT_DIRECTIONAL)
+_LIGHT_SPOT = int(mujoco.mjtLightType.mjLIGHT_SPOT)
+_CAMLIGHT_TRACK = int(mujoco.mjtCamLight.mjCAMLIGHT_TRACK)
+_CAMLIGHT_TRACKCOM = int(mujoco.mjtCamLight.mjCAMLIGHT_TRACKCOM)
+
+_DEFAULT_RGBA = np.array([0.5, 0.5, 0.5, 1.0], np.float32)  # MuJoCo's internal geom rgba default
+_EPS = 1e-9
+_INF = jnp.inf
+
+
+# --------------------------------------------------------------------------------------------------
+# Options
+# --------------------------------------------------------------------------------------------------
+@dataclasses.dataclass(frozen=True)
+class RenderOptions:
+  """Static render settings that an mjx.Model does not carry (MuJoCo's `visual` element etc.).
+
+  Defaults are MuJoCo's defaults, so a scene that keeps its `<visual>` defaults and has its lights in
+  the world body renders correctly without options. `from_model(mj_model)` reads them exactly.
+  """
+
+  headlight_active: bool = True
+  headlight_ambient: tuple[float, float, float] = (0.1, 0.1, 0.1)
+  headlight_diffuse: tuple[float, float, float] = (0.4, 0.4, 0.4)
+  headlight_specular: tuple[float, float, float] = (0.5, 0.5, 0.5)
+  znear: float = 0.01  # near clipping plane, in units of the model extent (vis.map.znear)
+  zfar: float = 50.0  # far clipping plane, in units of the model extent (vis.map.zfar)
+  # Which geom groups are drawn (mjvOption.geomgroup default: groups 0, 1, 2).
+  geomgroup: tuple[bool, ...] = (True, True, True, False, False, False)
+  background: tuple[float, float, float] = (0.0, 0.0, 0.0)  # rgb in [0, 1] where rays miss
+  # Body of each light (mjx.Model has no light_bodyid); None: lights keep their qpos0 world pose.
+  light_bodyid: tuple[int, ...] | None = None
+  # Geoms of unsupported types (mesh, hfield, sdf) in a drawn group: error (False) or skip (True).
+  skip_unsupported: bool = False
+
+  @classmethod
+  def from_model(cls, m: mujoco.MjModel, **overrides: Any) -> "RenderOptions":
+    """Reads headlight, clipping planes and light bodies of a MuJoCo model; `overrides` win."""
+    hl = m.vis.headlight
+    kw = dict(
+        headlight_active=bool(hl.active),
+        headlight_ambient=tuple(float(x) for x in hl.ambient),
+        headlight_diffuse=tuple(float(x) for x in hl.diffuse),
+        headlight_specular=tuple(float(x) for x in hl.specular),
+        znear=float(m.vis.map.znear),
+        zfar=float(m.vis.map.zfar),
+        light_bodyid=tuple(int(b) for b in m.light_bodyid),
+    )
+    kw.update(overrides)
+    return cls(**kw)
+
+
+@dataclasses.dataclass(frozen=True)
+class DomainRandomization:
+  """Amplitudes of the optional per-frame domain randomisation (all zero = off).
+
+  Groups of geoms: `table_rgb` jitters geoms of bodies welded to the world (table, floor, static
+  decor), `object_rgb` geoms of bodies with a free joint (cube, peg, socket), `robot_rgb` all other
+  geoms. Colour jitter is uniform +-amplitude per channel per geom, clipped to [0, 1].
+  """
+
+  light_dir_deg: float = 0.0  # max tilt of each light direction (and position about the origin)
+  light_intensity: float = 0.0  # diffuse/specular scale uniform in [1 - a, 1 + a]
+  ambient: float = 0.0  # added uniform in [-a, a] to every light's and the headlight's ambient
+  table_rgb: float = 0.0
+  object_rgb: float = 0.0
+  robot_rgb: float = 0.0
+  camera_pos: float = 0.0  # camera translation uniform in [-a, a] m per axis
+  camera_rot_deg: float = 0.0  # camera rotation about a random axis, angle uniform in [-a, a]
+
+
+DEFAULT_DR = DomainRandomization(
+    light_dir_deg=10.0, light_intensity=0.2, ambient=0.05, table_rgb=0.08, object_rgb=0.1,
+    robot_rgb=0.05, camera_pos=0.005, camera_rot_deg=1.0)
+
+
+# --------------------------------------------------------------------------------------------------
+# Static (Python-side) model information
+# --------------------------------------------------------------------------------------------------
+@dataclasses.dataclass(frozen=True)
+class _Static:
+  geom_ids: np.ndarray  # (G,) visible geom ids, grouped by type
+  segments: tuple[tuple[int, int, int], ...]  # (type, start, end) into geom_ids
+  types: np.ndarray  # (G,) geom type of each visible geom
+  geom_group_dr: np.ndarray  # (G,) 0 table/static, 1 free object, 2 robot/other
+
+
+def _concrete(x) -> np.ndarray | None:
+  """numpy value of x if it is not a tracer (mjx.Model fields may be traced under jit)."""
+  try:
+    return np.asarray(x)
+  except (jax.errors.TracerArrayConversionError, jax.errors.ConcretizationTypeError, TypeError):
+    return None
+
+
+def _static_info(mx: mjx.Model, opts: RenderOptions) -> _Static:
+  gtype = np.asarray(mx.geom_type)
+  group = np.clip(np.asarray(mx.geom_group), 0, len(opts.geomgroup) - 1)
+  vis = np.asarray(opts.geomgroup, bool)[group]
+  rgba = _concrete(mx.geom_rgba)
+  matid = _concrete(mx.geom_matid)
+  if rgba is not None and matid is not None:
+    # Statically drop transparent geoms (the in-graph alpha test stays for traced models).
+    mat_rgba = _concrete(mx.mat_rgba)
+    alpha = rgba[:, 3].copy()
+    if mat_rgba is not None and len(mat_rgba):
+      use_mat = (matid >= 0) & np.all(np.isclose(rgba, _DEFAULT_RGBA), axis=1)
+      alpha = np.where(use_mat, mat_rgba[np.maximum(matid, 0), 3], alpha)
+    vis &= alpha > 0
+  unsupported = vis & ~np.isin(gtype, SUPPORTED_TYPES)
+  if unsupported.any():
+    if not opts.skip_unsupported:
+      bad = np.nonzero(unsupported)[0]
+      names = ", ".join(f"{_name(mx, mujoco.mjtObj.mjOBJ_GEOM, g) or g} ({_TYPE_NAMES[int(gtype[g])]})"
+                        for g in bad[:5])
+      raise ValueError(
+          f"render: {len(bad)} visible geom(s) have types the ray caster does not support: {names}. "
+          "Use primitives (plane, sphere, capsule, ellipsoid, cylinder, box), move them to geom group "
+          ">= 3, or pass RenderOptions(skip_unsupported=True) to leave them out.")
+    vis &= ~unsupported
+  ids, segs, start = [], [], 0
+  for t in SUPPORTED_TYPES:
+    sel = np.nonzero(vis & (gtype == t))[0]
+    if sel.size:
+      ids.append(sel)
+      segs.append((t, start, start + sel.size))
+      start += sel.size
+  geom_ids = np.concatenate(ids).astype(np.int32) if ids else np.zeros((0,), np.int32)
+  # Domain-randomisation colour groups from the kinematic tree.
+  body = np.asarray(mx.geom_bodyid)[geom_ids]
+  weld = np.asarray(mx.body_weldid)[body]
+  root = np.asarray(mx.body_rootid)[body]
+  jadr, jnum = np.asarray(mx.body_jntadr), np.asarray(mx.body_jntnum)
+  jtype = np.asarray(mx.jnt_type)
+  free = np.array([jnum[r] > 0 and jtype[jadr[r]] == mujoco.mjtJoint.mjJNT_FREE for r in root], bool)
+  drg = np.where(weld == 0, 0, np.where(free, 1, 2)).astype(np.int32)
+  return _Static(geom_ids, tuple(segs), gtype[geom_ids].astype(np.int32), drg)
+
+
+def _name(mx: mjx.Model, objtype, i: int) -> str:
+  adr = {mujoco.mjtObj.mjOBJ_GEOM: mx.name_geomadr, mujoco.mjtObj.mjOBJ_CAMERA: mx.name_camadr}[objtype]
+  start = int(adr[i])
+  end = mx.names.find(b"\0", start)
+  return mx.names[start:end].decode()
+
+
+def camera_names(mx: mjx.Model) -> tuple[str, ...]:
+  """Names of the model's cameras in id order."""
+  return tuple(_name(mx, mujoco.mjtObj.mjOBJ_CAMERA, i) for i in range(mx.ncam))
+
+
+def camera_id(mx: mjx.Model, camera: str | int | jax.Array) -> int | jax.Array:
+  """Camera name or id -> id; a traced integer passes through (so cameras can be vmapped)."""
+  if isinstance(camera, str):
+    names = camera_names(mx)
+    if camera not in names:
+      raise ValueError(f"render: unknown camera {camera!r}; the model has cameras {list(names)}")
+    return names.index(camera)
+  if isinstance(camera, (int, np.integer)):
+    if not 0 <= int(camera) < mx.ncam:
+      raise ValueError(f"render: camera id {camera} out of range; the model has {mx.ncam} cameras")
+    return int(camera)
+  if mx.ncam == 0:
+    raise ValueError("render: the model defines no cameras")
+  return jnp.asarray(camera, jnp.int32)
+
+
+# --------------------------------------------------------------------------------------------------
+# Ray-primitive intersection. All arguments are arrays broadcastable to a common shape (rays, geoms):
+# local ray origin (ox, oy, oz), local direction (dx, dy, dz), geom sizes s0, s1, s2, interval
+# [tmin, tmax]. They return the smallest ray parameter t in [tmin, tmax] of a surface hit, or inf.
+# --------------------------------------------------------------------------------------------------
+def _nonzero(x):
+  """x with exact zeros nudged away from 0 (keeps sign), so divisions never make NaN."""
+  return jnp.where(jnp.abs(x) < _EPS, jnp.where(x < 0, -_EPS, _EPS), x)
+
+
+def _first_root(a, b, c, tmin, tmax):
+  """Both roots of a t^2 + 2 b t + c = 0 (a > 0) -> (root0 <= root1), each inf when invalid."""
+  det = b * b - a * c
+  ok = det >= 0
+  sq = jnp.sqrt(jnp.maximum(det, 0.0))
+  inv = 1.0 / jnp.maximum(a, _EPS * _EPS)
+  r0 = (-b - sq) * inv
+  r1 = (-b + sq) * inv
+  r0 = jnp.where(ok & (r0 >= tmin) & (r0 <= tmax), r0, _INF)
+  r1 = jnp.where(ok & (r1 >= tmin) & (r1 <= tmax), r1, _INF)
+  return r0, r1
+
+
+def _hit_plane(ox, oy, oz, dx, dy, dz, s0, s1, s2, tmin, tmax):
+  del s2
+  t = -oz / _nonzero(dz)
+  px, py = ox + t * dx, oy + t * dy
+  ok = (dz < 0) & (t >= tmin) & (t <= tmax)  # front face only, as MuJoCo draws planes
+  ok &= ((s0 <= 0) | (jnp.abs(px) <= s0)) & ((s1 <= 0) | (jnp.abs(py) <= s1))
+  return jnp.where(ok, t, _INF)
+
+
+def _hit_ellipsoid(ox, oy, oz, dx, dy, dz, s0, s1, s2, tmin, tmax):
+  # Scale to the unit sphere; the ray parameter is unchanged by the scaling.
+  ox, oy, oz = ox / s0, oy / s1, oz / s2
+  dx, dy, dz = dx / s0, dy / s1, dz / s2
+  a = dx * dx + dy * dy + dz * dz
+  b = ox * dx + oy * dy + oz * dz
+  c = ox * ox + oy * oy + oz * oz - 1.0
+  r0, r1 = _first_root(a, b, c, tmin, tmax)
+  return jnp.minimum(r0, r1)
+
+
+def _hit_sphere(ox, oy, oz, dx, dy, dz, s0, s1, s2, tmin, tmax):
+  del s1, s2
+  a = dx * dx + dy * dy + dz * dz
+  b = ox * dx + oy * dy + oz * dz
+  c = ox * ox + oy * oy + oz * oz - s0 * s0
+  r0, r1 = _first_root(a, b, c, tmin, tmax)
+  return jnp.minimum(r0, r1)
+
+
+def _side(ox, oy, oz, dx, dy, dz, r, h, tmin, tmax):
+  """Round side of a z-axis cylinder of radius r, half height h."""
+  a = dx * dx + dy * dy
+  b = ox * dx + oy * dy
+  c = ox * ox + oy * oy - r * r
+  r0, r1 = _first_root(a, b, c, tmin, tmax)
+  r0 = jnp.where(jnp.abs(oz + r0 * dz) <= h, r0, _INF)
+  r1 = jnp.where(jnp.abs(oz + r1 * dz) <= h, r1, _INF)
+  return jnp.minimum(r0, r1)
+
+
+def _hit_capsule(ox, oy, oz, dx, dy, dz, s0, s1, s2, tmin, tmax):
+  del s2
+  t = _side(ox, oy, oz, dx, dy, dz, s0, s1, tmin, tmax)
+  a = dx * dx + dy * dy + dz * dz
+  for sign in (1.0, -1.0):  # hemispherical caps at z = +-h
+    cz = oz - sign * s1
+    b = ox * dx + oy * dy + cz * dz
+    c = ox * ox + oy * oy + cz * cz - s0 * s0
+    r0, r1 = _first_root(a, b, c, tmin, tmax)
+    r0 = jnp.where(sign * (oz + r0 * dz) >= s1, r0, _INF)
+    r1 = jnp.where(sign * (oz + r1 * dz) >= s1, r1, _INF)
+    t = jnp.minimum(t, jnp.minimum(r0, r1))
+  return t
+
+
+def _hit_cylinder(ox, oy, oz, dx, dy, dz, s0, s1, s2, tmin, tmax):
+  del s2
+  t = _side(ox, oy, oz, dx, dy, dz, s0, s1, tmin, tmax)
+  inv = 1.0 / _nonzero(dz)
+  for sign in (1.0, -1.0):  # flat caps
+    tc = (sign * s1 - oz) * inv
+    px, py = ox + tc * dx, oy + tc * dy
+    ok = (px * px + py * py <= s0 * s0) & (tc >= tmin) & (tc <= tmax)
+    t = jnp.minimum(t, jnp.where(ok, tc, _INF))
+  return t
+
+
+def _hit_box(ox, oy, oz, dx, dy, dz, s0, s1, s2, tmin, tmax):
+  # Slab method; a ray starting inside the box (or cut by the near plane) sees the far faces.
+  tnear, tfar = -_INF, _INF
+  for o, d, s in ((ox, dx, s0), (oy, dy, s1), (oz, dz, s2)):
+    inv = 1.0 / _nonzero(d)
+    t1, t2 = (-s - o) * inv, (s - o) * inv
+    tnear = jnp.maximum(tnear, jnp.minimum(t1, t2))
+    tfar = jnp.minimum(tfar, jnp.maximum(t1, t2))
+  ok = tnear <= tfar
+  t = jnp.where(ok & (tnear >= tmin) & (tnear <= tmax), tnear,
+                jnp.where(ok & (tfar >= tmin) & (tfar <= tmax), tfar, _INF))
+  return t
+
+
+_HIT = {PLANE: _hit_plane, SPHERE: _hit_sphere, CAPSULE: _hit_capsule, ELLIPSOID: _hit_ellipsoid,
+        CYLINDER: _hit_cylinder, BOX: _hit_box}
+
+
+def _normal_local(gtype, q, size):
+  """Outward surface normal (unnormalised) at local point q (P, 3) of geoms of type gtype (P,)."""
+  qx, qy, qz = q[..., 0], q[..., 1], q[..., 2]
+  s0, s1, s2 = size[..., 0], size[..., 1], size[..., 2]
+  zero, one = jnp.zeros_like(qx), jnp.ones_like(qx)
+  # box: the face whose normalised coordinate is largest
+  ax, ay, az = jnp.abs(qx) / jnp.maximum(s0, _EPS), jnp.abs(qy) / jnp.maximum(s1, _EPS), jnp.abs(qz) / jnp.maximum(s2, _EPS)
+  bx = (ax >= ay) & (ax >= az)
+  by = ~bx & (ay >= az)
+  bz = ~bx & ~by
+  n_box = jnp.stack([jnp.where(bx, jnp.sign(qx), zero), jnp.where(by, jnp.sign(qy), zero),
+                     jnp.where(bz, jnp.sign(qz), zero)], -1)
+  n_caps = jnp.stack([qx, qy, qz - jnp.clip(qz, -s1, s1)], -1)
+  rho = jnp.sqrt(qx * qx + qy * qy)
+  on_cap = (s1 - jnp.abs(qz)) < (s0 - rho)
+  n_cyl = jnp.where(on_cap[..., None], jnp.stack([zero, zero, jnp.sign(qz)], -1),
+                    jnp.stack([qx, qy, zero], -1))
+  n_ell = q / jnp.maximum(size * size, _EPS)
+  n_plane = jnp.stack([zero, zero, one], -1)
+  t = gtype[..., None]
+  n = jnp.where(t == BOX, n_box, q)  # sphere: q itself
+  n = jnp.where(t == CAPSULE, n_caps, n)
+  n = jnp.where(t == CYLINDER, n_cyl, n)
+  n = jnp.where(t == ELLIPSOID, n_ell, n)
+  n = jnp.where(t == PLANE, n_plane, n)
+  return n
+
+
+def _normalize(v, axis=-1):
+  return v / jnp.maximum(jnp.linalg.norm(v, axis=axis, keepdims=True), _EPS)
+
+
+# --------------------------------------------------------------------------------------------------
+# Per-frame scene arrays
+# --------------------------------------------------------------------------------------------------
+def _frame(mx, data, st: _Static, cam, opts: RenderOptions, dr_key, dr: DomainRandomization | None):
+  """Everything per frame that does not depend on the pixel: geom poses, colours, camera, lights."""
+  gid = jnp.asarray(st.geom_ids)
+  xpos = data.geom_xpos[gid]  # (G, 3)
+  xmat = data.geom_xmat[gid]  # (G, 3, 3)
+  size = mx.geom_size[gid]  # (G, 3)
+  rgba = mx.geom_rgba[gid]  # (G, 4)
+  spec = jnp.full((gid.shape[0],), 0.5)
+  shin = jnp.full((gid.shape[0],), 0.5)
+  emis = jnp.zeros((gid.shape[0],))
+  if mx.nmat > 0:
+    matid = mx.geom_matid[gid]
+    has = matid >= 0
+    mi = jnp.maximum(matid, 0)
+    use_mat = has & jnp.all(jnp.abs(rgba - _DEFAULT_RGBA) < 1e-6, axis=-1)
+    rgba = jnp.where(use_mat[:, None], mx.mat_rgba[mi], rgba)
+    spec = jnp.where(has, mx.mat_specular[mi], spec)
+    shin = jnp.where(has, mx.mat_shininess[mi], shin)
+    emis = jnp.where(has, mx.mat_emission[mi], emis)
+  visible = rgba[:, 3] > 0  # in-graph alpha test (model fields may be traced)
+
+  cam_pos = data.cam_xpos[cam]  # (3,)
+  cam_mat = data.cam_xmat[cam]  # (3, 3) columns: right, up, backward
+  fovy = mx.cam_fovy[cam]
+  extent = mx.stat.extent
+
+  nl = mx.nlight
+  if nl:
+    if opts.light_bodyid is not None:
+      if len(opts.light_bodyid) != nl:
+        raise ValueError(f"render: RenderOptions.light_bodyid has {len(opts.light_bodyid)} entries "
+                         f"but the model has {nl} lights; build it with RenderOptions.from_model")
+      bid = np.asarray(opts.light_bodyid)
+      mode = np.asarray(mx.light_mode)
+      bpos, bmat = data.xpos[bid], data.xmat[bid]
+      fixed_pos = bpos + jnp.einsum("lij,lj->li", bmat, mx.light_pos)
+      fixed_dir = jnp.einsum("lij,lj->li", bmat, mx.light_dir)
+      track = np.isin(mode, (_CAMLIGHT_TRACK, _CAMLIGHT_TRACKCOM))[:, None]
+      lpos = jnp.where(track, bpos + mx.light_pos0, fixed_pos)
+      ldir = jnp.where(track, mx.light_dir0, fixed_dir)
+    else:
+      lpos, ldir = mx.light_pos0, mx.light_dir0
+    ldir = _normalize(ldir)
+    lamb, ldif, lspe = mx.light_ambient, mx.light_diffuse, mx.light_specular
+    ltype, lact, lshadow = mx.light_type, mx.light_active, mx.light_castshadow
+    latt, lcut, lexp = mx.light_attenuation, mx.light_cutoff, mx.light_exponent
+  else:
+    lpos = ldir = lamb = ldif = lspe = latt = jnp.zeros((0, 3))
+    ltype = lact = lshadow = lcut = lexp = jnp.zeros((0,))
+  hl_amb = jnp.asarray(opts.headlight_ambient) * opts.headlight_active
+  hl_dif = jnp.asarray(opts.headlight_diffuse) * opts.headlight_active
+  hl_spe = jnp.asarray(opts.headlight_specular) * opts.headlight_active
+
+  if dr is not None and dr_key is not None:
+    k = jax.random.split(dr_key, 8)
+    amp = jnp.asarray([dr.table_rgb, dr.object_rgb, dr.robot_rgb])[jnp.asarray(st.geom_group_dr)]
+    noise = jax.random.uniform(k[0], (gid.shape[0], 3), minval=-1.0, maxval=1.0) * amp[:, None]
+    rgba = rgba.at[:, :3].set(jnp.clip(rgba[:, :3] + noise, 0.0, 1.0))
+    if nl:
+      rot = _random_rotations(k[1], nl, dr.light_dir_deg)
+      ldir = jnp.einsum("lij,lj->li", rot, ldir)
+      lpos = jnp.einsum("lij,lj->li", rot, lpos)
+      scale = 1.0 + dr.light_intensity * jax.random.uniform(k[2], (nl, 1), minval=-1.0, maxval=1.0)
+      ldif, lspe = ldif * scale, lspe * scale
+      lamb = jnp.clip(lamb + dr.ambient * jax.random.uniform(k[3], (nl, 1), minval=-1.0, maxval=1.0), 0.0)
+    hl_amb = jnp.clip(hl_amb + dr.ambient * jax.random.uniform(k[4], (), minval=-1.0, maxval=1.0), 0.0)
+    cam_pos = cam_pos + dr.camera_pos * jax.random.uniform(k[5], (3,), minval=-1.0, maxval=1.0)
+    cam_mat = _random_rotations(k[6], 1, dr.camera_rot_deg)[0] @ cam_mat
+  return dict(xpos=xpos, xmat=xmat, size=size, rgba=rgba, spec=spec, shin=shin, emis=emis,
+              visible=visible, types=jnp.asarray(st.types), cam_pos=cam_pos, cam_mat=cam_mat,
+              fovy=fovy, znear=opts.znear * extent, zfar=opts.zfar * extent,
+              lpos=lpos, ldir=ldir, lamb=lamb, ldif=ldif, lspe=lspe, ltype=ltype, lact=lact,
+              lshadow=lshadow, latt=latt, lcut=lcut, lexp=lexp,
+              hl_amb=hl_amb, hl_dif=hl_dif, hl_spe=hl_spe)
+
+
+def _random_rotations(key, n, max_deg):
+  """n rotation matrices about uniformly random axes with angles uniform in [-max_deg, max_deg]."""
+  ka, kb = jax.random.split(key)
+  axis = _normalize(jax.random.normal(ka, (n, 3)))
+  ang = jnp.deg2rad(max_deg) * jax.random.uniform(kb, (n,), minval=-1.0, maxval=1.0)
+  kx = jnp.cross(axis[:, None, :], jnp.eye(3)[None], axis=-1)  # (n, 3, 3): rows = axis x e_i
+  kx = jnp.swapaxes(kx, 1, 2)  # skew matrix K with K v = axis x v
+  s, c = jnp.sin(ang)[:, None, None], jnp.cos(ang)[:, None, None]
+  return jnp.eye(3)[None] + s * kx + (1 - c) * (kx @ kx)
+
+
+def _intersect(fr, segs, o, d, tmin, tmax, any_hit=False):
+  """Closest hit of rays o + t d (o: (3,) or (P, 3); d: (P, 3)) against all visible geoms.
+
+  Returns (t (P,), index into the visible-geom list (P,) int32) or, with any_hit, a bool (P,).
+  """
+  tmin, tmax = jnp.asarray(tmin), jnp.asarray(tmax)
+  tmin = tmin[:, None] if tmin.ndim == 1 else tmin
+  tmax = tmax[:, None] if tmax.ndim == 1 else tmax
+  best_t = jnp.full(d.shape[:1], _INF)
+  best_i = jnp.full(d.shape[:1], -1, jnp.int32)
+  for t_, a, b in segs:
+    R, x, sz = fr["xmat"][a:b], fr["xpos"][a:b], fr["size"][a:b]  # (Gt, 3, 3), (Gt, 3), (Gt, 3)
+    if o.ndim == 1:
+      lo = jnp.einsum("gji,gj->gi", R, o[None] - x)  # (Gt, 3): camera origin in each geom frame
+      ox, oy, oz = lo[None, :, 0], lo[None, :, 1], lo[None, :, 2]
+    else:
+      rel = o[:, None, :] - x[None]  # (P, Gt, 3)
+      ox, oy, oz = (rel[..., 0] * R[None, :, 0, i] + rel[..., 1] * R[None, :, 1, i]
+                    + rel[..., 2] * R[None, :, 2, i] for i in range(3))
+    # Elementwise (not dot_general) so XLA fuses the transform into the intersection and the min.
+    dx, dy, dz = (d[:, 0:1] * R[None, :, 0, i] + d[:, 1:2] * R[None, :, 1, i]
+                  + d[:, 2:3] * R[None, :, 2, i] for i in range(3))
+    s0, s1, s2 = sz[None, :, 0], sz[None, :, 1], sz[None, :, 2]
+    t = _HIT[t_](ox, oy, oz, dx, dy, dz, s0, s1, s2, tmin, tmax)  # (P, Gt)
+    t = jnp.where(fr["visible"][None, a:b], t, _INF)
+    tm = jnp.min(t, axis=1)
+    if any_hit:
+      best_t = jnp.minimum(best_t, tm)
+      continue
+    im = jnp.argmin(t, axis=1).astype(jnp.int32) + a
+    closer = tm < best_t
+    best_t = jnp.where(closer, tm, best_t)
+    best_i = jnp.where(closer, im, best_i)
+  if any_hit:
+    return jnp.isfinite(best_t)
+  return best_t, best_i
+
+
+def _pixel_dirs(fr, idx, height, width):
+  """World ray directions (P, 3) of flat pixel indices idx; camera-frame z component is -1."""
+  i = (idx // width).astype(jnp.float32)
+  j = (idx % width).astype(jnp.float32)
+  th = jnp.tan(jnp.deg2rad(fr["fovy"]) / 2)
+  tw = th * (width / height)
+  x = ((j + 0.5) / width * 2 - 1) * tw
+  y = (1 - (i + 0.5) / height * 2) * th
+  local = jnp.stack([x, y, -jnp.ones_like(x)], -1)  # (P, 3)
+  return local @ fr["cam_mat"].T
+
+
+def _render_block(fr, segs, idx, height, width, want_rgb, shadows):
+  d = _pixel_dirs(fr, idx, height, width)  # (P, 3)
+  o = fr["cam_pos"]
+  t, k = _intersect(fr, segs, o, d, fr["znear"], fr["zfar"])
+  hit = k >= 0
+  ks = jnp.maximum(k, 0)
+  out = {"depth": jnp.where(hit, t, fr["zfar"]), "k": k}
+  if not want_rgb:
+    return out
+  ts = jnp.where(hit, t, 0.0)
+  p = o + ts[:, None] * d  # (P, 3) world hit points
+  R = fr["xmat"][ks]  # (P, 3, 3)
+  q = jnp.einsum("pji,pj->pi", R, p - fr["xpos"][ks])
+  n = _normal_local(fr["types"][ks], q, fr["size"][ks])
+  n = _normalize(jnp.einsum("pij,pj->pi", R, n))
+  view = _normalize(-d)
+  n = jnp.where(jnp.sum(n * view, -1, keepdims=True) < 0, -n, n)  # back side seen: face the viewer
+  base = fr["rgba"][ks, :3]
+  spec = fr["spec"][ks][:, None]
+  expo = 128.0 * fr["shin"][ks][:, None]
+  col = fr["emis"][ks][:, None] * base
+
+  def light_term(L, amb, dif, spe, atten):
+    ndl = jnp.maximum(jnp.sum(n * L, -1, keepdims=True), 0.0)
+    h = _normalize(L + view)
+    ndh = jnp.maximum(jnp.sum(n * h, -1, keepdims=True), 0.0)
+    sp = jnp.where(ndl > 0, ndh ** expo, 0.0)
+    return amb * base, atten * (dif * base * ndl + spe * spec * sp)
+
+  # Headlight: directional light along the viewing direction of the camera.
+  a, ds = light_term(fr["cam_mat"][:, 2][None], fr["hl_amb"], fr["hl_dif"], fr["hl_spe"], 1.0)
+  col = col + a + ds
+  # Offset shadow-ray origins along the normal against self-intersection.
+  eps = 1e-4 * jnp.maximum(fr["zfar"] / 50.0, 1e-3)
+  p_off = p + eps * n
+  for l in range(fr["lpos"].shape[0]):
+    directional = fr["ltype"][l] == _LIGHT_DIRECTIONAL
+    to_l = fr["lpos"][l][None] - p
+    dist = jnp.linalg.norm(to_l, axis=-1, keepdims=True)
+    L = jnp.where(directional, -fr["ldir"][l][None], to_l / jnp.maximum(dist, _EPS))
+    att = fr["latt"][l]
+    atten = jnp.where(directional, 1.0, 1.0 / jnp.maximum(att[0] + att[1] * dist + att[2] * dist * dist, _EPS))
+    cosang = jnp.sum(-L * fr["ldir"][l][None], -1, keepdims=True)
+    in_cone = cosang >= jnp.cos(jnp.deg2rad(fr["lcut"][l]))
+    spot = jnp.where(in_cone, jnp.maximum(cosang, 0.0) ** fr["lexp"][l], 0.0)
+    atten = atten * jnp.where(fr["ltype"][l] == _LIGHT_SPOT, spot, 1.0) * fr["lact"][l]
+    a, ds = light_term(L, fr["lamb"][l][None], fr["ldif"][l][None], fr["lspe"][l][None], atten)
+    if shadows:
+      tmax = jnp.where(directional, fr["zfar"], dist[:, 0])
+      blocked = _intersect(fr, segs, p_off, L, eps, tmax, any_hit=True)
+      lit = ~(blocked & (fr["lshadow"][l] > 0))
+      ds = jnp.where(lit[:, None], ds, 0.0)
+    col = col + a * fr["lact"][l] + ds
+  out["rgb_f"] = col
+  return out
+
+
+def render(mx: mjx.Model, data: mjx.Data, camera: str | int | jax.Array, height: int, width: int, *,
+           rgb: bool = True, depth: bool = False, segmentation: bool = False, shadows: bool = True,
+           block_size: int = 8192, options: RenderOptions | None = None, dr_key: jax.Array | None = None,
+           dr_config: DomainRandomization | None = None) -> jax.Array | dict[str, jax.Array]:
+  """Renders camera `camera` of one MJX state.
+
+  Args:
+    mx: the mjx.Model. Its geom types, groups, body tree (numpy fields) are read in Python; sizes,
+      colours, lights and camera fovy are used in-graph (so they may be traced / randomised).
+    data: mjx.Data after kinematics (geom_xpos/xmat) and camlight (cam_xpos/xmat); `render_qpos`
+      does both for a bare qpos.
+    camera: camera name, id, or a traced int32 id (vmap over cameras).
+    height, width: image size in pixels.
+    rgb, depth, segmentation: which outputs to make.
+    shadows: one hard-shadow ray per light with castshadow (costs one extra pass per light).
+    block_size: rays per `lax.map` step; memory per step is about block_size x geoms floats.
+    options: RenderOptions (headlight, clipping planes, geom groups, background, light bodies);
+      default MuJoCo's defaults. `RenderOptions.from_model(mj_model)` reads them from the model.
+    dr_key, dr_config: optional domain randomisation, applied only when both are given.
+
+  Returns:
+    With only rgb: uint8 (H, W, 3). Otherwise a dict with the requested keys among
+    'rgb' uint8 (H, W, 3), 'depth' float32 (H, W) metres along the camera axis (zfar where nothing is
+    hit, as MuJoCo's depth buffer), 'segmentation' int32 (H, W) geom id, -1 for background.
+  """
+  if not (rgb or depth or segmentation):
+    raise ValueError("render: nothing requested; set at least one of rgb, depth, segmentation")
+  height, width, block_size = int(height), int(width), int(block_size)
+  if height <= 0 or width <= 0 or block_size <= 0:
+    raise ValueError(f"render: height, width, block_size must be positive, got {height}, {width}, {block_size}")
+  opts = options or RenderOptions()
+  st = _static_info(mx, opts)
+  cam = camera_id(mx, camera)
+  fr = _frame(mx, data, st, cam, opts, dr_key, dr_config)
+  n_pix = height * width
+  bs = min(block_size, n_pix)
+  nb = -(-n_pix // bs)
+  body = lambda idx: _render_block(fr, st.segments, idx, height, width, rgb, shadows)
+  if nb == 1:
+    res = body(jnp.arange(n_pix, dtype=jnp.int32))
+  else:
+    idx = jnp.arange(nb * bs, dtype=jnp.int32).reshape(nb, bs)
+    res = jax.lax.map(body, idx)
+    res = jax.tree.map(lambda x: x.reshape((nb * bs,) + x.shape[2:])[:n_pix], res)
+  out = {}
+  k = res["k"]
+  if rgb:
+    col = jnp.where((k >= 0)[:, None], res["rgb_f"], jnp.asarray(opts.background))
+    out["rgb"] = jnp.round(jnp.clip(col, 0.0, 1.0) * 255.0).astype(jnp.uint8).reshape(height, width, 3)
+  if depth:
+    out["depth"] = res["depth"].astype(jnp.float32).reshape(height, width)
+  if segmentation:
+    seg = jnp.where(k >= 0, jnp.asarray(st.geom_ids)[jnp.maximum(k, 0)] if st.geom_ids.size else -1, -1)
+    out["segmentation"] = seg.astype(jnp.int32).reshape(height, width)
+  if rgb and not (depth or segmentation):
+    return out["rgb"]
+  return out
+
+
+def kinematics_data(mx: mjx.Model, qpos: jax.Array, mocap_pos: jax.Array | None = None,
+                    mocap_quat: jax.Array | None = None) -> mjx.Data:
+  """mjx.Data with the poses of bodies, geoms and cameras of physics position `qpos` (nq,)."""
+  qpos = jnp.asarray(qpos)
+  if qpos.shape != (mx.nq,):
+    raise ValueError(f"render_qpos: qpos has shape {qpos.shape}, the model needs ({mx.nq},); pass the "
+                     "stored physics qpos ('physics_qpos'), not the 14-dim joint observation")
+  d = mjx.make_data(mx).replace(qpos=qpos.astype(jnp.float32))
+  if mocap_pos is not None:
+    d = d.replace(mocap_pos=jnp.asarray(mocap_pos, jnp.float32))
+  if mocap_quat is not None:
+    d = d.replace(mocap_quat=jnp.asarray(mocap_quat, jnp.float32))
+  d = mjx.kinematics(mx, d)
+  return mjx.camlight(mx, d)
+
+
+def render_qpos(mx: mjx.Model, qpos: jax.Array, camera: str | int | jax.Array, height: int, width: int, *,
+                mocap_pos: jax.Array | None = None, mocap_quat: jax.Array | None = None, **kw):
+  """Runs MJX kinematics (+ camlight) on physics position `qpos` (nq,) and renders; kw as `render`."""
+  return render(mx, kinematics_data(mx, qpos, mocap_pos, mocap_quat), camera, height, width, **kw)
+
+
+def project_points(mx: mjx.Model, data: mjx.Data, camera: str | int | jax.Array, height: int, width: int,
+                   points: jax.Array) -> tuple[jax.Array, jax.Array]:
+  """World points (N, 3) -> (pixel (N, 2) as continuous (row, col), depth (N,)) for this camera.
+
+  Pixel (i, j) covers [i, i + 1) x [j, j + 1); the centre of pixel (i, j) projects to (i + 0.5, j + 0.5).
+  """
+  cam = camera_id(mx, camera)
+  rel = (jnp.asarray(points) - data.cam_xpos[cam]) @ data.cam_xmat[cam]  # (N, 3) in camera frame
+  z = -rel[:, 2]
+  th = jnp.tan(jnp.deg2rad(mx.cam_fovy[cam]) / 2)
+  tw = th * (width / height)
+  x, y = rel[:, 0] / z, rel[:, 1] / z
+  col = (x / tw + 1) / 2 * width
+  row = (1 - y / th) / 2 * height
+  return jnp.stack([row, col], -1), z
