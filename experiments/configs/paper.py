@@ -1,0 +1,42 @@
+"""Paper hyperparameters (tonyzhaozh/act imitate_episodes.py, sim tasks): the default config.
+
+batch 8, lr 1e-5 (backbone 1e-5), weight decay 1e-4, KL weight 10, chunk 100, hidden 512,
+top camera 480x640. The KL weight (10) and the compute dtype
+(--config.model.dtype=bfloat16; parameters stay float32) live in the model config. The original trains 2000 epochs of 40 episodes at batch 8 (10,000
+steps) and validates every epoch; here validation runs every `eval_every` steps.
+"""
+
+import ml_collections
+
+
+def training_config(model: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
+  """Everything but the model, at the paper's values, around the given model config."""
+  c = ml_collections.ConfigDict()
+  c.model = model
+  c.data = ml_collections.ConfigDict()
+  c.data.image_height = 480
+  c.data.image_width = 640
+  c.data.train_ratio = 0.8
+  c.data.split_seed = 0
+  c.data.episode_sampling = 'epoch'  # 'epoch' (every episode once per epoch) | 'uniform'
+  c.data.action_offset = 0  # 0: sim data (actions from t); 1: the original's real-robot hack
+  c.data.augmentation = 'none'  # 'none' | 'crop_resize' | 'brightness'
+  c.seed = 0
+  c.batch_size = 8
+  c.val_batch_size = 8
+  c.num_steps = 10_000
+  c.lr = 1e-5
+  c.lr_backbone = 1e-5
+  c.weight_decay = 1e-4
+  c.grad_clip_norm = 0.0  # 0 = off (the original does not clip)
+  c.log_every = 50
+  c.eval_every = 500
+  c.num_val_batches = 2  # 2 x 8 = 16 samples over the 10 validation episodes
+  c.checkpoint_every = 500
+  c.tensorboard = True
+  return c
+
+
+def get_config() -> ml_collections.ConfigDict:
+  from act_jax import model as model_lib  # pylint: disable=import-outside-toplevel
+  return training_config(model_lib.default_config())
