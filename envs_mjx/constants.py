@@ -1,0 +1,71 @@
+"""Numbers shared by the ALOHA scenes, tasks, scripted policies and datasets.
+
+Values are the original ACT sim's (see ACT_FACTS.md); where this project deviates (finger geometry,
+gripper actuation) the deviation is named here and explained in BUILD_NOTES.md.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+TASKS = ("transfer_cube", "insertion")
+CONTROL_MODES = ("joint", "ee")
+
+DT = 0.02  # control period (s): 50 Hz
+PHYSICS_TIMESTEP = 0.002  # as in the original XML
+N_SUBSTEPS = int(round(DT / PHYSICS_TIMESTEP))  # 10
+EPISODE_LEN = 400  # control steps of a scripted episode
+
+ARMS = ("left", "right")
+ARM_JOINTS = ("waist", "shoulder", "elbow", "forearm_roll", "wrist_angle", "wrist_rotate")
+# The 14-dim qpos/action layout: per arm 6 joints then the normalised gripper; left arm first.
+JOINT_NAMES = tuple(f"{arm}_{j}" for arm in ARMS for j in ARM_JOINTS + ("gripper",))
+STATE_DIM = 14
+
+# Start pose of one arm: 6 joints and the two finger slides (+x / -x finger).
+START_ARM_POSE = np.array([0.0, -0.96, 1.16, 0.0, -0.3, 0.0, 0.02239, -0.02239], np.float32)
+
+# Gripper normalisation (finger slide position <-> 0 closed .. 1 open), the original's constants.
+GRIPPER_POS_CLOSE = 0.01844
+GRIPPER_POS_OPEN = 0.05800
+# Finger slide joint range and the position actuator's control range.
+FINGER_RANGE = (0.021, 0.057)
+
+CAMERA_NAMES = ("top", "angle", "left_wrist", "right_wrist", "front_close", "left_pillar", "right_pillar")
+
+# Start distributions (uniform boxes) of the task objects: (low xyz, high xyz).
+CUBE_RANGE = (np.array([0.0, 0.4, 0.05]), np.array([0.2, 0.6, 0.05]))
+PEG_RANGE = (np.array([0.1, 0.4, 0.05]), np.array([0.2, 0.6, 0.05]))
+SOCKET_RANGE = (np.array([-0.2, 0.4, 0.05]), np.array([-0.1, 0.6, 0.05]))
+
+# Initial mocap (tool) poses of the end-effector scene: xyz, identity orientation.
+INIT_MOCAP_LEFT = np.array([-0.31718881, 0.5, 0.29525084])
+INIT_MOCAP_RIGHT = np.array([0.31718881, 0.49999888, 0.29525084])
+
+
+def normalize_gripper(q):
+  """Finger slide position (m) -> normalised opening, 0 closed .. 1 open."""
+  return (q - GRIPPER_POS_CLOSE) / (GRIPPER_POS_OPEN - GRIPPER_POS_CLOSE)
+
+
+def unnormalize_gripper(x):
+  """Normalised opening (0 closed .. 1 open) -> finger slide position (m)."""
+  return GRIPPER_POS_CLOSE + x * (GRIPPER_POS_OPEN - GRIPPER_POS_CLOSE)
+
+
+def check_task(task: str) -> str:
+  """Returns `task` or raises a ValueError that lists the known tasks."""
+  if task not in TASKS:
+    raise ValueError(f"unknown task {task!r}: choose one of {', '.join(TASKS)}")
+  return task
+
+
+def check_cameras(cameras) -> tuple[str, ...]:
+  """Parses a camera list (tuple or comma-separated string) and rejects unknown names."""
+  if isinstance(cameras, str):
+    cameras = tuple(c.strip() for c in cameras.split(",") if c.strip())
+  cameras = tuple(cameras)
+  bad = [c for c in cameras if c not in CAMERA_NAMES]
+  if bad:
+    raise ValueError(f"unknown camera(s) {', '.join(map(repr, bad))}: choose from {', '.join(CAMERA_NAMES)}")
+  return cameras

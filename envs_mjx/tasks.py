@@ -1,0 +1,128 @@
+"""Task definitions: start distributions, contact-based reward stages (0..4) and the strict check.
+
+Contacts come from MJX's contact array. Every geom pair that may collide is listed explicitly in the
+scene, so which slots of `data.contact` belong to which pair is fixed per model; `ContactIndex` precomputes
+that once in numpy, and `touching` is a cheap masked reduction inside jitted code.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jp
+import mujoco
+from mujoco import mjx
+import numpy as np
+
+from envs_mjx import constants as c
+
+# Named contact groups per task: name -> (geoms on one side, geoms on the other side).
+_PADS = {a: (f"vx300s_{a}/left_pad", f"vx300s_{a}/right_pad") for a in c.ARMS}
+_SOCKET = ("socket-1", "socket-2", "socket-3", "socket-4")
+_GROUPS = {
+    "transfer_cube": {
+        "left_cube": (_PADS["left"], ("red_box",)),
+        "right_cube": (_PADS["right"], ("red_box",)),
+        "cube_table": (("table",), ("red_box",)),
+    },
+    "insertion": {
+        "left_socket": (_PADS["left"], _SOCKET),
+        "right_peg": (_PADS["right"], ("red_peg",)),
+        "peg_table": (("table",), ("red_peg",)),
+        "socket_table": (("table",), _SOCKET),
+        "peg_socket": (("red_peg",), _SOCKET),
+        "peg_pin": (("red_peg",), ("pin",)),
+    },
+}
+OBJECT_BODIES = {"transfer_cube": ("box",), "insertion": ("peg", "socket")}
+STRICT_WINDOW = {"transfer_cube": 20, "insertion": 1}  # last steps over which the strict check must hold
+LIFT_HEIGHT = 0.03  # cube centre above this (m) counts as off the table for the strict check
+
+
+@dataclasses.dataclass(frozen=True)
+class ContactIndex:
+  """Boolean masks over contact slots, one row per named contact group of a task."""
+
+  names: tuple[str, ...]
+  masks: np.ndarray  # (n_groups, n_contact_slots) bool
+
+  def touching(self, d: mjx.Data) -> dict[str, jax.Array]:
+    """Which groups are in contact (penetration < 0) in `d`; works batched over leading dims."""
+    dist = d._impl.contact.dist  # (..., n_slots)
+    hit = (dist < 0)[..., None, :] & self.masks  # (..., n_groups, n_slots)
+    any_hit = jp.any(hit, axis=-1)
+    return {n: any_hit[..., i] for i, n in enumerate(self.names)}
+
+
+def make_contact_index(task: str, mj_model: mujoco.MjModel, mx: mjx.Model) -> ContactIndex:
+  """Maps the task's contact groups to MJX contact slots (the slot order is fixed per model)."""
+  d = mjx.forward(mx, mjx.make_data(mx))
+  g1 = np.asarray(d._impl.contact.geom1)
+  g2 = np.asarray(d._impl.contact.geom2)
+  names, masks = [], []
+  for name, (side_a, side_b) in _GROUPS[task].items():
+    ids_a = [mj_model.geom(g).id for g in side_a]
+    ids_b = [mj_model.geom(g).id for g in side_b]
+    m = (np.isin(g1, ids_a) & np.isin(g2, ids_b)) | (np.isin(g1, ids_b) & np.isin(g2, ids_a))
+    if not m.any():
+      raise RuntimeError(f"contact group {name} of {task} has no contact slot: scene and task disagree")
+    names.append(name)
+    masks.append(m)
+  return ContactIndex(tuple(names), np.stack(masks))
+
+
+def touching_native(task: str, m: mujoco.MjModel, d: mujoco.MjData) -> dict[str, bool]:
+  """The same contact groups from MuJoCo's C engine contact list (for cross-checks)."""
+  out = {}
+  pairs = {(int(d.contact.geom1[i]), int(d.contact.geom2[i])) for i in range(d.ncon) if d.contact.dist[i] < 0}
+  for name, (side_a, side_b) in _GROUPS[task].items():
+    ids_a = {m.geom(g).id for g in side_a}
+    ids_b = {m.geom(g).id for g in side_b}
+    out[name] = any((a in ids_a and b in ids_b) or (a in ids_b and b in ids_a) for a, b in pairs)
+  return out
+
+
+def reward_stage(task: str, t: dict) -> jax.Array:
+  """The original's reward stage 0..4 from the contact groups (works on numpy or jax booleans)."""
+  if task == "transfer_cube":
+    r = jp.where(t["right_cube"], 1, 0)
+    r = jp.where(t["right_cube"] & ~t["cube_table"], 2, r)
+    r = jp.where(t["left_cube"], 3, r)
+    r = jp.where(t["left_cube"] & ~t["cube_table"], 4, r)
+    return r.astype(jp.int32)
+  both = t["left_socket"] & t["right_peg"]
+  off = ~t["peg_table"] & ~t["socket_table"]
+  r = jp.where(both, 1, 0)
+  r = jp.where(both & off, 2, r)
+  r = jp.where(t["peg_socket"] & off, 3, r)
+  r = jp.where(t["peg_pin"], 4, r)
+  return r.astype(jp.int32)
+
+
+def strict_step(task: str, t: dict, object_pos: jax.Array) -> jax.Array:
+  """Per-step condition of the strict check; `object_pos` (n_obj, 3) world positions of the objects.
+
+  transfer_cube: cube held by the left gripper, not by the right one, not on the table and lifted.
+  insertion: the peg touches the pin.
+  """
+  if task == "transfer_cube":
+    return t["left_cube"] & ~t["right_cube"] & ~t["cube_table"] & (object_pos[..., 0, 2] > LIFT_HEIGHT)
+  return t["peg_pin"]
+
+
+def strict_success(task: str, strict_flags: jax.Array) -> jax.Array:
+  """Strict success of an episode from its per-step flags (..., T): the last window must all hold."""
+  w = STRICT_WINDOW[task]
+  return jp.all(strict_flags[..., -w:], axis=-1)
+
+
+def sample_object_poses(task: str, rng: jax.Array) -> jax.Array:
+  """Initial object poses (n_obj, 7: xyz + wxyz quaternion) from the original's start distributions."""
+  ranges = {"transfer_cube": (c.CUBE_RANGE,), "insertion": (c.PEG_RANGE, c.SOCKET_RANGE)}[c.check_task(task)]
+  keys = jax.random.split(rng, len(ranges))
+  poses = []
+  for k, (lo, hi) in zip(keys, ranges):
+    xyz = jax.random.uniform(k, (3,), minval=jp.asarray(lo), maxval=jp.asarray(hi))
+    poses.append(jp.concatenate([xyz, jp.array([1.0, 0.0, 0.0, 0.0])]))
+  return jp.stack(poses)
