@@ -113,6 +113,31 @@ class DomainRandomization:
   camera_rot_deg: float = 0.0  # camera rotation about a random axis, angle uniform in [-a, a]
 
 
+_REGISTRY: dict[tuple, RenderOptions] = {}
+
+
+def _fingerprint(m: mujoco.MjModel | mjx.Model) -> tuple:
+  """Key that identifies a model across mujoco.MjModel and its mjx.put_model copy."""
+  return (bytes(m.names), int(m.ngeom), int(m.nbody), int(m.ncam), int(m.nlight),
+          np.asarray(m.geom_type).tobytes())
+
+
+def register_model(m: mujoco.MjModel, **overrides: Any) -> RenderOptions:
+  """Remembers RenderOptions.from_model(m) for every mjx.Model made from m (matched by names/sizes).
+
+  `render(..., options=None)` then uses the model's own headlight, clipping planes and light bodies;
+  without registration (and without `options`) MuJoCo's default visual settings are assumed.
+  """
+  opts = RenderOptions.from_model(m, **overrides)
+  _REGISTRY[_fingerprint(m)] = opts
+  return opts
+
+
+def options_for(mx: mjx.Model) -> RenderOptions:
+  """The registered RenderOptions of this model, else MuJoCo's defaults."""
+  return _REGISTRY.get(_fingerprint(mx), RenderOptions())
+
+
 DEFAULT_DR = DomainRandomization(
     light_dir_deg=10.0, light_intensity=0.2, ambient=0.05, table_rgb=0.08, object_rgb=0.1,
     robot_rgb=0.05, camera_pos=0.005, camera_rot_deg=1.0)
@@ -127,6 +152,7 @@ class _Static:
   segments: tuple[tuple[int, int, int], ...]  # (type, start, end) into geom_ids
   types: np.ndarray  # (G,) geom type of each visible geom
   geom_group_dr: np.ndarray  # (G,) 0 table/static, 1 free object, 2 robot/other
+  casts_shadow: tuple[bool, ...]  # per light; True where castshadow is traced (decided in-graph)
 
 
 def _concrete(x) -> np.ndarray | None:
@@ -178,7 +204,9 @@ def _static_info(mx: mjx.Model, opts: RenderOptions) -> _Static:
   jtype = np.asarray(mx.jnt_type)
   free = np.array([jnum[r] > 0 and jtype[jadr[r]] == mujoco.mjtJoint.mjJNT_FREE for r in root], bool)
   drg = np.where(weld == 0, 0, np.where(free, 1, 2)).astype(np.int32)
-  return _Static(geom_ids, tuple(segs), gtype[geom_ids].astype(np.int32), drg)
+  cs = _concrete(mx.light_castshadow)
+  casts = tuple(bool(x) for x in cs) if cs is not None else (True,) * mx.nlight
+  return _Static(geom_ids, tuple(segs), gtype[geom_ids].astype(np.int32), drg, casts)
 
 
 def _name(mx: mjx.Model, objtype, i: int) -> str:
@@ -464,17 +492,27 @@ def _intersect(fr, segs, o, d, tmin, tmax, any_hit=False):
     s0, s1, s2 = sz[None, :, 0], sz[None, :, 1], sz[None, :, 2]
     t = _HIT[t_](ox, oy, oz, dx, dy, dz, s0, s1, s2, tmin, tmax)  # (P, Gt)
     t = jnp.where(fr["visible"][None, a:b], t, _INF)
-    tm = jnp.min(t, axis=1)
     if any_hit:
-      best_t = jnp.minimum(best_t, tm)
+      best_t = jnp.minimum(best_t, jnp.min(t, axis=1))
       continue
-    im = jnp.argmin(t, axis=1).astype(jnp.int32) + a
+    tm, im = _min_argmin(t, a)
     closer = tm < best_t
     best_t = jnp.where(closer, tm, best_t)
     best_i = jnp.where(closer, im, best_i)
   if any_hit:
     return jnp.isfinite(best_t)
   return best_t, best_i
+
+
+def _min_argmin(t, offset):
+  """(min over axis 1, offset + its index) in one variadic reduction (one pass over t on GPU)."""
+  idx = jax.lax.broadcasted_iota(jnp.int32, t.shape, 1) + offset
+
+  def pick(x, y):
+    take_y = (y[0] < x[0]) | ((y[0] == x[0]) & (y[1] < x[1]))
+    return jnp.where(take_y, y[0], x[0]), jnp.where(take_y, y[1], x[1])
+
+  return jax.lax.reduce((t, idx), (jnp.array(_INF, t.dtype), jnp.array(np.iinfo(np.int32).max, jnp.int32)), pick, (1,))
 
 
 def _pixel_dirs(fr, idx, height, width):
@@ -489,9 +527,10 @@ def _pixel_dirs(fr, idx, height, width):
   return local @ fr["cam_mat"].T
 
 
-def _render_block(fr, segs, idx, height, width, want_rgb, shadows):
+def _render_block(fr, st, idx, height, width, want_rgb, shadows):
   d = _pixel_dirs(fr, idx, height, width)  # (P, 3)
   o = fr["cam_pos"]
+  segs = st.segments
   t, k = _intersect(fr, segs, o, d, fr["znear"], fr["zfar"])
   hit = k >= 0
   ks = jnp.maximum(k, 0)
@@ -536,7 +575,7 @@ def _render_block(fr, segs, idx, height, width, want_rgb, shadows):
     spot = jnp.where(in_cone, jnp.maximum(cosang, 0.0) ** fr["lexp"][l], 0.0)
     atten = atten * jnp.where(fr["ltype"][l] == _LIGHT_SPOT, spot, 1.0) * fr["lact"][l]
     a, ds = light_term(L, fr["lamb"][l][None], fr["ldif"][l][None], fr["lspe"][l][None], atten)
-    if shadows:
+    if shadows and st.casts_shadow[l]:
       tmax = jnp.where(directional, fr["zfar"], dist[:, 0])
       blocked = _intersect(fr, segs, p_off, L, eps, tmax, any_hit=True)
       lit = ~(blocked & (fr["lshadow"][l] > 0))
@@ -563,7 +602,8 @@ def render(mx: mjx.Model, data: mjx.Data, camera: str | int | jax.Array, height:
     shadows: one hard-shadow ray per light with castshadow (costs one extra pass per light).
     block_size: rays per `lax.map` step; memory per step is about block_size x geoms floats.
     options: RenderOptions (headlight, clipping planes, geom groups, background, light bodies);
-      default MuJoCo's defaults. `RenderOptions.from_model(mj_model)` reads them from the model.
+      None: those registered for this model with `register_model(mj_model)`, else MuJoCo's
+      defaults. `RenderOptions.from_model(mj_model)` reads them from a model.
     dr_key, dr_config: optional domain randomisation, applied only when both are given.
 
   Returns:
@@ -576,14 +616,14 @@ def render(mx: mjx.Model, data: mjx.Data, camera: str | int | jax.Array, height:
   height, width, block_size = int(height), int(width), int(block_size)
   if height <= 0 or width <= 0 or block_size <= 0:
     raise ValueError(f"render: height, width, block_size must be positive, got {height}, {width}, {block_size}")
-  opts = options or RenderOptions()
+  opts = options if options is not None else options_for(mx)
   st = _static_info(mx, opts)
   cam = camera_id(mx, camera)
   fr = _frame(mx, data, st, cam, opts, dr_key, dr_config)
   n_pix = height * width
   bs = min(block_size, n_pix)
   nb = -(-n_pix // bs)
-  body = lambda idx: _render_block(fr, st.segments, idx, height, width, rgb, shadows)
+  body = lambda idx: _render_block(fr, st, idx, height, width, rgb, shadows)
   if nb == 1:
     res = body(jnp.arange(n_pix, dtype=jnp.int32))
   else:
