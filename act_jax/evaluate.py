@@ -42,6 +42,7 @@ class EvalResult:
   episode_return: np.ndarray  # (N,) sum of stages over the episode (the original's episode_return)
   success: np.ndarray  # (N,) bool: reached max stage at any step (paper metric)
   strict_success: np.ndarray | None  # (N,) bool from the task's strict end-of-episode check
+  strict_flags: np.ndarray | None  # (N, T) bool per-step strict condition (env info['strict'])
   targets: np.ndarray | None  # (N, T, 14) executed joint targets
   qpos: np.ndarray | None  # (N, T, 14) observed qpos before each action
   physics_qpos: np.ndarray | None  # (N, T, nq) full physics qpos before each action (for videos)
@@ -78,6 +79,17 @@ def env_keys(seed: int, num_envs: int, first_env: int = 0) -> jax.Array:
   return jax.vmap(lambda i: jax.random.fold_in(base, i))(ids)
 
 
+def render_physics(mx, data, camera: str, height: int, width: int) -> jax.Array:
+  """Camera image (H, W, 3) uint8 of the current physics qpos.
+
+  Renders through ``render_qpos`` (kinematics on ``data.qpos``) rather than the kinematics cached in
+  ``data``, which after ``mjx.step`` belong to the previous substep: this matches exactly how the
+  training images are rendered from the stored physics qpos.
+  """
+  from envs_mjx import render as render_lib  # imported lazily: state-only policies need no renderer
+  return render_lib.render_qpos(mx, data.qpos, camera, height, width)
+
+
 def _policy_obs(env, state, t, env_ids, cameras, image_size, render_fn):
   b = env_ids.shape[0]
   obs = {'qpos': state.obs['qpos'].astype(jnp.float32),  # (B, 14)
@@ -95,7 +107,7 @@ def _policy_obs(env, state, t, env_ids, cameras, image_size, render_fn):
 def make_rollout(env, policy_fn: PolicyFn, *, chunk_size: int, episode_len: int,
                  cameras: tuple[str, ...] = (), image_size: tuple[int, int] | None = None,
                  temporal_agg: bool = True, m: float = ensemble.DEFAULT_M,
-                 query_period: int | None = None, strict_fn: Callable | None = None,
+                 query_period: int | None = None,
                  render_fn: Callable | None = None, record: bool = True,
                  action_dim: int = 14) -> Callable:
   """Jitted ``rollout(params, keys (B, 2), env_ids (B,)) -> dict of (B, ...) arrays`` for one group.
@@ -108,8 +120,7 @@ def make_rollout(env, policy_fn: PolicyFn, *, chunk_size: int, episode_len: int,
     if image_size is None or len(image_size) != 2:
       raise ValueError(f'image_size (H, W) is required when cameras are rendered, got {image_size!r}.')
     if render_fn is None:
-      from envs_mjx import render as render_lib  # imported lazily: state-only policies need no renderer
-      render_fn = render_lib.render
+      render_fn = render_physics
   if episode_len < 1:
     raise ValueError(f'episode_len must be >= 1, got {episode_len}.')
 
@@ -145,13 +156,12 @@ def make_rollout(env, policy_fn: PolicyFn, *, chunk_size: int, episode_len: int,
         out['targets'] = action
       state = jax.vmap(env.step)(state, action)
       out['rewards'] = state.reward.astype(jnp.int32)
+      if 'strict' in state.info:  # the task's per-step strict condition (envs_mjx.tasks.strict_step)
+        out['strict'] = state.info['strict'].astype(bool)
       return (state, buf), out
 
-    (state, _), outs = jax.lax.scan(step, (state0, buf0), jnp.arange(episode_len, dtype=jnp.int32))
-    outs = jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), outs)  # (B, T, ...)
-    if strict_fn is not None:
-      outs['strict_success'] = jnp.asarray(strict_fn(state)).astype(bool).reshape(b)
-    return outs
+    _, outs = jax.lax.scan(step, (state0, buf0), jnp.arange(episode_len, dtype=jnp.int32))
+    return jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), outs)  # (B, T, ...)
 
   return jax.jit(rollout)
 
@@ -180,9 +190,14 @@ def evaluate(env, policy_fn: PolicyFn, params, *, chunk_size: int, num_envs: int
              record: bool = True, max_stage: int = MAX_STAGE, verbose: bool = False) -> EvalResult:
   """Evaluate ``policy_fn`` on ``num_envs`` envs (or the given ``reset_keys``), ``group_size`` at a time.
 
+  Strict success: when the env reports a per-step ``info['strict']`` flag, ``strict_fn(flags (N, T))
+  -> (N,) bool`` turns the episode's flags into the strict outcome; it defaults to
+  ``envs_mjx.tasks.strict_success`` for ``env.task``.
   Reset keys default to ``env_keys(seed, num_envs)``; ``env_ids`` (default 0..N-1) are only passed
   to the policy in ``obs['env_id']`` (a replay oracle uses them to look its demo up). The last group
-  is padded to ``group_size`` so every group runs the same compiled scan.
+  is padded to ``group_size`` (with copies of its last env, dropped afterwards) so every group runs
+  the same compiled scan; ``group_size`` defaults to N. ``render_fn(mx, data, camera, H, W)``
+  defaults to :func:`render_physics`.
   """
   if reset_keys is None:
     if num_envs is None or num_envs < 1:
@@ -198,11 +213,10 @@ def evaluate(env, policy_fn: PolicyFn, params, *, chunk_size: int, num_envs: int
   g = n if group_size is None else int(group_size)
   if g < 1:
     raise ValueError(f'group_size must be >= 1, got {group_size}.')
-  g = min(g, n)
 
   rollout = make_rollout(env, policy_fn, chunk_size=int(chunk_size), episode_len=int(episode_len),
                          cameras=tuple(cameras), image_size=None if image_size is None else tuple(image_size), temporal_agg=temporal_agg, m=m,
-                         query_period=query_period, strict_fn=strict_fn, render_fn=render_fn,
+                         query_period=query_period, render_fn=render_fn,
                          record=record)
   compiled, compile_s = _compile(rollout, params, reset_keys[:g], jnp.asarray(ids[:g]))
 
@@ -226,12 +240,19 @@ def evaluate(env, policy_fn: PolicyFn, params, *, chunk_size: int, num_envs: int
 
   cat = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
   rewards = cat['rewards']
+  strict = None
+  if 'strict' in cat:
+    if strict_fn is None and hasattr(env, 'task'):
+      from envs_mjx import tasks  # pylint: disable=import-outside-toplevel
+      strict_fn = functools.partial(tasks.strict_success, env.task)
+    if strict_fn is not None:
+      strict = np.asarray(strict_fn(cat['strict'])).astype(bool).reshape(n)
   max_reward = rewards.max(axis=1)
   return EvalResult(
       env_ids=ids, rewards=rewards, max_reward=max_reward,
       episode_return=rewards.sum(axis=1).astype(np.int64),
       success=max_reward >= max_stage,
-      strict_success=cat.get('strict_success'),
+      strict_success=strict, strict_flags=cat.get('strict'),
       targets=cat.get('targets'), qpos=cat.get('qpos'), physics_qpos=cat.get('physics_qpos'),
       max_stage=max_stage, compile_s=compile_s, run_s=run_s, group_size=g)
 

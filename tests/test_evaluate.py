@@ -42,14 +42,16 @@ class _ToyEnv:
     d = jax.random.normal(k1, (14,))
     goal = jax.random.uniform(k2, (), minval=0.0, maxval=2.5) * d / jnp.linalg.norm(d)
     r = self._stage(q, goal)
-    return _ToyState(_ToyData(q), {'qpos': q, 'qvel': jnp.zeros(14)}, r, r, jnp.int32(0), {'goal': goal})
+    return _ToyState(_ToyData(q), {'qpos': q, 'qvel': jnp.zeros(14)}, r, r, jnp.int32(0),
+                     {'goal': goal, 'strict': r >= 3})
 
   def step(self, state, action):
     q = state.data.qpos
     q = q + 0.3 * (action - q) + 0.05 * jnp.sin(3.0 * q)
     r = self._stage(q, state.info['goal'])
     return state.replace(data=_ToyData(q), obs={'qpos': q, 'qvel': jnp.zeros(14)}, reward=r,
-                         max_reward=jnp.maximum(state.max_reward, r), step=state.step + 1)
+                         max_reward=jnp.maximum(state.max_reward, r), step=state.step + 1,
+                         info={**state.info, 'strict': r >= 3})
 
 
 def _toy_policy(params, obs):
@@ -120,9 +122,10 @@ def test_open_loop_queries_only_every_period():
 def test_stage_shares_and_strict_fn():
   env, k, n, t_len = _ToyEnv(), 4, 5, 15
   pol = lambda p, o: _toy_policy(_toy_params(k), o)
-  strict = lambda state: state.reward >= 3
+  strict = lambda flags: np.all(flags[:, -2:], axis=1)  # like tasks.strict_success with a window of 2
   res = evaluate.evaluate(env, pol, None, chunk_size=k, num_envs=n, episode_len=t_len, strict_fn=strict)
-  np.testing.assert_array_equal(res.strict_success, res.rewards[:, -1] >= 3)
+  np.testing.assert_array_equal(res.strict_flags, res.rewards >= 3)
+  np.testing.assert_array_equal(res.strict_success, np.all(res.rewards[:, -2:] >= 3, axis=1))
   shares = res.stage_shares()
   assert shares[0] == 1.0
   for r in range(5):
