@@ -1,0 +1,112 @@
+"""ResNet-18 image backbone with frozen batch norm (torchvision layout, NHWC).
+
+ACT uses torchvision's ResNet-18 (ImageNet weights in the original) with every batch norm replaced by a
+frozen one, and keeps only the last stage (stride 32: a 480x640 image becomes 15x20x512). Here the
+convolution kernels live in the ``'params'`` collection (trainable, as in the original, whose per-layer
+freezing loop is commented out) and the four batch-norm vectors live in the separate, never-updated
+``'frozen_bn'`` collection (buffers in the original, so not counted and not trained).
+
+Module names mirror torchvision's state-dict keys so that :mod:`act_jax.convert` is a pure renaming:
+``conv1``, ``bn1``, ``layer{1..4}_{0,1}`` each with ``conv1``, ``bn1``, ``conv2``, ``bn2`` and, where the
+block changes stride or width, ``downsample_conv`` / ``downsample_bn``.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import flax.linen as nn
+import jax.numpy as jnp
+
+# torchvision FrozenBatchNorm2d / DETR's copy use this epsilon.
+FROZEN_BN_EPS = 1e-5
+FROZEN_BN_COLLECTION = 'frozen_bn'
+
+# (width, stride of the first block) for layer1..layer4; two BasicBlocks per stage in ResNet-18.
+RESNET18_STAGES = ((64, 1), (128, 2), (256, 2), (512, 2))
+BLOCKS_PER_STAGE = 2
+
+# torchvision's init for ResNet convolutions: kaiming_normal_(mode='fan_out', nonlinearity='relu').
+_conv_init = nn.initializers.variance_scaling(2.0, 'fan_out', 'normal')
+
+
+class FrozenBatchNorm(nn.Module):
+    """Batch norm with fixed statistics and affine terms: y = (x - mean) / sqrt(var + eps) * scale + bias.
+
+    All four vectors are variables of the ``'frozen_bn'`` collection, initialised to the identity
+    (mean 0, var 1, scale 1, bias 0) and only ever replaced by :mod:`act_jax.convert`.
+    """
+
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, x: jnp.ndarray) -> jnp.ndarray:
+        c = x.shape[-1]
+        col = FROZEN_BN_COLLECTION
+        scale = self.variable(col, 'scale', lambda: jnp.ones((c,), jnp.float32)).value
+        bias = self.variable(col, 'bias', lambda: jnp.zeros((c,), jnp.float32)).value
+        mean = self.variable(col, 'mean', lambda: jnp.zeros((c,), jnp.float32)).value
+        var = self.variable(col, 'var', lambda: jnp.ones((c,), jnp.float32)).value
+        # Fold into one multiply-add, computed in float32 then cast to the compute dtype.
+        mult = scale * jnp.reciprocal(jnp.sqrt(var + FROZEN_BN_EPS))
+        add = bias - mean * mult
+        return x * mult.astype(self.dtype) + add.astype(self.dtype)
+
+
+def _conv(features: int, kernel: int, stride: int, name: str, dtype: Any) -> nn.Conv:
+    pad = kernel // 2
+    return nn.Conv(features, (kernel, kernel), strides=(stride, stride), padding=((pad, pad), (pad, pad)),
+                   use_bias=False, kernel_init=_conv_init, dtype=dtype, param_dtype=jnp.float32, name=name)
+
+
+class BasicBlock(nn.Module):
+    """torchvision BasicBlock: 3x3 conv (stride) - BN - ReLU - 3x3 conv - BN, + shortcut, ReLU."""
+
+    features: int
+    stride: int = 1
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, x: jnp.ndarray) -> jnp.ndarray:
+        shortcut = x
+        y = _conv(self.features, 3, self.stride, 'conv1', self.dtype)(x)
+        y = nn.relu(FrozenBatchNorm(self.dtype, name='bn1')(y))
+        y = _conv(self.features, 3, 1, 'conv2', self.dtype)(y)
+        y = FrozenBatchNorm(self.dtype, name='bn2')(y)
+        if self.stride != 1 or x.shape[-1] != self.features:
+            shortcut = _conv(self.features, 1, self.stride, 'downsample_conv', self.dtype)(x)
+            shortcut = FrozenBatchNorm(self.dtype, name='downsample_bn')(shortcut)
+        return nn.relu(y + shortcut)
+
+
+class ResNet18(nn.Module):
+    """ResNet-18 trunk without avgpool/fc. Input (N, H, W, 3) already ImageNet-normalised.
+
+    Attributes:
+      stages: how many residual stages to build (4 = the full network, stride 32, 512 channels). Fewer
+        stages exist only so a partial torchvision state dict (the test fixture) can be checked.
+      dtype: compute dtype; parameters and frozen statistics stay float32.
+    """
+
+    stages: int = 4
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, x: jnp.ndarray, *, return_stages: bool = False) -> Any:
+        """Returns the last stage's features (N, H/32, W/32, 512) for the full network, or with
+        ``return_stages`` a dict {'stem', 'layer1', ...} of every stage output (for tests)."""
+        if not 1 <= self.stages <= 4:
+            raise ValueError(f'ResNet18.stages must be in 1..4, got {self.stages}.')
+        if x.ndim != 4 or x.shape[-1] != 3:
+            raise ValueError(f'ResNet18 expects NHWC images with 3 channels, got shape {x.shape}.')
+        outs = {}
+        x = x.astype(self.dtype)
+        x = _conv(64, 7, 2, 'conv1', self.dtype)(x)
+        x = nn.relu(FrozenBatchNorm(self.dtype, name='bn1')(x))
+        x = nn.max_pool(x, (3, 3), strides=(2, 2), padding=((1, 1), (1, 1)))  # (N, H/4, W/4, 64)
+        outs['stem'] = x
+        for s, (width, stride) in enumerate(RESNET18_STAGES[:self.stages], start=1):
+            for b in range(BLOCKS_PER_STAGE):
+                x = BasicBlock(width, stride if b == 0 else 1, self.dtype, name=f'layer{s}_{b}')(x)
+            outs[f'layer{s}'] = x
+        return outs if return_stages else x

@@ -1,0 +1,224 @@
+"""ACT: the CVAE action-chunking transformer (Zhao et al., RSS 2023) as a pure flax.linen module.
+
+Data flow (LeRobot-style shape comments, B batch, N cameras, K chunk, D hidden):
+  CVAE encoder (training only): [CLS, qpos, actions(K)] + fixed 1D sinusoid positions, padding masked
+      -> CLS output -> mean, log-variance of the style latent z (32) -> reparameterised sample.
+      At inference (actions None) or with use_cvae=False, z = 0 (the prior mean).
+  Observation encoder: ResNet-18 (frozen BN, shared by all cameras) -> 1x1 conv to D -> cameras side by
+      side along width, 2D sine positions; tokens [latent, proprio] + image tokens, 4 post-norm layers.
+  Decoder: K learned query embeddings, zero targets, cross-attention to the encoder memory.
+  Action head: D -> action_dim for every chunk step.
+
+Variables: ``'params'`` (trainable, includes the backbone convolutions) and ``'frozen_bn'`` (the
+backbone's batch-norm statistics and affine terms; constant, never updated, excluded from
+:func:`count_params` as buffers are in the original). Rngs: ``'dropout'`` (train=True) and ``'latent'``
+(whenever the CVAE encoder runs, i.e. actions are given and use_cvae is True — also at validation, as in
+the original, which samples z whenever actions are passed).
+
+Deliberate differences from tonyzhaozh/act, all documented in docs/notes/model.md: the decoder applies all
+``dec_layers`` layers (the original returned the first layer's output, issue 25; the default is 1 layer so
+the computation is identical); no is_pad head (the original's is unused by its loss: 513 parameters); one
+backbone is built and shared by all cameras (the original indexes ``backbones[0]`` for every camera).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import ml_collections
+import numpy as np
+
+from act_jax.backbone import FROZEN_BN_COLLECTION, ResNet18
+from act_jax.transformer import (TransformerDecoder, TransformerEncoder, normal_embedding,
+                                 sine_position_embedding_2d, sinusoid_table, torch_dense, torch_linear_bias,
+                                 torch_linear_kernel)
+
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)
+BACKBONE_CHANNELS = 512
+BACKBONE_STRIDE = 32
+_DTYPES = {'float32': jnp.float32, 'bfloat16': jnp.bfloat16}
+
+
+def default_config() -> ml_collections.ConfigDict:
+    """The paper's ACT sizes (sim tasks, one 'top' camera)."""
+    c = ml_collections.ConfigDict()
+    c.hidden_dim = 512
+    c.nheads = 8
+    c.dim_feedforward = 3200
+    c.enc_layers = 4
+    c.dec_layers = 1  # the original's 7 effectively used 1 (see TransformerDecoder)
+    c.cvae_enc_layers = 4
+    c.chunk_size = 100
+    c.latent_dim = 32
+    c.dropout = 0.1
+    c.state_dim = 14
+    c.action_dim = 14
+    c.camera_names = ('top',)
+    c.use_cvae = True
+    c.dtype = 'float32'  # compute dtype, 'float32' or 'bfloat16'; parameters are always float32
+    c.kl_weight = 10.0
+    return c
+
+
+def validate_config(config: ml_collections.ConfigDict) -> None:
+    """Raises ValueError for sizes the model cannot be built with."""
+    for key in ('hidden_dim', 'nheads', 'dim_feedforward', 'enc_layers', 'dec_layers', 'chunk_size',
+                'latent_dim', 'state_dim', 'action_dim'):
+        if int(config[key]) < 1:
+            raise ValueError(f'config.{key} must be a positive integer, got {config[key]!r}.')
+    if config.use_cvae and int(config.cvae_enc_layers) < 1:
+        raise ValueError(f'config.cvae_enc_layers must be >= 1 with use_cvae=True, got {config.cvae_enc_layers}.')
+    if config.hidden_dim % config.nheads:
+        raise ValueError(f'config.hidden_dim ({config.hidden_dim}) must be divisible by config.nheads '
+                         f'({config.nheads}).')
+    if config.hidden_dim % 2:
+        raise ValueError(f'config.hidden_dim must be even (half per image axis in the 2D sine embedding), '
+                         f'got {config.hidden_dim}.')
+    if not 0.0 <= float(config.dropout) < 1.0:
+        raise ValueError(f'config.dropout must be in [0, 1), got {config.dropout}.')
+    if len(tuple(config.camera_names)) < 1:
+        raise ValueError('config.camera_names is empty: ACT needs at least one camera.')
+    if config.dtype not in _DTYPES:
+        raise ValueError(f'config.dtype must be one of {sorted(_DTYPES)}, got {config.dtype!r}.')
+
+
+class ACT(nn.Module):
+    """Action Chunking Transformer. Build with ``ACT(config)`` where config is :func:`default_config`-like."""
+
+    config: ml_collections.ConfigDict
+
+    @nn.compact
+    def __call__(self, qpos: jnp.ndarray, images: jnp.ndarray, actions: jnp.ndarray | None = None,
+                 is_pad: jnp.ndarray | None = None, *, train: bool
+                 ) -> tuple[jnp.ndarray, tuple[jnp.ndarray | None, jnp.ndarray | None]]:
+        """Predicts a chunk of actions.
+
+        Args:
+          qpos: (B, state_dim) normalised joint positions.
+          images: (B, N_cam, H, W, 3) float in [0, 1] (uint8 0..255 is also accepted and divided by 255);
+            N_cam == len(config.camera_names), all cameras of one size, H and W multiples of 32 ideally.
+          actions: (B, chunk_size, action_dim) normalised target chunk, or None at inference.
+          is_pad: (B, chunk_size) bool, True where the chunk runs past the episode end (masked in the CVAE
+            encoder); None means nothing is padded.
+          train: enables dropout (rng 'dropout').
+        Returns:
+          a_hat (B, chunk_size, action_dim) float32 and (mu, logvar) each (B, latent_dim) float32, or
+          (None, None) when the CVAE encoder did not run.
+        """
+        cfg = self.config
+        validate_config(cfg)
+        dtype = _DTYPES[cfg.dtype]
+        d, k_len, n_cam = int(cfg.hidden_dim), int(cfg.chunk_size), len(tuple(cfg.camera_names))
+        self._check_inputs(qpos, images, actions, is_pad)
+        bsz = qpos.shape[0]
+        qpos = qpos.astype(jnp.float32)
+
+        # ---- CVAE encoder: style latent z from the action chunk ----
+        mu = logvar = None
+        if cfg.use_cvae and actions is not None:
+            if not self.has_rng('latent'):
+                raise ValueError("ACT: sampling the style latent needs an rng: pass rngs={'latent': key} "
+                                 "(and 'dropout' when train=True) to apply().")
+            action_embed = torch_dense(d, cfg.action_dim, name='cvae_action_proj', dtype=dtype)(
+                actions.astype(jnp.float32))  # (B, K, D)
+            qpos_embed = torch_dense(d, cfg.state_dim, name='cvae_qpos_proj', dtype=dtype)(qpos)[:, None]  # (B, 1, D)
+            cls = self.param('cvae_cls_embed', normal_embedding, (1, d), jnp.float32)
+            cls = jnp.broadcast_to(cls.astype(dtype)[None], (bsz, 1, d))  # (B, 1, D)
+            cvae_in = jnp.concatenate([cls, qpos_embed, action_embed], axis=1)  # (B, K+2, D)
+            pad = jnp.zeros((bsz, k_len), bool) if is_pad is None else is_pad.astype(bool)
+            cvae_mask = jnp.concatenate([jnp.zeros((bsz, 2), bool), pad], axis=1)  # (B, K+2); CLS, qpos kept
+            cvae_pos = jnp.asarray(sinusoid_table(k_len + 2, d), dtype)[None]  # (1, K+2, D) fixed
+            cvae_out = TransformerEncoder(cfg.cvae_enc_layers, d, cfg.nheads, cfg.dim_feedforward, cfg.dropout,
+                                          xavier=False, dtype=dtype, name='cvae_encoder')(
+                cvae_in, cvae_pos, cvae_mask, train=train)  # (B, K+2, D)
+            latent_info = torch_dense(2 * cfg.latent_dim, d, name='cvae_latent_proj', dtype=jnp.float32)(
+                cvae_out[:, 0].astype(jnp.float32))  # (B, 2*latent)
+            mu, logvar = latent_info[:, :cfg.latent_dim], latent_info[:, cfg.latent_dim:]
+            eps = jax.random.normal(self.make_rng('latent'), mu.shape, jnp.float32)
+            z = mu + jnp.exp(0.5 * logvar) * eps  # (B, latent)
+        else:
+            z = jnp.zeros((bsz, cfg.latent_dim), jnp.float32)  # prior mean
+        latent_token = torch_dense(d, cfg.latent_dim, name='latent_out_proj', dtype=dtype)(z)  # (B, D)
+        proprio_token = torch_dense(d, cfg.state_dim, name='qpos_proj', dtype=dtype)(qpos)  # (B, D)
+
+        # ---- image tokens: shared backbone, cameras side by side along width ----
+        _, _, height, width, _ = images.shape
+        x = images.astype(jnp.float32)
+        if images.dtype == jnp.uint8:
+            x = x / 255.0
+        x = (x - jnp.asarray(IMAGENET_MEAN)) / jnp.asarray(IMAGENET_STD)
+        x = x.reshape((bsz * n_cam, height, width, 3))  # (B*N, H, W, 3)
+        feat = ResNet18(dtype=dtype, name='backbone')(x)  # (B*N, h, w, 512)
+        feat = nn.Conv(d, (1, 1), kernel_init=torch_linear_kernel, bias_init=torch_linear_bias(BACKBONE_CHANNELS),
+                       dtype=dtype, param_dtype=jnp.float32, name='input_proj')(feat)  # (B*N, h, w, D)
+        fh, fw = feat.shape[1], feat.shape[2]
+        feat = feat.reshape((bsz, n_cam, fh, fw, d)).transpose(0, 2, 1, 3, 4)  # (B, h, N, w, D)
+        img_tokens = feat.reshape((bsz, fh * n_cam * fw, d))  # (B, h*N*w, D), row-major over (h, N*w)
+        img_pos = sine_position_embedding_2d(fh, fw, d // 2)  # (h, w, D), per camera as in the original
+        img_pos = np.tile(img_pos, (1, n_cam, 1)).reshape((fh * n_cam * fw, d))  # (h*N*w, D)
+
+        # ---- transformer ----
+        extra_pos = self.param('additional_pos_embed', normal_embedding, (2, d), jnp.float32)  # latent, proprio
+        src = jnp.concatenate([latent_token[:, None], proprio_token[:, None], img_tokens.astype(dtype)], axis=1)
+        pos = jnp.concatenate([extra_pos, jnp.asarray(img_pos)], axis=0).astype(dtype)[None]  # (1, 2+hNw, D)
+        memory = TransformerEncoder(cfg.enc_layers, d, cfg.nheads, cfg.dim_feedforward, cfg.dropout,
+                                    xavier=True, dtype=dtype, name='encoder')(src, pos, None, train=train)
+        query_embed = self.param('query_embed', normal_embedding, (k_len, d), jnp.float32)  # (K, D)
+        query_pos = query_embed.astype(dtype)[None]  # (1, K, D)
+        tgt = jnp.zeros((bsz, k_len, d), dtype)  # (B, K, D)
+        hs = TransformerDecoder(cfg.dec_layers, d, cfg.nheads, cfg.dim_feedforward, cfg.dropout, dtype=dtype,
+                                name='decoder')(tgt, memory, pos, query_pos, train=train)  # (B, K, D)
+        a_hat = torch_dense(cfg.action_dim, d, name='action_head', dtype=dtype)(hs)  # (B, K, action_dim)
+        return a_hat.astype(jnp.float32), (mu, logvar)
+
+    def _check_inputs(self, qpos: Any, images: Any, actions: Any, is_pad: Any) -> None:
+        cfg = self.config
+        n_cam = len(tuple(cfg.camera_names))
+        if qpos.ndim != 2 or qpos.shape[1] != cfg.state_dim:
+            raise ValueError(f'ACT: qpos must be (B, {cfg.state_dim}), got {qpos.shape}.')
+        bsz = qpos.shape[0]
+        if images.ndim != 5 or images.shape[0] != bsz or images.shape[1] != n_cam or images.shape[-1] != 3:
+            raise ValueError(f'ACT: images must be (B={bsz}, N_cam={n_cam}, H, W, 3) NHWC for cameras '
+                             f'{tuple(cfg.camera_names)}, got {images.shape}.')
+        if images.shape[2] < BACKBONE_STRIDE or images.shape[3] < BACKBONE_STRIDE:
+            raise ValueError(f'ACT: images must be at least {BACKBONE_STRIDE}x{BACKBONE_STRIDE}, got '
+                             f'{images.shape[2]}x{images.shape[3]}.')
+        if actions is not None and actions.shape != (bsz, cfg.chunk_size, cfg.action_dim):
+            raise ValueError(f'ACT: actions must be (B={bsz}, chunk_size={cfg.chunk_size}, {cfg.action_dim}), '
+                             f'got {actions.shape}; pad or cut the target chunk to chunk_size.')
+        if is_pad is not None and is_pad.shape != (bsz, cfg.chunk_size):
+            raise ValueError(f'ACT: is_pad must be (B={bsz}, chunk_size={cfg.chunk_size}), got {is_pad.shape}.')
+
+
+def init_params(config: ml_collections.ConfigDict, rng: jax.Array, image_shape: tuple[int, int] = (480, 640)
+                ) -> dict[str, Any]:
+    """Initialises every variable of ACT(config) (CVAE encoder included) for images of ``image_shape``.
+
+    Returns {'params': ..., 'frozen_bn': ...}; pass the whole dict (with updated 'params') to apply().
+    The values do not depend on ``image_shape`` (no parameter does); it only sets the dummy input size.
+    """
+    validate_config(config)
+    h, w = image_shape
+    n_cam = len(tuple(config.camera_names))
+    model = ACT(config)
+    p_rng, d_rng, l_rng = jax.random.split(rng, 3)
+    qpos = jnp.zeros((1, config.state_dim), jnp.float32)
+    images = jnp.zeros((1, n_cam, h, w, 3), jnp.float32)
+    actions = jnp.zeros((1, config.chunk_size, config.action_dim), jnp.float32)
+    is_pad = jnp.zeros((1, config.chunk_size), bool)
+    variables = model.init({'params': p_rng, 'dropout': d_rng, 'latent': l_rng}, qpos, images, actions, is_pad,
+                           train=False)
+    return dict(variables)
+
+
+def count_params(params: Any) -> int:
+    """Number of scalars in a parameter tree (pass variables['params'] for the trainable count)."""
+    return int(sum(np.prod(x.shape, dtype=np.int64) for x in jax.tree_util.tree_leaves(params)))
+
+
+__all__ = ['ACT', 'default_config', 'validate_config', 'init_params', 'count_params', 'FROZEN_BN_COLLECTION',
+           'IMAGENET_MEAN', 'IMAGENET_STD']
