@@ -1,0 +1,41 @@
+"""ResNet-18 backbone: stride, frozen batch norm collection and its arithmetic."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from act_jax.backbone import FROZEN_BN_EPS, FrozenBatchNorm, ResNet18
+
+
+def test_output_stride_and_channels():
+    shapes = jax.eval_shape(ResNet18().init, jax.random.key(0), jnp.zeros((1, 480, 640, 3)))
+    out = jax.eval_shape(ResNet18().apply, shapes, jnp.zeros((2, 480, 640, 3)))
+    assert out.shape == (2, 15, 20, 512)  # stride 32, as in ACT
+    stages = jax.eval_shape(lambda v, x: ResNet18().apply(v, x, return_stages=True), shapes,
+                            jnp.zeros((1, 64, 96, 3)))
+    assert {k: v.shape for k, v in stages.items()} == {
+        'stem': (1, 16, 24, 64), 'layer1': (1, 16, 24, 64), 'layer2': (1, 8, 12, 128),
+        'layer3': (1, 4, 6, 256), 'layer4': (1, 2, 3, 512)}
+    assert set(shapes) == {'params', 'frozen_bn'}
+    # conv kernels only in params (no bias: the BN follows), BN vectors only in frozen_bn
+    conv_leaves = jax.tree_util.tree_leaves_with_path(shapes['params'])
+    assert all(jax.tree_util.keystr(p).endswith("['kernel']") for p, _ in conv_leaves)
+    assert len(conv_leaves) == 20
+    assert set(shapes['frozen_bn']['bn1']) == {'scale', 'bias', 'mean', 'var'}
+
+
+def test_frozen_batch_norm_formula_and_identity_init():
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(2, 3, 3, 5)).astype(np.float32)
+    bn = FrozenBatchNorm()
+    v = bn.init(jax.random.key(0), x)
+    np.testing.assert_allclose(bn.apply(v, x), x / np.sqrt(1 + FROZEN_BN_EPS), rtol=1e-6)
+    stats = {'scale': rng.uniform(0.5, 2, 5), 'bias': rng.normal(size=5), 'mean': rng.normal(size=5),
+             'var': rng.uniform(0.1, 2, 5)}
+    stats = {k: jnp.asarray(s, jnp.float32) for k, s in stats.items()}
+    ref = (x - stats['mean']) / np.sqrt(stats['var'] + 1e-5) * stats['scale'] + stats['bias']
+    np.testing.assert_allclose(bn.apply({'frozen_bn': stats}, x), ref, rtol=1e-5, atol=1e-6)
+    # Applying never asks for a mutable collection: the statistics cannot change during training.
+    out, mutated = bn.apply({'frozen_bn': stats}, x, mutable=['frozen_bn'])
+    for k in stats:
+        np.testing.assert_array_equal(mutated['frozen_bn'][k], stats[k])
