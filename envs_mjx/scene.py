@@ -29,9 +29,9 @@ PAD_INNER_OFFSET = 0.019
 PAD_HALF = (0.02, 0.004, 0.012)  # along the finger, across (closing direction), height
 PAD_X = 0.0687 + 0.025  # pad centre along the gripper x axis, from the gripper link origin
 TCP_OFFSET = PAD_X  # tool centre point (the mocap target) between the pads
-FINGER_KP = 800.0  # original 200: too weak against the slide friction loss to hold an object
+FINGER_KP = 4000.0  # original 200: too weak against the slide friction loss to hold an object
 FINGER_FRICTIONLOSS = 0.5  # original 30: kept the fingers from closing on the object
-FINGER_DAMPING = 2.0
+FINGER_DAMPING = 10.0
 WELD_SOLREF = "0.01 1"
 WELD_SOLIMP = "0.9 0.95 0.001"  # original 0.25 0.25 0.001: a soft weld lagging centimetres behind
 # -------------------------------------------------------------------------------------------------------
@@ -67,7 +67,7 @@ def _arm_xml(side: str) -> str:
     rng, ax, fl = j[n]
     return f'<joint name="{p}/{n}" axis="{_v(ax)}" range="{_v(rng)}" frictionloss="{fl}"/>'
 
-  pad_y = PAD_INNER_OFFSET + PAD_HALF[1]  # pad centre, measured from the finger slide origin
+  pad_y = PAD_INNER_OFFSET - PAD_HALF[1]  # pad centre, measured from the finger slide origin
   return f"""
     <body name="{p}" {base}>
       <geom name="{p}/base" type="box" size="0.06 0.06 0.035" pos="0 0 0.035" rgba="{_ARM_RGBA}" {_VIS}/>
@@ -212,7 +212,7 @@ def scene_xml(task: str, control: str = "joint") -> str:
   ee = control == "ee"
   return f"""<mujoco model="aloha_{task}_{control}">
   <compiler angle="radian" autolimits="true"/>
-  <option timestep="{c.PHYSICS_TIMESTEP}" integrator="implicitfast" cone="pyramidal" solver="Newton" iterations="6" ls_iterations="8">
+  <option timestep="{c.PHYSICS_TIMESTEP}" integrator="implicitfast" cone="pyramidal" impratio="10" solver="Newton" iterations="6" ls_iterations="8">
     <flag eulerdamp="disable"/>
   </option>
   <visual>

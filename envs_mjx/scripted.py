@@ -31,7 +31,9 @@ Q_ID = np.array([1.0, 0.0, 0.0, 0.0])
 Q_RX90 = np.array([_SQ, _SQ, 0.0, 0.0])
 MEET_TRANSFER = np.array([0.0, 0.5, 0.25])
 MEET_INSERTION = np.array([0.0, 0.5, 0.15])
-INSERTION_LIFT = 0.00715  # right arm lift at the meeting point (original)
+INSERTION_LIFT = 0.0125  # right arm lift at the meeting point (original 0.00715; our pads grasp the peg lower)
+# Final right-arm x offset from the meeting point (original 0.05): 1.5 cm further, so the peg keeps pressing on the pin after it slips in the grasp on impact.
+INSERTION_PUSH = 0.035
 
 
 @functools.lru_cache(maxsize=None)
@@ -76,8 +78,8 @@ def waypoints(task: str, object_poses: jax.Array) -> tuple[jax.Array, jax.Array]
     right = [
         _row(0, right0, Q_ID, 0), _row(120, peg + jp.array([0, 0, 0.08]), qr, 1),
         _row(170, peg + jp.array([0, 0, -0.03]), qr, 1), _row(220, peg + jp.array([0, 0, -0.03]), qr, 0),
-        _row(285, meet + np.array([0.1, 0, 0]) + lift, qr, 0), _row(340, meet + np.array([0.05, 0, 0]) + lift, qr, 0),
-        _row(400, meet + np.array([0.05, 0, 0]) + lift, qr, 0),
+        _row(285, meet + np.array([0.1, 0, 0]) + lift, qr, 0), _row(340, meet + np.array([INSERTION_PUSH, 0, 0]) + lift, qr, 0),
+        _row(400, meet + np.array([INSERTION_PUSH, 0, 0]) + lift, qr, 0),
     ]
     left = [
         _row(0, left0, Q_ID, 0), _row(120, sock + jp.array([0, 0, 0.08]), ql, 1),

@@ -1,0 +1,106 @@
+"""Batched scripted demonstrations: EE rollout -> joint trajectory -> joint-space replay -> verification.
+
+`collect_batch` is one jitted program over N envs (vmap over envs, `lax.scan` over time), following the
+original's recording recipe: roll out the scripted policy in the end-effector scene, take the joint
+trajectory with each gripper replaced by its commanded opening, replay it as joint-position actions in the
+joint-space scene, and keep the replayed observations. A demo is verified when its replay passes the
+strict check (tasks.strict_success); the paper's metric (stage 4 at any step) is reported beside it.
+"""
+
+from __future__ import annotations
+
+import functools
+import time
+from typing import Callable
+
+import jax
+import jax.numpy as jp
+import numpy as np
+
+from envs_mjx import constants as c
+from envs_mjx import registry
+from envs_mjx import scripted
+from envs_mjx import tasks
+
+
+def _episode(task: str, rng: jax.Array, noise_scale: float, episode_len: int) -> dict:
+  """One full demo (EE rollout + joint replay) for one env; vmapped by `collect_batch`."""
+  env_ee = registry.make(task, "ee")
+  env_j = registry.make(task, "joint")
+  pose_key, noise_key = jax.random.split(rng)
+  object_poses = tasks.sample_object_poses(task, pose_key)
+  left, right = scripted.waypoints(task, object_poses)
+  if noise_scale > 0:
+    kl, kr = jax.random.split(noise_key)
+    left, right = scripted.add_noise(left, kl, noise_scale), scripted.add_noise(right, kr, noise_scale)
+
+  def ee_body(s, t):
+    a = scripted.ee_action((left, right), t.astype(jp.float32))  # (16,)
+    s2 = env_ee.step(s, a)
+    return s2, (s.obs["qpos"], a[jp.array([7, 15])], env_ee.tool_positions(s.data), s2.reward)
+
+  s0 = env_ee.reset_to(object_poses)
+  _, (ee_qpos, grip_cmd, ee_tool, ee_reward) = jax.lax.scan(ee_body, s0, jp.arange(episode_len))
+  # Joint actions: the EE rollout's joint positions at step t, grippers replaced by the commands.
+  actions = ee_qpos.at[:, 6].set(grip_cmd[:, 0]).at[:, 13].set(grip_cmd[:, 1])  # (T, 14)
+
+  def joint_body(s, a):
+    s2 = env_j.step(s, a)
+    out = dict(qpos=s.obs["qpos"], qvel=s.obs["qvel"], physics_qpos=s.data.qpos, reward=s2.reward,
+               strict=s2.info["strict"], tool=env_j.tool_positions(s.data))
+    return s2, out
+
+  j0 = env_j.reset_to(object_poses)
+  _, rec = jax.lax.scan(joint_body, j0, actions)
+  return dict(
+      action=actions, qpos=rec["qpos"], qvel=rec["qvel"], physics_qpos=rec["physics_qpos"],
+      reward=rec["reward"], strict_flags=rec["strict"], init_object_poses=object_poses,
+      success=jp.max(rec["reward"]) == 4, strict_success=tasks.strict_success(task, rec["strict"]),
+      max_reward=jp.max(rec["reward"]), ee_success=jp.max(ee_reward) == 4,
+      ee_tool=ee_tool, replay_tool=rec["tool"])
+
+
+@functools.lru_cache(maxsize=None)
+def _batched(task: str, noise_scale: float, episode_len: int) -> Callable:
+  return jax.jit(jax.vmap(lambda k: _episode(task, k, noise_scale, episode_len)))
+
+
+def episode_keys(seed: int, start: int, count: int) -> jax.Array:
+  """Per-episode keys: episode i of a run with `seed` always gets fold_in(PRNGKey(seed), i)."""
+  base = jax.random.PRNGKey(seed)
+  return jax.vmap(lambda i: jax.random.fold_in(base, i))(jp.arange(start, start + count))
+
+
+def collect_batch(task: str, keys: jax.Array, *, noise_scale: float = 0.0,
+                  episode_len: int = c.EPISODE_LEN) -> dict[str, np.ndarray]:
+  """Runs len(keys) demos at once; returns numpy arrays with a leading episode axis."""
+  c.check_task(task)
+  out = _batched(task, float(noise_scale), int(episode_len))(keys)
+  return jax.tree_util.tree_map(np.asarray, out)
+
+
+def collect(task: str, rng_seed: int, num_envs: int, *, noise_scale: float = 0.0,
+            episode_len: int = c.EPISODE_LEN, start: int = 0) -> dict[str, np.ndarray]:
+  """`num_envs` demos with episode indices start..start+num_envs-1 of the run seeded `rng_seed`."""
+  if num_envs <= 0:
+    raise ValueError(f"num_envs must be positive, got {num_envs}")
+  return collect_batch(task, episode_keys(rng_seed, start, num_envs), noise_scale=noise_scale,
+                       episode_len=episode_len)
+
+
+def split_episodes(batch: dict[str, np.ndarray], task: str, seed: int, start: int,
+                   keep: np.ndarray | None = None) -> list[dict]:
+  """Turns a batch into the per-episode dicts that `dataset.write_dataset` takes."""
+  n = batch["action"].shape[0]
+  eps = []
+  for i in range(n):
+    if keep is not None and not keep[i]:
+      continue
+    eps.append({
+        "qpos": batch["qpos"][i], "qvel": batch["qvel"][i], "physics_qpos": batch["physics_qpos"][i].astype(np.float32),
+        "action": batch["action"][i], "reward": batch["reward"][i], "images": {},
+        "metadata": {"task": task, "seed": seed, "episode_index": start + i,
+                     "init_object_poses": batch["init_object_poses"][i], "success": bool(batch["success"][i]),
+                     "strict_success": bool(batch["strict_success"][i]), "max_reward": int(batch["max_reward"][i])},
+    })
+  return eps

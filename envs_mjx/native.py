@@ -1,0 +1,75 @@
+"""The same demos on MuJoCo's C engine (mujoco.mj_step): the reference for cross-checks and benchmarks.
+
+Mirrors env.AlohaEnv step for step in numpy, so MJX results can be compared with the C physics on the
+same model, actions and contact semantics.
+"""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+
+from envs_mjx import constants as c
+from envs_mjx import scene
+from envs_mjx import scripted
+from envs_mjx import tasks
+
+_QPOS14 = np.array([0, 1, 2, 3, 4, 5, 6, 8, 9, 10, 11, 12, 13, 14])
+
+
+def observe_qpos(d: mujoco.MjData) -> np.ndarray:
+  q = d.qpos[_QPOS14].copy()
+  q[6] = c.normalize_gripper(d.qpos[6])
+  q[13] = c.normalize_gripper(d.qpos[14])
+  return q
+
+
+def reset(m: mujoco.MjModel, d: mujoco.MjData, object_poses: np.ndarray, control: str) -> None:
+  mujoco.mj_resetData(m, d)
+  d.qpos[:] = scene.start_qpos(m, object_poses)
+  if control == "joint":
+    d.ctrl[:] = np.concatenate([c.START_ARM_POSE] * 2)
+  else:
+    left0, right0 = scripted.init_tool_positions()
+    d.mocap_pos[:] = np.stack([left0, right0])
+    d.mocap_quat[:] = np.array([1.0, 0, 0, 0])
+    d.ctrl[:] = np.concatenate([c.START_ARM_POSE[6:8]] * 2)
+  mujoco.mj_forward(m, d)
+
+
+def _stage_and_strict(task, m, d, object_ids):
+  t = tasks.touching_native(task, m, d)
+  t = {k: np.bool_(v) for k, v in t.items()}
+  return int(tasks.reward_stage(task, t)), bool(tasks.strict_step(task, t, d.xpos[object_ids]))
+
+
+def rollout(task: str, control: str, object_poses: np.ndarray, actions: np.ndarray,
+            model: mujoco.MjModel | None = None) -> dict[str, np.ndarray]:
+  """Runs `actions` (T, 14 joint or 16 EE) from the start state; returns per-step records."""
+  m = model if model is not None else scene.make_model(task, control)
+  d = mujoco.MjData(m)
+  reset(m, d, object_poses, control)
+  object_ids = np.array([m.body(b).id for b in tasks.OBJECT_BODIES[task]])
+  tcp = np.array([m.site(f"{a}_tcp").id for a in c.ARMS])
+  rec = {k: [] for k in ("qpos", "physics_qpos", "reward", "strict", "tool")}
+  for a in actions:
+    rec["qpos"].append(observe_qpos(d))
+    rec["physics_qpos"].append(d.qpos.copy())
+    rec["tool"].append(d.site_xpos[tcp].copy())
+    if control == "joint":
+      ctrl = []
+      for arm in range(2):
+        s = c.unnormalize_gripper(a[7 * arm + 6])
+        ctrl += list(a[7 * arm: 7 * arm + 6]) + [s, -s]
+      d.ctrl[:] = ctrl
+    else:
+      d.mocap_pos[:] = np.stack([a[0:3], a[8:11]])
+      d.mocap_quat[:] = np.stack([a[3:7], a[11:15]])
+      g = c.unnormalize_gripper(np.array([a[7], a[15]]))
+      d.ctrl[:] = [g[0], -g[0], g[1], -g[1]]
+    for _ in range(c.N_SUBSTEPS):
+      mujoco.mj_step(m, d)
+    r, s = _stage_and_strict(task, m, d, object_ids)
+    rec["reward"].append(r)
+    rec["strict"].append(s)
+  return {k: np.asarray(v) for k, v in rec.items()}
