@@ -259,3 +259,43 @@ def test_position_encodings_match_their_formulas():
     for (p, j) in [(0, 0), (0, 1), (7, 2), (9, 5)]:
         angle = p / 10000 ** (2 * (j // 2) / 6)
         assert abs(table[p, j] - (math.sin(angle) if j % 2 == 0 else math.cos(angle))) < 1e-6
+
+
+def _torch_mha(w, p):
+    return {'in_proj_kernel': w[f'{p}in_proj_weight'].T, 'in_proj_bias': w[f'{p}in_proj_bias'],
+            'out_proj': {'kernel': w[f'{p}out_proj.weight'].T, 'bias': w[f'{p}out_proj.bias']}}
+
+
+def _torch_layer_params(w, prefix, attn_names):
+    tree = {ours: _torch_mha(w, f'{prefix}/{theirs}.') for ours, theirs in attn_names}
+    tree['ffn'] = {n: {'kernel': w[f'{prefix}/{n}.weight'].T, 'bias': w[f'{prefix}/{n}.bias']}
+                   for n in ('linear1', 'linear2')}
+    for n in ('norm1', 'norm2', 'norm3'):
+        if f'{prefix}/{n}.weight' in w:
+            tree[n] = {'scale': w[f'{prefix}/{n}.weight'], 'bias': w[f'{prefix}/{n}.bias']}
+    return {'params': tree}
+
+
+def test_layers_match_torch_building_blocks():
+    """Against torch's nn.MultiheadAttention / nn.TransformerEncoderLayer / nn.TransformerDecoderLayer
+    (the blocks DETR's layers are built from; with no position embedding the layers coincide).
+    Fixture made by act_jax/fixtures/make_resnet_fixture.py."""
+    import os
+    from act_jax.transformer import DecoderLayer, EncoderLayer, MultiHeadAttention
+    path = os.path.join(os.path.dirname(__file__), os.pardir, 'act_jax', 'fixtures', 'torch_layers.npz')
+    with np.load(path) as z:
+        w = {k: z[k] for k in z.files}
+    bf = lambda x: np.swapaxes(x, 0, 1)  # torch (L, B, D) <-> ours (B, L, D)
+    mha = MultiHeadAttention(16, 4, 0.0)
+    out = mha.apply({'params': _torch_mha(w, 'mha/')}, bf(w['mha_q']), bf(w['mha_kv']), bf(w['mha_kv']),
+                    jnp.asarray(w['mha_mask']), train=False)
+    np.testing.assert_allclose(bf(np.asarray(out)), w['mha_out'], atol=2e-5, rtol=1e-4)
+    enc = EncoderLayer(16, 4, 32, 0.0)
+    out = enc.apply(_torch_layer_params(w, 'enc', [('self_attn', 'self_attn')]), bf(w['enc_src']), None,
+                    jnp.asarray(w['enc_mask']), train=False)
+    np.testing.assert_allclose(bf(np.asarray(out)), w['enc_out'], atol=2e-5, rtol=1e-4)
+    dec = DecoderLayer(16, 4, 32, 0.0)
+    zeros = lambda x: np.zeros_like(bf(x))
+    out = dec.apply(_torch_layer_params(w, 'dec', [('self_attn', 'self_attn'), ('cross_attn', 'multihead_attn')]),
+                    bf(w['dec_tgt']), bf(w['dec_memory']), zeros(w['dec_memory']), zeros(w['dec_tgt']), train=False)
+    np.testing.assert_allclose(bf(np.asarray(out)), w['dec_out'], atol=2e-5, rtol=1e-4)
