@@ -91,6 +91,13 @@ class ACT(nn.Module):
 
     config: ml_collections.ConfigDict
 
+    def __post_init__(self) -> None:
+        # A frozen (hashable) copy, so the module can be a static field/argument under jax.jit (TrainState's
+        # apply_fn, static_argnums); the caller's ConfigDict stays untouched and mutable.
+        if not isinstance(self.config, ml_collections.FrozenConfigDict):
+            object.__setattr__(self, 'config', ml_collections.FrozenConfigDict(self.config))
+        super().__post_init__()
+
     @nn.compact
     def __call__(self, qpos: jnp.ndarray, images: jnp.ndarray, actions: jnp.ndarray | None = None,
                  is_pad: jnp.ndarray | None = None, *, train: bool

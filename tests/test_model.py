@@ -299,3 +299,11 @@ def test_layers_match_torch_building_blocks():
     out = dec.apply(_torch_layer_params(w, 'dec', [('self_attn', 'self_attn'), ('cross_attn', 'multihead_attn')]),
                     bf(w['dec_tgt']), bf(w['dec_memory']), zeros(w['dec_memory']), zeros(w['dec_tgt']), train=False)
     np.testing.assert_allclose(bf(np.asarray(out)), w['dec_out'], atol=2e-5, rtol=1e-4)
+
+
+def test_module_is_hashable_and_keeps_a_frozen_config():
+    cfg = tiny_config()
+    model = ACT(cfg)
+    assert hash(model) == hash(ACT(tiny_config())) and model == ACT(tiny_config())  # usable as a static jit arg
+    cfg.hidden_dim = 64
+    assert model.config.hidden_dim == 32
