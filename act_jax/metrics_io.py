@@ -1,0 +1,89 @@
+"""Training metrics on disk: JSONL rows, TensorBoard events (tensorboardX), a PNG of the curves."""
+
+from __future__ import annotations
+
+import json
+import os
+from typing import Mapping
+
+import jax
+
+
+class MetricsWriter:
+  """Appends {'step', metrics...} rows to workdir/metrics.jsonl and TB events to workdir/tb.
+
+  On resume from step s, rows with step > s (written after the last checkpoint by a run
+  that was then killed) are dropped, so the file matches the resumed trajectory.
+  """
+
+  def __init__(self, workdir: str, *, resume_step: int = 0, tensorboard: bool = True):
+    self.enabled = jax.process_index() == 0
+    self.path = os.path.join(workdir, 'metrics.jsonl')
+    self._tb = None
+    if not self.enabled:
+      return
+    rows = read_jsonl(self.path) if os.path.exists(self.path) else []
+    with open(self.path, 'w') as f:
+      for r in rows:
+        if r.get('step', 0) <= resume_step:
+          f.write(json.dumps(r) + '\n')
+    self._f = open(self.path, 'a')
+    if tensorboard:
+      from tensorboardX import SummaryWriter  # pylint: disable=import-outside-toplevel
+      self._tb = SummaryWriter(os.path.join(workdir, 'tb'), purge_step=resume_step + 1 or None)
+
+  def write(self, step: int, metrics: Mapping[str, float]) -> None:
+    if not self.enabled:
+      return
+    row = {'step': int(step), **{k: float(v) for k, v in metrics.items()}}
+    self._f.write(json.dumps(row) + '\n')
+    self._f.flush()
+    if self._tb is not None:
+      for k, v in metrics.items():
+        self._tb.add_scalar(k, float(v), int(step))
+
+  def close(self) -> None:
+    if not self.enabled:
+      return
+    self._f.close()
+    if self._tb is not None:
+      self._tb.close()
+
+
+def read_jsonl(path: str) -> list[dict]:
+  rows = []
+  with open(path) as f:
+    for line in f:
+      line = line.strip()
+      if line:
+        try:
+          rows.append(json.loads(line))
+        except json.JSONDecodeError:
+          pass  # a line cut short by a kill
+  return rows
+
+
+def plot_curves(jsonl_path: str, png_path: str) -> str:
+  """Train and validation loss (and L1) against step; log-scale y."""
+  import matplotlib  # pylint: disable=import-outside-toplevel
+  matplotlib.use('Agg')
+  import matplotlib.pyplot as plt  # pylint: disable=import-outside-toplevel
+  rows = read_jsonl(jsonl_path) if os.path.exists(jsonl_path) else []
+  fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
+  for ax, key in zip(axes, ('loss', 'l1')):
+    for split, style in (('train', '-'), ('val', 'o-')):
+      pts = [(r['step'], r[f'{split}/{key}']) for r in rows if f'{split}/{key}' in r]
+      if pts:
+        xs, ys = zip(*pts)
+        ax.plot(xs, ys, style, label=split, markersize=3)
+    ax.set_xlabel('step')
+    ax.set_ylabel(key)
+    ax.set_title(f'{key} (train vs validation)')
+    if any(f'train/{key}' in r and r[f'train/{key}'] > 0 for r in rows):
+      ax.set_yscale('log')
+    ax.grid(alpha=0.3)
+    ax.legend()
+  fig.tight_layout()
+  fig.savefig(png_path, dpi=100)
+  plt.close(fig)
+  return png_path

@@ -1,0 +1,425 @@
+"""ACT training: train state, AdamW with a backbone learning rate, jitted data-parallel steps.
+
+The whole update (sample a batch from device-resident episodes, render the cameras from
+the stored physics qpos, augment, forward with dropout/latent rngs, loss, grads, AdamW)
+is one jitted function. Data parallelism uses `jax.sharding`: a 1-D Mesh over all
+devices with axis 'data'; params and optimiser state are replicated, the sampled batch
+is constrained to be sharded along 'data', and XLA inserts the gradient all-reduce.
+
+`train_and_evaluate` is the loop behind `python -m experiments.train` (Flax
+ImageNet-example style): resumable orbax checkpoints (latest and best-by-validation),
+JSONL + TensorBoard metrics, a PNG of the loss curves.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import math
+import os
+import time
+from typing import Any, Callable, Mapping
+
+import flax.struct
+import flax.traverse_util
+import jax
+import jax.numpy as jnp
+import ml_collections
+import numpy as np
+import optax
+from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+
+from act_jax import data as data_lib
+
+# rng stream tags (fold_in constants), fixed so that a resumed run replays the same stream
+_SAMPLE, _DROPOUT, _LATENT, _AUGMENT, _VAL = 0, 1, 2, 3, 4
+
+
+@flax.struct.dataclass
+class TrainState:
+  """Everything that changes during training (and is checkpointed)."""
+  step: jax.Array  # () int32
+  params: Any
+  opt_state: Any
+  model_state: Any  # non-trainable variable collections (e.g. frozen batch stats); {} if none
+  apply_fn: Callable = flax.struct.field(pytree_node=False)
+  tx: optax.GradientTransformation = flax.struct.field(pytree_node=False)
+
+  def variables(self, params=None) -> dict:
+    return {'params': self.params if params is None else params, **self.model_state}
+
+  def checkpoint_tree(self) -> dict:
+    return {'step': self.step, 'params': self.params, 'opt_state': self.opt_state,
+            'model_state': self.model_state}
+
+  def replace_from_tree(self, tree: Mapping[str, Any]) -> 'TrainState':
+    return self.replace(step=tree['step'], params=tree['params'], opt_state=tree['opt_state'],
+                        model_state=tree['model_state'])
+
+
+# --------------------------------------------------------------------------- model / optimiser
+
+
+def default_model(config: ml_collections.ConfigDict):
+  from act_jax import model as model_lib  # pylint: disable=import-outside-toplevel
+  return model_lib.ACT(config.model)
+
+
+def default_loss():
+  from act_jax import losses  # pylint: disable=import-outside-toplevel
+  return losses.act_loss
+
+
+def param_labels(params: Any) -> Any:
+  """'backbone' for every parameter under a module whose name contains 'backbone', else 'rest'."""
+  return flax.traverse_util.path_aware_map(
+      lambda path, _: 'backbone' if any('backbone' in str(p).lower() for p in path) else 'rest',
+      params)
+
+
+def make_optimizer(config: ml_collections.ConfigDict, params: Any) -> optax.GradientTransformation:
+  """AdamW (lr, weight decay as in the original) with its own backbone learning rate."""
+  def adamw(lr):
+    return optax.adamw(lr, b1=0.9, b2=0.999, eps=1e-8, weight_decay=config.weight_decay)
+
+  tx = optax.multi_transform({'backbone': adamw(config.lr_backbone), 'rest': adamw(config.lr)},
+                             param_labels(params))
+  if config.grad_clip_norm and config.grad_clip_norm > 0:
+    tx = optax.chain(optax.clip_by_global_norm(config.grad_clip_norm), tx)
+  return tx
+
+
+def num_cameras(config) -> int:
+  return len(tuple(config.model.camera_names))
+
+
+def dummy_inputs(config, batch_size: int = 1) -> tuple[jax.Array, ...]:
+  k, n = config.model.chunk_size, num_cameras(config)
+  h, w = config.data.image_height, config.data.image_width
+  return (jnp.zeros((batch_size, data_lib.STATE_DIM), jnp.float32),
+          jnp.zeros((batch_size, n, h, w, 3), jnp.float32),
+          jnp.zeros((batch_size, k, data_lib.STATE_DIM), jnp.float32),
+          jnp.zeros((batch_size, k), bool))
+
+
+def init_variables(config: ml_collections.ConfigDict, rng: jax.Array, model=None) -> dict:
+  """All variable collections of the model (jitted init, CVAE encoder included)."""
+  model = default_model(config) if model is None else model
+  qpos, images, actions, is_pad = dummy_inputs(config)
+  k_p, k_d, k_l = jax.random.split(rng, 3)
+
+  @jax.jit
+  def init():
+    return model.init({'params': k_p, 'dropout': k_d, 'latent': k_l}, qpos, images, actions,
+                      is_pad, train=True)
+
+  return dict(init())
+
+
+def state_from_variables(config: ml_collections.ConfigDict, variables: Mapping[str, Any],
+                         model=None) -> TrainState:
+  """TrainState at step 0 around given variables ('params' + frozen collections)."""
+  model = default_model(config) if model is None else model
+  variables = dict(variables)
+  params = variables.pop('params')
+  tx = make_optimizer(config, params)
+  return TrainState(step=jnp.zeros((), jnp.int32), params=params, opt_state=jax.jit(tx.init)(params),
+                    model_state=variables, apply_fn=model.apply, tx=tx)
+
+
+def create_train_state(config: ml_collections.ConfigDict, rng: jax.Array, model=None) -> TrainState:
+  """Initialises parameters and the AdamW state."""
+  model = default_model(config) if model is None else model
+  return state_from_variables(config, init_variables(config, rng, model), model)
+
+
+def count_params(params: Any) -> int:
+  return int(sum(np.prod(x.shape) for x in jax.tree.leaves(params)))
+
+
+# --------------------------------------------------------------------------- steps
+
+
+def prepare_images(batch: Mapping[str, jax.Array], render_fn: Callable | None) -> jax.Array | None:
+  """uint8 camera images of the batch (B, N, H, W, 3): stored ones or rendered in-graph."""
+  if 'images' in batch:
+    return batch['images']
+  if 'physics_qpos' in batch:
+    if render_fn is None:
+      raise ValueError('the batch needs rendering (state-only dataset) but no render_fn was given.')
+    return render_fn(batch['physics_qpos'])
+  return None
+
+
+def _forward_loss(config, apply_fn, loss_fn, variables, batch, images_u8, rngs, train: bool):
+  """Forward + loss; returns (loss, metrics). Compute dtype is config.model.dtype (the model
+  casts internally and keeps float32 parameters), the loss is computed in float32."""
+  b = batch['qpos'].shape[0]
+  if images_u8 is None:
+    images = jnp.zeros((b, num_cameras(config), config.data.image_height, config.data.image_width, 3),
+                       jnp.float32)
+  else:
+    images = images_u8.astype(jnp.float32) / 255.0  # (B, N, H, W, 3) in [0, 1]
+  aug_rng = rngs.pop('augment', None)
+  if train and images_u8 is not None and config.data.augmentation != 'none':
+    images = data_lib.augment_images(images, aug_rng, config.data.augmentation)
+  a_hat, (mu, logvar) = apply_fn(variables, batch['qpos'], images, batch['actions'], batch['is_pad'],
+                                 train=train, rngs=rngs)
+  a_hat = a_hat.astype(jnp.float32)
+  if mu is not None:
+    mu, logvar = mu.astype(jnp.float32), logvar.astype(jnp.float32)
+  loss, parts = loss_fn(a_hat, batch['actions'], batch['is_pad'], mu, logvar, config.model.kl_weight)
+  return loss, {k: jnp.asarray(v, jnp.float32) for k, v in parts.items()}
+
+
+def _get_batch(config, data_or_batch, rng, step):
+  if isinstance(data_or_batch, data_lib.EpisodeData):
+    return data_lib.sample_batch(data_or_batch, rng, step, config.batch_size, config.model.chunk_size,
+                                 episode_sampling=config.data.episode_sampling,
+                                 action_offset=config.data.action_offset)
+  return dict(data_or_batch)
+
+
+def make_train_step(config: ml_collections.ConfigDict, *, loss_fn: Callable | None = None,
+                    render_fn: Callable | None = None, mesh: Mesh | None = None) -> Callable:
+  """Returns the pure `train_step(state, data_or_batch, rng) -> (state, metrics)`.
+
+  `data_or_batch` is an EpisodeData (sampled in-graph) or a ready batch dict. `rng` is the
+  run's base key; the step's keys are folded in from state.step, so resuming from a
+  checkpoint replays exactly the same stream.
+  """
+  loss_fn = default_loss() if loss_fn is None else loss_fn
+
+  def train_step(state: TrainState, data_or_batch, rng: jax.Array):
+    step_rng = jax.random.fold_in(rng, state.step)
+    batch = _get_batch(config, data_or_batch, jax.random.fold_in(rng, _SAMPLE), state.step)
+    if mesh is not None:
+      batch = jax.lax.with_sharding_constraint(batch, NamedSharding(mesh, P('data')))
+    images = prepare_images(batch, render_fn)  # (B, N, H, W, 3) uint8
+
+    def loss_of(params):
+      rngs = {'dropout': jax.random.fold_in(step_rng, _DROPOUT),
+              'latent': jax.random.fold_in(step_rng, _LATENT),
+              'augment': jax.random.fold_in(step_rng, _AUGMENT)}
+      return _forward_loss(config, state.apply_fn, loss_fn, state.variables(params), batch, images,
+                           rngs, train=True)
+
+    (loss, metrics), grads = jax.value_and_grad(loss_of, has_aux=True)(state.params)
+    updates, opt_state = state.tx.update(grads, state.opt_state, state.params)
+    params = optax.apply_updates(state.params, updates)
+    metrics = dict(metrics, loss=loss, grad_norm=optax.tree.norm(grads))
+    return state.replace(step=state.step + 1, params=params, opt_state=opt_state), metrics
+
+  return train_step
+
+
+def make_eval_step(config: ml_collections.ConfigDict, *, loss_fn: Callable | None = None,
+                   render_fn: Callable | None = None, mesh: Mesh | None = None) -> Callable:
+  """Returns `eval_step(state, data_or_batch, rng, index) -> metrics`: validation loss.
+
+  Like the original's validation: no dropout (train=False) but the CVAE encoder runs on
+  the ground-truth chunk, so the loss is comparable to the training loss. Batch `index`
+  walks the validation episodes in a permutation fixed by `rng`.
+  """
+  loss_fn = default_loss() if loss_fn is None else loss_fn
+
+  def eval_step(state: TrainState, data_or_batch, rng: jax.Array, index: jax.Array | int = 0):
+    batch = _get_batch(config, data_or_batch, jax.random.fold_in(rng, _SAMPLE), index)
+    if mesh is not None:
+      batch = jax.lax.with_sharding_constraint(batch, NamedSharding(mesh, P('data')))
+    images = prepare_images(batch, render_fn)
+    rngs = {'latent': jax.random.fold_in(jax.random.fold_in(rng, index), _LATENT)}
+    loss, metrics = _forward_loss(config, state.apply_fn, loss_fn, state.variables(), batch, images,
+                                  rngs, train=False)
+    return dict(metrics, loss=loss)
+
+  return eval_step
+
+
+def make_mesh(devices=None) -> Mesh:
+  """1-D data-parallel mesh over all (global) devices, axis 'data'."""
+  devices = jax.devices() if devices is None else devices
+  return Mesh(np.asarray(devices), ('data',))
+
+
+def jit_train_step(train_step: Callable, mesh: Mesh, *, donate: bool = True,
+                   batch_input: bool = False) -> Callable:
+  """jit with explicit shardings: state/data/rng replicated (a given batch: sharded on 'data')."""
+  rep = NamedSharding(mesh, P())
+  data_sh = NamedSharding(mesh, P('data')) if batch_input else rep
+  return jax.jit(train_step, in_shardings=(rep, data_sh, rep), out_shardings=(rep, rep),
+                 donate_argnums=(0,) if donate else ())
+
+
+def jit_eval_step(eval_step: Callable, mesh: Mesh) -> Callable:
+  rep = NamedSharding(mesh, P())
+  return jax.jit(eval_step, in_shardings=(rep, rep, rep, rep), out_shardings=rep)
+
+
+def replicate(tree, mesh: Mesh):
+  """Places a host pytree replicated over the mesh (multi-host safe)."""
+  sh = NamedSharding(mesh, P())
+
+  def put(x):
+    if isinstance(x, jax.Array) and x.is_fully_addressable and len(mesh.devices.flat) == 1:
+      return jax.device_put(x, sh)
+    x = np.asarray(x)
+    return jax.make_array_from_callback(x.shape, sh, lambda idx: x[idx])
+
+  return jax.tree.map(put, tree)
+
+
+def check_batch_divisible(config, mesh: Mesh) -> None:
+  n = mesh.devices.size
+  if config.batch_size % n:
+    raise ValueError(f'batch_size {config.batch_size} is not divisible by the {n} devices of the '
+                     f'data-parallel mesh; set --config.batch_size to a multiple of {n}.')
+
+
+# --------------------------------------------------------------------------- loop
+
+
+def config_to_json(config: ml_collections.ConfigDict) -> dict:
+  return json.loads(config.to_json_best_effort())
+
+
+def make_scene_render_fn(config, task: str) -> Callable:
+  """Render function for state-only datasets: MJX model of the dataset's task scene."""
+  from mujoco import mjx  # pylint: disable=import-outside-toplevel
+  from envs_mjx import scene  # pylint: disable=import-outside-toplevel
+  if not task:
+    raise ValueError('the dataset names no task, so the scene to render cannot be built.')
+  mx = mjx.put_model(scene.make_model(task))
+  return data_lib.make_render_fn(mx, tuple(config.model.camera_names), config.data.image_height,
+                                 config.data.image_width)
+
+
+def evaluate(eval_step, state, val_data, config, rng) -> dict[str, float]:
+  """Mean validation metrics over config.num_val_batches fixed batches."""
+  sums: dict[str, float] = {}
+  n = config.num_val_batches
+  for i in range(n):
+    m = jax.device_get(eval_step(state, val_data, rng, jnp.int32(i)))
+    for k, v in m.items():
+      sums[k] = sums.get(k, 0.0) + float(v) / n
+  return sums
+
+
+def train_and_evaluate(config: ml_collections.ConfigDict, dataset_dir: str, workdir: str, *,
+                       model=None, loss_fn: Callable | None = None, dataset: Any = None,
+                       render_fn: Callable | None = None, progress: bool = True) -> dict:
+  """Trains (or resumes) in `workdir`; returns the final metrics summary."""
+  from act_jax import checkpoint as ckpt_lib  # pylint: disable=import-outside-toplevel
+  from act_jax import metrics_io  # pylint: disable=import-outside-toplevel
+
+  if config.num_steps <= 0:
+    raise ValueError(f'num_steps must be positive, got {config.num_steps}.')
+  cams = tuple(config.model.camera_names)
+  loaded = data_lib.load_training_data(
+      dataset_dir, cameras=cams, image_size=(config.data.image_height, config.data.image_width),
+      chunk_size=config.model.chunk_size, seed=config.data.split_seed,
+      train_ratio=config.data.train_ratio, need_images=bool(cams), dataset=dataset)
+  if loaded.image_source == 'render' and render_fn is None:
+    render_fn = make_scene_render_fn(config, loaded.task)
+
+  mesh = make_mesh()
+  check_batch_divisible(config, mesh)
+  os.makedirs(workdir, exist_ok=True)
+  ckpt = ckpt_lib.Checkpointer(workdir)
+  config_json = config_to_json(config)
+  ckpt.check_compatible(config_json)  # raises a clear error for a workdir of another config
+
+  rng = jax.random.PRNGKey(config.seed)
+  state = create_train_state(config, jax.random.fold_in(rng, 100), model)
+  restored = ckpt.restore_latest(state)
+  best_val = math.inf
+  if restored is not None:
+    state, meta = restored
+    best_val = float(meta.get('best_val_loss', math.inf))
+    saved_stats = data_lib.NormStats.from_dict(meta['norm_stats'])
+    if not all(np.allclose(getattr(saved_stats, f), getattr(loaded.stats, f), atol=1e-6)
+               for f in ('qpos_mean', 'qpos_std', 'action_mean', 'action_std')):
+      raise ValueError(f'workdir {workdir!r} was trained on a dataset with other normalisation stats '
+                       'than --dataset; use the same dataset to resume or a new --workdir.')
+  start_step = int(state.step)
+  loaded.stats.save(os.path.join(workdir, 'norm_stats.json'))
+  with open(os.path.join(workdir, 'config.json'), 'w') as f:
+    json.dump(config_json, f, indent=1)
+
+  state = replicate(state, mesh)
+  train_data = data_lib.put_replicated(loaded.train, NamedSharding(mesh, P()))
+  val_data = data_lib.put_replicated(loaded.val, NamedSharding(mesh, P()))
+  train_step = jit_train_step(make_train_step(config, loss_fn=loss_fn, render_fn=render_fn,
+                                              mesh=mesh), mesh)
+  eval_cfg = config.copy_and_resolve_references()
+  with eval_cfg.unlocked():
+    eval_cfg.data.episode_sampling = 'epoch'
+    eval_cfg.batch_size = config.get('val_batch_size', config.batch_size)
+  eval_step = jit_eval_step(make_eval_step(eval_cfg, loss_fn=loss_fn, render_fn=render_fn,
+                                           mesh=mesh), mesh)
+  val_rng = jax.random.fold_in(rng, _VAL)
+
+  writer = metrics_io.MetricsWriter(workdir, resume_step=start_step,
+                                    tensorboard=config.get('tensorboard', True))
+  if jax.process_index() == 0:
+    print(f'act-jax train: {count_params(state.params):,} params, {len(loaded.train_ids)} train / '
+          f'{len(loaded.val_ids)} val episodes, images: {loaded.image_source}, '
+          f'devices: {mesh.devices.size} x {jax.devices()[0].device_kind}, start step {start_step}',
+          flush=True)
+  bar = None
+  if progress and jax.process_index() == 0:
+    import tqdm  # pylint: disable=import-outside-toplevel
+    bar = tqdm.tqdm(total=config.num_steps, initial=start_step, dynamic_ncols=True, unit='step')
+
+  last_val: dict[str, float] = {}
+  meta = {'norm_stats': loaded.stats.to_dict(), 'config': config_json,
+          'train_episodes': loaded.train_ids.tolist(), 'val_episodes': loaded.val_ids.tolist()}
+  acc: dict[str, float] = {}
+  acc_dev, n_acc = None, 0  # on-device running sums over the logging window (no host sync)
+  t_last = time.time()
+  for step in range(start_step, config.num_steps):
+    state, metrics = train_step(state, train_data, rng)
+    acc_dev = metrics if acc_dev is None else jax.tree.map(jnp.add, acc_dev, metrics)
+    n_acc += 1
+    done = step + 1
+    if done % config.log_every == 0 or done == config.num_steps:
+      acc = {k: float(v) / n_acc for k, v in jax.device_get(acc_dev).items()}
+      now = time.time()
+      row = {f'train/{k}': v for k, v in acc.items()}
+      row['train/steps_per_s'] = n_acc / max(now - t_last, 1e-9)
+      acc_dev, n_acc, t_last = None, 0, now
+      if not np.isfinite(acc['loss']):
+        raise FloatingPointError(f'training loss became {acc["loss"]} at step {done}; lower '
+                                 '--config.lr or enable --config.grad_clip_norm.')
+      writer.write(done, row)
+      if bar is not None:
+        bar.set_postfix(loss=f'{acc["loss"]:.4f}', val=f'{last_val.get("loss", float("nan")):.4f}',
+                        refresh=False)
+    if done % config.eval_every == 0 or done == config.num_steps:
+      last_val = evaluate(eval_step, state, val_data, eval_cfg, val_rng)
+      writer.write(done, {f'val/{k}': v for k, v in last_val.items()})
+      improved = last_val['loss'] < best_val
+      if improved:
+        best_val = last_val['loss']
+      meta_now = dict(meta, step=done, val_loss=last_val['loss'], best_val_loss=best_val)
+      if improved:
+        ckpt.save_best(done, state, meta_now)
+      if done % config.checkpoint_every == 0 or done == config.num_steps:
+        ckpt.save_latest(done, state, meta_now)
+    elif done % config.checkpoint_every == 0:
+      ckpt.save_latest(done, state, dict(meta, step=done, best_val_loss=best_val))
+    if bar is not None:
+      bar.update(1)
+  if bar is not None:
+    bar.close()
+  ckpt.wait()
+  writer.close()
+  summary = {'final_step': int(state.step), 'best_val_loss': best_val,
+             'last_val': last_val, 'last_train': acc}
+  if jax.process_index() == 0:
+    metrics_io.plot_curves(os.path.join(workdir, 'metrics.jsonl'),
+                           os.path.join(workdir, 'loss_curves.png'))
+    with open(os.path.join(workdir, 'summary.json'), 'w') as f:
+      json.dump(summary, f, indent=1)
+  ckpt.close()
+  return summary

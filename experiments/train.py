@@ -1,0 +1,53 @@
+"""Train ACT on a collected dataset.
+
+  python -m experiments.train --dataset=DIR --workdir=DIR [--config=experiments/configs/tiny.py] \
+      [--config.num_steps=200 --config.batch_size=16 ...]
+
+Any config field can be overridden on the command line. Rerunning the same command
+continues from the latest checkpoint in --workdir (same rng stream). Outputs in --workdir:
+checkpoints/{latest,best}/, metrics.jsonl, tb/ (TensorBoard), loss_curves.png, config.json,
+norm_stats.json, summary.json. Multi-host: launch one process per host with --multihost
+(calls jax.distributed.initialize(), which reads the cluster from the environment).
+"""
+
+import os
+import sys
+
+from absl import app, flags, logging
+from ml_collections import config_flags
+
+_CONFIG_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), 'configs')
+
+_DATASET = flags.DEFINE_string('dataset', None, 'dataset directory (envs_mjx.dataset.write_dataset).')
+_WORKDIR = flags.DEFINE_string('workdir', None, 'output directory; rerun with the same one to resume.')
+_MULTIHOST = flags.DEFINE_bool('multihost', False, 'call jax.distributed.initialize() first.')
+_PROGRESS = flags.DEFINE_bool('progress', True, 'show a tqdm progress bar.')
+config_flags.DEFINE_config_file('config', os.path.join(_CONFIG_DIR, 'paper.py'),
+                                'training config file (experiments/configs/paper.py or tiny.py).',
+                                lock_config=True)
+
+
+def main(argv):
+  if len(argv) > 1:
+    raise app.UsageError(f'unexpected arguments {argv[1:]}; use --flag=value.')
+  if not _DATASET.value or not _WORKDIR.value:
+    raise app.UsageError('pass both --dataset=DIR and --workdir=DIR.')
+  logging.set_verbosity(logging.WARNING)  # orbax logs every save at INFO
+  import jax  # pylint: disable=import-outside-toplevel
+  if _MULTIHOST.value:
+    jax.distributed.initialize()
+  from act_jax import train as train_lib  # pylint: disable=import-outside-toplevel
+  config = flags.FLAGS.config
+  try:
+    summary = train_lib.train_and_evaluate(config, _DATASET.value, _WORKDIR.value,
+                                           progress=_PROGRESS.value)
+  except ValueError as e:
+    print(f'error: {e}', file=sys.stderr)
+    sys.exit(2)
+  if jax.process_index() == 0:
+    print(f'done: step {summary["final_step"]}, best validation loss '
+          f'{summary["best_val_loss"]:.5f}; outputs in {os.path.abspath(_WORKDIR.value)}')
+
+
+if __name__ == '__main__':
+  app.run(main)

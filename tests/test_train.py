@@ -1,0 +1,351 @@
+"""Train state, jitted data-parallel steps, and the training loop (tiny stand-in model)."""
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import ml_collections
+import numpy as np
+import optax
+import pytest
+
+from act_jax import data as data_lib
+from act_jax import train as train_lib
+from experiments.configs import paper
+
+HW = (8, 10)
+
+
+class TinyACT(nn.Module):
+  """Stand-in with ACT's interface: a conv 'backbone', a CVAE head, dropout; tests only."""
+  config: ml_collections.ConfigDict
+
+  @nn.compact
+  def __call__(self, qpos, images, actions=None, is_pad=None, *, train):
+    cfg = self.config
+    b, n, h, w, _ = images.shape
+    feat = nn.Conv(4, (3, 3), strides=(2, 2), name='backbone')(images.reshape(b * n, h, w, 3))
+    feat = feat.mean((1, 2)).reshape(b, n * 4)  # (B, N*4)
+    mu = logvar = None
+    if cfg.use_cvae and actions is not None:
+      keep = (~is_pad)[..., None].astype(actions.dtype)
+      hid = nn.relu(nn.Dense(32, name='cvae_enc')(
+          jnp.concatenate([qpos, (actions * keep).reshape(b, -1)], -1)))
+      ml = nn.Dense(2 * cfg.latent_dim, name='cvae_out')(hid)
+      mu, logvar = ml[:, :cfg.latent_dim], ml[:, cfg.latent_dim:]
+      z = mu + jnp.exp(0.5 * logvar) * jax.random.normal(self.make_rng('latent'), mu.shape)
+    else:
+      z = jnp.zeros((b, cfg.latent_dim))
+    x = nn.relu(nn.Dense(cfg.hidden_dim, name='trunk')(jnp.concatenate([qpos, feat, z], -1)))
+    x = nn.Dropout(cfg.dropout, deterministic=not train)(x)
+    a = nn.Dense(cfg.chunk_size * 14, name='head')(x).reshape(b, cfg.chunk_size, 14)
+    return a, (mu, logvar)
+
+
+def tiny_loss(a_hat, actions, is_pad, mu, logvar, kl_weight):
+  l1 = (jnp.abs(a_hat - actions) * (~is_pad)[..., None]).mean()
+  kl = (-0.5 * (1 + logvar - mu ** 2 - jnp.exp(logvar))).sum(-1).mean() if mu is not None else 0.0
+  return l1 + kl_weight * kl, {'l1': l1, 'kl': kl}
+
+
+def tiny_config(**kw):
+  m = ml_collections.ConfigDict(dict(hidden_dim=32, chunk_size=5, latent_dim=4, dropout=0.1,
+                                     camera_names=('top',), use_cvae=True, kl_weight=1.0,
+                                     dtype='float32'))
+  c = paper.training_config(m)
+  c.data.image_height, c.data.image_width = HW
+  c.batch_size = 8
+  c.val_batch_size = 8
+  c.lr = c.lr_backbone = 1e-3
+  c.num_steps, c.log_every, c.eval_every, c.checkpoint_every = 12, 4, 6, 6
+  c.tensorboard = True
+  for k, v in kw.items():
+    c[k] = v
+  return c
+
+
+def make_episodes(n=6, t_len=20, nq=5, seed=0, cams=('top',)):
+  rng = np.random.default_rng(seed)
+  eps = []
+  for i in range(n):
+    t = np.arange(t_len)[:, None]
+    qpos = np.sin(0.2 * t + 0.4 * np.arange(14) + i).astype(np.float32)
+    eps.append({'qpos': qpos, 'qvel': np.zeros_like(qpos),
+                'action': np.roll(qpos, -1, 0) * 0.5 + 0.1,
+                'physics_qpos': rng.normal(size=(t_len, nq)).astype(np.float32),
+                'reward': np.zeros(t_len, np.int32),
+                'images': {c: rng.integers(0, 256, (t_len, *HW, 3), np.uint8) for c in cams},
+                'metadata': {}})
+  return eps
+
+
+class FakeDataset:
+  def __init__(self, episodes, task='transfer_cube'):
+    self.episodes, self.task = episodes, task
+    self.cameras = tuple(episodes[0]['images']) if episodes else ()
+
+
+def fake_render(physics_qpos):
+  """(B, nq) -> (B, 1, H, W, 3) uint8: a deterministic picture of the qpos (renderer stand-in)."""
+  v = jnp.tanh(physics_qpos[:, :3]) * 127 + 128  # (B, 3)
+  return jnp.broadcast_to(v[:, None, None, None, :], (physics_qpos.shape[0], 1, *HW, 3)).astype(jnp.uint8)
+
+
+_VARIABLES = {}
+
+
+def tiny_state(config, seed=0):
+  """TrainState of the stand-in; the (jit-compiled) init is cached per model size and seed."""
+  key = (config.model.hidden_dim, seed)
+  if key not in _VARIABLES:
+    _VARIABLES[key] = train_lib.init_variables(config, jax.random.PRNGKey(seed), TinyACT(config.model))
+  return train_lib.state_from_variables(config, _VARIABLES[key], TinyACT(config.model))
+
+
+def setup(config=None, eps=None):
+  config = config or tiny_config()
+  eps = eps or make_episodes()
+  stats = data_lib.compute_norm_stats(eps)
+  arr = data_lib.put_replicated(data_lib.stack_episodes(eps, stats, image_source='images',
+                                                        cameras=('top',)))
+  return config, arr, tiny_state(config)
+
+
+def test_jit_equals_unjitted():
+  config, arr, state = setup()
+  step = train_lib.make_train_step(config, loss_fn=tiny_loss)
+  rng = jax.random.PRNGKey(3)
+  s_eager, m_eager = step(state, arr, rng)
+  s_jit, m_jit = jax.jit(step)(state, arr, rng)
+  np.testing.assert_allclose(m_eager['loss'], m_jit['loss'], rtol=1e-5)
+  jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6),
+               s_eager.params, s_jit.params)
+  assert int(s_jit.step) == 1
+
+
+def test_overfits_single_batch_and_backbone_lr():
+  config = tiny_config(lr_backbone=0.0, lr=1e-2)
+  config.model.dropout = 0.0
+  config, arr, state = setup(config)
+  batch = data_lib.sample_batch(arr, jax.random.PRNGKey(0), 0, 8, config.model.chunk_size)
+  step = jax.jit(train_lib.make_train_step(config, loss_fn=tiny_loss))
+  labels = train_lib.param_labels(state.params)
+  assert labels['backbone']['kernel'] == 'backbone' and labels['head']['kernel'] == 'rest'
+  bb0 = np.asarray(state.params['backbone']['kernel'])
+  rng = jax.random.PRNGKey(1)
+  losses = []
+  for _ in range(80):
+    state, m = step(state, batch, rng)
+    losses.append(float(m['l1']))
+  assert losses[-1] < 0.15 * losses[0], (losses[0], losses[-1])
+  np.testing.assert_array_equal(state.params['backbone']['kernel'], bb0)  # backbone lr 0
+
+
+def test_grad_clip_in_optimizer_and_eval_step():
+  config, arr, state = setup(tiny_config(grad_clip_norm=1e-3))
+  g = jax.tree.map(lambda p: 5.0 * jnp.cos(jnp.arange(p.size, dtype=jnp.float32)).reshape(p.shape),
+                   state.params)  # global norm >> 1e-3
+  plain = train_lib.make_optimizer(tiny_config(grad_clip_norm=0.0), state.params)
+  clip = optax.clip_by_global_norm(1e-3)
+
+  @jax.jit
+  def both(g, p):
+    g_clipped, _ = clip.update(g, clip.init(g))
+    u_tx, _ = state.tx.update(g, state.tx.init(p), p)
+    u_ref, _ = plain.update(g_clipped, plain.init(p), p)
+    return optax.tree.norm(g_clipped), u_tx, u_ref
+
+  norm, u_tx, u_ref = both(g, state.params)
+  assert float(norm) == pytest.approx(1e-3, rel=1e-4)
+  jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-9), u_tx, u_ref)
+  ev = jax.jit(train_lib.make_eval_step(config, loss_fn=tiny_loss))
+  e1 = ev(state, arr, jax.random.PRNGKey(5), 0)
+  e2 = ev(state, arr, jax.random.PRNGKey(5), 0)
+  e3 = ev(state, arr, jax.random.PRNGKey(5), 1)
+  assert float(e1['kl']) > 0  # CVAE encoder on at validation, like the original
+  assert float(e1['loss']) == float(e2['loss'])  # no dropout; fixed rng -> repeatable
+  assert float(e1['loss']) != float(e3['loss'])  # batch index walks the validation episodes
+
+
+def test_render_path_in_graph():
+  config = tiny_config()
+  eps = make_episodes(cams=())
+  loaded = data_lib.load_training_data('', cameras=('top',), image_size=HW, chunk_size=5,
+                                       dataset=FakeDataset(eps))
+  assert loaded.image_source == 'render'
+  arr = data_lib.put_replicated(loaded.train)
+  state = tiny_state(config)
+  step = jax.jit(train_lib.make_train_step(config, loss_fn=tiny_loss, render_fn=fake_render))
+  _, m = step(state, arr, jax.random.PRNGKey(0))
+  assert np.isfinite(float(m['loss']))
+  with pytest.raises(ValueError, match='render_fn'):
+    train_lib.make_train_step(config, loss_fn=tiny_loss)(state, arr, jax.random.PRNGKey(0))
+
+
+def test_batch_not_divisible_by_devices():
+  mesh = train_lib.make_mesh()
+  cfg = tiny_config(batch_size=8)
+  train_lib.check_batch_divisible(cfg, mesh)
+  fake = type('M', (), {'devices': np.zeros(3)})()
+  with pytest.raises(ValueError, match='multiple of 3'):
+    train_lib.check_batch_divisible(cfg, fake)
+
+
+MULTI_DEVICE_SCRIPT = textwrap.dedent('''
+    import os, sys
+    os.environ['XLA_FLAGS'] = '--xla_force_host_platform_device_count=4'
+    sys.path.insert(0, {tests!r}); sys.path.insert(0, {root!r})
+    import jax, numpy as np
+    from act_jax import train as train_lib
+    import test_train as T
+    assert len(jax.devices()) == 4, jax.devices()
+    config, arr, state = T.setup()
+    out = {{}}
+    for n in (1, 4):
+      mesh = train_lib.make_mesh(jax.devices()[:n])
+      step = train_lib.jit_train_step(train_lib.make_train_step(config, loss_fn=T.tiny_loss, mesh=mesh),
+                                      mesh, donate=False)
+      s = train_lib.replicate(state, mesh)
+      d = train_lib.replicate(arr, mesh)
+      for _ in range(3):
+        s, m = step(s, d, jax.random.PRNGKey(0))
+      out[n] = (jax.device_get(s.params), float(m['loss']))
+      assert len(s.params['head']['kernel'].sharding.device_set) == n
+    np.testing.assert_allclose(out[1][1], out[4][1], rtol=1e-5)
+    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6), out[1][0], out[4][0])
+    print('MULTI_OK', out[1][1], out[4][1])
+''')
+
+
+def test_multi_device_step_equals_single_device():
+  here = os.path.dirname(os.path.abspath(__file__))
+  script = MULTI_DEVICE_SCRIPT.format(tests=here, root=os.path.dirname(here))
+  env = dict(os.environ, XLA_FLAGS='--xla_force_host_platform_device_count=4')
+  r = subprocess.run([sys.executable, '-c', script], capture_output=True, text=True, env=env,
+                     timeout=240)
+  assert r.returncode == 0 and 'MULTI_OK' in r.stdout, r.stdout[-2000:] + r.stderr[-4000:]
+
+
+def test_train_and_evaluate_outputs_and_resume(tmp_path):
+  eps = make_episodes()
+  ds = FakeDataset(eps)
+  wd_a, wd_b = str(tmp_path / 'a'), str(tmp_path / 'b')
+  kw = dict(model=TinyACT(tiny_config().model), loss_fn=tiny_loss, dataset=ds, progress=False)
+  # uninterrupted 12 steps
+  sa = train_lib.train_and_evaluate(tiny_config(), '', wd_a, **kw)
+  assert sa['final_step'] == 12
+  for f in ('metrics.jsonl', 'loss_curves.png', 'config.json', 'norm_stats.json', 'summary.json'):
+    assert os.path.exists(os.path.join(wd_a, f)), f
+  assert any(n.startswith('events.out.tfevents') for n in os.listdir(os.path.join(wd_a, 'tb')))
+  rows = [json.loads(l) for l in open(os.path.join(wd_a, 'metrics.jsonl'))]
+  assert [r['step'] for r in rows if 'val/loss' in r] == [6, 12]
+  assert sorted(os.listdir(os.path.join(wd_a, 'checkpoints', 'latest'))) == ['12', '6']
+  # 6 steps, then the same command with num_steps 12 continues from 6
+  train_lib.train_and_evaluate(tiny_config(num_steps=6), '', wd_b, **kw)
+  sb = train_lib.train_and_evaluate(tiny_config(), '', wd_b, **kw)
+  assert sb['final_step'] == 12
+  from act_jax import checkpoint as ckpt_lib
+  pa = ckpt_lib.load_checkpoint(wd_a, 'latest')['params']
+  pb = ckpt_lib.load_checkpoint(wd_b, 'latest')['params']
+  jax.tree.map(np.testing.assert_array_equal, pa, pb)  # same rng stream -> bit-identical
+  rows_b = [json.loads(l) for l in open(os.path.join(wd_b, 'metrics.jsonl'))]
+  val = lambda rs: [(r['step'], r['val/loss']) for r in rs if 'val/loss' in r]
+  assert val(rows_b) == val(rows)  # validation trajectory identical after the resume
+  # another model config in the same workdir: clear error
+  bad = tiny_config()
+  bad.model.hidden_dim = 16
+  with pytest.raises(ValueError, match='different config'):
+    train_lib.train_and_evaluate(bad, '', wd_b, **dict(kw, model=TinyACT(bad.model)))
+
+
+def _dataset_episodes(n, t_len, nq, cams=(), hw=(16, 20)):
+  eps = make_episodes(n=n, t_len=t_len, nq=nq, cams=())
+  rng = np.random.default_rng(1)
+  for i, ep in enumerate(eps):
+    ep['images'] = {c: rng.integers(0, 256, (t_len, *hw, 3), np.uint8) for c in cams}
+    ep['metadata'] = {'task': 'transfer_cube', 'seed': i, 'episode_index': i,
+                      'init_object_poses': np.zeros((1, 7), np.float32), 'success': False,
+                      'strict_success': False, 'max_reward': 0}
+  return eps
+
+
+CLI_SCRIPT = textwrap.dedent('''
+    import sys
+    sys.path.insert(0, {tests!r}); sys.path.insert(0, {root!r})
+    sys.argv = ['experiments.train'] + {argv!r}
+    import test_train as T
+    from act_jax import train as train_lib
+    train_lib.default_model = lambda c: T.TinyACT(c.model)  # stand-in model, tests only
+    train_lib.default_loss = lambda: T.tiny_loss
+    from absl import app
+    from experiments import train as cli
+    app.run(cli.main)
+''')
+
+
+def _run_cli(argv):
+  """Runs the CLI (absl app, config_flags overrides) in a subprocess with the stand-in model."""
+  here = os.path.dirname(os.path.abspath(__file__))
+  script = CLI_SCRIPT.format(tests=here, root=os.path.dirname(here), argv=list(argv))
+  return subprocess.run([sys.executable, '-c', script], capture_output=True, text=True, timeout=300)
+
+
+@pytest.mark.slow
+def test_cli_end_to_end_and_rerun_continues(tmp_path):
+  """python -m experiments.train on a dataset written by envs_mjx.dataset (stand-in model)."""
+  from envs_mjx import dataset as ds_lib
+  ds_dir = str(tmp_path / 'ds')
+  ds_lib.write_dataset(ds_dir, 'transfer_cube', _dataset_episodes(5, 24, 7, cams=('top',)),
+                       cameras=('top',))
+  wd = str(tmp_path / 'wd')
+  here = os.path.dirname(os.path.abspath(__file__))
+  cfg = os.path.join(os.path.dirname(here), 'experiments', 'configs', 'tiny.py')
+  common = [f'--dataset={ds_dir}', f'--workdir={wd}', f'--config={cfg}', '--noprogress',
+            '--config.data.image_height=16', '--config.data.image_width=20',
+            '--config.model.chunk_size=5', '--config.model.hidden_dim=16',
+            '--config.eval_every=2', '--config.log_every=2', '--config.checkpoint_every=2',
+            '--config.num_val_batches=1']
+  r1 = _run_cli(common + ['--config.num_steps=2'])
+  assert r1.returncode == 0, r1.stderr[-3000:]
+  r2 = _run_cli(common + ['--config.num_steps=4'])  # same command, longer: continues from step 2
+  assert r2.returncode == 0, r2.stderr[-3000:]
+  assert 'start step 0' in r1.stdout and 'start step 2' in r2.stdout and 'done: step 4' in r2.stdout
+  assert sorted(os.listdir(os.path.join(wd, 'checkpoints', 'latest'))) == ['2', '4']
+  assert len(os.listdir(os.path.join(wd, 'checkpoints', 'best'))) == 1
+  rows = [json.loads(l) for l in open(os.path.join(wd, 'metrics.jsonl'))]
+  assert [r['step'] for r in rows if 'val/loss' in r] == [2, 4]
+  assert os.path.getsize(os.path.join(wd, 'loss_curves.png')) > 1000
+  assert any(n.startswith('events.out.tfevents') for n in os.listdir(os.path.join(wd, 'tb')))
+  assert json.load(open(os.path.join(wd, 'config.json')))['model']['hidden_dim'] == 16
+  # a workdir trained with another config: exit code 2 and a message saying what to do
+  r3 = _run_cli(common + ['--config.num_steps=6', '--config.model.hidden_dim=8'])
+  assert r3.returncode == 2 and 'different config' in r3.stderr and 'new --workdir' in r3.stderr
+  empty = tmp_path / 'empty'
+  empty.mkdir()
+  r4 = _run_cli(common + [f'--dataset={empty}', f'--workdir={tmp_path / "wd2"}'])
+  assert r4.returncode == 2 and 'could not read a dataset' in r4.stderr, r4.stderr[-2000:]
+
+
+@pytest.mark.slow
+def test_state_only_dataset_renders_scene_in_graph(tmp_path):
+  """Real envs_mjx.render.render_qpos inside the jitted step, on a state-only written dataset."""
+  from envs_mjx import dataset as ds_lib, scene
+  m = scene.make_model('transfer_cube')
+  eps = _dataset_episodes(3, 10, m.nq)
+  for ep in eps:
+    ep['physics_qpos'] = np.tile(m.qpos0[None].astype(np.float32), (10, 1))
+  ds_lib.write_dataset(str(tmp_path / 'ds'), 'transfer_cube', eps)
+  config = tiny_config()
+  loaded = data_lib.load_training_data(str(tmp_path / 'ds'), cameras=('top',), image_size=HW,
+                                       chunk_size=5)
+  assert loaded.image_source == 'render' and loaded.task == 'transfer_cube'
+  render = train_lib.make_scene_render_fn(config, loaded.task)
+  arr = data_lib.put_replicated(loaded.train)
+  batch = jax.jit(lambda r: data_lib.sample_batch(arr, r, 0, 2, 5))(jax.random.PRNGKey(0))
+  images = np.asarray(jax.jit(train_lib.prepare_images, static_argnums=1)(batch, render))
+  assert images.shape == (2, 1, *HW, 3) and images.dtype == np.uint8 and images.std() > 1.0
