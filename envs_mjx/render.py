@@ -373,6 +373,16 @@ def _normal_local(gtype, q, size):
   return n
 
 
+def _matvec(m, v):
+  """m @ v over leading batch axes, elementwise (tiny 3x3 products fuse; no batched dot_general)."""
+  return jnp.sum(m * v[..., None, :], axis=-1)
+
+
+def _matTvec(m, v):
+  """m^T @ v over leading batch axes, elementwise."""
+  return jnp.sum(m * v[..., :, None], axis=-2)
+
+
 def _normalize(v, axis=-1):
   return v / jnp.maximum(jnp.linalg.norm(v, axis=axis, keepdims=True), _EPS)
 
@@ -467,26 +477,47 @@ def _random_rotations(key, n, max_deg):
   return jnp.eye(3)[None] + s * kx + (1 - c) * (kx @ kx)
 
 
-def _intersect(fr, segs, o, d, tmin, tmax, any_hit=False):
+def _intersect(fr, segs, o, d, tmin, tmax, any_hit=False, geom_loop="vectorized"):
   """Closest hit of rays o + t d (o: (3,) or (P, 3); d: (P, 3)) against all visible geoms.
 
-  Returns (t (P,), index into the visible-geom list (P,) int32) or, with any_hit, a bool (P,).
+  geom_loop 'vectorized': all geoms of one primitive type at once as (P, n_type) arrays reduced
+  with one min/argmin; 'unrolled': a Python loop over geoms with (P,) arrays and a running minimum
+  (smaller working set, larger program). Returns (t (P,), index into the visible-geom list (P,)
+  int32) or, with any_hit, a bool (P,) "something is hit in [tmin, tmax]".
   """
+  if geom_loop not in ("vectorized", "unrolled"):
+    raise ValueError(f"render: geom_loop must be 'vectorized' or 'unrolled', got {geom_loop!r}")
   tmin, tmax = jnp.asarray(tmin), jnp.asarray(tmax)
-  tmin = tmin[:, None] if tmin.ndim == 1 else tmin
-  tmax = tmax[:, None] if tmax.ndim == 1 else tmax
   best_t = jnp.full(d.shape[:1], _INF)
   best_i = jnp.full(d.shape[:1], -1, jnp.int32)
+  if geom_loop == "unrolled":
+    for t_, a, b in segs:
+      for k in range(a, b):
+        R, x, sz = fr["xmat"][k], fr["xpos"][k], fr["size"][k]
+        lo = _matTvec(R, o - x)  # (3,) or (P, 3)
+        ld = _matTvec(R[None], d)  # (P, 3)
+        t = _HIT[t_](lo[..., 0], lo[..., 1], lo[..., 2], ld[:, 0], ld[:, 1], ld[:, 2],
+                     sz[0], sz[1], sz[2], tmin, tmax)  # (P,)
+        t = jnp.where(fr["visible"][k], t, _INF)
+        if any_hit:
+          best_t = jnp.minimum(best_t, t)
+          continue
+        closer = t < best_t
+        best_t = jnp.where(closer, t, best_t)
+        best_i = jnp.where(closer, k, best_i)
+    return jnp.isfinite(best_t) if any_hit else (best_t, best_i)
+  tmin = tmin[:, None] if tmin.ndim == 1 else tmin
+  tmax = tmax[:, None] if tmax.ndim == 1 else tmax
   for t_, a, b in segs:
     R, x, sz = fr["xmat"][a:b], fr["xpos"][a:b], fr["size"][a:b]  # (Gt, 3, 3), (Gt, 3), (Gt, 3)
     if o.ndim == 1:
-      lo = jnp.einsum("gji,gj->gi", R, o[None] - x)  # (Gt, 3): camera origin in each geom frame
+      lo = _matTvec(R, o[None] - x)  # (Gt, 3): camera origin in each geom frame
       ox, oy, oz = lo[None, :, 0], lo[None, :, 1], lo[None, :, 2]
     else:
       rel = o[:, None, :] - x[None]  # (P, Gt, 3)
       ox, oy, oz = (rel[..., 0] * R[None, :, 0, i] + rel[..., 1] * R[None, :, 1, i]
                     + rel[..., 2] * R[None, :, 2, i] for i in range(3))
-    # Elementwise (not dot_general) so XLA fuses the transform into the intersection and the min.
+    # Elementwise (not dot_general) so XLA can fuse the transform into the intersection and the min.
     dx, dy, dz = (d[:, 0:1] * R[None, :, 0, i] + d[:, 1:2] * R[None, :, 1, i]
                   + d[:, 2:3] * R[None, :, 2, i] for i in range(3))
     s0, s1, s2 = sz[None, :, 0], sz[None, :, 1], sz[None, :, 2]
@@ -524,14 +555,14 @@ def _pixel_dirs(fr, idx, height, width):
   x = ((j + 0.5) / width * 2 - 1) * tw
   y = (1 - (i + 0.5) / height * 2) * th
   local = jnp.stack([x, y, -jnp.ones_like(x)], -1)  # (P, 3)
-  return local @ fr["cam_mat"].T
+  return _matvec(fr["cam_mat"][None], local)
 
 
-def _render_block(fr, st, idx, height, width, want_rgb, shadows):
+def _render_block(fr, st, idx, height, width, want_rgb, shadows, geom_loop):
   d = _pixel_dirs(fr, idx, height, width)  # (P, 3)
   o = fr["cam_pos"]
   segs = st.segments
-  t, k = _intersect(fr, segs, o, d, fr["znear"], fr["zfar"])
+  t, k = _intersect(fr, segs, o, d, fr["znear"], fr["zfar"], geom_loop=geom_loop)
   hit = k >= 0
   ks = jnp.maximum(k, 0)
   out = {"depth": jnp.where(hit, t, fr["zfar"]), "k": k}
@@ -540,9 +571,9 @@ def _render_block(fr, st, idx, height, width, want_rgb, shadows):
   ts = jnp.where(hit, t, 0.0)
   p = o + ts[:, None] * d  # (P, 3) world hit points
   R = fr["xmat"][ks]  # (P, 3, 3)
-  q = jnp.einsum("pji,pj->pi", R, p - fr["xpos"][ks])
+  q = _matTvec(R, p - fr["xpos"][ks])
   n = _normal_local(fr["types"][ks], q, fr["size"][ks])
-  n = _normalize(jnp.einsum("pij,pj->pi", R, n))
+  n = _normalize(_matvec(R, n))
   view = _normalize(-d)
   n = jnp.where(jnp.sum(n * view, -1, keepdims=True) < 0, -n, n)  # back side seen: face the viewer
   base = fr["rgba"][ks, :3]
@@ -577,7 +608,7 @@ def _render_block(fr, st, idx, height, width, want_rgb, shadows):
     a, ds = light_term(L, fr["lamb"][l][None], fr["ldif"][l][None], fr["lspe"][l][None], atten)
     if shadows and st.casts_shadow[l]:
       tmax = jnp.where(directional, fr["zfar"], dist[:, 0])
-      blocked = _intersect(fr, segs, p_off, L, eps, tmax, any_hit=True)
+      blocked = _intersect(fr, segs, p_off, L, eps, tmax, any_hit=True, geom_loop=geom_loop)
       lit = ~(blocked & (fr["lshadow"][l] > 0))
       ds = jnp.where(lit[:, None], ds, 0.0)
     col = col + a * fr["lact"][l] + ds
@@ -587,7 +618,7 @@ def _render_block(fr, st, idx, height, width, want_rgb, shadows):
 
 def render(mx: mjx.Model, data: mjx.Data, camera: str | int | jax.Array, height: int, width: int, *,
            rgb: bool = True, depth: bool = False, segmentation: bool = False, shadows: bool = True,
-           block_size: int = 8192, options: RenderOptions | None = None, dr_key: jax.Array | None = None,
+           block_size: int = 8192, geom_loop: str = "vectorized", options: RenderOptions | None = None, dr_key: jax.Array | None = None,
            dr_config: DomainRandomization | None = None) -> jax.Array | dict[str, jax.Array]:
   """Renders camera `camera` of one MJX state.
 
@@ -601,6 +632,8 @@ def render(mx: mjx.Model, data: mjx.Data, camera: str | int | jax.Array, height:
     rgb, depth, segmentation: which outputs to make.
     shadows: one hard-shadow ray per light with castshadow (costs one extra pass per light).
     block_size: rays per `lax.map` step; memory per step is about block_size x geoms floats.
+    geom_loop: 'vectorized' (geoms of a type as one (rays, n) array) or 'unrolled' (a Python loop
+      over geoms on (rays,) arrays); the same image, different XLA programs (see docs/notes/render.md).
     options: RenderOptions (headlight, clipping planes, geom groups, background, light bodies);
       None: those registered for this model with `register_model(mj_model)`, else MuJoCo's
       defaults. `RenderOptions.from_model(mj_model)` reads them from a model.
@@ -623,7 +656,7 @@ def render(mx: mjx.Model, data: mjx.Data, camera: str | int | jax.Array, height:
   n_pix = height * width
   bs = min(block_size, n_pix)
   nb = -(-n_pix // bs)
-  body = lambda idx: _render_block(fr, st, idx, height, width, rgb, shadows)
+  body = lambda idx: _render_block(fr, st, idx, height, width, rgb, shadows, geom_loop)
   if nb == 1:
     res = body(jnp.arange(n_pix, dtype=jnp.int32))
   else:
