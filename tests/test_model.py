@@ -307,3 +307,37 @@ def test_module_is_hashable_and_keeps_a_frozen_config():
     assert hash(model) == hash(ACT(tiny_config())) and model == ACT(tiny_config())  # usable as a static jit arg
     cfg.hidden_dim = 64
     assert model.config.hidden_dim == 32
+
+
+@pytest.mark.slow
+def test_gradients_reach_every_parameter(tiny):
+    """Every trainable parameter gets a gradient from the ACT loss, except the first decoder layer's
+    self-attention projections of q, k and v: its targets are zeros, so its values are the constant bias
+    b_v whatever the attention weights (a property of the original's architecture, kept). At init that layer's
+    biases are zero (torch MHA init), so the attention output b_v is 0 (no gradient for out_proj's kernel) and
+    the self-attention output is exactly 0 (none for norm1's scale either), until the biases move."""
+    from act_jax.losses import act_loss
+    cfg, variables = tiny
+    model = ACT(cfg)
+    qpos, images, actions, is_pad = _inputs(2, 1)
+
+    def loss_fn(params):
+        a_hat, (mu, logvar) = model.apply({**variables, 'params': params}, qpos, images, actions, is_pad,
+                                          train=True, rngs={'dropout': KEY(5), 'latent': KEY(6)})
+        return act_loss(a_hat, actions, is_pad, mu, logvar, cfg.kl_weight)[0]
+
+    grads = jax.jit(jax.grad(loss_fn))(variables['params'])
+    d = cfg.hidden_dim
+    for path, g in jax.tree_util.tree_leaves_with_path(grads):
+        name = jax.tree_util.keystr(path)
+        g = np.asarray(g)
+        assert np.all(np.isfinite(g)), name
+        if "['decoder']['layer0']['self_attn']['in_proj_kernel']" in name:
+            assert np.abs(g).max() == 0.0, name
+        elif ("['decoder']['layer0']['norm1']['scale']" in name
+              or "['decoder']['layer0']['self_attn']['out_proj']['kernel']" in name):
+            assert np.abs(g).max() == 0.0, name
+        elif "['decoder']['layer0']['self_attn']['in_proj_bias']" in name:
+            assert np.abs(g[:2 * d]).max() == 0.0 and np.abs(g[2 * d:]).max() > 0, name
+        else:
+            assert np.abs(g).max() > 0, f'no gradient reaches {name}'
