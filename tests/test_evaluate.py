@@ -144,3 +144,134 @@ def test_evaluate_bad_inputs():
     evaluate.evaluate(env, pol, None, chunk_size=4, num_envs=2, episode_len=5, cameras=('top',))
   with pytest.raises(ValueError, match='group_size'):
     evaluate.evaluate(env, pol, None, chunk_size=4, num_envs=2, episode_len=5, group_size=0)
+
+
+# ---------------------------------------------------------------------------------------------
+# The MJX scenes: a replay oracle through the evaluation path, and batch independence.
+ORACLE_ENVS, ORACLE_SEED, ORACLE_K = 4, 0, 20
+
+
+@pytest.fixture(scope='module')
+def oracle_run():
+  """Scripted demos (envs_mjx.collect) replayed open loop through evaluate(), full 400 steps."""
+  from envs_mjx import collect, constants, registry
+  registry.make('transfer_cube', 'ee'), registry.make('transfer_cube', 'joint')  # built outside jit
+  demo = collect.collect('transfer_cube', ORACLE_SEED, ORACLE_ENVS)
+  # collect() draws the initial object poses from the first half of each episode key's split.
+  keys = collect.episode_keys(ORACLE_SEED, 0, ORACLE_ENVS)
+  reset_keys = jax.vmap(lambda k: jax.random.split(k)[0])(keys)
+  env = registry.make('transfer_cube', 'joint')
+  pol, params = evaluate.replay_policy(demo['action'], ORACLE_K)
+  res = evaluate.evaluate(env, pol, params, chunk_size=ORACLE_K, reset_keys=reset_keys,
+                          episode_len=constants.EPISODE_LEN, temporal_agg=False, group_size=ORACLE_ENVS)
+  return demo, env, pol, params, reset_keys, res
+
+
+@pytest.mark.slow
+def test_oracle_replay_reaches_scripted_success_rate(oracle_run):
+  demo, _, _, _, _, res = oracle_run
+  assert res.episode_len == 400 and res.num_envs == ORACLE_ENVS
+  # Same initial object poses as the collected demos, then the same trajectory, step for step.
+  np.testing.assert_array_equal(res.physics_qpos[:, 0], demo['physics_qpos'][:, 0])
+  np.testing.assert_array_equal(res.targets, demo['action'])
+  np.testing.assert_allclose(res.physics_qpos, demo['physics_qpos'], atol=1e-5)
+  np.testing.assert_array_equal(res.rewards, demo['reward'])
+  # Per env and in aggregate: the oracle reaches exactly the scripted outcomes (paper and strict).
+  np.testing.assert_array_equal(res.success, demo['success'])
+  np.testing.assert_array_equal(res.strict_success, demo['strict_success'])
+  assert res.success.mean() == demo['success'].mean() and res.success.any()
+
+
+@pytest.mark.slow
+def test_mjx_vmapped_equals_separate_evaluations(oracle_run):
+  """Each env evaluated on its own (a group of copies of itself) gives what the batch gave it."""
+  _, env, pol, params, reset_keys, res = oracle_run
+  for i in (0, 3):
+    one = evaluate.evaluate(env, pol, params, chunk_size=ORACLE_K, reset_keys=reset_keys[i:i + 1],
+                            env_ids=[i], episode_len=400, temporal_agg=False, group_size=ORACLE_ENVS)
+    assert one.num_envs == 1
+    np.testing.assert_array_equal(one.rewards[0], res.rewards[i])
+    np.testing.assert_array_equal(one.physics_qpos[0], res.physics_qpos[i])
+    assert one.success[0] == res.success[i] and one.strict_success[0] == res.strict_success[i]
+
+
+# ---------------------------------------------------------------------------------------------
+# The CLI end to end on a checkpoint written through the training engineer's public API.
+def _write_tiny_checkpoint(workdir, task='transfer_cube'):
+  from act_jax import checkpoint as ckpt_lib
+  from act_jax import data as data_lib
+  from act_jax import model as model_lib
+  from act_jax import train as train_lib
+  from experiments.configs import paper
+  m = model_lib.default_config()
+  m.hidden_dim, m.nheads, m.dim_feedforward = 32, 2, 64
+  m.enc_layers, m.dec_layers, m.cvae_enc_layers = 1, 1, 1
+  m.chunk_size, m.latent_dim, m.camera_names = 5, 4, ('top',)
+  config = paper.training_config(m)
+  config.data.image_height, config.data.image_width = 32, 64
+  state = train_lib.create_train_state(config, jax.random.PRNGKey(0)).replace(step=jnp.int32(3))
+  # Stats of the start pose, so that the untrained chunk stays near it.
+  from envs_mjx import constants
+  start = np.concatenate([constants.START_ARM_POSE[:6], [1.0], constants.START_ARM_POSE[:6], [1.0]])
+  stats = data_lib.NormStats(qpos_mean=start.astype(np.float32), qpos_std=np.full(14, 0.1, np.float32),
+                             action_mean=start.astype(np.float32), action_std=np.full(14, 0.01, np.float32))
+  meta = {'norm_stats': stats.to_dict(), 'config': train_lib.config_to_json(config), 'task': task,
+          'step': 3, 'val_loss': 1.0, 'best_val_loss': 1.0}
+  ck = ckpt_lib.Checkpointer(str(workdir), async_save=False)
+  ck.save_best(3, state, meta)
+  ck.wait()
+  ck.close()
+
+
+@pytest.fixture(scope='module')
+def tiny_workdir(tmp_path_factory):
+  d = tmp_path_factory.mktemp('tiny_run')
+  _write_tiny_checkpoint(d)
+  return str(d)
+
+
+@pytest.mark.slow
+def test_cli_end_to_end(tiny_workdir, tmp_path):
+  import json
+  import os
+  from experiments import eval as eval_cli
+  out = str(tmp_path / 'ev')
+  res = eval_cli.main(['--workdir', tiny_workdir, '--num_envs', '3', '--group_size', '2',
+                       '--episode_len', '12', '--temporal_agg', '--seed', '1', '--out', out,
+                       '--num_videos', '1', '--quiet'])
+  with open(os.path.join(out, 'results.json')) as f:
+    saved = json.load(f)
+  assert saved['task'] == 'transfer_cube' and saved['num_envs'] == 3 and saved['mode'] == 'temporal_agg'
+  assert saved['checkpoint'] == {'which': 'best', 'step': 3, 'dataset_task': 'transfer_cube'}
+  for key in ('success', 'strict_success'):
+    s = saved[key]
+    assert 0 <= s['ci95'][0] <= s['rate'] <= s['ci95'][1] <= 1 and s['trials'] == 3
+  assert saved['reward_at_least']['0']['share'] == 1.0 and len(saved['per_env']['max_reward']) == 3
+  assert saved['timing']['env_steps_per_s'] > 0
+  vids = [v['path'] for v in saved['videos']]
+  assert vids and all(os.path.getsize(p) > 0 and p.endswith('.mp4') for p in vids)
+  import imageio.v2 as imageio
+  frames = imageio.mimread(vids[0])
+  assert len(frames) == 12 and frames[0].shape == (32, 64, 3)
+  assert os.path.getsize(saved['joint_plot']) > 0 and saved['joint_plot'].endswith('.png')
+  assert res['out_dir'] == out
+
+
+def test_cli_bad_inputs(tiny_workdir, tmp_path):
+  from experiments import eval as eval_cli
+  with pytest.raises(ValueError, match='does not exist'):
+    eval_cli.main(['--workdir', str(tmp_path / 'missing')])
+  with pytest.raises(ValueError, match='no checkpoints'):
+    eval_cli.main(['--workdir', str(tmp_path)])
+  with pytest.raises(ValueError, match='trained on a transfer_cube dataset'):
+    eval_cli.main(['--workdir', tiny_workdir, '--task', 'insertion'])
+  with pytest.raises(ValueError, match='unknown task'):
+    eval_cli.main(['--workdir', tiny_workdir, '--task', 'stack_blocks'])
+  with pytest.raises(ValueError, match='not trained on'):
+    eval_cli.main(['--workdir', tiny_workdir, '--cameras', 'angle'])
+  with pytest.raises(ValueError, match='unknown camera'):
+    eval_cli.main(['--workdir', tiny_workdir, '--cameras', 'ceiling'])
+  with pytest.raises(ValueError, match='step 5'):
+    eval_cli.main(['--workdir', tiny_workdir, '--step', '5'])
+  with pytest.raises(ValueError, match='num_envs'):
+    eval_cli.main(['--workdir', tiny_workdir, '--num_envs', '0'])

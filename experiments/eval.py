@@ -1,0 +1,292 @@
+"""Closed-loop evaluation of a trained ACT checkpoint in the MJX scenes.
+
+  python -m experiments.eval --workdir=DIR [--num_envs=1000] [--temporal_agg] [--seed=S] [--out=DIR]
+
+Loads the checkpoint (act_jax.policy.load_policy), evaluates it on ``num_envs`` envs with
+independent reset keys (vmapped, in groups of ``group_size``, one jitted scan per group), and writes
+``results.json`` (paper metric = stage 4 at any step, strict end-of-episode metric, both with Wilson
+95 % intervals; the original's "Reward >= r" table; mean return; timing), mp4 videos of a few
+successful and failed rollouts and a PNG of the joint targets of one rollout. Output goes to
+``WORKDIR/eval/<checkpoint>_<mode>_n<N>_seed<S>/`` unless ``--out`` is given.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from typing import Sequence
+
+import numpy as np
+
+
+def _parser() -> argparse.ArgumentParser:
+  p = argparse.ArgumentParser(prog='python -m experiments.eval', description=__doc__.split('\n\n')[0])
+  p.add_argument('--workdir', required=True, help='training workdir (holds checkpoints/, config.json)')
+  p.add_argument('--which', default='best', choices=('best', 'latest'),
+                 help="checkpoint kind: 'best' (lowest validation loss, as the original) or 'latest'")
+  p.add_argument('--step', type=int, default=None, help='a specific saved step (default: newest)')
+  p.add_argument('--task', default=None,
+                 help="task to evaluate on; must match the checkpoint's dataset (needed when the "
+                      'checkpoint does not record its task)')
+  p.add_argument('--num_envs', type=int, default=50, help='episodes (the original evaluates 50)')
+  p.add_argument('--seed', type=int, default=0, help='env i is reset with fold_in(PRNGKey(seed), i)')
+  p.add_argument('--temporal_agg', action='store_true',
+                 help='temporal ensemble (query every step); default: open loop, query every chunk')
+  p.add_argument('--ensemble_m', type=float, default=0.01, help='temporal-ensemble decay m')
+  p.add_argument('--query_period', type=int, default=None,
+                 help='open-loop query period in steps (default: chunk size, as the original)')
+  p.add_argument('--episode_len', type=int, default=None, help='control steps (default: the env, 400)')
+  p.add_argument('--group_size', type=int, default=50, help='envs per jitted scan (memory bound)')
+  p.add_argument('--cameras', default=None,
+                 help="comma-separated policy cameras; must be the ones the policy was trained on")
+  p.add_argument('--bf16', action='store_true', help='run the model in bfloat16')
+  p.add_argument('--out', default=None, help='output directory (default: under WORKDIR/eval/)')
+  p.add_argument('--num_videos', type=int, default=2, help='mp4s of this many successes and failures')
+  p.add_argument('--video_camera', default=None, help="camera of the videos (default: the policy's first)")
+  p.add_argument('--video_size', default=None,
+                 help="HxW of the videos, e.g. 240x320 (default: the policy's training image size)")
+  p.add_argument('--quiet', action='store_true')
+  return p
+
+
+def _parse_size(s: str) -> tuple[int, int]:
+  try:
+    h, w = (int(x) for x in s.lower().split('x'))
+  except ValueError:
+    raise ValueError(f'--video_size must look like 240x320, got {s!r}.') from None
+  if h < 8 or w < 8 or h % 2 or w % 2:
+    raise ValueError(f'--video_size needs even sides >= 8 (mp4/yuv420p), got {s!r}.')
+  return h, w
+
+
+def resolve_task(policy_task: str | None, flag_task: str | None, workdir: str) -> str:
+  """The task to evaluate: the checkpoint's, checked against --task when both are known."""
+  from envs_mjx import constants  # pylint: disable=import-outside-toplevel
+  if flag_task is not None:
+    constants.check_task(flag_task)
+  if policy_task is not None and flag_task is not None and policy_task != flag_task:
+    raise ValueError(f'--task={flag_task} but the checkpoint in {workdir!r} was trained on a '
+                     f'{policy_task} dataset; evaluate it on {policy_task} (or drop --task).')
+  task = policy_task or flag_task
+  if task is None:
+    raise ValueError(f'the checkpoint in {workdir!r} does not record its dataset task; pass '
+                     f'--task (one of {", ".join(constants.TASKS)}).')
+  return constants.check_task(task)
+
+
+def resolve_cameras(policy_cameras: Sequence[str], flag: str | None) -> tuple[str, ...]:
+  """The policy's cameras; a --cameras override must name exactly those (same order)."""
+  from envs_mjx import constants  # pylint: disable=import-outside-toplevel
+  policy_cameras = tuple(policy_cameras)
+  if flag is None:
+    return policy_cameras
+  cams = constants.check_cameras(flag)
+  if cams != policy_cameras:
+    extra = [c for c in cams if c not in policy_cameras]
+    what = (f'camera(s) {", ".join(extra)} the policy was not trained on' if extra
+            else f'cameras {cams} in another number/order')
+    raise ValueError(f'--cameras asks for {what}; the policy takes {policy_cameras} (its training '
+                     'cameras). Drop --cameras or train a policy with those cameras.')
+  return cams
+
+
+def render_frames(mx, physics_qpos: np.ndarray, camera: str, height: int, width: int,
+                  block: int = 50) -> np.ndarray:
+  """Frames (T, H, W, 3) uint8 of one rollout from its physics qpos (T, nq), ``block`` at a time."""
+  import jax  # pylint: disable=import-outside-toplevel
+  from envs_mjx import render as render_lib  # pylint: disable=import-outside-toplevel
+  fn = _frame_fn(mx, camera, height, width)
+  t_len = physics_qpos.shape[0]
+  pad = (-t_len) % block
+  q = np.concatenate([physics_qpos, np.repeat(physics_qpos[-1:], pad, 0)]) if pad else physics_qpos
+  out = [np.asarray(fn(jax.numpy.asarray(q[i:i + block]))) for i in range(0, len(q), block)]
+  del render_lib
+  return np.concatenate(out)[:t_len]
+
+
+_FRAME_FNS: dict = {}
+
+
+def _frame_fn(mx, camera, height, width):
+  import jax  # pylint: disable=import-outside-toplevel
+  from envs_mjx import render as render_lib  # pylint: disable=import-outside-toplevel
+  key = (id(mx), camera, height, width)
+  if key not in _FRAME_FNS:
+    _FRAME_FNS[key] = jax.jit(jax.vmap(lambda q: render_lib.render_qpos(mx, q, camera, height, width)))
+  return _FRAME_FNS[key]
+
+
+def write_video(path: str, frames: np.ndarray, fps: float) -> None:
+  import imageio.v2 as imageio  # pylint: disable=import-outside-toplevel
+  with imageio.get_writer(path, fps=fps, codec='libx264', macro_block_size=1,
+                          ffmpeg_log_level='error') as w:
+    for f in frames:
+      w.append_data(f)
+
+
+def plot_joints(path: str, qpos: np.ndarray, targets: np.ndarray, rewards: np.ndarray, title: str) -> None:
+  """14 panels: commanded joint target and observed qpos over time (like the original's plots)."""
+  import matplotlib  # pylint: disable=import-outside-toplevel
+  matplotlib.use('Agg')
+  import matplotlib.pyplot as plt  # pylint: disable=import-outside-toplevel
+  from envs_mjx import constants  # pylint: disable=import-outside-toplevel
+  t = np.arange(targets.shape[0])
+  fig, axes = plt.subplots(7, 2, figsize=(12, 14), sharex=True)
+  for j, name in enumerate(constants.JOINT_NAMES):
+    ax = axes[j % 7, j // 7]
+    ax.plot(t, targets[:, j], label='target (action)', lw=1.2)
+    ax.plot(t, qpos[:, j], label='observed qpos', lw=1.0, ls='--')
+    ax.set_title(name, fontsize=9)
+    ax.tick_params(labelsize=7)
+  ax2 = axes[0, 1].twinx()
+  ax2.step(t, rewards, where='post', color='grey', alpha=0.4, lw=0.8)
+  ax2.set_ylim(-0.2, 4.5)
+  ax2.set_ylabel('stage', fontsize=7)
+  axes[0, 0].legend(fontsize=7)
+  for ax in axes[-1]:
+    ax.set_xlabel('control step')
+  fig.suptitle(title, fontsize=10)
+  fig.tight_layout()
+  fig.savefig(path, dpi=90)
+  plt.close(fig)
+
+
+def summarize(res, task: str) -> dict:
+  """The metrics block of results.json."""
+  from act_jax import stats  # pylint: disable=import-outside-toplevel
+  n = res.num_envs
+  out = {
+      'success': dict(stats.rate_summary(int(res.success.sum()), n),
+                      metric='paper: reward stage 4 reached at any step of the episode'),
+      'reward_at_least': {str(r): {'count': int((res.max_reward >= r).sum()), 'share': share}
+                          for r, share in res.stage_shares().items()},
+      'mean_return': float(res.episode_return.mean()),
+      'mean_max_reward': float(res.max_reward.mean()),
+  }
+  if res.strict_success is not None:
+    from envs_mjx import tasks  # pylint: disable=import-outside-toplevel
+    out['strict_success'] = dict(
+        stats.rate_summary(int(res.strict_success.sum()), n),
+        metric=f'strict: envs_mjx.tasks.strict_step holds over the last {tasks.STRICT_WINDOW[task]} '
+               'step(s) of the episode')
+  return out
+
+
+def format_summary(summary: dict, n: int) -> str:
+  s = summary['success']
+  lines = [f"Success rate (stage 4 at any step): {s['rate'] * 100:.1f}%  "
+           f"[{s['ci95'][0] * 100:.1f}, {s['ci95'][1] * 100:.1f}] ({s['successes']}/{n})"]
+  if 'strict_success' in summary:
+    st = summary['strict_success']
+    lines.append(f"Strict success (end of episode):    {st['rate'] * 100:.1f}%  "
+                 f"[{st['ci95'][0] * 100:.1f}, {st['ci95'][1] * 100:.1f}] ({st['successes']}/{n})")
+  lines.append(f"Average return: {summary['mean_return']:.2f}")
+  for r, v in summary['reward_at_least'].items():
+    lines.append(f"Reward >= {r}: {v['count']}/{n} = {v['share'] * 100:.1f}%")
+  return '\n'.join(lines)
+
+
+def run(args: argparse.Namespace) -> dict:
+  import jax  # pylint: disable=import-outside-toplevel
+  from act_jax import evaluate, policy as policy_lib  # pylint: disable=import-outside-toplevel
+  from envs_mjx import constants, registry  # pylint: disable=import-outside-toplevel
+
+  t_start = time.perf_counter()
+  if args.num_envs < 1:
+    raise ValueError(f'--num_envs must be >= 1, got {args.num_envs}.')
+  if args.group_size < 1:
+    raise ValueError(f'--group_size must be >= 1, got {args.group_size}.')
+  if args.num_videos < 0:
+    raise ValueError(f'--num_videos must be >= 0, got {args.num_videos}.')
+  video_size = _parse_size(args.video_size) if args.video_size else None
+  if args.video_camera is not None:
+    constants.check_cameras((args.video_camera,))
+
+  pol = policy_lib.load_policy(args.workdir, which=args.which, step=args.step, bf16=args.bf16)
+  task = resolve_task(pol.task, args.task, args.workdir)
+  cameras = resolve_cameras(pol.cameras, args.cameras)
+  env = registry.make(task, 'joint')
+  episode_len = int(args.episode_len or env.config.episode_len)
+  if args.query_period is not None and args.temporal_agg:
+    raise ValueError('--query_period is for open-loop execution; drop it or --temporal_agg.')
+  load_s = time.perf_counter() - t_start
+
+  mode = 'temporal_agg' if args.temporal_agg else 'open_loop'
+  out_dir = args.out or os.path.join(
+      args.workdir, 'eval', f'{pol.which}{pol.step}_{mode}_n{args.num_envs}_seed{args.seed}')
+  os.makedirs(out_dir, exist_ok=True)
+  if not args.quiet:
+    print(f'act-jax eval: {task}, checkpoint {pol.which} step {pol.step}, {mode}, {args.num_envs} envs '
+          f'(groups of {min(args.group_size, args.num_envs)}), cameras {cameras} at '
+          f'{pol.image_size[0]}x{pol.image_size[1]}, device {jax.devices()[0].device_kind}', flush=True)
+
+  res = evaluate.evaluate(
+      env, pol.act, pol.params, chunk_size=pol.chunk_size, num_envs=args.num_envs, seed=args.seed,
+      episode_len=episode_len, group_size=min(args.group_size, args.num_envs), cameras=cameras,
+      image_size=pol.image_size, temporal_agg=args.temporal_agg, m=args.ensemble_m,
+      query_period=args.query_period, verbose=not args.quiet)
+  summary = summarize(res, task)
+
+  # Media: a few successes and failures, and the joint targets of one rollout.
+  t_media = time.perf_counter()
+  vcam = args.video_camera or cameras[0]
+  vh, vw = video_size or pol.image_size
+  ok = np.flatnonzero(res.success)[:args.num_videos]
+  bad = np.flatnonzero(~res.success)[:args.num_videos]
+  videos = []
+  for label, idx in (('success', ok), ('failure', bad)):
+    for i in idx:
+      frames = render_frames(env.mjx_model, res.physics_qpos[i], vcam, vh, vw)
+      path = os.path.join(out_dir, f'{label}_env{int(res.env_ids[i])}.mp4')
+      write_video(path, frames, fps=1.0 / constants.DT)
+      videos.append({'path': path, 'env_id': int(res.env_ids[i]), 'max_reward': int(res.max_reward[i]),
+                     'success': bool(res.success[i]),
+                     'strict_success': None if res.strict_success is None else bool(res.strict_success[i])})
+  plot_env = int(ok[0]) if len(ok) else 0
+  plot_path = os.path.join(out_dir, f'joints_env{int(res.env_ids[plot_env])}.png')
+  plot_joints(plot_path, res.qpos[plot_env], res.targets[plot_env], res.rewards[plot_env],
+              f'{task} env {int(res.env_ids[plot_env])} ({mode}), max stage {int(res.max_reward[plot_env])}')
+  media_s = time.perf_counter() - t_media
+
+  results = {
+      'task': task, 'workdir': os.path.abspath(args.workdir),
+      'checkpoint': {'which': pol.which, 'step': pol.step, 'dataset_task': pol.task},
+      'num_envs': res.num_envs, 'seed': args.seed, 'episode_len': episode_len,
+      'mode': mode, 'ensemble_m': args.ensemble_m if args.temporal_agg else None,
+      'query_period': None if args.temporal_agg else (args.query_period or pol.chunk_size),
+      'chunk_size': pol.chunk_size, 'cameras': list(cameras), 'image_size': list(pol.image_size),
+      'bf16': bool(args.bf16),
+      **summary,
+      'timing': {'load_s': load_s, 'compile_s': res.compile_s, 'rollout_s': res.run_s,
+                 'env_steps_per_s': res.env_steps_per_s, 'media_s': media_s,
+                 'total_s': time.perf_counter() - t_start, 'group_size': res.group_size,
+                 'device': jax.devices()[0].device_kind, 'num_devices': jax.device_count()},
+      'videos': videos, 'joint_plot': plot_path,
+      'per_env': {'env_id': res.env_ids.tolist(), 'max_reward': res.max_reward.tolist(),
+                  'return': res.episode_return.tolist(),
+                  'strict_success': None if res.strict_success is None else res.strict_success.tolist()},
+  }
+  with open(os.path.join(out_dir, 'results.json'), 'w') as f:
+    json.dump(results, f, indent=1)
+  if not args.quiet:
+    print(format_summary(summary, res.num_envs))
+    print(f"Timing: compile {res.compile_s:.1f} s, rollouts {res.run_s:.1f} s "
+          f"({res.env_steps_per_s:.0f} env-steps/s), media {media_s:.1f} s")
+    print(f'Wrote {out_dir}/results.json, {len(videos)} videos, {os.path.basename(plot_path)}')
+  results['out_dir'] = out_dir
+  return results
+
+
+def main(argv: Sequence[str] | None = None) -> dict:
+  args = _parser().parse_args(argv)
+  return run(args)
+
+
+if __name__ == '__main__':
+  try:
+    main(sys.argv[1:])
+  except ValueError as e:  # bad input: one clear line, no traceback
+    print(f'error: {e}', file=sys.stderr)
+    sys.exit(2)
