@@ -618,8 +618,9 @@ def _render_block(fr, st, idx, height, width, want_rgb, shadows, geom_loop):
 
 def render(mx: mjx.Model, data: mjx.Data, camera: str | int | jax.Array, height: int, width: int, *,
            rgb: bool = True, depth: bool = False, segmentation: bool = False, shadows: bool = True,
-           block_size: int = 8192, geom_loop: str = "vectorized", options: RenderOptions | None = None, dr_key: jax.Array | None = None,
-           dr_config: DomainRandomization | None = None) -> jax.Array | dict[str, jax.Array]:
+           block_size: int = 8192, geom_loop: str = "vectorized", options: RenderOptions | None = None,
+           dr_key: jax.Array | None = None, dr_config: DomainRandomization | None = None,
+           ) -> jax.Array | dict[str, jax.Array]:
   """Renders camera `camera` of one MJX state.
 
   Args:
