@@ -25,8 +25,7 @@ from envs_mjx import tasks
 
 def _episode(task: str, rng: jax.Array, noise_scale: float, episode_len: int) -> dict:
   """One full demo (EE rollout + joint replay) for one env; vmapped by `collect_batch`."""
-  env_ee = registry.make(task, "ee")
-  env_j = registry.make(task, "joint")
+  env_ee, env_j = registry.make(task, "ee"), registry.make(task, "joint")  # built outside any trace
   pose_key, noise_key = jax.random.split(rng)
   object_poses = tasks.sample_object_poses(task, pose_key)
   left, right = scripted.waypoints(task, object_poses)
@@ -62,6 +61,7 @@ def _episode(task: str, rng: jax.Array, noise_scale: float, episode_len: int) ->
 
 @functools.lru_cache(maxsize=None)
 def _batched(task: str, noise_scale: float, episode_len: int) -> Callable:
+  registry.make(task, "ee"), registry.make(task, "joint")  # compile the models before tracing
   return jax.jit(jax.vmap(lambda k: _episode(task, k, noise_scale, episode_len)))
 
 

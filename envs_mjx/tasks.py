@@ -57,7 +57,8 @@ class ContactIndex:
 
 def make_contact_index(task: str, mj_model: mujoco.MjModel, mx: mjx.Model) -> ContactIndex:
   """Maps the task's contact groups to MJX contact slots (the slot order is fixed per model)."""
-  d = mjx.forward(mx, mjx.make_data(mx))
+  with jax.ensure_compile_time_eval():
+    d = mjx.forward(mx, mjx.make_data(mx))
   g1 = np.asarray(d._impl.contact.geom1)
   g2 = np.asarray(d._impl.contact.geom2)
   names, masks = [], []
