@@ -230,8 +230,9 @@ def sample_episode_ids(rng: jax.Array, step: jax.Array, batch_size: int, num_epi
   g = jnp.asarray(step, jnp.int32) * batch_size + jnp.arange(batch_size, dtype=jnp.int32)
   epoch, pos = g // num_episodes, g % num_episodes
 
-  def one(ep, p):
-    return jax.random.permutation(jax.random.fold_in(rng, ep), num_episodes)[p]
+  def one(ep, p):  # permutation of epoch `ep` as the argsort of iid uniforms (one sort)
+    u = jax.random.uniform(jax.random.fold_in(rng, ep), (num_episodes,))
+    return jnp.argsort(u)[p].astype(jnp.int32)
 
   return jax.vmap(one)(epoch, pos)
 

@@ -26,12 +26,13 @@ def _meta(cfg, **kw):
 
 @pytest.fixture(scope='module')
 def trained():
+  """A state at step 3 with non-trivial params and Adam moments (host numpy, no train compile)."""
   cfg, state = _state()
-  _, arr, _ = tt.setup(cfg)
-  step = jax.jit(train_lib.make_train_step(cfg, loss_fn=tt.tiny_loss))
-  for _ in range(3):
-    state, _ = step(state, arr, jax.random.PRNGKey(0))
-  return cfg, state
+  rng = np.random.default_rng(0)
+  noisy = lambda t: jax.tree.map(lambda x: np.asarray(x) + rng.normal(size=np.shape(x)).astype(
+      np.asarray(x).dtype) if np.issubdtype(np.asarray(x).dtype, np.floating) else np.asarray(x), t)
+  return cfg, state.replace(step=np.int32(3), params=noisy(state.params),
+                            opt_state=noisy(state.opt_state))
 
 
 def test_save_restore_bit_identical(tmp_path, trained):

@@ -181,6 +181,11 @@ def test_bad_datasets_raise_clear_errors():
     data_lib.load_training_data('/nonexistent/dir', cameras=(), image_size=(8, 8), chunk_size=5)
 
 
+def test_empty_dataset_dir_clear_error(tmp_path):
+  with pytest.raises(ValueError, match='could not read a dataset'):
+    data_lib.load_training_data(str(tmp_path), cameras=('top',), image_size=(8, 8), chunk_size=5)
+
+
 def test_augmentations():
   x = jax.random.uniform(jax.random.PRNGKey(0), (2, 3, 16, 20, 3))
   assert data_lib.augment_images(x, jax.random.PRNGKey(1), 'none') is x

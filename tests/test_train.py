@@ -118,14 +118,16 @@ def setup(config=None, eps=None):
 
 def test_jit_equals_unjitted():
   config, arr, state = setup()
+  batch = jax.jit(lambda r: data_lib.sample_batch(arr, r, 0, 8, 5))(jax.random.PRNGKey(2))
+  batch = {k: batch[k] for k in ('qpos', 'actions', 'is_pad', 'images')}
   step = train_lib.make_train_step(config, loss_fn=tiny_loss)
   rng = jax.random.PRNGKey(3)
-  s_eager, m_eager = step(state, arr, rng)
-  s_jit, m_jit = jax.jit(step)(state, arr, rng)
+  s_eager, m_eager = step(state, batch, rng)  # op by op, no jit
+  s_jit, m_jit = jax.jit(step)(state, batch, rng)
   np.testing.assert_allclose(m_eager['loss'], m_jit['loss'], rtol=1e-5)
   jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6),
                s_eager.params, s_jit.params)
-  assert int(s_jit.step) == 1
+  assert int(s_jit.step) == 1 and int(s_eager.step) == 1
 
 
 def test_overfits_single_batch_and_backbone_lr():
@@ -184,7 +186,7 @@ def test_render_path_in_graph():
   _, m = step(state, arr, jax.random.PRNGKey(0))
   assert np.isfinite(float(m['loss']))
   with pytest.raises(ValueError, match='render_fn'):
-    train_lib.make_train_step(config, loss_fn=tiny_loss)(state, arr, jax.random.PRNGKey(0))
+    train_lib.prepare_images({'physics_qpos': jnp.zeros((2, 5))}, None)
 
 
 def test_batch_not_divisible_by_devices():
@@ -325,10 +327,6 @@ def test_cli_end_to_end_and_rerun_continues(tmp_path):
   # a workdir trained with another config: exit code 2 and a message saying what to do
   r3 = _run_cli(common + ['--config.num_steps=6', '--config.model.hidden_dim=8'])
   assert r3.returncode == 2 and 'different config' in r3.stderr and 'new --workdir' in r3.stderr
-  empty = tmp_path / 'empty'
-  empty.mkdir()
-  r4 = _run_cli(common + [f'--dataset={empty}', f'--workdir={tmp_path / "wd2"}'])
-  assert r4.returncode == 2 and 'could not read a dataset' in r4.stderr, r4.stderr[-2000:]
 
 
 @pytest.mark.slow

@@ -1,0 +1,186 @@
+"""Training throughput: step time, samples/s, model FLOP utilisation, share of time rendering.
+
+  python -m experiments.bench train [--config=paper|tiny|PATH] [--batches=8,64,128]
+      [--dtypes=float32,bfloat16] [--steps=10] [--height=H --width=W] [--peak_tflops=X]
+
+For every (dtype, batch) it times three jitted functions on the same synthetic state-only
+data (physics qpos of the task scene, rendered in-graph like a real run):
+  full   the train step as used in training: sample + render + forward/backward + AdamW;
+  model  the same step on a pre-rendered batch (no sampling or rendering);
+  render sample + render only.
+Model FLOPs come from XLA's cost analysis of the compiled `model` step (forward, backward
+and optimiser). MFU = model FLOPs / full step time / peak FLOP/s of the device from the
+table below (dense, no sparsity): bf16 rows use the tensor-core bf16 peak; float32 rows use
+the plain (non-tensor-core) fp32 peak, since XLA runs f32 matmuls at full f32 precision by
+default. Batches run in increasing order; the first that does not fit in memory ends the
+list for that dtype ("largest batch that fits" is the last one printed). Ratios are
+against the first (dtype, batch) of the run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+
+# peak dense FLOP/s by device kind (substring match, first hit wins): (bf16, fp32)
+PEAK_FLOPS = (
+    ('H100', (989e12, 67e12)),  # H100 SXM: 989 TFLOP/s bf16 dense, 67 TFLOP/s fp32 (494 with TF32)
+    ('H200', (989e12, 67e12)),  # same GH100 compute as H100 SXM
+    ('A100', (312e12, 19.5e12)),
+    ('V100', (125e12, 15.7e12)),
+    ('L4', (121e12, 30.3e12)),
+)
+
+
+def peak_flops(device_kind: str, dtype: str, override_tflops: float | None) -> float | None:
+  if override_tflops:
+    return override_tflops * 1e12
+  for key, (bf16, fp32) in PEAK_FLOPS:
+    if key.lower() in device_kind.lower():
+      return bf16 if dtype == 'bfloat16' else fp32
+  return None  # unknown device (e.g. CPU): MFU not reported unless --peak_tflops is given
+
+
+def load_config(name: str):
+  import importlib.util  # pylint: disable=import-outside-toplevel
+  path = name
+  if not os.path.exists(path):
+    path = os.path.join(os.path.dirname(os.path.abspath(__file__)), 'configs', f'{name}.py')
+  if not os.path.exists(path):
+    raise ValueError(f'config {name!r} is neither a file nor a preset in experiments/configs/.')
+  spec = importlib.util.spec_from_file_location('bench_config', path)
+  mod = importlib.util.module_from_spec(spec)
+  spec.loader.exec_module(mod)
+  return mod.get_config()
+
+
+def _time(fn, args, steps: int) -> float:
+  """Median seconds per call after one warm-up call (args fixed; outputs discarded)."""
+  import jax  # pylint: disable=import-outside-toplevel
+  jax.block_until_ready(fn(*args))
+  times = []
+  for _ in range(steps):
+    t = time.perf_counter()
+    jax.block_until_ready(fn(*args))
+    times.append(time.perf_counter() - t)
+  times.sort()
+  return times[len(times) // 2]
+
+
+def _flops(compiled) -> float | None:
+  ca = compiled.cost_analysis()
+  if isinstance(ca, (list, tuple)):
+    ca = ca[0] if ca else {}
+  f = (ca or {}).get('flops')
+  return float(f) if f and f > 0 else None
+
+
+def bench_one(config, batch: int, dtype: str, steps: int, mx_render, nq: int, qpos0):
+  import jax  # pylint: disable=import-outside-toplevel
+  import jax.numpy as jnp  # pylint: disable=import-outside-toplevel
+  import numpy as np  # pylint: disable=import-outside-toplevel
+  from act_jax import data as data_lib, train as train_lib  # pylint: disable=import-outside-toplevel
+
+  config = config.copy_and_resolve_references()
+  with config.unlocked():
+    config.batch_size = batch
+    config.model.dtype = dtype
+  mesh = train_lib.make_mesh()
+  train_lib.check_batch_divisible(config, mesh)
+  rng = np.random.default_rng(0)
+  e_n, t_len = 8, max(2 * config.model.chunk_size, 50)
+  phys = np.tile(np.asarray(qpos0, np.float32)[None, None], (e_n, t_len, 1))
+  k = min(16, nq)  # jiggle the arm joints so the rendered images vary
+  phys[..., :k] += 0.05 * rng.normal(size=(e_n, t_len, k)).astype(np.float32)
+  data = data_lib.EpisodeData(
+      qpos=rng.normal(size=(e_n, t_len, 14)).astype(np.float32),
+      action=rng.normal(size=(e_n, t_len, 14)).astype(np.float32),
+      lengths=np.full((e_n,), t_len, np.int32), action_pad=np.zeros(14, np.float32),
+      physics_qpos=phys)
+  data = train_lib.replicate(data, mesh)
+  state = train_lib.replicate(train_lib.create_train_state(config, jax.random.PRNGKey(0)), mesh)
+  key = jax.random.PRNGKey(1)
+
+  full = train_lib.jit_train_step(train_lib.make_train_step(config, render_fn=mx_render, mesh=mesh),
+                                  mesh, donate=False)
+
+  def render_only(data, key):
+    b = train_lib._get_batch(config, data, key, jnp.int32(0))  # pylint: disable=protected-access
+    b = jax.lax.with_sharding_constraint(b, jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec('data')))
+    return dict(b, images=mx_render(b.pop('physics_qpos')))
+
+  render_jit = jax.jit(render_only)
+  batch_in = jax.block_until_ready(render_jit(data, key))
+  batch_in = {k: batch_in[k] for k in ('qpos', 'actions', 'is_pad', 'images')}
+  model = train_lib.jit_train_step(train_lib.make_train_step(config, mesh=mesh), mesh, donate=False,
+                                   batch_input=True)
+  t0 = time.perf_counter()
+  model_c = model.lower(state, batch_in, key).compile()
+  full_c = full.lower(state, data, key).compile()
+  compile_s = time.perf_counter() - t0
+  flops = _flops(model_c)
+  t_full = _time(full_c, (state, data, key), steps)
+  t_model = _time(model_c, (state, batch_in, key), steps)
+  t_render = _time(render_jit, (data, key), steps)
+  return dict(t_full=t_full, t_model=t_model, t_render=t_render, flops=flops, compile_s=compile_s)
+
+
+def main(argv: list[str]) -> None:
+  p = argparse.ArgumentParser(prog='python -m experiments.bench train', description=__doc__,
+                              formatter_class=argparse.RawDescriptionHelpFormatter)
+  p.add_argument('--config', default='paper', help='preset name (paper, tiny) or config file')
+  p.add_argument('--batches', default='8,16,32,64,128', help='comma-separated, increasing')
+  p.add_argument('--dtypes', default='float32,bfloat16')
+  p.add_argument('--steps', type=int, default=10, help='timed calls per function (median)')
+  p.add_argument('--height', type=int, default=0, help='override image height')
+  p.add_argument('--width', type=int, default=0, help='override image width')
+  p.add_argument('--peak_tflops', type=float, default=0.0, help='peak FLOP/s for MFU on unknown devices')
+  a = p.parse_args(argv)
+  import jax  # pylint: disable=import-outside-toplevel
+  from mujoco import mjx  # pylint: disable=import-outside-toplevel
+  from envs_mjx import scene  # pylint: disable=import-outside-toplevel
+  from act_jax import data as data_lib  # pylint: disable=import-outside-toplevel
+
+  config = load_config(a.config)
+  if a.height:
+    config.data.image_height = a.height
+  if a.width:
+    config.data.image_width = a.width
+  batches = [int(b) for b in a.batches.split(',') if b]
+  dtypes = [d for d in a.dtypes.split(',') if d]
+  m = scene.make_model('transfer_cube')
+  render = data_lib.make_render_fn(mjx.put_model(m), tuple(config.model.camera_names),
+                                   config.data.image_height, config.data.image_width)
+  kind = jax.devices()[0].device_kind
+  print(f'bench_train: config={a.config} images {config.data.image_height}x{config.data.image_width} '
+        f'cameras {tuple(config.model.camera_names)} chunk {config.model.chunk_size} hidden '
+        f'{config.model.hidden_dim}; {jax.device_count()} x {kind} ({jax.default_backend()})', flush=True)
+  print(f'{"dtype":9} {"batch":>5} {"step_ms":>9} {"samples/s":>10} {"x base":>7} {"model_ms":>9} '
+        f'{"render_ms":>9} {"render%":>8} {"GFLOP/step":>11} {"MFU%":>6} {"compile_s":>9}', flush=True)
+  base = None
+  for dtype in dtypes:
+    for b in batches:
+      try:
+        r = bench_one(config, b, dtype, a.steps, render, m.nq, m.qpos0)
+      except Exception as e:  # pylint: disable=broad-except
+        msg = str(e)
+        if 'RESOURCE_EXHAUSTED' in msg or 'out of memory' in msg.lower():
+          print(f'{dtype:9} {b:5d}  out of memory: the largest batch that fits is the row above', flush=True)
+          break
+        raise
+      sps = b / r['t_full']
+      base = sps if base is None else base
+      peak = peak_flops(kind, dtype, a.peak_tflops)
+      mfu = (f'{100 * r["flops"] / r["t_full"] / peak:6.2f}' if (peak and r['flops']) else '   n/a')
+      gfl = f'{r["flops"] / 1e9:11.1f}' if r['flops'] else '        n/a'
+      print(f'{dtype:9} {b:5d} {1e3 * r["t_full"]:9.1f} {sps:10.1f} {sps / base:7.2f} '
+            f'{1e3 * r["t_model"]:9.1f} {1e3 * r["t_render"]:9.1f} '
+            f'{100 * r["t_render"] / r["t_full"]:7.1f}% {gfl} {mfu} {r["compile_s"]:9.1f}', flush=True)
+  print('MFU uses model FLOPs (XLA cost analysis of the step without rendering) over the full step '
+        'time; peak: bf16 dense tensor-core / fp32 non-tensor-core (H100 SXM 989 / 67 TFLOP/s).')
+
+
+if __name__ == '__main__':
+  import sys
+  main(sys.argv[1:])
