@@ -1,0 +1,96 @@
+"""Batched scripted collection: success rates, determinism, batching, kinematics, C-engine cross-check."""
+
+import jax
+import jax.numpy as jp
+import mujoco
+import numpy as np
+import pytest
+
+from envs_mjx import collect
+from envs_mjx import constants as c
+from envs_mjx import native
+from envs_mjx import registry
+from envs_mjx import scene
+from envs_mjx import tasks
+from tests.conftest import N_DEMOS
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("task", c.TASKS)
+def test_scripted_policy_passes_the_strict_check(task, demos):
+  d = demos(task)
+  strict, paper, ee = int(d["strict_success"].sum()), int(d["success"].sum()), int(d["ee_success"].sum())
+  print(f"\n{task}: strict {strict}/{N_DEMOS}, paper metric {paper}/{N_DEMOS}, EE rollout stage 4 {ee}/{N_DEMOS}")
+  assert strict >= 0.95 * N_DEMOS
+  assert paper >= strict  # strict success implies stage 4 was reached
+  assert d["action"].shape == (N_DEMOS, c.EPISODE_LEN, 14)
+  assert np.all(np.isfinite(d["physics_qpos"]))
+
+
+@pytest.mark.slow
+def test_same_seed_gives_identical_demos(demos):
+  """A second run of the same keys (here twice in one batch) reproduces the first run bit for bit."""
+  first = demos("transfer_cube")
+  keys = collect.episode_keys(0, 0, N_DEMOS // 2)
+  again = collect.collect_batch("transfer_cube", jp.concatenate([keys, keys]))
+  half = N_DEMOS // 2
+  for k in ("action", "physics_qpos", "reward"):
+    np.testing.assert_array_equal(again[k][:half], first[k][:half])
+    np.testing.assert_array_equal(again[k][half:], first[k][:half])
+
+
+def test_batched_step_equals_unbatched():
+  env = registry.make("transfer_cube", "joint")
+  keys = jax.random.split(jax.random.PRNGKey(1), 3)
+  actions = jax.random.uniform(jax.random.PRNGKey(2), (3, 14), minval=-0.3, maxval=0.3) + jp.asarray(
+      np.r_[c.START_ARM_POSE[:6], 0.5, c.START_ARM_POSE[:6], 0.5])
+  step_b = jax.jit(jax.vmap(env.step))
+  step_1 = jax.jit(env.step)
+  sb = jax.vmap(env.reset)(keys)
+  s1 = [env.reset(k) for k in keys]
+  for _ in range(3):
+    sb = step_b(sb, actions)
+    s1 = [step_1(s, a) for s, a in zip(s1, actions)]
+  for i in range(3):
+    np.testing.assert_allclose(np.asarray(sb.data.qpos[i]), np.asarray(s1[i].data.qpos), atol=1e-5)
+    assert int(sb.reward[i]) == int(s1[i].reward)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("task", c.TASKS)
+def test_ee_and_joint_scenes_share_kinematics(task, demos):
+  d = demos(task)
+  m_j, m_e = scene.make_model(task, "joint"), scene.make_model(task, "ee")
+  dj, de = mujoco.MjData(m_j), mujoco.MjData(m_e)
+  errs = []
+  for t in range(0, c.EPISODE_LEN, 7):
+    dj.qpos[:] = de.qpos[:] = d["physics_qpos"][0, t]
+    mujoco.mj_kinematics(m_j, dj)
+    mujoco.mj_kinematics(m_e, de)
+    for a in c.ARMS:
+      errs.append(np.linalg.norm(dj.site(f"{a}_tcp").xpos - de.site(f"{a}_tcp").xpos))
+  assert max(errs) < 0.005
+  # Dynamic replay: the joint-space replay follows the EE rollout's tool path (one step behind, since
+  # action t is the EE rollout's joint position at t, as in the original's recording).
+  err = np.linalg.norm(d["replay_tool"][:, 1:] - d["ee_tool"][:, :-1], axis=-1)
+  print(f"\n{task}: replay tool error mean {1000 * err.mean():.1f} mm, 95th pct {1000 * np.percentile(err, 95):.1f} mm")
+  assert err.mean() < 0.01
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("task", c.TASKS)
+def test_mjx_matches_mujoco_c_engine(task, demos):
+  """The same joint actions stepped with mujoco.mj_step: arm joints stay close, same reward stages."""
+  d = demos(task)
+  for i in range(2):
+    ref = native.rollout(task, "joint", d["init_object_poses"][i], d["action"][i])
+    arm = np.r_[0:6, 7:13]
+    dq = np.abs(ref["qpos"][:, arm] - d["qpos"][i][:, arm])
+    print(f"\n{task} demo {i}: max |arm joint MJX - C| = {dq.max():.4f} rad, mean {dq.mean():.5f} rad")
+    assert dq.max() < 0.05
+    assert ref["reward"].max() == d["reward"][i].max()
+    for stage in range(1, ref["reward"].max() + 1):
+      t_c = int(np.argmax(ref["reward"] >= stage))
+      t_m = int(np.argmax(d["reward"][i] >= stage))
+      assert abs(t_c - t_m) <= 10, (stage, t_c, t_m)
+    assert bool(tasks.strict_success(task, ref["strict"])) == bool(d["strict_success"][i])
