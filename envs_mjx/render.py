@@ -153,6 +153,8 @@ class _Static:
   types: np.ndarray  # (G,) geom type of each visible geom
   geom_group_dr: np.ndarray  # (G,) 0 table/static, 1 free object, 2 robot/other
   casts_shadow: tuple[bool, ...]  # per light; True where castshadow is traced (decided in-graph)
+  light_types: tuple[int | None, ...]  # per light; None where light_type is traced
+  headlight_specular_zero: bool
 
 
 def _concrete(x) -> np.ndarray | None:
@@ -206,7 +208,10 @@ def _static_info(mx: mjx.Model, opts: RenderOptions) -> _Static:
   drg = np.where(weld == 0, 0, np.where(free, 1, 2)).astype(np.int32)
   cs = _concrete(mx.light_castshadow)
   casts = tuple(bool(x) for x in cs) if cs is not None else (True,) * mx.nlight
-  return _Static(geom_ids, tuple(segs), gtype[geom_ids].astype(np.int32), drg, casts)
+  lt = _concrete(mx.light_type)
+  ltypes = tuple(int(x) for x in lt) if lt is not None else (None,) * mx.nlight
+  hl_zero = (not opts.headlight_active) or not any(opts.headlight_specular)
+  return _Static(geom_ids, tuple(segs), gtype[geom_ids].astype(np.int32), drg, casts, ltypes, hl_zero)
 
 
 def _name(mx: mjx.Model, objtype, i: int) -> str:
@@ -345,42 +350,38 @@ _HIT = {PLANE: _hit_plane, SPHERE: _hit_sphere, CAPSULE: _hit_capsule, ELLIPSOID
         CYLINDER: _hit_cylinder, BOX: _hit_box}
 
 
-def _normal_local(gtype, q, size):
-  """Outward surface normal (unnormalised) at local point q (P, 3) of geoms of type gtype (P,)."""
-  qx, qy, qz = q[..., 0], q[..., 1], q[..., 2]
-  s0, s1, s2 = size[..., 0], size[..., 1], size[..., 2]
+def _normal_local(gtype, q, size, present=SUPPORTED_TYPES):
+  """Outward surface normal (unnormalised, 3-tuple) at local point q (3-tuple of (P,)) of geoms of
+  type gtype (P,) and size (3-tuple); only the formulas of the `present` types are evaluated."""
+  qx, qy, qz = q
+  s0, s1, s2 = size
   zero, one = jnp.zeros_like(qx), jnp.ones_like(qx)
-  # box: the face whose normalised coordinate is largest
-  ax, ay, az = jnp.abs(qx) / jnp.maximum(s0, _EPS), jnp.abs(qy) / jnp.maximum(s1, _EPS), jnp.abs(qz) / jnp.maximum(s2, _EPS)
-  bx = (ax >= ay) & (ax >= az)
-  by = ~bx & (ay >= az)
-  bz = ~bx & ~by
-  n_box = jnp.stack([jnp.where(bx, jnp.sign(qx), zero), jnp.where(by, jnp.sign(qy), zero),
-                     jnp.where(bz, jnp.sign(qz), zero)], -1)
-  n_caps = jnp.stack([qx, qy, qz - jnp.clip(qz, -s1, s1)], -1)
-  rho = jnp.sqrt(qx * qx + qy * qy)
-  on_cap = (s1 - jnp.abs(qz)) < (s0 - rho)
-  n_cyl = jnp.where(on_cap[..., None], jnp.stack([zero, zero, jnp.sign(qz)], -1),
-                    jnp.stack([qx, qy, zero], -1))
-  n_ell = q / jnp.maximum(size * size, _EPS)
-  n_plane = jnp.stack([zero, zero, one], -1)
-  t = gtype[..., None]
-  n = jnp.where(t == BOX, n_box, q)  # sphere: q itself
-  n = jnp.where(t == CAPSULE, n_caps, n)
-  n = jnp.where(t == CYLINDER, n_cyl, n)
-  n = jnp.where(t == ELLIPSOID, n_ell, n)
-  n = jnp.where(t == PLANE, n_plane, n)
+  n = (qx, qy, qz)  # sphere: q itself
+
+  def pick(cond, new, old):
+    return tuple(jnp.where(cond, a, b) for a, b in zip(new, old))
+
+  if BOX in present:  # the face whose normalised coordinate is largest
+    ax = jnp.abs(qx) / jnp.maximum(s0, _EPS)
+    ay = jnp.abs(qy) / jnp.maximum(s1, _EPS)
+    az = jnp.abs(qz) / jnp.maximum(s2, _EPS)
+    bx = (ax >= ay) & (ax >= az)
+    by = ~bx & (ay >= az)
+    bz = ~bx & ~by
+    n = pick(gtype == BOX, (jnp.where(bx, jnp.sign(qx), zero), jnp.where(by, jnp.sign(qy), zero),
+                            jnp.where(bz, jnp.sign(qz), zero)), n)
+  if CAPSULE in present:
+    n = pick(gtype == CAPSULE, (qx, qy, qz - jnp.clip(qz, -s1, s1)), n)
+  if CYLINDER in present:
+    rho = jnp.sqrt(qx * qx + qy * qy)
+    on_cap = (s1 - jnp.abs(qz)) < (s0 - rho)
+    n = pick(gtype == CYLINDER, (jnp.where(on_cap, zero, qx), jnp.where(on_cap, zero, qy),
+                                 jnp.where(on_cap, jnp.sign(qz), zero)), n)
+  if ELLIPSOID in present:
+    n = pick(gtype == ELLIPSOID, tuple(v / jnp.maximum(sz * sz, _EPS) for v, sz in zip(q, size)), n)
+  if PLANE in present:
+    n = pick(gtype == PLANE, (zero, zero, one), n)
   return n
-
-
-def _matvec(m, v):
-  """m @ v over leading batch axes, elementwise (tiny 3x3 products fuse; no batched dot_general)."""
-  return jnp.sum(m * v[..., None, :], axis=-1)
-
-
-def _matTvec(m, v):
-  """m^T @ v over leading batch axes, elementwise."""
-  return jnp.sum(m * v[..., :, None], axis=-2)
 
 
 def _normalize(v, axis=-1):
@@ -458,7 +459,9 @@ def _frame(mx, data, st: _Static, cam, opts: RenderOptions, dr_key, dr: DomainRa
     hl_amb = jnp.clip(hl_amb + dr.ambient * jax.random.uniform(k[4], (), minval=-1.0, maxval=1.0), 0.0)
     cam_pos = cam_pos + dr.camera_pos * jax.random.uniform(k[5], (3,), minval=-1.0, maxval=1.0)
     cam_mat = _random_rotations(k[6], 1, dr.camera_rot_deg)[0] @ cam_mat
-  return dict(xpos=xpos, xmat=xmat, size=size, rgba=rgba, spec=spec, shin=shin, emis=emis,
+  table = jnp.concatenate([xmat.reshape(-1, 9), xpos, size, rgba[:, :3], spec[:, None], shin[:, None],
+                           emis[:, None], jnp.asarray(st.types, xpos.dtype)[:, None]], axis=1)  # (G, 22)
+  return dict(table=table, xpos=xpos, xmat=xmat, size=size, rgba=rgba, spec=spec, shin=shin, emis=emis,
               visible=visible, types=jnp.asarray(st.types), cam_pos=cam_pos, cam_mat=cam_mat,
               fovy=fovy, znear=opts.znear * extent, zfar=opts.zfar * extent,
               lpos=lpos, ldir=ldir, lamb=lamb, ldif=ldif, lspe=lspe, ltype=ltype, lact=lact,
@@ -478,26 +481,29 @@ def _random_rotations(key, n, max_deg):
 
 
 def _intersect(fr, segs, o, d, tmin, tmax, any_hit=False, geom_loop="vectorized"):
-  """Closest hit of rays o + t d (o: (3,) or (P, 3); d: (P, 3)) against all visible geoms.
+  """Closest hit of rays o + t d against all visible geoms, in structure-of-arrays form.
 
-  geom_loop 'vectorized': all geoms of one primitive type at once as (P, n_type) arrays reduced
-  with one min/argmin; 'unrolled': a Python loop over geoms with (P,) arrays and a running minimum
-  (smaller working set, larger program). Returns (t (P,), index into the visible-geom list (P,)
-  int32) or, with any_hit, a bool (P,) "something is hit in [tmin, tmax]".
+  o: 3-tuple of world origin components, each a scalar (shared camera origin) or (P,); d: 3-tuple of
+  (P,) direction components; tmin/tmax: scalars or (P,). geom_loop 'vectorized': all geoms of one
+  primitive type at once as (P, n_type) arrays reduced with one min/argmin; 'unrolled': a Python
+  loop over geoms on (P,) arrays with a running minimum (smaller working set, larger program).
+  Returns (t (P,), index into the visible-geom list (P,) int32) or, with any_hit, a bool (P,)
+  "something is hit in [tmin, tmax]".
   """
   if geom_loop not in ("vectorized", "unrolled"):
     raise ValueError(f"render: geom_loop must be 'vectorized' or 'unrolled', got {geom_loop!r}")
   tmin, tmax = jnp.asarray(tmin), jnp.asarray(tmax)
-  best_t = jnp.full(d.shape[:1], _INF)
-  best_i = jnp.full(d.shape[:1], -1, jnp.int32)
+  n_rays = d[0].shape[0]
+  best_t = jnp.full((n_rays,), _INF)
+  best_i = jnp.full((n_rays,), -1, jnp.int32)
   if geom_loop == "unrolled":
     for t_, a, b in segs:
       for k in range(a, b):
         R, x, sz = fr["xmat"][k], fr["xpos"][k], fr["size"][k]
-        lo = _matTvec(R, o - x)  # (3,) or (P, 3)
-        ld = _matTvec(R[None], d)  # (P, 3)
-        t = _HIT[t_](lo[..., 0], lo[..., 1], lo[..., 2], ld[:, 0], ld[:, 1], ld[:, 2],
-                     sz[0], sz[1], sz[2], tmin, tmax)  # (P,)
+        rel = [o[j] - x[j] for j in range(3)]
+        lo = [rel[0] * R[0, i] + rel[1] * R[1, i] + rel[2] * R[2, i] for i in range(3)]
+        ld = [d[0] * R[0, i] + d[1] * R[1, i] + d[2] * R[2, i] for i in range(3)]
+        t = _HIT[t_](*lo, *ld, sz[0], sz[1], sz[2], tmin, tmax)  # (P,)
         t = jnp.where(fr["visible"][k], t, _INF)
         if any_hit:
           best_t = jnp.minimum(best_t, t)
@@ -506,22 +512,20 @@ def _intersect(fr, segs, o, d, tmin, tmax, any_hit=False, geom_loop="vectorized"
         best_t = jnp.where(closer, t, best_t)
         best_i = jnp.where(closer, k, best_i)
     return jnp.isfinite(best_t) if any_hit else (best_t, best_i)
-  tmin = tmin[:, None] if tmin.ndim == 1 else tmin
-  tmax = tmax[:, None] if tmax.ndim == 1 else tmax
+  col = lambda v: v[:, None] if v.ndim == 1 else v
+  tmin, tmax = col(tmin), col(tmax)
+  o = tuple(col(jnp.asarray(v)) for v in o)  # scalars stay scalars, (P,) -> (P, 1)
+  d = tuple(v[:, None] for v in d)  # (P, 1)
   for t_, a, b in segs:
     R, x, sz = fr["xmat"][a:b], fr["xpos"][a:b], fr["size"][a:b]  # (Gt, 3, 3), (Gt, 3), (Gt, 3)
-    if o.ndim == 1:
-      lo = _matTvec(R, o[None] - x)  # (Gt, 3): camera origin in each geom frame
-      ox, oy, oz = lo[None, :, 0], lo[None, :, 1], lo[None, :, 2]
-    else:
-      rel = o[:, None, :] - x[None]  # (P, Gt, 3)
-      ox, oy, oz = (rel[..., 0] * R[None, :, 0, i] + rel[..., 1] * R[None, :, 1, i]
-                    + rel[..., 2] * R[None, :, 2, i] for i in range(3))
-    # Elementwise (not dot_general) so XLA can fuse the transform into the intersection and the min.
-    dx, dy, dz = (d[:, 0:1] * R[None, :, 0, i] + d[:, 1:2] * R[None, :, 1, i]
-                  + d[:, 2:3] * R[None, :, 2, i] for i in range(3))
-    s0, s1, s2 = sz[None, :, 0], sz[None, :, 1], sz[None, :, 2]
-    t = _HIT[t_](ox, oy, oz, dx, dy, dz, s0, s1, s2, tmin, tmax)  # (P, Gt)
+    # Elementwise (no dot_general) so XLA can fuse the transform into the intersection and the min;
+    # for the shared camera origin this is a (Gt,) computation done once per frame.
+    rel = [o[j] - x[None, :, j] for j in range(3)]  # (1 or P, Gt)
+    lo = [rel[0] * R[None, :, 0, i] + rel[1] * R[None, :, 1, i] + rel[2] * R[None, :, 2, i]
+          for i in range(3)]
+    ld = [d[0] * R[None, :, 0, i] + d[1] * R[None, :, 1, i] + d[2] * R[None, :, 2, i]
+          for i in range(3)]  # (P, Gt)
+    t = _HIT[t_](*lo, *ld, sz[None, :, 0], sz[None, :, 1], sz[None, :, 2], tmin, tmax)  # (P, Gt)
     t = jnp.where(fr["visible"][None, a:b], t, _INF)
     if any_hit:
       best_t = jnp.minimum(best_t, jnp.min(t, axis=1))
@@ -547,20 +551,30 @@ def _min_argmin(t, offset):
 
 
 def _pixel_dirs(fr, idx, height, width):
-  """World ray directions (P, 3) of flat pixel indices idx; camera-frame z component is -1."""
+  """World ray directions of flat pixel indices idx as 3 (P,) arrays; camera-frame z is -1."""
   i = (idx // width).astype(jnp.float32)
   j = (idx % width).astype(jnp.float32)
   th = jnp.tan(jnp.deg2rad(fr["fovy"]) / 2)
   tw = th * (width / height)
   x = ((j + 0.5) / width * 2 - 1) * tw
   y = (1 - (i + 0.5) / height * 2) * th
-  local = jnp.stack([x, y, -jnp.ones_like(x)], -1)  # (P, 3)
-  return _matvec(fr["cam_mat"][None], local)
+  m = fr["cam_mat"]
+  return tuple(m[r, 0] * x + m[r, 1] * y - m[r, 2] for r in range(3))
+
+
+# 3-vectors as tuples of equally shaped arrays (structure of arrays: contiguous, vectorises on CPU).
+def _dot(a, b):
+  return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
+def _unit(a):
+  inv = 1.0 / jnp.maximum(jnp.sqrt(_dot(a, a)), _EPS)
+  return tuple(v * inv for v in a)
 
 
 def _render_block(fr, st, idx, height, width, want_rgb, shadows, geom_loop):
-  d = _pixel_dirs(fr, idx, height, width)  # (P, 3)
-  o = fr["cam_pos"]
+  d = _pixel_dirs(fr, idx, height, width)  # 3 x (P,)
+  o = tuple(fr["cam_pos"][j] for j in range(3))
   segs = st.segments
   t, k = _intersect(fr, segs, o, d, fr["znear"], fr["zfar"], geom_loop=geom_loop)
   hit = k >= 0
@@ -569,49 +583,74 @@ def _render_block(fr, st, idx, height, width, want_rgb, shadows, geom_loop):
   if not want_rgb:
     return out
   ts = jnp.where(hit, t, 0.0)
-  p = o + ts[:, None] * d  # (P, 3) world hit points
-  R = fr["xmat"][ks]  # (P, 3, 3)
-  q = _matTvec(R, p - fr["xpos"][ks])
-  n = _normal_local(fr["types"][ks], q, fr["size"][ks])
-  n = _normalize(_matvec(R, n))
-  view = _normalize(-d)
-  n = jnp.where(jnp.sum(n * view, -1, keepdims=True) < 0, -n, n)  # back side seen: face the viewer
-  base = fr["rgba"][ks, :3]
-  spec = fr["spec"][ks][:, None]
-  expo = 128.0 * fr["shin"][ks][:, None]
-  col = fr["emis"][ks][:, None] * base
+  p = tuple(o[j] + ts * d[j] for j in range(3))  # world hit points
+  # One gather of the hit geom's packed row: xmat 9, xpos 3, size 3, rgb 3, spec, shin, emis, type;
+  # transposed to rows of (P,) so everything below is contiguous elementwise work.
+  g = fr["table"][ks].T  # (22, P)
+  R = [[g[3 * r + c] for c in range(3)] for r in range(3)]
+  rel = tuple(p[j] - g[9 + j] for j in range(3))
+  q = tuple(rel[0] * R[0][i] + rel[1] * R[1][i] + rel[2] * R[2][i] for i in range(3))  # local point
+  present = tuple(sorted({t_ for t_, _, _ in segs}))
+  nl = _normal_local(g[21].astype(jnp.int32), q, (g[12], g[13], g[14]), present)
+  n = _unit(tuple(R[r][0] * nl[0] + R[r][1] * nl[1] + R[r][2] * nl[2] for r in range(3)))
+  view = _unit(tuple(-v for v in d))
+  flip = jnp.where(_dot(n, view) < 0, -1.0, 1.0)  # back side seen: face the viewer
+  n = tuple(v * flip for v in n)
+  base = (g[15], g[16], g[17])
+  spec, expo = g[18], 128.0 * g[19]
+  col = tuple(g[20] * c for c in base)
 
-  def light_term(L, amb, dif, spe, atten):
-    ndl = jnp.maximum(jnp.sum(n * L, -1, keepdims=True), 0.0)
-    h = _normalize(L + view)
-    ndh = jnp.maximum(jnp.sum(n * h, -1, keepdims=True), 0.0)
-    sp = jnp.where(ndl > 0, ndh ** expo, 0.0)
-    return amb * base, atten * (dif * base * ndl + spe * spec * sp)
+  def light_term(L, amb, dif, spe, atten, spe_zero=False):
+    """(ambient rgb, attenuated diffuse + specular rgb) of one light; L: unit vector to the light."""
+    ndl = jnp.maximum(_dot(n, L), 0.0)
+    if spe_zero:  # statically known zero specular: skip the highlight
+      return (tuple(amb[c] * base[c] for c in range(3)),
+                tuple(atten * dif[c] * base[c] * ndl for c in range(3)))
+    h = _unit(tuple(L[j] + view[j] for j in range(3)))
+    ndh = jnp.maximum(_dot(n, h), 0.0)
+    sp = jnp.where(ndl > 0, ndh ** expo, 0.0) * spec
+    return (tuple(amb[c] * base[c] for c in range(3)),
+            tuple(atten * (dif[c] * base[c] * ndl + spe[c] * sp) for c in range(3)))
+
+  def add(c, a, ds):
+    return tuple(c[i] + a[i] + ds[i] for i in range(3))
 
   # Headlight: directional light along the viewing direction of the camera.
-  a, ds = light_term(fr["cam_mat"][:, 2][None], fr["hl_amb"], fr["hl_dif"], fr["hl_spe"], 1.0)
-  col = col + a + ds
+  hl_L = tuple(jnp.broadcast_to(fr["cam_mat"][j, 2], ts.shape) for j in range(3))
+  a, ds = light_term(hl_L, fr["hl_amb"], fr["hl_dif"], fr["hl_spe"], 1.0, spe_zero=st.headlight_specular_zero)
+  col = add(col, a, ds)
   # Offset shadow-ray origins along the normal against self-intersection.
   eps = 1e-4 * jnp.maximum(fr["zfar"] / 50.0, 1e-3)
-  p_off = p + eps * n
+  p_off = tuple(p[j] + eps * n[j] for j in range(3))
   for l in range(fr["lpos"].shape[0]):
-    directional = fr["ltype"][l] == _LIGHT_DIRECTIONAL
-    to_l = fr["lpos"][l][None] - p
-    dist = jnp.linalg.norm(to_l, axis=-1, keepdims=True)
-    L = jnp.where(directional, -fr["ldir"][l][None], to_l / jnp.maximum(dist, _EPS))
-    att = fr["latt"][l]
-    atten = jnp.where(directional, 1.0, 1.0 / jnp.maximum(att[0] + att[1] * dist + att[2] * dist * dist, _EPS))
-    cosang = jnp.sum(-L * fr["ldir"][l][None], -1, keepdims=True)
-    in_cone = cosang >= jnp.cos(jnp.deg2rad(fr["lcut"][l]))
-    spot = jnp.where(in_cone, jnp.maximum(cosang, 0.0) ** fr["lexp"][l], 0.0)
-    atten = atten * jnp.where(fr["ltype"][l] == _LIGHT_SPOT, spot, 1.0) * fr["lact"][l]
-    a, ds = light_term(L, fr["lamb"][l][None], fr["ldif"][l][None], fr["lspe"][l][None], atten)
+    ltype = st.light_types[l]  # static when the model is concrete, else None (decided in-graph)
+    ldir = tuple(fr["ldir"][l, j] for j in range(3))
+    if ltype == _LIGHT_DIRECTIONAL:
+      L = tuple(jnp.broadcast_to(-v, ts.shape) for v in ldir)
+      atten = fr["lact"][l]
+      tmax = fr["zfar"]
+    else:
+      directional = fr["ltype"][l] == _LIGHT_DIRECTIONAL
+      to_l = tuple(fr["lpos"][l, j] - p[j] for j in range(3))
+      dist = jnp.sqrt(_dot(to_l, to_l))
+      inv = 1.0 / jnp.maximum(dist, _EPS)
+      L = tuple(jnp.where(directional, -ldir[j], to_l[j] * inv) for j in range(3))
+      att = fr["latt"][l]
+      atten = jnp.where(directional, 1.0,
+                        1.0 / jnp.maximum(att[0] + att[1] * dist + att[2] * dist * dist, _EPS))
+      cosang = -_dot(L, ldir)
+      in_cone = cosang >= jnp.cos(jnp.deg2rad(fr["lcut"][l]))
+      spot = jnp.where(in_cone, jnp.maximum(cosang, 0.0) ** fr["lexp"][l], 0.0)
+      atten = atten * jnp.where(fr["ltype"][l] == _LIGHT_SPOT, spot, 1.0) * fr["lact"][l]
+      tmax = jnp.where(directional, fr["zfar"], dist)
+    a, ds = light_term(L, fr["lamb"][l], fr["ldif"][l], fr["lspe"][l], atten)
     if shadows and st.casts_shadow[l]:
-      tmax = jnp.where(directional, fr["zfar"], dist[:, 0])
       blocked = _intersect(fr, segs, p_off, L, eps, tmax, any_hit=True, geom_loop=geom_loop)
       lit = ~(blocked & (fr["lshadow"][l] > 0))
-      ds = jnp.where(lit[:, None], ds, 0.0)
-    col = col + a * fr["lact"][l] + ds
+      ds = tuple(jnp.where(lit, v, 0.0) for v in ds)
+    a = tuple(v * fr["lact"][l] for v in a)
+    col = add(col, a, ds)
+  col = jnp.stack(col, -1)  # (P, 3)
   out["rgb_f"] = col
   return out
 
