@@ -433,3 +433,31 @@ def test_bad_input_raises_clear_errors(own):
   mm = mujoco.MjModel.from_xml_string(mesh_xml)
   with pytest.raises(ValueError, match="does not support"):
     R.render(mjx.put_model(mm), _data(mm, mm.qpos0), "c", 10, 10)
+
+
+def test_render_cli_writes_mp4_and_rejects_bad_input(own, tmp_path, monkeypatch):
+  """experiments.render on a stub dataset (the reader and the scene are replaced by the own scene)."""
+  import imageio.v3 as iio  # pylint: disable=import-outside-toplevel
+  from envs_mjx import dataset as ds_lib  # pylint: disable=import-outside-toplevel
+  from envs_mjx import scene as scene_lib  # pylint: disable=import-outside-toplevel
+  from experiments import render as cli  # pylint: disable=import-outside-toplevel
+  m, _, _ = own
+  qs = np.stack(_own_states(m)).astype(np.float32)  # (3, nq): a 3-step "episode"
+  eps = [{"physics_qpos": qs, "images": {}, "metadata": {"episode_index": 0}}]
+  stub = ds_lib.Dataset(path=str(tmp_path), task="transfer_cube", cameras=(), image_size=None, episodes=eps)
+  monkeypatch.setattr(ds_lib, "read_dataset", lambda path: stub)
+  monkeypatch.setattr(scene_lib, "make_model", lambda task, control="joint": m)
+  out = str(tmp_path / "ep.mp4")
+  cli.main([f"--dataset={tmp_path}", "--episode=0", "--camera=top", f"--out={out}",
+            "--image_size=24x32", "--batch=2"])
+  frames = iio.imread(out)
+  assert frames.shape == (3, 24, 32, 3)
+  for bad, msg in ((["--episode=1"], "out of range"), (["--camera=nope"], "unknown camera"),
+                   (["--image_size=24"], "HEIGHTxWIDTH"), (["--compare"], "no images")):
+    args = [f"--dataset={tmp_path}", "--episode=0", "--camera=top", f"--out={out}"]
+    args = [a for a in args if a.split("=")[0] not in {b.split("=")[0] for b in bad}] + bad
+    with pytest.raises(SystemExit, match=msg):
+      cli.main(args)
+  monkeypatch.undo()
+  with pytest.raises(SystemExit, match="no dataset"):
+    cli.main([f"--dataset={tmp_path / 'missing'}", f"--out={out}"])
