@@ -72,9 +72,21 @@ def episode_keys(seed: int, start: int, count: int) -> jax.Array:
 
 
 def collect_batch(task: str, keys: jax.Array, *, noise_scale: float = 0.0,
-                  episode_len: int = c.EPISODE_LEN) -> dict[str, np.ndarray]:
-  """Runs len(keys) demos at once; returns numpy arrays with a leading episode axis."""
+                  episode_len: int = c.EPISODE_LEN, devices: int = 1) -> dict[str, np.ndarray]:
+  """Runs len(keys) demos at once; returns numpy arrays with a leading episode axis.
+
+  With devices > 1 the batch is split evenly over the first `devices` local devices (data parallel:
+  the keys are sharded along the episode axis and the jitted program follows that sharding).
+  """
   c.check_task(task)
+  if devices > 1:
+    avail = jax.local_devices()
+    if devices > len(avail):
+      raise ValueError(f"asked for {devices} devices but only {len(avail)} are visible")
+    if keys.shape[0] % devices:
+      raise ValueError(f"batch {keys.shape[0]} does not split evenly over {devices} devices")
+    mesh = jax.sharding.Mesh(np.array(avail[:devices]), ("data",))
+    keys = jax.device_put(keys, jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("data")))
   out = _batched(task, float(noise_scale), int(episode_len))(keys)
   return jax.tree_util.tree_map(np.asarray, out)
 

@@ -1,0 +1,24 @@
+"""Benchmarks: `python -m experiments.bench NAME [flags]`, NAME in collect, render, train, infer.
+
+Each benchmark lives in experiments/bench_NAME.py and prints ratios against a baseline measured in the
+same run (the C engine, MuJoCo's OpenGL renderer, the original's formulas, ...).
+"""
+
+from __future__ import annotations
+
+import importlib
+import sys
+
+NAMES = ("collect", "render", "train", "infer")
+
+
+def main(argv: list[str]) -> None:
+  if len(argv) < 2 or argv[1] not in NAMES:
+    print(f"usage: python -m experiments.bench {{{','.join(NAMES)}}} [flags]", file=sys.stderr)
+    sys.exit(2)
+  module = importlib.import_module(f"experiments.bench_{argv[1]}")
+  module.main(argv[2:])
+
+
+if __name__ == "__main__":
+  main(sys.argv)

@@ -1,0 +1,109 @@
+"""Collection benchmark: MJX batched demos vs the native C engine on all CPU cores, in one run.
+
+  python -m experiments.bench collect --task=transfer_cube --batches=64,512,4096 [--devices=N]
+
+The work per demo is the whole recipe: EE rollout (400 control steps x 10 physics steps) plus the
+joint-space replay, i.e. 8,000 physics steps. Native MuJoCo runs the same demos with `mujoco.mj_step`,
+one process per CPU core. Prints physics steps/s, demos/s and verified demos/s and the MJX/native ratio.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing as mp
+import os
+import platform
+import time
+
+import numpy as np
+
+PHYSICS_STEPS_PER_DEMO = None  # set in main from constants
+
+
+def _native_worker(args):
+  task, poses, ee_actions = args
+  from envs_mjx import native, tasks  # pylint: disable=import-outside-toplevel
+  r = native.rollout(task, "ee", poses, ee_actions)
+  joint = r["qpos"].copy()
+  joint[:, 6], joint[:, 13] = ee_actions[:, 7], ee_actions[:, 15]
+  j = native.rollout(task, "joint", poses, joint)
+  return bool(tasks.strict_success(task, j["strict"]))
+
+
+def _native_inputs(task, n, seed):
+  import jax  # pylint: disable=import-outside-toplevel
+  import jax.numpy as jp  # pylint: disable=import-outside-toplevel
+  from envs_mjx import collect, scripted, tasks  # pylint: disable=import-outside-toplevel
+  keys = collect.episode_keys(seed, 0, n)
+  pose_keys = jax.vmap(lambda k: jax.random.split(k)[0])(keys)
+  poses = jax.vmap(lambda k: tasks.sample_object_poses(task, k))(pose_keys)
+  acts = jax.vmap(lambda p: jax.vmap(lambda t: scripted.ee_action(scripted.waypoints(task, p), t))(
+      jp.arange(400.0)))(poses)
+  return [(task, np.asarray(poses[i], np.float64), np.asarray(acts[i], np.float64)) for i in range(n)]
+
+
+def bench_native(task: str, n: int, procs: int, seed: int = 0) -> dict:
+  inputs = _native_inputs(task, n, seed)
+  ctx = mp.get_context("spawn")
+  with ctx.Pool(procs) as pool:
+    pool.map(_native_worker, inputs[:procs])  # warm up imports in every worker
+    t0 = time.perf_counter()
+    ok = pool.map(_native_worker, inputs)
+    dt = time.perf_counter() - t0
+  return dict(engine=f"native C x{procs} procs", batch=n, seconds=dt, demos_per_s=n / dt,
+              verified_per_s=sum(ok) / dt, physics_steps_per_s=n * PHYSICS_STEPS_PER_DEMO / dt,
+              strict=sum(ok) / n)
+
+
+def bench_mjx(task: str, n: int, devices: int, seed: int = 0) -> dict:
+  import jax  # pylint: disable=import-outside-toplevel
+  from envs_mjx import collect  # pylint: disable=import-outside-toplevel
+  keys = collect.episode_keys(seed, 0, n)
+  t0 = time.perf_counter()
+  collect.collect_batch(task, keys, devices=devices)  # compile + first run
+  t_first = time.perf_counter() - t0
+  keys = collect.episode_keys(seed + 1, 0, n)
+  t0 = time.perf_counter()
+  out = collect.collect_batch(task, keys, devices=devices)
+  dt = time.perf_counter() - t0
+  ok = int(out["strict_success"].sum())
+  return dict(engine=f"MJX {jax.devices()[0].platform} x{devices}", batch=n, seconds=dt, first_call_s=t_first,
+              demos_per_s=n / dt, verified_per_s=ok / dt, physics_steps_per_s=n * PHYSICS_STEPS_PER_DEMO / dt,
+              strict=ok / n)
+
+
+def main(argv: list[str]) -> None:
+  global PHYSICS_STEPS_PER_DEMO
+  from envs_mjx import constants as c  # pylint: disable=import-outside-toplevel
+  PHYSICS_STEPS_PER_DEMO = 2 * c.EPISODE_LEN * c.N_SUBSTEPS
+  p = argparse.ArgumentParser(prog="python -m experiments.bench collect")
+  p.add_argument("--task", default="transfer_cube", choices=c.TASKS)
+  p.add_argument("--batches", default="64,512", help="comma-separated MJX batch sizes")
+  p.add_argument("--native_demos", type=int, default=0, help="demos for the native baseline (0: 4 per core)")
+  p.add_argument("--procs", type=int, default=os.cpu_count(), help="native worker processes (default: all cores)")
+  p.add_argument("--devices", type=int, default=1, help="accelerator devices to split the MJX batch over")
+  p.add_argument("--out", default="", help="optional JSON file for the results")
+  a = p.parse_args(argv)
+  batches = [int(b) for b in a.batches.split(",") if b]
+  import jax  # pylint: disable=import-outside-toplevel
+  print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
+        f"jax devices: {jax.devices()}")
+  rows = [bench_native(a.task, a.native_demos or 4 * a.procs, a.procs)]
+  print(f"{'engine':28s} {'batch':>6s} {'time s':>8s} {'phys steps/s':>14s} {'demos/s':>9s} {'verified/s':>10s} "
+        f"{'strict':>7s} {'x native':>8s}")
+
+  def show(r):
+    ratio = r["physics_steps_per_s"] / rows[0]["physics_steps_per_s"]
+    print(f"{r['engine']:28s} {r['batch']:6d} {r['seconds']:8.2f} {r['physics_steps_per_s']:14.3e} "
+          f"{r['demos_per_s']:9.2f} {r['verified_per_s']:10.2f} {100 * r['strict']:6.1f}% {ratio:8.2f}", flush=True)
+
+  show(rows[0])
+  for n in batches:
+    r = bench_mjx(a.task, n, a.devices)
+    rows.append(r)
+    show(r)
+    print(f"    (first call incl. compilation {r['first_call_s']:.1f} s)", flush=True)
+  if a.out:
+    with open(a.out, "w") as f:
+      json.dump(rows, f, indent=2)
