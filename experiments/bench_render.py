@@ -46,8 +46,11 @@ def make_states(m, n: int, seed: int = 0) -> np.ndarray:
   return q.astype(np.float32)
 
 
-def bench_jax(mx, states: np.ndarray, camera: str, height: int, width: int, repeats: int, **kw) -> tuple[float, float]:
-  """(images/s, compile seconds) of jit(vmap(render_qpos)) on all of `states`."""
+def bench_jax(mx, states: np.ndarray, camera: str, height: int, width: int, repeats: int,
+              **kw) -> tuple[float, float, float]:
+  """(images/s, compile seconds, process CPU seconds per image) of jit(vmap(render_qpos)) on `states`.
+
+  CPU seconds per image (all threads) is the steadier number on a shared CPU machine."""
   import jax  # pylint: disable=import-outside-toplevel
   import jax.numpy as jnp  # pylint: disable=import-outside-toplevel
   from envs_mjx import render as R  # pylint: disable=import-outside-toplevel
@@ -57,10 +60,11 @@ def bench_jax(mx, states: np.ndarray, camera: str, height: int, width: int, repe
   t0 = time.perf_counter()
   jax.block_until_ready(fn(q))
   compile_s = time.perf_counter() - t0
-  t0 = time.perf_counter()
+  t0, c0 = time.perf_counter(), time.process_time()
   for _ in range(repeats):
     jax.block_until_ready(fn(q))
-  return states.shape[0] * repeats / (time.perf_counter() - t0), compile_s
+  n = states.shape[0] * repeats
+  return n / (time.perf_counter() - t0), compile_s, (time.process_time() - c0) / n
 
 
 def bench_opengl(m, states: np.ndarray, camera: str, height: int, width: int) -> float:
@@ -92,6 +96,8 @@ def main(argv: list[str]) -> None:
   p.add_argument("--batches", default="1,64,512")
   p.add_argument("--repeats", type=int, default=3, help="timed calls per (size, batch) after the warm-up")
   p.add_argument("--block_size", type=int, default=None, help="rays per lax.map step (default: the renderer's)")
+  p.add_argument("--geom_loop", default="vectorized", choices=("vectorized", "unrolled"),
+                 help="loop order over geoms inside a pixel block (see docs/notes/render.md)")
   p.add_argument("--no_shadows", action="store_true")
   p.add_argument("--gl_frames", type=int, default=50, help="frames timed for the OpenGL baseline (0: skip it)")
   p.add_argument("--seed", type=int, default=0)
@@ -110,7 +116,7 @@ def main(argv: list[str]) -> None:
   if args.camera not in R.camera_names(mx):
     raise SystemExit(f"unknown camera {args.camera!r}: choose from {list(R.camera_names(mx))}")
   states = make_states(m, max(batches + [args.gl_frames]), args.seed)
-  kw = dict(shadows=not args.no_shadows)
+  kw = dict(shadows=not args.no_shadows, geom_loop=args.geom_loop)
   if args.block_size:
     kw["block_size"] = args.block_size
   print(f"jax devices: {jax.devices()}; CPU cores: {os.cpu_count()}; MUJOCO_GL={os.environ.get('MUJOCO_GL')}; "
@@ -122,14 +128,15 @@ def main(argv: list[str]) -> None:
         gl[(h, w)] = bench_opengl(m, states[: args.gl_frames], args.camera, h, w)
       except Exception as e:  # pylint: disable=broad-except
         print(f"OpenGL baseline at {h}x{w} unavailable: {type(e).__name__}: {e}")
-  print(f"{'size':>9} {'batch':>6} {'jax img/s':>11} {'compile s':>10} {'OpenGL fps':>11} {'ratio':>7}")
+  print(f"{'size':>9} {'batch':>6} {'jax img/s':>11} {'cpu-s/img':>10} {'compile s':>10} {'OpenGL fps':>11} "
+        f"{'ratio':>7}")
   for h, w in sizes:
     for b in batches:
-      ips, comp = bench_jax(mx, states[:b], args.camera, h, w, args.repeats, **kw)
+      ips, comp, cpu = bench_jax(mx, states[:b], args.camera, h, w, args.repeats, **kw)
       g = gl.get((h, w))
       gl_txt = f"{g:11.1f}" if g else f"{'-':>11}"
       ratio = f"{ips / g:7.2f}" if g else f"{'-':>7}"
-      print(f"{f'{h}x{w}':>9} {b:>6} {ips:11.1f} {comp:10.1f} {gl_txt} {ratio}", flush=True)
+      print(f"{f'{h}x{w}':>9} {b:>6} {ips:11.1f} {cpu:10.3f} {comp:10.1f} {gl_txt} {ratio}", flush=True)
   del mujoco
 
 

@@ -2,15 +2,13 @@
 
 The reference is MuJoCo's own OpenGL renderer (mujoco.Renderer through OSMesa). It runs in a
 subprocess started with MUJOCO_GL=osmesa, because mujoco picks its GL backend once at import time and
-other test modules may have imported mujoco already in this process. Needs the apt package libosmesa6.
+other test modules may have imported mujoco already in this process (and setting MUJOCO_GL here would
+change the backend of every later `import mujoco`). Needs the apt package libosmesa6.
 """
 
 from __future__ import annotations
 
 import os
-
-os.environ.setdefault("MUJOCO_GL", "osmesa")  # for the __main__ (reference-renderer) mode
-
 import subprocess
 import sys
 import tempfile
