@@ -273,9 +273,11 @@ def replicate(tree, mesh: Mesh):
 
 def check_batch_divisible(config, mesh: Mesh) -> None:
   n = mesh.devices.size
-  if config.batch_size % n:
-    raise ValueError(f'batch_size {config.batch_size} is not divisible by the {n} devices of the '
-                     f'data-parallel mesh; set --config.batch_size to a multiple of {n}.')
+  for key in ('batch_size', 'val_batch_size'):
+    b = config.get(key, config.batch_size)
+    if b % n:
+      raise ValueError(f'{key} {b} is not divisible by the {n} devices of the data-parallel mesh; '
+                       f'set --config.{key} to a multiple of {n}.')
 
 
 # --------------------------------------------------------------------------- loop

@@ -194,7 +194,7 @@ def test_batch_not_divisible_by_devices():
   cfg = tiny_config(batch_size=8)
   train_lib.check_batch_divisible(cfg, mesh)
   fake = type('M', (), {'devices': np.zeros(3)})()
-  with pytest.raises(ValueError, match='multiple of 3'):
+  with pytest.raises(ValueError, match='batch_size 8 is not divisible.*multiple of 3'):
     train_lib.check_batch_divisible(cfg, fake)
 
 
@@ -219,7 +219,9 @@ MULTI_DEVICE_SCRIPT = textwrap.dedent('''
       out[n] = (jax.device_get(s.params), float(m['loss']))
       assert len(s.params['head']['kernel'].sharding.device_set) == n
     np.testing.assert_allclose(out[1][1], out[4][1], rtol=1e-5)
-    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6), out[1][0], out[4][0])
+    # Adam divides by sqrt(v): a near-zero gradient's reduction-order noise becomes a visible update,
+    # so compare against the update size (lr 1e-3 x 3 steps) rather than to float epsilon
+    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4), out[1][0], out[4][0])
     print('MULTI_OK', out[1][1], out[4][1])
 ''')
 
@@ -236,33 +238,39 @@ def test_multi_device_step_equals_single_device():
 def test_train_and_evaluate_outputs_and_resume(tmp_path):
   eps = make_episodes()
   ds = FakeDataset(eps)
-  wd_a, wd_b = str(tmp_path / 'a'), str(tmp_path / 'b')
+  wd = str(tmp_path / 'wd')
   kw = dict(model=TinyACT(tiny_config().model), loss_fn=tiny_loss, dataset=ds, progress=False)
-  # uninterrupted 12 steps
-  sa = train_lib.train_and_evaluate(tiny_config(), '', wd_a, **kw)
-  assert sa['final_step'] == 12
+  # 6 steps, then the same call with num_steps 12 continues from the step-6 checkpoint
+  s6 = train_lib.train_and_evaluate(tiny_config(num_steps=6), '', wd, **kw)
+  s12 = train_lib.train_and_evaluate(tiny_config(), '', wd, **kw)
+  assert s6['final_step'] == 6 and s12['final_step'] == 12
   for f in ('metrics.jsonl', 'loss_curves.png', 'config.json', 'norm_stats.json', 'summary.json'):
-    assert os.path.exists(os.path.join(wd_a, f)), f
-  assert any(n.startswith('events.out.tfevents') for n in os.listdir(os.path.join(wd_a, 'tb')))
-  rows = [json.loads(l) for l in open(os.path.join(wd_a, 'metrics.jsonl'))]
+    assert os.path.exists(os.path.join(wd, f)), f
+  assert any(n.startswith('events.out.tfevents') for n in os.listdir(os.path.join(wd, 'tb')))
+  rows = [json.loads(l) for l in open(os.path.join(wd, 'metrics.jsonl'))]
   assert [r['step'] for r in rows if 'val/loss' in r] == [6, 12]
-  assert sorted(os.listdir(os.path.join(wd_a, 'checkpoints', 'latest'))) == ['12', '6']
-  # 6 steps, then the same command with num_steps 12 continues from 6
-  train_lib.train_and_evaluate(tiny_config(num_steps=6), '', wd_b, **kw)
-  sb = train_lib.train_and_evaluate(tiny_config(), '', wd_b, **kw)
-  assert sb['final_step'] == 12
+  assert sorted(os.listdir(os.path.join(wd, 'checkpoints', 'latest'))) == ['12', '6']
+  best_step = int(os.listdir(os.path.join(wd, 'checkpoints', 'best'))[0])
+  best_val = min((r['val/loss'], r['step']) for r in rows if 'val/loss' in r)
+  assert best_step == best_val[1] and s12['best_val_loss'] == pytest.approx(best_val[0])
+  # reference: the same 12 steps without interruption (same init key and rng stream as the loop)
+  config = tiny_config()
+  loaded = data_lib.load_training_data('', cameras=('top',), image_size=HW, chunk_size=5, dataset=ds)
+  arr = data_lib.put_replicated(loaded.train)
+  rng = jax.random.PRNGKey(config.seed)
+  state = train_lib.create_train_state(config, jax.random.fold_in(rng, 100), TinyACT(config.model))
+  step = jax.jit(train_lib.make_train_step(config, loss_fn=tiny_loss))
+  for _ in range(12):
+    state, _ = step(state, arr, rng)
   from act_jax import checkpoint as ckpt_lib
-  pa = ckpt_lib.load_checkpoint(wd_a, 'latest')['params']
-  pb = ckpt_lib.load_checkpoint(wd_b, 'latest')['params']
-  jax.tree.map(np.testing.assert_array_equal, pa, pb)  # same rng stream -> bit-identical
-  rows_b = [json.loads(l) for l in open(os.path.join(wd_b, 'metrics.jsonl'))]
-  val = lambda rs: [(r['step'], r['val/loss']) for r in rs if 'val/loss' in r]
-  assert val(rows_b) == val(rows)  # validation trajectory identical after the resume
+  resumed = ckpt_lib.load_checkpoint(wd, 'latest')
+  assert resumed['step'] == 12
+  jax.tree.map(np.testing.assert_array_equal, resumed['params'], jax.device_get(state.params))
   # another model config in the same workdir: clear error
   bad = tiny_config()
   bad.model.hidden_dim = 16
   with pytest.raises(ValueError, match='different config'):
-    train_lib.train_and_evaluate(bad, '', wd_b, **dict(kw, model=TinyACT(bad.model)))
+    train_lib.train_and_evaluate(bad, '', wd, **dict(kw, model=TinyACT(bad.model)))
 
 
 def _dataset_episodes(n, t_len, nq, cams=(), hw=(16, 20)):
