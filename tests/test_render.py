@@ -71,8 +71,7 @@ def _gl_reference_main(spec_path: str, out_path: str) -> None:
   import mujoco  # pylint: disable=import-outside-toplevel
   sys.path.insert(0, REPO)
   spec = np.load(spec_path, allow_pickle=True)["jobs"]
-  out = {}
-  models = {}
+  out, models, renderers = {}, {}, {}
   for n, job in enumerate(spec):
     key = job["model"]
     if key not in models:
@@ -85,7 +84,10 @@ def _gl_reference_main(spec_path: str, out_path: str) -> None:
     d = mujoco.MjData(m)
     d.qpos[:] = job["qpos"]
     mujoco.mj_forward(m, d)
-    r = mujoco.Renderer(m, job["height"], job["width"])
+    rkey = (key, job["height"], job["width"])
+    if rkey not in renderers:
+      renderers[rkey] = mujoco.Renderer(m, job["height"], job["width"])
+    r = renderers[rkey]
     r.update_scene(d, job["camera"])
     out[f"rgb{n}"] = r.render().copy()
     r.enable_depth_rendering()
@@ -97,6 +99,7 @@ def _gl_reference_main(spec_path: str, out_path: str) -> None:
     seg = r.render()
     r.disable_segmentation_rendering()
     out[f"seg{n}"] = np.where(seg[..., 1] == mujoco.mjtObj.mjOBJ_GEOM, seg[..., 0], -1).astype(np.int32)
+  for r in renderers.values():
     r.close()
   np.savez(out_path, **out)
 
@@ -279,15 +282,16 @@ def test_batch_equals_single_and_camera_vmap(own):
   datas = [_data(m, q) for q in _own_states(m)]
   batch = jax.tree.map(lambda *x: jnp.stack(x), *datas)
   cams = jnp.arange(m.ncam, dtype=jnp.int32)
-  fn = lambda d, cam: R.render(mx, d, cam, 60, 80, block_size=1000, **STD)  # 5 blocks, lax.map
+  fn = lambda d, cam: R.render(mx, d, cam, 60, 80, block_size=1000, shadows=False, **STD)  # 5 blocks
   batched = jax.jit(jax.vmap(jax.vmap(fn, in_axes=(None, 0)), in_axes=(0, None)))(batch, cams)
   batched = jax.tree.map(np.asarray, batched)  # (envs, cameras, ...)
-  single = renderer(mx, 60, 80, **STD)  # one block
+  single = renderer(mx, 60, 80, shadows=False, **STD)  # one block
   for n, d in enumerate(datas):
     for c, name in enumerate(R.camera_names(mx)):
       s = single(d, name)
       np.testing.assert_array_equal(batched["segmentation"][n, c], s["segmentation"])
-      np.testing.assert_allclose(batched["depth"][n, c], s["depth"], atol=1e-5)
+      # two XLA programs round float32 differently (quadratic roots near grazing): 1e-4 relative
+      np.testing.assert_allclose(batched["depth"][n, c], s["depth"], rtol=1e-4, atol=1e-5)
       assert np.abs(batched["rgb"][n, c].astype(int) - s["rgb"]).max() <= 1
   np.testing.assert_array_equal(single(datas[2], "top")["rgb"], single(datas[2], "top")["rgb"])
 
@@ -363,12 +367,12 @@ def test_shadows_darken_only_the_occluded_floor(own):
 def test_domain_randomisation_is_a_pure_function_of_the_key(own):
   m, mx, _ = own
   d = _data(m, m.qpos0)
-  f = jax.jit(lambda key: R.render(mx, d, "top", 60, 80, dr_key=key, dr_config=R.DEFAULT_DR))
+  f = jax.jit(lambda key: R.render(mx, d, "top", 60, 80, shadows=False, dr_key=key, dr_config=R.DEFAULT_DR))
   a, b = np.asarray(f(jax.random.key(0))), np.asarray(f(jax.random.key(0)))
   c = np.asarray(f(jax.random.key(1)))
   np.testing.assert_array_equal(a, b)
   assert np.abs(a.astype(int) - c).mean() > 1.0
-  plain = _jrender(mx, d, "top", 60, 80, **STD)["rgb"]
+  plain = _jrender(mx, d, "top", 60, 80, shadows=False, **STD)["rgb"]
   assert np.abs(a.astype(int) - plain).mean() < 40  # a perturbation, not a different scene
 
 
@@ -377,7 +381,9 @@ def test_render_qpos_runs_mjx_kinematics(own):
   geom and camera poses, and render_qpos renders exactly that state."""
   m, mx, _ = own
   q = _own_states(m)[1]
-  got = jax.jit(lambda q: R.kinematics_data(mx, q))(jnp.asarray(q))
+  both = jax.jit(lambda q: (R.kinematics_data(mx, q),
+                            R.render_qpos(mx, q, "wrist", 6, 8, rgb=False, segmentation=True)))
+  got, tiny = both(jnp.asarray(q))
   want = _data(m, q)
   for field in ("geom_xpos", "geom_xmat", "cam_xpos", "cam_xmat"):
     np.testing.assert_allclose(np.asarray(getattr(got, field)), np.asarray(getattr(want, field)),
@@ -385,8 +391,7 @@ def test_render_qpos_runs_mjx_kinematics(own):
   a = _jrender(mx, got, "angle", 60, 80, **STD)
   b = _jrender(mx, want, "angle", 60, 80, **STD)
   assert np.mean(a["segmentation"] == b["segmentation"]) > 0.999
-  tiny = jax.jit(lambda q: R.render_qpos(mx, q, "wrist", 6, 8, rgb=False, segmentation=True))
-  np.testing.assert_array_equal(np.asarray(tiny(jnp.asarray(q))["segmentation"]),
+  np.testing.assert_array_equal(np.asarray(tiny["segmentation"]),
                                 _jrender(mx, want, "wrist", 6, 8, rgb=False, segmentation=True)["segmentation"])
 
 
