@@ -218,24 +218,27 @@ def evaluate(env, policy_fn: PolicyFn, params, *, chunk_size: int, num_envs: int
                          cameras=tuple(cameras), image_size=None if image_size is None else tuple(image_size), temporal_agg=temporal_agg, m=m,
                          query_period=query_period, render_fn=render_fn,
                          record=record)
-  compiled, compile_s = _compile(rollout, params, reset_keys[:g], jnp.asarray(ids[:g]))
-
-  parts = []
-  run_s = 0.0
+  groups = []
   for start in range(0, n, g):
     stop = min(start + g, n)
     pad = g - (stop - start)
-    keys = reset_keys[start:stop]
-    gid = ids[start:stop]
+    keys, gid = reset_keys[start:stop], ids[start:stop]
     if pad:  # repeat the last env; its duplicates are dropped below
       keys = jnp.concatenate([keys, jnp.repeat(keys[-1:], pad, axis=0)])
       gid = np.concatenate([gid, np.repeat(gid[-1:], pad)])
+    groups.append((stop - start, keys, jnp.asarray(gid)))
+  compiled, compile_s = _compile(rollout, params, groups[0][1], groups[0][2])
+
+  parts = []
+  run_s = 0.0
+  done = 0
+  for count, keys, gid in groups:
     t0 = time.perf_counter()
-    out = jax.block_until_ready(compiled(params, keys, jnp.asarray(gid)))
+    out = jax.block_until_ready(compiled(params, keys, gid))
     run_s += time.perf_counter() - t0
-    parts.append(jax.tree.map(lambda x: np.asarray(x)[:stop - start], out))
+    parts.append(jax.tree.map(lambda x, c=count: np.asarray(x)[:c], out))
+    done += count
     if verbose:
-      done = stop
       print(f'  envs {done}/{n}  ({run_s:.1f} s, {done * episode_len / run_s:.0f} env-steps/s)', flush=True)
 
   cat = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}

@@ -97,12 +97,12 @@ def render_frames(mx, physics_qpos: np.ndarray, camera: str, height: int, width:
   """Frames (T, H, W, 3) uint8 of one rollout from its physics qpos (T, nq), ``block`` at a time."""
   import jax  # pylint: disable=import-outside-toplevel
   from envs_mjx import render as render_lib  # pylint: disable=import-outside-toplevel
-  fn = _frame_fn(mx, camera, height, width)
   t_len = physics_qpos.shape[0]
+  block = max(1, min(block, t_len))
+  fn = _frame_fn(mx, camera, height, width)
   pad = (-t_len) % block
   q = np.concatenate([physics_qpos, np.repeat(physics_qpos[-1:], pad, 0)]) if pad else physics_qpos
   out = [np.asarray(fn(jax.numpy.asarray(q[i:i + block]))) for i in range(0, len(q), block)]
-  del render_lib
   return np.concatenate(out)[:t_len]
 
 

@@ -82,6 +82,11 @@ def test_vmapped_equals_separate_evaluations_toy():
   np.testing.assert_array_equal(grouped.rewards, full.rewards)
   np.testing.assert_allclose(grouped.qpos, full.qpos, rtol=1e-5, atol=1e-6)
   assert grouped.num_envs == n and grouped.group_size == 4
+  # A group larger than the number of envs is padded, not shrunk; outcomes unchanged.
+  padded = evaluate.evaluate(env, pol, jnp.float32(0.2), chunk_size=k, reset_keys=keys[1:3],
+                             env_ids=[1, 2], episode_len=t_len, group_size=4)
+  np.testing.assert_array_equal(padded.rewards, full.rewards[1:3])
+  assert padded.num_envs == 2
   # Outcomes actually vary across envs (the check above is not vacuous) and success = max stage 4.
   assert len(set(full.max_reward.tolist())) > 1
   np.testing.assert_array_equal(full.success, full.max_reward == 4)
