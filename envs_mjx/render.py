@@ -24,8 +24,8 @@ XLA fuses into its min-reduction, so no (envs x pixels x geoms) array is ever bu
 from __future__ import annotations
 
 import dataclasses
-import math
-from typing import Any, Sequence
+import warnings
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -133,9 +133,40 @@ def register_model(m: mujoco.MjModel, **overrides: Any) -> RenderOptions:
   return opts
 
 
+_WARNED: set = set()
+_SCENES_REGISTERED = False
+
+
+def _register_project_scenes() -> None:
+  """Registers every envs_mjx.scene model (all tasks x control modes), so that the project's own
+  scenes get their <visual> settings without the caller doing anything."""
+  global _SCENES_REGISTERED
+  if _SCENES_REGISTERED:
+    return
+  _SCENES_REGISTERED = True
+  try:
+    from envs_mjx import constants, scene  # pylint: disable=import-outside-toplevel
+  except ImportError:
+    return
+  for task in constants.TASKS:
+    for control in constants.CONTROL_MODES:
+      register_model(scene.make_model(task, control))
+
+
 def options_for(mx: mjx.Model) -> RenderOptions:
-  """The registered RenderOptions of this model, else MuJoCo's defaults."""
-  return _REGISTRY.get(_fingerprint(mx), RenderOptions())
+  """RenderOptions registered for this model (the project's ALOHA scenes are found automatically),
+  else MuJoCo's defaults with a one-time warning."""
+  key = _fingerprint(mx)
+  if key not in _REGISTRY:
+    _register_project_scenes()
+  if key not in _REGISTRY:
+    if key not in _WARNED:
+      _WARNED.add(key)
+      warnings.warn("render: this model was not registered; using MuJoCo's default headlight and "
+                    "clipping planes. Call envs_mjx.render.register_model(mj_model) once, or pass "
+                    "options=RenderOptions.from_model(mj_model).", stacklevel=3)
+    return RenderOptions()
+  return _REGISTRY[key]
 
 
 DEFAULT_DR = DomainRandomization(

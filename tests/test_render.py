@@ -464,3 +464,14 @@ def test_render_cli_writes_mp4_and_rejects_bad_input(own, tmp_path, monkeypatch)
   monkeypatch.undo()
   with pytest.raises(SystemExit, match="no dataset"):
     cli.main([f"--dataset={tmp_path / 'missing'}", f"--out={out}"])
+
+
+def test_project_scenes_get_their_visual_settings_without_registration():
+  scene = pytest.importorskip("envs_mjx.scene")
+  m = scene.make_model("insertion", "ee")
+  opts = R.options_for(mjx.put_model(m))  # never registered by hand in this test
+  assert opts == R.RenderOptions.from_model(m)
+  np.testing.assert_allclose(opts.headlight_ambient, m.vis.headlight.ambient)
+  other = mujoco.MjModel.from_xml_string('<mujoco><worldbody><geom size="1"/></worldbody></mujoco>')
+  with pytest.warns(UserWarning, match="not registered"):
+    assert R.options_for(mjx.put_model(other)) == R.RenderOptions()
