@@ -185,6 +185,7 @@ class _Static:
   geom_group_dr: np.ndarray  # (G,) 0 table/static, 1 free object, 2 robot/other
   casts_shadow: tuple[bool, ...]  # per light; True where castshadow is traced (decided in-graph)
   light_types: tuple[int | None, ...]  # per light; None where light_type is traced
+  spec_exponent: int | None  # Phong exponent when the same for every geom (no materials), else None
   headlight_specular_zero: bool
 
 
@@ -242,7 +243,9 @@ def _static_info(mx: mjx.Model, opts: RenderOptions) -> _Static:
   lt = _concrete(mx.light_type)
   ltypes = tuple(int(x) for x in lt) if lt is not None else (None,) * mx.nlight
   hl_zero = (not opts.headlight_active) or not any(opts.headlight_specular)
-  return _Static(geom_ids, tuple(segs), gtype[geom_ids].astype(np.int32), drg, casts, ltypes, hl_zero)
+  expo = 64 if mx.nmat == 0 else None  # default material: shininess 0.5 -> OpenGL exponent 128 * 0.5
+  return _Static(geom_ids, tuple(segs), gtype[geom_ids].astype(np.int32), drg, casts, ltypes, hl_zero,
+                 expo)
 
 
 def _name(mx: mjx.Model, objtype, i: int) -> str:
@@ -639,7 +642,9 @@ def _render_block(fr, st, idx, height, width, want_rgb, shadows, geom_loop):
                 tuple(atten * dif[c] * base[c] * ndl for c in range(3)))
     h = _unit(tuple(L[j] + view[j] for j in range(3)))
     ndh = jnp.maximum(_dot(n, h), 0.0)
-    sp = jnp.where(ndl > 0, ndh ** expo, 0.0) * spec
+    # a static integer exponent becomes repeated squaring (no exp/log per pixel and light)
+    powed = ndh ** st.spec_exponent if st.spec_exponent is not None else ndh ** expo
+    sp = jnp.where(ndl > 0, powed, 0.0) * spec
     return (tuple(amb[c] * base[c] for c in range(3)),
             tuple(atten * (dif[c] * base[c] * ndl + spe[c] * sp) for c in range(3)))
 
