@@ -244,8 +244,9 @@ def _static_info(mx: mjx.Model, opts: RenderOptions) -> _Static:
   ltypes = tuple(int(x) for x in lt) if lt is not None else (None,) * mx.nlight
   hl_zero = (not opts.headlight_active) or not any(opts.headlight_specular)
   expo = 64 if mx.nmat == 0 else None  # default material: shininess 0.5 -> OpenGL exponent 128 * 0.5
-  return _Static(geom_ids, tuple(segs), gtype[geom_ids].astype(np.int32), drg, casts, ltypes, hl_zero,
-                 expo)
+  return _Static(geom_ids=geom_ids, segments=tuple(segs), types=gtype[geom_ids].astype(np.int32),
+                 geom_group_dr=drg, casts_shadow=casts, light_types=ltypes,
+                 headlight_specular_zero=hl_zero, spec_exponent=expo)
 
 
 def _name(mx: mjx.Model, objtype, i: int) -> str:
