@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import dataclasses
 import warnings
-from typing import Any
+from typing import Any, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -775,6 +775,18 @@ def render_qpos(mx: mjx.Model, qpos: jax.Array, camera: str | int | jax.Array, h
                 mocap_pos: jax.Array | None = None, mocap_quat: jax.Array | None = None, **kw):
   """Runs MJX kinematics (+ camlight) on physics position `qpos` (nq,) and renders; kw as `render`."""
   return render(mx, kinematics_data(mx, qpos, mocap_pos, mocap_quat), camera, height, width, **kw)
+
+
+def render_qpos_cameras(mx: mjx.Model, qpos: jax.Array, cameras: Sequence[str | int], height: int,
+                        width: int, **kw) -> jax.Array:
+  """Several cameras of one physics state, kinematics run once: uint8 (N_cam, H, W, 3).
+
+  Only rgb output (for the policy's multi-camera input); `kw` as `render` (rgb-only options).
+  """
+  if not cameras:
+    raise ValueError("render_qpos_cameras: give at least one camera")
+  d = kinematics_data(mx, qpos)
+  return jnp.stack([render(mx, d, cam, height, width, **kw) for cam in cameras])
 
 
 def project_points(mx: mjx.Model, data: mjx.Data, camera: str | int | jax.Array, height: int, width: int,

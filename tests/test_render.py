@@ -382,8 +382,9 @@ def test_render_qpos_runs_mjx_kinematics(own):
   m, mx, _ = own
   q = _own_states(m)[1]
   both = jax.jit(lambda q: (R.kinematics_data(mx, q),
-                            R.render_qpos(mx, q, "wrist", 6, 8, rgb=False, segmentation=True)))
-  got, tiny = both(jnp.asarray(q))
+                            R.render_qpos(mx, q, "wrist", 6, 8, rgb=False, segmentation=True),
+                            R.render_qpos_cameras(mx, q, ("top", "wrist"), 6, 8)))
+  got, tiny, multi = both(jnp.asarray(q))
   want = _data(m, q)
   for field in ("geom_xpos", "geom_xmat", "cam_xpos", "cam_xmat"):
     np.testing.assert_allclose(np.asarray(getattr(got, field)), np.asarray(getattr(want, field)),
@@ -393,6 +394,8 @@ def test_render_qpos_runs_mjx_kinematics(own):
   assert np.mean(a["segmentation"] == b["segmentation"]) > 0.999
   np.testing.assert_array_equal(np.asarray(tiny["segmentation"]),
                                 _jrender(mx, want, "wrist", 6, 8, rgb=False, segmentation=True)["segmentation"])
+  assert multi.shape == (2, 6, 8, 3)
+  assert np.abs(np.asarray(multi[1]).astype(int) - _jrender(mx, want, "wrist", 6, 8)).max() <= 1
 
 
 @pytest.mark.parametrize("size", [(240, 320), (480, 640)])
