@@ -17,8 +17,11 @@ a directional light from the camera, optional hard shadows (one shadow ray per l
 shadows) that remove a light's diffuse and specular terms as MuJoCo's shadow maps do.
 
 Memory: pixels are processed in blocks of `block_size` rays with `lax.map`; inside a block all geoms
-of one primitive type are intersected at once as (block, n_geoms_of_type) elementwise arithmetic that
-XLA fuses into its min-reduction, so no (envs x pixels x geoms) array is ever built.
+of one primitive type are intersected at once as (block, n_geoms_of_type) elementwise arithmetic
+ending in one min/argmin reduction, so the largest intermediate is block x n_type per env and no
+(envs x pixels x geoms) array is ever built. Per-pixel vectors are kept as tuples of (rays,) arrays
+(structure of arrays), which vectorises well on CPU and keeps XLA away from tiny batched matmuls.
+See docs/notes/render.md for measurements and the OpenGL agreement.
 """
 
 from __future__ import annotations

@@ -77,6 +77,8 @@ def _gl_reference_main(spec_path: str, out_path: str) -> None:
     if key not in models:
       if key == "own":
         models[key] = mujoco.MjModel.from_xml_string(SCENE_XML)
+      elif key.lstrip().startswith("<mujoco"):
+        models[key] = mujoco.MjModel.from_xml_string(key)
       else:
         from envs_mjx import scene  # pylint: disable=import-outside-toplevel
         models[key] = scene.make_model(key)
@@ -105,7 +107,8 @@ def _gl_reference_main(spec_path: str, out_path: str) -> None:
 
 
 def gl_reference(jobs: list[dict]) -> list[dict]:
-  """Renders jobs (model, qpos, camera, height, width) with mujoco.Renderer in a fresh process."""
+  """Renders jobs (model: 'own' | task | MJCF text, qpos, camera, height, width) with
+  mujoco.Renderer in a fresh process."""
   with tempfile.TemporaryDirectory() as tmp:
     spec, out = os.path.join(tmp, "spec.npz"), os.path.join(tmp, "out.npz")
     np.savez(spec, jobs=np.array(jobs, dtype=object))
@@ -242,6 +245,40 @@ def test_opengl_agreement_aloha(task):
       ours.append(f(d, cam))
   for n, (o, ref) in enumerate(zip(ours, gl_reference(jobs))):
     _check_agreement(o, ref, f"{task}, state {n // len(cams)}, camera {jobs[n]['camera']}")
+
+
+MATERIAL_XML = """
+<mujoco>
+  <asset>
+    <material name="shiny" rgba="0 0.8 0.2 1" specular="0.9" shininess="0.9" emission="0.2"/>
+    <material name="ghost" rgba="1 1 1 0"/>
+  </asset>
+  <worldbody>
+    <light pos="0 0 2" dir="0 0 -1" directional="true"/>
+    <light pos="0.3 0 0.6" dir="0 0 -1" cutoff="40" diffuse="0.8 0.8 0.8"/>
+    <geom type="plane" size="1 1 0.1" rgba="0.6 0.6 0.6 1"/>
+    <geom name="ball" type="sphere" pos="0 0 0.1" size="0.1" material="shiny"/>
+    <geom name="red" type="box" pos="0.25 0 0.05" size="0.05 0.05 0.05" material="shiny" rgba="1 0 0 1"/>
+    <geom name="ghost" type="box" pos="-0.25 0 0.05" size="0.05 0.05 0.05" material="ghost"/>
+    <camera name="c" pos="0 -0.8 0.6" xyaxes="1 0 0 0 0.6 0.8" fovy="50"/>
+  </worldbody>
+</mujoco>
+"""
+
+
+@pytest.mark.slow
+def test_opengl_agreement_materials_and_spotlight():
+  """Material colour/specular/emission, a geom rgba overriding its material, a material with alpha 0
+  (invisible) and a spotlight cone, against OpenGL."""
+  m = mujoco.MjModel.from_xml_string(MATERIAL_XML)
+  R.register_model(m)
+  mx = mjx.put_model(m)
+  ours = renderer(mx, H, W, **STD)(_data(m, m.qpos0), "c")
+  ref = gl_reference([dict(model=MATERIAL_XML, qpos=m.qpos0, camera="c", height=H, width=W)])[0]
+  _check_agreement(ours, ref, "material scene", rgb_tol=4.0)
+  assert m.geom("ghost").id not in ours["segmentation"]
+  red = ours["rgb"][ours["segmentation"] == m.geom("red").id].mean(0)
+  assert red[0] > 150 and red[1] < 100, red  # geom rgba wins over the (green) material colour
 
 
 def test_projected_pixel_of_known_point(own):
