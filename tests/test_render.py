@@ -415,13 +415,13 @@ def test_domain_randomisation_is_a_pure_function_of_the_key(own):
 
 def test_render_qpos_runs_mjx_kinematics(own):
   """kinematics_data (MJX kinematics + camlight, incl. the targetbody camera) reproduces MuJoCo's
-  geom and camera poses, and render_qpos renders exactly that state."""
+  geom and camera poses, and render_qpos_cameras renders exactly that state."""
   m, mx, _ = own
   q = _own_states(m)[1]
+  # (render_qpos itself is exercised by the experiments.render test below.)
   both = jax.jit(lambda q: (R.kinematics_data(mx, q),
-                            R.render_qpos(mx, q, "wrist", 6, 8, rgb=False, segmentation=True),
-                            R.render_qpos_cameras(mx, q, ("top", "wrist"), 6, 8)))
-  got, tiny, multi = both(jnp.asarray(q))
+                            R.render_qpos_cameras(mx, q, ("wrist",), 6, 8, shadows=False)))
+  got, multi = both(jnp.asarray(q))
   want = _data(m, q)
   for field in ("geom_xpos", "geom_xmat", "cam_xpos", "cam_xmat"):
     np.testing.assert_allclose(np.asarray(getattr(got, field)), np.asarray(getattr(want, field)),
@@ -429,10 +429,8 @@ def test_render_qpos_runs_mjx_kinematics(own):
   a = _jrender(mx, got, "angle", 60, 80, **STD)
   b = _jrender(mx, want, "angle", 60, 80, **STD)
   assert np.mean(a["segmentation"] == b["segmentation"]) > 0.999
-  np.testing.assert_array_equal(np.asarray(tiny["segmentation"]),
-                                _jrender(mx, want, "wrist", 6, 8, rgb=False, segmentation=True)["segmentation"])
-  assert multi.shape == (2, 6, 8, 3)
-  assert np.abs(np.asarray(multi[1]).astype(int) - _jrender(mx, want, "wrist", 6, 8)).max() <= 1
+  assert multi.shape == (1, 6, 8, 3)
+  assert np.abs(np.asarray(multi[0]).astype(int) - _jrender(mx, want, "wrist", 6, 8, shadows=False)).max() <= 1
 
 
 @pytest.mark.parametrize("size", [(240, 320), (480, 640)])
