@@ -274,13 +274,15 @@ def make_render_fn(mx: Any, cameras: Sequence[str], height: int,
                    width: int) -> Callable[[jax.Array], jax.Array]:
   """(B, nq) physics qpos -> (B, N_cam, H, W, 3) uint8 via envs_mjx.render.render_qpos."""
   from envs_mjx import render as render_lib  # pylint: disable=import-outside-toplevel
+  cameras = tuple(cameras)
+  multi = getattr(render_lib, 'render_qpos_cameras', None)  # one kinematics pass for all cameras
 
-  def render(physics_qpos):
-    per_cam = [jax.vmap(lambda q, c=cam: render_lib.render_qpos(mx, q, c, height, width))(physics_qpos)
-               for cam in cameras]
-    return jnp.stack(per_cam, axis=1)
+  def one(q):  # (nq,) -> (N_cam, H, W, 3)
+    if multi is not None and len(cameras) > 1:
+      return multi(mx, q, cameras, height, width)
+    return jnp.stack([render_lib.render_qpos(mx, q, c, height, width) for c in cameras])
 
-  return render
+  return jax.vmap(one)
 
 
 AUGMENTATIONS = ('none', 'crop_resize', 'brightness')

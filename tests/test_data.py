@@ -195,3 +195,23 @@ def test_augmentations():
     assert not np.allclose(y, x)
   with pytest.raises(ValueError, match='unknown augmentation'):
     data_lib.augment_images(x, jax.random.PRNGKey(1), 'flip')
+
+
+def test_make_render_fn_stacks_cameras_in_order(monkeypatch):
+  from envs_mjx import render as render_lib
+  cams = ('top', 'angle', 'left_wrist')
+  code = {c: i for i, c in enumerate(cams)}
+
+  def fake_one(mx, q, cam, h, w):  # image value = 10 * camera index + qpos[0]
+    return jnp.full((h, w, 3), 10 * code[cam], jnp.uint8) + q[0].astype(jnp.uint8)
+
+  monkeypatch.setattr(render_lib, 'render_qpos', fake_one)
+  monkeypatch.setattr(render_lib, 'render_qpos_cameras',
+                      lambda mx, q, cs, h, w: jnp.stack([fake_one(mx, q, c, h, w) for c in cs]))
+  q = jnp.array([[1.0, 0.0], [2.0, 0.0]])
+  for cameras in (cams, ('angle',)):
+    out = np.asarray(data_lib.make_render_fn(None, cameras, 4, 5)(q))
+    assert out.shape == (2, len(cameras), 4, 5, 3) and out.dtype == np.uint8
+    for b in range(2):
+      for n, cam in enumerate(cameras):
+        assert (out[b, n] == 10 * code[cam] + b + 1).all()
