@@ -490,7 +490,7 @@ def test_render_cli_writes_mp4_and_rejects_bad_input(own, tmp_path, monkeypatch)
   monkeypatch.setattr(scene_lib, "make_model", lambda task, control="joint": m)
   out = str(tmp_path / "ep.mp4")
   cli.main([f"--dataset={tmp_path}", "--episode=0", "--camera=top", f"--out={out}",
-            "--image_size=24x32", "--batch=2"])
+            "--image_size=24x32", "--batch=2", "--no_shadows"])
   frames = iio.imread(out)
   assert frames.shape == (3, 24, 32, 3)
   for bad, msg in ((["--episode=1"], "out of range"), (["--camera=nope"], "unknown camera"),
