@@ -34,6 +34,12 @@ FINGER_FRICTIONLOSS = 0.5  # original 30: kept the fingers from closing on the o
 FINGER_DAMPING = 10.0
 WELD_SOLREF = "0.01 1"
 WELD_SOLIMP = "0.9 0.95 0.001"  # original 0.25 0.25 0.001: a soft weld lagging centimetres behind
+# EE scene only: a weak spring (N m/rad) pulling forearm_roll to 0. Near wrist_angle = 0 the forearm-roll and
+# wrist-rotate axes align, and without it the weld lets both drift to +-pi (a flipped wrist past the joint
+# range), which the joint-space replay, clipped to the range, cannot follow (4 of 40 transfer demos failed
+# so, all with the cube near the right arm's base). Insertion never meets that pose and its pin contact is
+# sensitive to the spring's bias (8 of 40 failed with it), so it keeps none.
+EE_ROLL_STIFFNESS = {"transfer_cube": 2.0, "insertion": 0.0}
 # -------------------------------------------------------------------------------------------------------
 
 # (name, kp, force limit or None, frictionloss, range) per arm joint, from the original XML/actuators.
@@ -57,7 +63,7 @@ def _v(x) -> str:
   return " ".join(f"{float(v):.9g}" for v in x)
 
 
-def _arm_xml(side: str) -> str:
+def _arm_xml(side: str, control: str = "joint", task: str = "transfer_cube") -> str:
   """MJCF of one ViperX 300 arm with the original body tree; `side` is 'left' or 'right'."""
   p = f"vx300s_{side}"
   base = 'pos="-0.469 0.5 0"' if side == "left" else 'pos="0.469 0.5 0" euler="0 0 3.1416"'
@@ -65,7 +71,9 @@ def _arm_xml(side: str) -> str:
 
   def joint(n):
     rng, ax, fl = j[n]
-    return f'<joint name="{p}/{n}" axis="{_v(ax)}" range="{_v(rng)}" frictionloss="{fl}"/>'
+    k = EE_ROLL_STIFFNESS[task] if control == "ee" and n == "forearm_roll" else 0.0
+    spring = f' stiffness="{k}" springref="0"' if k else ""
+    return f'<joint name="{p}/{n}" axis="{_v(ax)}" range="{_v(rng)}" frictionloss="{fl}"{spring}/>'
 
   pad_y = PAD_INNER_OFFSET - PAD_HALF[1]  # pad centre, measured from the finger slide origin
   return f"""
@@ -232,8 +240,8 @@ def scene_xml(task: str, control: str = "joint") -> str:
     <camera name="front_close" pos="0 0.2 0.4" fovy="78" mode="targetbody" target="table_frame"/>
     <camera name="left_pillar" pos="-0.5 0.2 0.6" fovy="78" mode="targetbody" target="table_frame"/>
     <camera name="right_pillar" pos="0.5 0.2 0.6" fovy="78" mode="targetbody" target="table_frame"/>
-    {_arm_xml("left")}
-    {_arm_xml("right")}
+    {_arm_xml("left", control, task)}
+    {_arm_xml("right", control, task)}
     {objects}
     {_mocap_xml() if ee else ""}
   </worldbody>

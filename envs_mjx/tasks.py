@@ -84,8 +84,14 @@ def touching_native(task: str, m: mujoco.MjModel, d: mujoco.MjData) -> dict[str,
   return out
 
 
+def _xp(*values):
+  """numpy for numpy inputs (the C-engine mirror stays off the accelerator), jax.numpy otherwise."""
+  return np if all(isinstance(v, (np.ndarray, np.generic, bool)) for v in values) else jp
+
+
 def reward_stage(task: str, t: dict) -> jax.Array:
   """The original's reward stage 0..4 from the contact groups (works on numpy or jax booleans)."""
+  jp = _xp(*t.values())  # pylint: disable=redefined-outer-name
   if task == "transfer_cube":
     r = jp.where(t["right_cube"], 1, 0)
     r = jp.where(t["right_cube"] & ~t["cube_table"], 2, r)
@@ -108,14 +114,15 @@ def strict_step(task: str, t: dict, object_pos: jax.Array) -> jax.Array:
   insertion: the peg touches the pin.
   """
   if task == "transfer_cube":
-    return t["left_cube"] & ~t["right_cube"] & ~t["cube_table"] & (object_pos[..., 0, 2] > LIFT_HEIGHT)
+    lifted = object_pos[..., 0, 2] > LIFT_HEIGHT
+    return t["left_cube"] & ~t["right_cube"] & ~t["cube_table"] & lifted
   return t["peg_pin"]
 
 
 def strict_success(task: str, strict_flags: jax.Array) -> jax.Array:
   """Strict success of an episode from its per-step flags (..., T): the last window must all hold."""
   w = STRICT_WINDOW[task]
-  return jp.all(strict_flags[..., -w:], axis=-1)
+  return _xp(strict_flags).all(strict_flags[..., -w:], axis=-1)
 
 
 def sample_object_poses(task: str, rng: jax.Array) -> jax.Array:

@@ -21,6 +21,10 @@ import numpy as np
 PHYSICS_STEPS_PER_DEMO = None  # set in main from constants
 
 
+def _worker_init():
+  os.environ["JAX_PLATFORMS"] = "cpu"  # native workers never touch the accelerator
+
+
 def _native_worker(args):
   task, poses, ee_actions = args
   from envs_mjx import native, tasks  # pylint: disable=import-outside-toplevel
@@ -46,7 +50,7 @@ def _native_inputs(task, n, seed):
 def bench_native(task: str, n: int, procs: int, seed: int = 0) -> dict:
   inputs = _native_inputs(task, n, seed)
   ctx = mp.get_context("spawn")
-  with ctx.Pool(procs) as pool:
+  with ctx.Pool(procs, initializer=_worker_init) as pool:
     pool.map(_native_worker, inputs[:procs])  # warm up imports in every worker
     t0 = time.perf_counter()
     ok = pool.map(_native_worker, inputs)
