@@ -295,9 +295,12 @@ def _first_root(a, b, c, tmin, tmax):
   det = b * b - a * c
   ok = det >= 0
   sq = jnp.sqrt(jnp.maximum(det, 0.0))
-  inv = 1.0 / jnp.maximum(a, _EPS * _EPS)
-  r0 = (-b - sq) * inv
-  r1 = (-b + sq) * inv
+  # Cancellation-free form: qq = -(b + sign(b) sq); roots qq / a and c / qq (their product is c / a).
+  # Matters for shadow rays leaving a curved surface, whose small root would otherwise be noise.
+  qq = _nonzero(-(b + jnp.where(b >= 0, sq, -sq)))
+  ra = qq / jnp.maximum(a, _EPS * _EPS)
+  rb = c / qq
+  r0, r1 = jnp.minimum(ra, rb), jnp.maximum(ra, rb)
   r0 = jnp.where(ok & (r0 >= tmin) & (r0 <= tmax), r0, _INF)
   r1 = jnp.where(ok & (r1 >= tmin) & (r1 <= tmax), r1, _INF)
   return r0, r1
