@@ -525,7 +525,8 @@ def _intersect(fr, segs, o, d, tmin, tmax, any_hit=False, geom_loop="vectorized"
   """Closest hit of rays o + t d against all visible geoms, in structure-of-arrays form.
 
   o: 3-tuple of world origin components, each a scalar (shared camera origin) or (P,); d: 3-tuple of
-  (P,) direction components; tmin/tmax: scalars or (P,). geom_loop 'vectorized': all geoms of one
+  direction components, each (P,) or a scalar (shared direction: directional-light shadow rays);
+  tmin/tmax: scalars or (P,). geom_loop 'vectorized': all geoms of one
   primitive type at once as (P, n_type) arrays reduced with one min/argmin; 'unrolled': a Python
   loop over geoms on (P,) arrays with a running minimum (smaller working set, larger program).
   Returns (t (P,), index into the visible-geom list (P,) int32) or, with any_hit, a bool (P,)
@@ -534,7 +535,8 @@ def _intersect(fr, segs, o, d, tmin, tmax, any_hit=False, geom_loop="vectorized"
   if geom_loop not in ("vectorized", "unrolled"):
     raise ValueError(f"render: geom_loop must be 'vectorized' or 'unrolled', got {geom_loop!r}")
   tmin, tmax = jnp.asarray(tmin), jnp.asarray(tmax)
-  n_rays = d[0].shape[0]
+  shapes = [jnp.shape(v) for v in (*o, *d)]
+  n_rays = max((sh[0] for sh in shapes if len(sh)), default=1)
   best_t = jnp.full((n_rays,), _INF)
   best_i = jnp.full((n_rays,), -1, jnp.int32)
   if geom_loop == "unrolled":
@@ -556,7 +558,7 @@ def _intersect(fr, segs, o, d, tmin, tmax, any_hit=False, geom_loop="vectorized"
   col = lambda v: v[:, None] if v.ndim == 1 else v
   tmin, tmax = col(tmin), col(tmax)
   o = tuple(col(jnp.asarray(v)) for v in o)  # scalars stay scalars, (P,) -> (P, 1)
-  d = tuple(v[:, None] for v in d)  # (P, 1)
+  d = tuple(col(jnp.asarray(v)) for v in d)  # (P, 1), or scalars for a shared (light) direction
   for t_, a, b in segs:
     R, x, sz = fr["xmat"][a:b], fr["xpos"][a:b], fr["size"][a:b]  # (Gt, 3, 3), (Gt, 3), (Gt, 3)
     # Elementwise (no dot_general) so XLA can fuse the transform into the intersection and the min;
@@ -669,7 +671,7 @@ def _render_block(fr, st, idx, height, width, want_rgb, shadows, geom_loop):
     ltype = st.light_types[l]  # static when the model is concrete, else None (decided in-graph)
     ldir = tuple(fr["ldir"][l, j] for j in range(3))
     if ltype == _LIGHT_DIRECTIONAL:
-      L = tuple(jnp.broadcast_to(-v, ts.shape) for v in ldir)
+      L = tuple(-v for v in ldir)  # one direction for all pixels: transformed once per geom
       atten = fr["lact"][l]
       tmax = fr["zfar"]
     else:
