@@ -2,12 +2,7 @@
 
 from __future__ import annotations
 
-import os
-
 import pytest
-
-# Keep XLA from grabbing every core of the 2-core CI machine in ways that starve the other test process.
-os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=1")
 
 N_DEMOS = 64  # the demo count for the scripted success check
 
