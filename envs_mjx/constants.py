@@ -69,3 +69,14 @@ def check_cameras(cameras) -> tuple[str, ...]:
   if bad:
     raise ValueError(f"unknown camera(s) {', '.join(map(repr, bad))}: choose from {', '.join(CAMERA_NAMES)}")
   return cameras
+
+
+def parse_image_size(text: str) -> tuple[int, int]:
+  """'240x320' -> (240, 320), height x width; a clear ValueError for anything else."""
+  try:
+    h, w = (int(v) for v in str(text).lower().split("x"))
+  except ValueError:
+    raise ValueError(f"bad image size {text!r}: write HEIGHTxWIDTH, e.g. 240x320") from None
+  if h <= 0 or w <= 0:
+    raise ValueError(f"bad image size {text!r}: height and width must be positive")
+  return h, w

@@ -23,8 +23,8 @@ import numpy as np  # noqa: E402
 
 
 def _sizes(text: str) -> list[tuple[int, int]]:
-  from experiments.render import parse_size  # pylint: disable=import-outside-toplevel
-  return [parse_size(s) for s in text.split(",") if s]
+  from envs_mjx.constants import parse_image_size  # pylint: disable=import-outside-toplevel
+  return [parse_image_size(s) for s in text.split(",") if s]
 
 
 def _ints(text: str) -> list[int]:

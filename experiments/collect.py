@@ -35,16 +35,6 @@ flags.DEFINE_bool("overwrite", False, "replace an existing dataset or unrelated 
 flags.DEFINE_integer("max_batches", 0, "give up after this many batches (0: enough for a 50 % pass rate)")
 
 
-def parse_image_size(text: str) -> tuple[int, int]:
-  try:
-    h, w = (int(v) for v in text.lower().split("x"))
-  except ValueError:
-    raise ValueError(f"--image_size must look like 480x640, got {text!r}") from None
-  if h <= 0 or w <= 0:
-    raise ValueError(f"--image_size must be positive, got {text!r}")
-  return h, w
-
-
 def _save_atomic(path: str, **arrays) -> None:
   tmp = path + ".tmp.npz"
   np.savez(tmp, **arrays)
@@ -174,7 +164,7 @@ def main(argv) -> None:
   try:
     run(FLAGS.task, FLAGS.num_envs, FLAGS.num_episodes, FLAGS.out or os.path.join("data", FLAGS.task),
         seed=FLAGS.seed, noise=FLAGS.noise, cameras=c.check_cameras(FLAGS.cameras) if FLAGS.cameras else (),
-        image_size=parse_image_size(FLAGS.image_size), overwrite=FLAGS.overwrite, max_batches=FLAGS.max_batches)
+        image_size=c.parse_image_size(FLAGS.image_size), overwrite=FLAGS.overwrite, max_batches=FLAGS.max_batches)
   except KeyboardInterrupt:
     sys.exit(130)
   except (ValueError, FileExistsError, FileNotFoundError, RuntimeError) as e:

@@ -16,16 +16,7 @@ import time
 
 import numpy as np
 
-
-def parse_size(text: str) -> tuple[int, int]:
-  """'240x320' -> (240, 320) (height x width)."""
-  try:
-    h, w = (int(x) for x in text.lower().split("x"))
-  except ValueError:
-    raise ValueError(f"bad image size {text!r}: write HEIGHTxWIDTH, e.g. 240x320") from None
-  if h <= 0 or w <= 0:
-    raise ValueError(f"bad image size {text!r}: height and width must be positive")
-  return h, w
+from envs_mjx.constants import parse_image_size
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -46,7 +37,7 @@ def _parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> str:
   args = _parser().parse_args(argv)
   try:
-    height, width = parse_size(args.image_size)
+    height, width = parse_image_size(args.image_size)
     if args.stride < 1 or args.batch < 1 or args.fps <= 0:
       raise ValueError("--stride and --batch must be >= 1 and --fps > 0")
     if not args.out.lower().endswith(".mp4"):

@@ -147,7 +147,7 @@ def test_non_empty_output_folder_is_refused(tmp_path, fake_physics):
     (["--num_envs=0"], "must be positive"),
     (["--num_episodes=-3"], "must be positive"),
     (["--cameras=top,fisheye"], "unknown camera"),
-    (["--image_size=big"], "image_size"),
+    (["--image_size=big"], "bad image size"),
 ])
 def test_command_line_rejects_bad_input(tmp_path, args, message):
   r = subprocess.run([sys.executable, "-m", "experiments.collect", f"--out={tmp_path}/o", *args],
