@@ -306,7 +306,7 @@ def _run_cli(argv):
 
 
 @pytest.mark.slow
-def test_cli_end_to_end_and_rerun_continues(tmp_path):
+def test_cli_end_to_end_and_rerun_continues(tmp_path, capsys):
   """python -m experiments.train on a dataset written by envs_mjx.dataset (stand-in model)."""
   from envs_mjx import dataset as ds_lib
   ds_dir = str(tmp_path / 'ds')
@@ -332,9 +332,18 @@ def test_cli_end_to_end_and_rerun_continues(tmp_path):
   assert os.path.getsize(os.path.join(wd, 'loss_curves.png')) > 1000
   assert any(n.startswith('events.out.tfevents') for n in os.listdir(os.path.join(wd, 'tb')))
   assert json.load(open(os.path.join(wd, 'config.json')))['model']['hidden_dim'] == 16
-  # a workdir trained with another config: exit code 2 and a message saying what to do
-  r3 = _run_cli(common + ['--config.num_steps=6', '--config.model.hidden_dim=8'])
-  assert r3.returncode == 2 and 'different config' in r3.stderr and 'new --workdir' in r3.stderr
+  # bad input through the CLI (in-process, no overrides needed): exit code 2 and what to do
+  from absl import flags
+  from experiments import train as cli
+  try:
+    flags.FLAGS(['experiments.train', f'--dataset={tmp_path / "missing"}', f'--workdir={wd}',
+                 f'--config={cfg}'])
+    with pytest.raises(SystemExit) as exit_info:
+      cli.main(['experiments.train'])
+    assert exit_info.value.code == 2
+    assert 'does not exist' in capsys.readouterr().err
+  finally:
+    flags.FLAGS.unparse_flags()
 
 
 @pytest.mark.slow
