@@ -1,4 +1,5 @@
-"""Small CPU preset: learns the scripted demos' coarse motion within minutes on 2 cores.
+"""Small CPU preset: 300 steps take ~5 min on 2 idle cores (18 min on the shared, loaded box); on 10
+scripted transfer_cube demos validation L1 falls 0.47 -> 0.16, below holding the current pose (0.195).
 
 Same model family and pipeline as paper.py, shrunk: hidden 64, 2 encoder layers, 1 decoder
 layer, 1 CVAE layer, chunk 20, one 64x80 top camera (ResNet-18 still, stride 32 -> 2x3 tokens),
