@@ -1,4 +1,4 @@
-"""Small CPU preset: 300 steps take ~5 min on 2 idle cores (18 min on the shared, loaded box); on 10
+"""Small CPU preset: 300 steps ran in 18 min on the shared, loaded 2-core box (~1 step/s at lighter load); on 10
 scripted transfer_cube demos validation L1 falls 0.47 -> 0.16, below holding the current pose (0.195).
 
 Same model family and pipeline as paper.py, shrunk: hidden 64, 2 encoder layers, 1 decoder
