@@ -189,9 +189,12 @@ def main(argv: Sequence[str]) -> None:
     rows = []
     base = None
     for n in _ints(args.eval_envs):
-      res = evaluate.evaluate(env, pol.act, pol.params, chunk_size=cfg.chunk_size, num_envs=n,
-                              episode_len=args.eval_episode_len, group_size=min(args.group_size, n),
-                              cameras=pol.cameras, image_size=(h, w), temporal_agg=True, record=False)
+      kw = dict(chunk_size=cfg.chunk_size, num_envs=n, episode_len=args.eval_episode_len,
+                group_size=min(args.group_size, n), cameras=pol.cameras, image_size=(h, w),
+                temporal_agg=True, record=False)
+      first = evaluate.evaluate(env, pol.act, pol.params, **kw)  # compiles; first run warms up
+      res = evaluate.evaluate(env, pol.act, pol.params, seed=1, **kw)  # cached executable, timed
+      res.compile_s = first.compile_s
       sps = res.env_steps_per_s
       base = sps if base is None else base
       rows.append({'num_envs': n, 'env_steps_per_s': sps, 'compile_s': res.compile_s,

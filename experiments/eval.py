@@ -96,7 +96,6 @@ def render_frames(mx, physics_qpos: np.ndarray, camera: str, height: int, width:
                   block: int = 50) -> np.ndarray:
   """Frames (T, H, W, 3) uint8 of one rollout from its physics qpos (T, nq), ``block`` at a time."""
   import jax  # pylint: disable=import-outside-toplevel
-  from envs_mjx import render as render_lib  # pylint: disable=import-outside-toplevel
   t_len = physics_qpos.shape[0]
   block = max(1, min(block, t_len))
   fn = _frame_fn(mx, camera, height, width)
