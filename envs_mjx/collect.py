@@ -59,6 +59,13 @@ def _episode(task: str, rng: jax.Array, noise_scale: float, episode_len: int) ->
       ee_tool=ee_tool, replay_tool=rec["tool"])
 
 
+# On the CPU backend (jaxlib 0.10.2) the 64-env insertion program deadlocks inside XLA:CPU's runtime after
+# compiling (no thread makes progress; reproduced 4 times, with and without XNNPACK or multi-threaded
+# Eigen), while 8-env programs run. Large CPU batches are therefore run as consecutive 8-env chunks of
+# one compiled program; results are identical per env (vmap is independent across envs).
+CPU_MAX_BATCH = 8
+
+
 @functools.lru_cache(maxsize=None)
 def _batched(task: str, noise_scale: float, episode_len: int) -> Callable:
   registry.make(task, "ee"), registry.make(task, "joint")  # compile the models before tracing
@@ -87,8 +94,15 @@ def collect_batch(task: str, keys: jax.Array, *, noise_scale: float = 0.0,
       raise ValueError(f"batch {keys.shape[0]} does not split evenly over {devices} devices")
     mesh = jax.sharding.Mesh(np.array(avail[:devices]), ("data",))
     keys = jax.device_put(keys, jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("data")))
-  out = _batched(task, float(noise_scale), int(episode_len))(keys)
-  return jax.tree_util.tree_map(np.asarray, out)
+  fn = _batched(task, float(noise_scale), int(episode_len))
+  n = keys.shape[0]
+  if devices == 1 and jax.default_backend() == "cpu" and n > CPU_MAX_BATCH:
+    pad = (-n) % CPU_MAX_BATCH
+    padded = jp.concatenate([keys, jp.repeat(keys[-1:], pad, axis=0)]) if pad else keys
+    chunks = [jax.tree_util.tree_map(np.asarray, fn(padded[i:i + CPU_MAX_BATCH]))
+              for i in range(0, n + pad, CPU_MAX_BATCH)]
+    return jax.tree_util.tree_map(lambda *xs: np.concatenate(xs)[:n], *chunks)
+  return jax.tree_util.tree_map(np.asarray, fn(keys))
 
 
 def collect(task: str, rng_seed: int, num_envs: int, *, noise_scale: float = 0.0,

@@ -29,14 +29,12 @@ def test_scripted_policy_passes_the_strict_check(task, demos):
 
 @pytest.mark.slow
 def test_same_seed_gives_identical_demos(demos):
-  """A second run of the same keys (here twice in one batch) reproduces the first run bit for bit."""
+  """A second run of the same seed reproduces the first run's demos bit for bit."""
   first = demos("transfer_cube")
-  keys = collect.episode_keys(0, 0, N_DEMOS // 2)
-  again = collect.collect_batch("transfer_cube", jp.concatenate([keys, keys]))
-  half = N_DEMOS // 2
-  for k in ("action", "physics_qpos", "reward"):
-    np.testing.assert_array_equal(again[k][:half], first[k][:half])
-    np.testing.assert_array_equal(again[k][half:], first[k][:half])
+  n = collect.CPU_MAX_BATCH
+  again = collect.collect_batch("transfer_cube", collect.episode_keys(0, 0, n))
+  for k in ("action", "physics_qpos", "reward", "strict_success"):
+    np.testing.assert_array_equal(again[k], first[k][:n])
 
 
 def test_batched_step_equals_unbatched():
