@@ -376,7 +376,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, dataset_dir: str, work
     bar = tqdm.tqdm(total=config.num_steps, initial=start_step, dynamic_ncols=True, unit='step')
 
   last_val: dict[str, float] = {}
-  meta = {'norm_stats': loaded.stats.to_dict(), 'config': config_json,
+  meta = {'norm_stats': loaded.stats.to_dict(), 'config': config_json, 'task': loaded.task,
           'train_episodes': loaded.train_ids.tolist(), 'val_episodes': loaded.val_ids.tolist()}
   acc: dict[str, float] = {}
   acc_dev, n_acc = None, 0  # on-device running sums over the logging window (no host sync)
