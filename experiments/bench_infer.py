@@ -23,6 +23,8 @@ from typing import Sequence
 
 import numpy as np
 
+from envs_mjx.constants import parse_image_size
+
 
 def _parser() -> argparse.ArgumentParser:
   p = argparse.ArgumentParser(prog='python -m experiments.bench infer', description=__doc__.split('\n\n')[0])
@@ -51,14 +53,6 @@ def _ints(s: str) -> list[int]:
   if not out or min(out) < 1:
     raise ValueError(f'expected a comma list of positive integers, got {s!r}.')
   return out
-
-
-def _size(s: str) -> tuple[int, int]:
-  try:
-    h, w = (int(x) for x in s.lower().split('x'))
-  except ValueError:
-    raise ValueError(f'--image_size must look like 480x640, got {s!r}.') from None
-  return h, w
 
 
 def _model_config(args):
@@ -154,7 +148,7 @@ def main(argv: Sequence[str]) -> None:
   bad = skip - {'latency', 'ensemble', 'eval'}
   if bad:
     raise ValueError(f'--skip takes latency, ensemble, eval; got {sorted(bad)}.')
-  h, w = _size(args.image_size)
+  h, w = parse_image_size(args.image_size)
   cfg = _model_config(args)
   out = {'device': jax.devices()[0].device_kind, 'config': {k: v for k, v in vars(args).items()}}
   print(f'bench infer on {out["device"]}: hidden {cfg.hidden_dim}, ff {cfg.dim_feedforward}, enc '

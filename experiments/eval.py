@@ -20,6 +20,8 @@ from typing import Sequence
 
 import numpy as np
 
+from envs_mjx.constants import parse_image_size
+
 
 def _parser() -> argparse.ArgumentParser:
   p = argparse.ArgumentParser(prog='python -m experiments.eval', description=__doc__.split('\n\n')[0])
@@ -52,10 +54,7 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def _parse_size(s: str) -> tuple[int, int]:
-  try:
-    h, w = (int(x) for x in s.lower().split('x'))
-  except ValueError:
-    raise ValueError(f'--video_size must look like 240x320, got {s!r}.') from None
+  h, w = parse_image_size(s)
   if h < 8 or w < 8 or h % 2 or w % 2:
     raise ValueError(f'--video_size needs even sides >= 8 (mp4/yuv420p), got {s!r}.')
   return h, w
