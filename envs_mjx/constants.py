@@ -21,6 +21,9 @@ ARM_JOINTS = ("waist", "shoulder", "elbow", "forearm_roll", "wrist_angle", "wris
 # The 14-dim qpos/action layout: per arm 6 joints then the normalised gripper; left arm first.
 JOINT_NAMES = tuple(f"{arm}_{j}" for arm in ARMS for j in ARM_JOINTS + ("gripper",))
 STATE_DIM = 14
+# Physics qpos/qvel entries behind the 14-dim state: per arm 6 joints and the +x finger slide (the -x
+# slide mirrors it), left arm first.
+STATE_QPOS_INDEX = (0, 1, 2, 3, 4, 5, 6, 8, 9, 10, 11, 12, 13, 14)
 
 # Start pose of one arm: 6 joints and the two finger slides (+x / -x finger).
 START_ARM_POSE = np.array([0.0, -0.96, 1.16, 0.0, -0.3, 0.0, 0.02239, -0.02239], np.float32)

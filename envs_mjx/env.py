@@ -23,10 +23,7 @@ from envs_mjx import scene
 from envs_mjx import scripted
 from envs_mjx import tasks
 
-# qpos/qvel indices of the 6 arm joints and the +x finger slide, per arm, in the physics state.
-_ARM_QADR = (np.arange(0, 6), np.arange(8, 14))
-_FINGER_QADR = (6, 14)
-_QPOS14 = np.array([0, 1, 2, 3, 4, 5, 6, 8, 9, 10, 11, 12, 13, 14])
+_QPOS14 = np.array(c.STATE_QPOS_INDEX)
 
 
 def default_config() -> ml_collections.ConfigDict:

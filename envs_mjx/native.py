@@ -14,7 +14,7 @@ from envs_mjx import scene
 from envs_mjx import scripted
 from envs_mjx import tasks
 
-_QPOS14 = np.array([0, 1, 2, 3, 4, 5, 6, 8, 9, 10, 11, 12, 13, 14])
+_QPOS14 = np.array(c.STATE_QPOS_INDEX)
 
 
 def observe_qpos(d: mujoco.MjData) -> np.ndarray:
