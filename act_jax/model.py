@@ -23,6 +23,7 @@ backbone is built and shared by all cameras (the original indexes ``backbones[0]
 
 from __future__ import annotations
 
+import contextlib
 from typing import Any
 
 import flax.linen as nn
@@ -43,6 +44,15 @@ BACKBONE_STRIDE = 32
 _DTYPES = {'float32': jnp.float32, 'bfloat16': jnp.bfloat16}
 
 
+MATMUL_PRECISIONS = ('default', 'tensorfloat32', 'float32')
+
+
+def precision_scope(config: ml_collections.ConfigDict):
+    """Context manager applying config.matmul_precision to everything traced inside it."""
+    p = config.get('matmul_precision', 'default')
+    return contextlib.nullcontext() if p == 'default' else jax.default_matmul_precision(p)
+
+
 def default_config() -> ml_collections.ConfigDict:
     """The paper's ACT sizes (sim tasks, one 'top' camera)."""
     c = ml_collections.ConfigDict()
@@ -60,6 +70,10 @@ def default_config() -> ml_collections.ConfigDict:
     c.camera_names = ('top',)
     c.use_cvae = True
     c.dtype = 'float32'  # compute dtype, 'float32' or 'bfloat16'; parameters are always float32
+    # Arithmetic of float32 convolutions and matmuls on GPUs with tensor cores (no effect on CPU or in
+    # bfloat16): 'tensorfloat32' is what the original's PyTorch does for its convolutions by default
+    # (torch.backends.cudnn.allow_tf32 = True); 'float32' forces full precision; 'default' leaves XLA's.
+    c.matmul_precision = 'tensorfloat32'
     c.kl_weight = 10.0
     return c
 
@@ -82,6 +96,9 @@ def validate_config(config: ml_collections.ConfigDict) -> None:
         raise ValueError(f'config.dropout must be in [0, 1), got {config.dropout}.')
     if len(tuple(config.camera_names)) < 1:
         raise ValueError('config.camera_names is empty: ACT needs at least one camera.')
+    if config.get('matmul_precision', 'default') not in MATMUL_PRECISIONS:
+        raise ValueError(f'config.matmul_precision must be one of {MATMUL_PRECISIONS}, '
+                         f'got {config.matmul_precision!r}.')
     if config.dtype not in _DTYPES:
         raise ValueError(f'config.dtype must be one of {sorted(_DTYPES)}, got {config.dtype!r}.')
 

@@ -73,7 +73,8 @@ def _cached_act_fn(model_config_json: str, bf16: bool) -> ActFn:
     if images.dtype == jnp.uint8:
       images = images.astype(jnp.float32) / 255.0  # (B, N_cam, H, W, 3) in [0, 1]
     # Inference: no target actions -> no CVAE encoder, style latent z = 0; train=False -> no dropout.
-    a_hat, _ = net.apply(params['model'], qpos, images.astype(jnp.float32), None, None, train=False)
+    with model_lib.precision_scope(cfg):
+      a_hat, _ = net.apply(params['model'], qpos, images.astype(jnp.float32), None, None, train=False)
     return a_hat.astype(jnp.float32) * norm['action_std'] + norm['action_mean']  # (B, K, 14)
 
   return jax.jit(act)

@@ -30,6 +30,7 @@ import optax
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
 from act_jax import data as data_lib
+from act_jax import model as model_lib
 
 # rng stream tags (fold_in constants), fixed so that a resumed run replays the same stream
 _SAMPLE, _DROPOUT, _LATENT, _AUGMENT, _VAL = 0, 1, 2, 3, 4
@@ -61,7 +62,6 @@ class TrainState:
 
 
 def default_model(config: ml_collections.ConfigDict):
-  from act_jax import model as model_lib  # pylint: disable=import-outside-toplevel
   return model_lib.ACT(config.model)
 
 
@@ -165,8 +165,9 @@ def _forward_loss(config, apply_fn, loss_fn, variables, batch, images_u8, rngs, 
   aug_rng = rngs.pop('augment', None)
   if train and images_u8 is not None and config.data.augmentation != 'none':
     images = data_lib.augment_images(images, aug_rng, config.data.augmentation)
-  a_hat, (mu, logvar) = apply_fn(variables, batch['qpos'], images, batch['actions'], batch['is_pad'],
-                                 train=train, rngs=rngs)
+  with model_lib.precision_scope(config.model):
+    a_hat, (mu, logvar) = apply_fn(variables, batch['qpos'], images, batch['actions'], batch['is_pad'],
+                                   train=train, rngs=rngs)
   a_hat = a_hat.astype(jnp.float32)
   if mu is not None:
     mu, logvar = mu.astype(jnp.float32), logvar.astype(jnp.float32)
@@ -311,13 +312,24 @@ def evaluate(eval_step, state, val_data, config, rng) -> dict[str, float]:
 
 def train_and_evaluate(config: ml_collections.ConfigDict, dataset_dir: str, workdir: str, *,
                        model=None, loss_fn: Callable | None = None, dataset: Any = None,
-                       render_fn: Callable | None = None, progress: bool = True) -> dict:
-  """Trains (or resumes) in `workdir`; returns the final metrics summary."""
+                       render_fn: Callable | None = None, progress: bool = True,
+                       max_steps: int | None = None, time_limit_s: float | None = None) -> dict:
+  """Trains (or resumes) in `workdir`; returns the final metrics summary.
+
+  `max_steps` / `time_limit_s` end this call early (for wall-clock-limited jobs): the latest checkpoint
+  is saved where it stops, so rerunning continues. `config.early_stop_patience` > 0 ends training
+  for good once that many validations in a row did not improve the best validation loss (the best
+  checkpoint is kept). The summary's `complete` says whether training is finished.
+  """
   from act_jax import checkpoint as ckpt_lib  # pylint: disable=import-outside-toplevel
   from act_jax import metrics_io  # pylint: disable=import-outside-toplevel
 
   if config.num_steps <= 0:
     raise ValueError(f'num_steps must be positive, got {config.num_steps}.')
+  if max_steps is not None and max_steps <= 0:
+    raise ValueError(f'max_steps must be positive, got {max_steps}.')
+  t_call = time.time()
+  patience = int(config.get('early_stop_patience', 0))
   cams = tuple(config.model.camera_names)
   loaded = data_lib.load_training_data(
       dataset_dir, cameras=cams, image_size=(config.data.image_height, config.data.image_width),
@@ -337,9 +349,11 @@ def train_and_evaluate(config: ml_collections.ConfigDict, dataset_dir: str, work
   state = create_train_state(config, jax.random.fold_in(rng, 100), model)
   restored = ckpt.restore_latest(state)
   best_val = math.inf
+  stale = 0  # validations in a row without a new best (early stopping)
   if restored is not None:
     state, meta = restored
     best_val = float(meta.get('best_val_loss', math.inf))
+    stale = int(meta.get('stale_validations', 0))
     saved_stats = data_lib.NormStats.from_dict(meta['norm_stats'])
     if not all(np.allclose(getattr(saved_stats, f), getattr(loaded.stats, f), atol=1e-6)
                for f in ('qpos_mean', 'qpos_std', 'action_mean', 'action_std')):
@@ -381,7 +395,12 @@ def train_and_evaluate(config: ml_collections.ConfigDict, dataset_dir: str, work
   acc: dict[str, float] = {}
   acc_dev, n_acc = None, 0  # on-device running sums over the logging window (no host sync)
   t_last = time.time()
-  for step in range(start_step, config.num_steps):
+  early_stopped = stale >= patience > 0
+  end_step = start_step if early_stopped else config.num_steps
+  if max_steps is not None:
+    end_step = min(end_step, start_step + max_steps)
+  saved_at = start_step
+  for step in range(start_step, end_step):
     state, metrics = train_step(state, train_data, rng)
     acc_dev = metrics if acc_dev is None else jax.tree.map(jnp.add, acc_dev, metrics)
     n_acc += 1
@@ -405,21 +424,38 @@ def train_and_evaluate(config: ml_collections.ConfigDict, dataset_dir: str, work
       improved = last_val['loss'] < best_val
       if improved:
         best_val = last_val['loss']
-      meta_now = dict(meta, step=done, val_loss=last_val['loss'], best_val_loss=best_val)
+      stale = 0 if improved else stale + 1
+      early_stopped = stale >= patience > 0
+      meta_now = dict(meta, step=done, val_loss=last_val['loss'], best_val_loss=best_val,
+                      stale_validations=stale)
       if improved:
         ckpt.save_best(done, state, meta_now)
-      if done % config.checkpoint_every == 0 or done == config.num_steps:
+      if done % config.checkpoint_every == 0 or done == config.num_steps or early_stopped:
         ckpt.save_latest(done, state, meta_now)
+        saved_at = done
     elif done % config.checkpoint_every == 0:
-      ckpt.save_latest(done, state, dict(meta, step=done, best_val_loss=best_val))
+      ckpt.save_latest(done, state, dict(meta, step=done, best_val_loss=best_val, stale_validations=stale))
+      saved_at = done
     if bar is not None:
       bar.update(1)
+    if early_stopped:
+      if jax.process_index() == 0:
+        print(f'early stop at step {done}: {stale} validations without improvement '
+              f'(best validation loss {best_val:.5f})', flush=True)
+      break
+    if time_limit_s is not None and time.time() - t_call > time_limit_s:
+      break
+  done = int(state.step)
+  if done > saved_at and done < config.num_steps and not early_stopped:
+    # Stopped by max_steps / time_limit_s between checkpoints: save so that a rerun continues here.
+    ckpt.save_latest(done, state, dict(meta, step=done, best_val_loss=best_val, stale_validations=stale))
   if bar is not None:
     bar.close()
   ckpt.wait()
   writer.close()
-  summary = {'final_step': int(state.step), 'best_val_loss': best_val,
-             'last_val': last_val, 'last_train': acc}
+  summary = {'final_step': done, 'best_val_loss': best_val, 'last_val': last_val, 'last_train': acc,
+             'complete': done >= config.num_steps or early_stopped, 'early_stopped': early_stopped,
+             'steps_this_call': done - start_step, 'call_s': time.time() - t_call}
   if jax.process_index() == 0:
     metrics_io.plot_curves(os.path.join(workdir, 'metrics.jsonl'),
                            os.path.join(workdir, 'loss_curves.png'))

@@ -8,11 +8,12 @@ data (physics qpos of the task scene, rendered in-graph like a real run):
   full   the train step as used in training: sample + render + forward/backward + AdamW;
   model  the same step on a pre-rendered batch (no sampling or rendering);
   render sample + render only.
-Model FLOPs come from XLA's cost analysis of the compiled `model` step (forward, backward
-and optimiser). MFU = model FLOPs / full step time / peak FLOP/s of the device from the
-table below (dense, no sparsity): bf16 rows use the tensor-core bf16 peak; float32 rows use
-the plain (non-tensor-core) fp32 peak, since XLA runs f32 matmuls at full f32 precision by
-default. Batches run in increasing order; the first that does not fit in memory ends the
+Model FLOPs are the matmul + convolution FLOPs of the step's jaxpr (forward, backward; counted
+from the shapes, see `jaxpr_flops`); XLA's own cost analysis of the compiled step is printed beside
+them (on GPU it can leave out library calls such as cuDNN convolutions). MFU = model FLOPs / step
+time / dense peak of the row's arithmetic: bf16 tensor cores for bfloat16, TF32 tensor cores for
+float32 (the paper config's `matmul_precision='tensorfloat32'`), plain fp32 for float32-full.
+Batches run in increasing order; the first that does not fit in memory ends the
 list for that dtype ("largest batch that fits" is the last one printed). Ratios are
 against the first (dtype, batch) of the run.
 """
@@ -23,22 +24,24 @@ import argparse
 import os
 import time
 
-# peak dense FLOP/s by device kind (substring match, first hit wins): (bf16, fp32)
+# peak dense FLOP/s by device kind (substring match, first hit wins): (bf16, tf32, fp32)
 PEAK_FLOPS = (
-    ('H100', (989e12, 67e12)),  # H100 SXM: 989 TFLOP/s bf16 dense, 67 TFLOP/s fp32 (494 with TF32)
-    ('H200', (989e12, 67e12)),  # same GH100 compute as H100 SXM
-    ('A100', (312e12, 19.5e12)),
-    ('V100', (125e12, 15.7e12)),
-    ('L4', (121e12, 30.3e12)),
+    ('H100', (989e12, 494e12, 67e12)),  # H100 SXM, dense (no sparsity)
+    ('H200', (989e12, 494e12, 67e12)),  # same GH100 compute as H100 SXM
+    ('A100', (312e12, 156e12, 19.5e12)),
+    ('V100', (125e12, 15.7e12, 15.7e12)),
+    ('L4', (121e12, 60e12, 30.3e12)),
 )
+# --dtypes names -> float32 matmul/conv arithmetic (config.model.matmul_precision)
+FP32_PRECISION = {'float32': 'tensorfloat32', 'float32-full': 'float32'}
 
 
 def peak_flops(device_kind: str, dtype: str, override_tflops: float | None) -> float | None:
   if override_tflops:
     return override_tflops * 1e12
-  for key, (bf16, fp32) in PEAK_FLOPS:
+  for key, (bf16, tf32, fp32) in PEAK_FLOPS:
     if key.lower() in device_kind.lower():
-      return bf16 if dtype == 'bfloat16' else fp32
+      return {'bfloat16': bf16, 'float32': tf32}.get(dtype, fp32)
   return None  # unknown device (e.g. CPU): MFU not reported unless --peak_tflops is given
 
 
@@ -76,7 +79,46 @@ def _flops(compiled) -> float | None:
   return float(f) if f and f > 0 else None
 
 
-def bench_one(config, batch: int, dtype: str, steps: int, mx_render, nq: int, qpos0):
+def _eqn_flops(eqn) -> float:
+  """2 x multiply-adds of one dot_general / conv_general_dilated equation (0 for anything else)."""
+  import numpy as np  # pylint: disable=import-outside-toplevel
+  name = eqn.primitive.name
+  if name == 'dot_general':
+    (lc, _), (lb, _) = eqn.params['dimension_numbers']
+    lhs = eqn.invars[0].aval.shape
+    contract = int(np.prod([lhs[d] for d in lc])) if lc else 1
+    out = int(np.prod(eqn.outvars[0].aval.shape))
+    return 2.0 * out * contract
+  if name == 'conv_general_dilated':
+    rhs = eqn.invars[1].aval.shape
+    dn = eqn.params['dimension_numbers']
+    out_feat = rhs[dn.rhs_spec[0]]
+    per_out = int(np.prod(rhs)) // out_feat  # kernel window x input features / groups
+    # a strided conv's input gradient dilates its input with zeros: only 1 / prod(dilation) of the
+    # window's products touch real entries
+    dil = float(np.prod(eqn.params.get('lhs_dilation') or (1,)))
+    return 2.0 * int(np.prod(eqn.outvars[0].aval.shape)) * per_out / dil
+  return 0.0
+
+
+def jaxpr_flops(jaxpr) -> float:
+  """Matmul + convolution FLOPs of a (closed) jaxpr, recursing into sub-jaxprs (scan bodies times
+  their length)."""
+  from jax.extend import core as jax_core  # pylint: disable=import-outside-toplevel
+  total = 0.0
+  for eqn in getattr(jaxpr, 'jaxpr', jaxpr).eqns:
+    total += _eqn_flops(eqn)
+    mult = eqn.params.get('length', 1) if eqn.primitive.name == 'scan' else 1
+    for v in eqn.params.values():
+      subs = v if isinstance(v, (list, tuple)) else (v,)
+      for sub in subs:
+        if isinstance(sub, (jax_core.Jaxpr, jax_core.ClosedJaxpr)):
+          total += mult * jaxpr_flops(sub)
+  return total
+
+
+def bench_one(config, batch: int, dtype: str, steps: int, mx_render, nq: int, qpos0,
+              parts: str = 'full'):
   import jax  # pylint: disable=import-outside-toplevel
   import jax.numpy as jnp  # pylint: disable=import-outside-toplevel
   import numpy as np  # pylint: disable=import-outside-toplevel
@@ -85,7 +127,9 @@ def bench_one(config, batch: int, dtype: str, steps: int, mx_render, nq: int, qp
   config = config.copy_and_resolve_references()
   with config.unlocked():
     config.batch_size = batch
-    config.model.dtype = dtype
+    config.model.dtype = 'bfloat16' if dtype == 'bfloat16' else 'float32'
+    if dtype in FP32_PRECISION:
+      config.model.matmul_precision = FP32_PRECISION[dtype]
   mesh = train_lib.make_mesh()
   train_lib.check_batch_divisible(config, mesh)
   rng = np.random.default_rng(0)
@@ -117,13 +161,17 @@ def bench_one(config, batch: int, dtype: str, steps: int, mx_render, nq: int, qp
                                    batch_input=True)
   t0 = time.perf_counter()
   model_c = model.lower(state, batch_in, key).compile()
-  full_c = full.lower(state, data, key).compile()
+  full_c = full.lower(state, data, key).compile() if parts == 'full' else None
   compile_s = time.perf_counter() - t0
-  flops = _flops(model_c)
-  t_full = _time(full_c, (state, data, key), steps)
+  flops = jaxpr_flops(jax.make_jaxpr(train_lib.make_train_step(config, mesh=mesh))(state, batch_in, key))
   t_model = _time(model_c, (state, batch_in, key), steps)
-  t_render = _time(render_jit, (data, key), steps)
-  return dict(t_full=t_full, t_model=t_model, t_render=t_render, flops=flops, compile_s=compile_s)
+  if parts == 'full':
+    t_full = _time(full_c, (state, data, key), steps)
+    t_render = _time(render_jit, (data, key), steps)
+  else:
+    t_full, t_render = t_model, None
+  return dict(t_full=t_full, t_model=t_model, t_render=t_render, flops=flops, compile_s=compile_s,
+              xla_flops=_flops(model_c))
 
 
 def main(argv: list[str]) -> None:
@@ -131,7 +179,11 @@ def main(argv: list[str]) -> None:
                               formatter_class=argparse.RawDescriptionHelpFormatter)
   p.add_argument('--config', default='paper', help='preset name (paper, tiny) or config file')
   p.add_argument('--batches', default='8,16,32,64,128', help='comma-separated, increasing')
-  p.add_argument('--dtypes', default='float32,bfloat16')
+  p.add_argument('--dtypes', default='float32,bfloat16',
+                 help='float32 (TF32 tensor cores, the paper config), float32-full (no TF32), bfloat16')
+  p.add_argument('--parts', default='full', choices=('full', 'model'),
+                 help='full: also time the step with in-graph rendering and rendering alone; '
+                      'model: only the step on a pre-rendered batch (faster to compile)')
   p.add_argument('--steps', type=int, default=10, help='timed calls per function (median)')
   p.add_argument('--height', type=int, default=0, help='override image height')
   p.add_argument('--width', type=int, default=0, help='override image width')
@@ -156,17 +208,17 @@ def main(argv: list[str]) -> None:
   print(f'bench_train: config={a.config} images {config.data.image_height}x{config.data.image_width} '
         f'cameras {tuple(config.model.camera_names)} chunk {config.model.chunk_size} hidden '
         f'{config.model.hidden_dim}; {jax.device_count()} x {kind} ({jax.default_backend()})', flush=True)
-  print(f'{"dtype":9} {"batch":>5} {"step_ms":>9} {"samples/s":>10} {"x base":>7} {"model_ms":>9} '
-        f'{"render_ms":>9} {"render%":>8} {"GFLOP/step":>11} {"MFU%":>6} {"compile_s":>9}', flush=True)
+  print(f'{"dtype":12} {"batch":>5} {"step_ms":>9} {"samples/s":>10} {"x base":>7} {"model_ms":>9} '
+        f'{"render_ms":>9} {"render%":>8} {"GFLOP/step":>11} {"XLA_GFLOP":>9} {"MFU%":>6} {"compile_s":>9}', flush=True)
   base = None
   for dtype in dtypes:
     for b in batches:
       try:
-        r = bench_one(config, b, dtype, a.steps, render, m.nq, m.qpos0)
+        r = bench_one(config, b, dtype, a.steps, render, m.nq, m.qpos0, a.parts)
       except Exception as e:  # pylint: disable=broad-except
         msg = str(e)
         if 'RESOURCE_EXHAUSTED' in msg or 'out of memory' in msg.lower():
-          print(f'{dtype:9} {b:5d}  out of memory: the largest batch that fits is the row above', flush=True)
+          print(f'{dtype:12} {b:5d}  out of memory: the largest batch that fits is the row above', flush=True)
           break
         raise
       sps = b / r['t_full']
@@ -174,11 +226,15 @@ def main(argv: list[str]) -> None:
       peak = peak_flops(kind, dtype, a.peak_tflops)
       mfu = (f'{100 * r["flops"] / r["t_full"] / peak:6.2f}' if (peak and r['flops']) else '   n/a')
       gfl = f'{r["flops"] / 1e9:11.1f}' if r['flops'] else '        n/a'
-      print(f'{dtype:9} {b:5d} {1e3 * r["t_full"]:9.1f} {sps:10.1f} {sps / base:7.2f} '
-            f'{1e3 * r["t_model"]:9.1f} {1e3 * r["t_render"]:9.1f} '
-            f'{100 * r["t_render"] / r["t_full"]:7.1f}% {gfl} {mfu} {r["compile_s"]:9.1f}', flush=True)
-  print('MFU uses model FLOPs (XLA cost analysis of the step without rendering) over the full step '
-        'time; peak: bf16 dense tensor-core / fp32 non-tensor-core (H100 SXM 989 / 67 TFLOP/s).')
+      xla = f'{r["xla_flops"] / 1e9:9.1f}' if r['xla_flops'] else '      n/a'
+      rend = (f'{1e3 * r["t_render"]:9.1f} {100 * r["t_render"] / r["t_full"]:7.1f}%'
+              if r['t_render'] is not None else f'{"-":>9} {"-":>8}')
+      print(f'{dtype:12} {b:5d} {1e3 * r["t_full"]:9.1f} {sps:10.1f} {sps / base:7.2f} '
+            f'{1e3 * r["t_model"]:9.1f} {rend} {gfl} {xla} {mfu} {r["compile_s"]:9.1f}', flush=True)
+  print('step_ms: the full step (sample + render + forward/backward + AdamW) with --parts=full, the step '
+        'on a pre-rendered batch with --parts=model. MFU: matmul + convolution FLOPs counted from the '
+        "step's jaxpr (forward, backward) over step_ms, against the dense peak of the row's arithmetic "
+        '(H100 SXM: bf16 989, TF32 494, fp32 67 TFLOP/s).')
 
 
 if __name__ == '__main__':

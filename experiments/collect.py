@@ -23,16 +23,20 @@ import numpy as np
 from envs_mjx import constants as c
 
 FLAGS = flags.FLAGS
-flags.DEFINE_string("task", "transfer_cube", f"one of {', '.join(c.TASKS)}")
-flags.DEFINE_integer("num_envs", 64, "demos simulated at once (batch size of the jitted program)")
-flags.DEFINE_integer("num_episodes", 50, "verified demos to keep (the paper uses 50)")
-flags.DEFINE_string("out", None, "output folder (default: data/<task>)")
-flags.DEFINE_integer("seed", 0, "run seed: episode i uses fold_in(PRNGKey(seed), i)")
-flags.DEFINE_float("noise", 0.0, "uniform noise (m) on scripted waypoint positions; the original offers 0.01")
-flags.DEFINE_string("cameras", "", "comma-separated cameras to render and store (default: none, state only)")
-flags.DEFINE_string("image_size", "480x640", "HxW of stored images when --cameras is given")
-flags.DEFINE_bool("overwrite", False, "replace an existing dataset or unrelated files in --out")
-flags.DEFINE_integer("max_batches", 0, "give up after this many batches (0: enough for a 50 % pass rate)")
+
+
+def define_flags() -> None:
+  """The command line's flags (defined only when run as a program, so other modules can import run)."""
+  flags.DEFINE_string("task", "transfer_cube", f"one of {', '.join(c.TASKS)}")
+  flags.DEFINE_integer("num_envs", 64, "demos simulated at once (batch size of the jitted program)")
+  flags.DEFINE_integer("num_episodes", 50, "verified demos to keep (the paper uses 50)")
+  flags.DEFINE_string("out", None, "output folder (default: data/<task>)")
+  flags.DEFINE_integer("seed", 0, "run seed: episode i uses fold_in(PRNGKey(seed), i)")
+  flags.DEFINE_float("noise", 0.0, "uniform noise (m) on scripted waypoint positions; the original offers 0.01")
+  flags.DEFINE_string("cameras", "", "comma-separated cameras to render and store (default: none, state only)")
+  flags.DEFINE_string("image_size", "480x640", "HxW of stored images when --cameras is given")
+  flags.DEFINE_bool("overwrite", False, "replace an existing dataset or unrelated files in --out")
+  flags.DEFINE_integer("max_batches", 0, "give up after this many batches (0: enough for a 50 % pass rate)")
 
 
 def _save_atomic(path: str, **arrays) -> None:
@@ -173,4 +177,5 @@ def main(argv) -> None:
 
 
 if __name__ == "__main__":
+  define_flags()
   app.run(main)

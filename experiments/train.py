@@ -22,6 +22,10 @@ _DATASET = flags.DEFINE_string('dataset', None, 'dataset directory (envs_mjx.dat
 _WORKDIR = flags.DEFINE_string('workdir', None, 'output directory; rerun with the same one to resume.')
 _MULTIHOST = flags.DEFINE_bool('multihost', False, 'call jax.distributed.initialize() first.')
 _PROGRESS = flags.DEFINE_bool('progress', True, 'show a tqdm progress bar.')
+_MAX_STEPS = flags.DEFINE_integer('max_steps', None, 'train at most this many steps in this call, then '
+                                  'save and exit (rerun to continue); for wall-clock-limited jobs.')
+_TIME_LIMIT = flags.DEFINE_float('time_limit_s', None, 'stop this call after about this many seconds, '
+                                 'saving the latest checkpoint (rerun to continue).')
 config_flags.DEFINE_config_file('config', os.path.join(_CONFIG_DIR, 'paper.py'),
                                 'training config file (experiments/configs/paper.py or tiny.py).',
                                 lock_config=True)
@@ -40,12 +44,14 @@ def main(argv):
   config = flags.FLAGS.config
   try:
     summary = train_lib.train_and_evaluate(config, _DATASET.value, _WORKDIR.value,
-                                           progress=_PROGRESS.value)
+                                           progress=_PROGRESS.value, max_steps=_MAX_STEPS.value,
+                                           time_limit_s=_TIME_LIMIT.value)
   except ValueError as e:
     print(f'error: {e}', file=sys.stderr)
     sys.exit(2)
   if jax.process_index() == 0:
-    print(f'done: step {summary["final_step"]}, best validation loss '
+    state = 'done' if summary['complete'] else 'paused (rerun the same command to continue)'
+    print(f'{state}: step {summary["final_step"]}, best validation loss '
           f'{summary["best_val_loss"]:.5f}; outputs in {os.path.abspath(_WORKDIR.value)}')
 
 

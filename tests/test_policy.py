@@ -148,3 +148,35 @@ def test_load_policy_bad_step_and_obs(saved):
   pol = policy_lib.load_policy(workdir)
   with pytest.raises(ValueError, match='images'):
     pol.act(pol.params, {'qpos': _obs(B)['qpos']})
+
+
+def test_matmul_precision_reaches_every_conv_and_matmul(saved):
+  """config.model.matmul_precision is applied to the traced policy and train step (TF32 on GPUs)."""
+  from act_jax import train as train_lib
+  _, config, variables, stats = saved
+  params = policy_lib.policy_params(variables, stats)
+  obs = _obs(1)
+
+  def precisions(jaxpr_text):
+    return {line.split('precision=')[1].split(')')[0] + ')' for line in jaxpr_text.splitlines()
+            if 'precision=' in line}
+
+  for name, want in (('tensorfloat32', '(Precision.HIGH, Precision.HIGH)'),
+                     ('float32', '(Precision.HIGHEST, Precision.HIGHEST)'), ('default', 'None)')):
+    cfg = config.model.copy_and_resolve_references()
+    cfg.matmul_precision = name
+    act = policy_lib.make_act_fn(cfg)
+    assert precisions(str(jax.make_jaxpr(act)(params, obs))) == {want}, name
+  # the train step (forward and backward) of the paper default
+  tcfg = config.copy_and_resolve_references()
+  assert tcfg.model.matmul_precision == 'tensorfloat32'
+  state = train_lib.create_train_state(tcfg, jax.random.PRNGKey(0))
+  batch = {'qpos': np.zeros((2, 14), np.float32), 'actions': np.zeros((2, 6, 14), np.float32),
+           'is_pad': np.zeros((2, 6), bool), 'images': np.zeros((2, 1, H, W, 3), np.uint8)}
+  step = train_lib.make_train_step(tcfg)
+  assert precisions(str(jax.make_jaxpr(step)(state, batch, jax.random.PRNGKey(0)))) == {
+      '(Precision.HIGH, Precision.HIGH)'}
+  bad = config.model.copy_and_resolve_references()
+  bad.matmul_precision = 'fast'
+  with pytest.raises(ValueError, match='matmul_precision'):
+    model_lib.validate_config(bad)

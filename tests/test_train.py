@@ -273,6 +273,42 @@ def test_train_and_evaluate_outputs_and_resume(tmp_path):
     train_lib.train_and_evaluate(bad, '', wd, **dict(kw, model=TinyACT(bad.model)))
 
 
+def test_max_steps_pauses_and_resumes_bit_identical(tmp_path):
+  """A call capped by max_steps saves where it stops; reruns continue to the same parameters."""
+  ds = FakeDataset(make_episodes())
+  kw = dict(model=TinyACT(tiny_config().model), loss_fn=tiny_loss, dataset=ds, progress=False)
+  wd_a, wd_b = str(tmp_path / 'a'), str(tmp_path / 'b')
+  parts = [train_lib.train_and_evaluate(tiny_config(), '', wd_a, max_steps=5, **kw) for _ in range(3)]
+  assert [p['final_step'] for p in parts] == [5, 10, 12]
+  assert [p['complete'] for p in parts] == [False, False, True]
+  assert [p['steps_this_call'] for p in parts] == [5, 5, 2]
+  whole = train_lib.train_and_evaluate(tiny_config(), '', wd_b, **kw)
+  assert whole['complete'] and whole['final_step'] == 12
+  from act_jax import checkpoint as ckpt_lib
+  a, b = ckpt_lib.load_checkpoint(wd_a, 'latest'), ckpt_lib.load_checkpoint(wd_b, 'latest')
+  jax.tree.map(np.testing.assert_array_equal, a['params'], b['params'])
+  # a finished run does nothing more when called again
+  again = train_lib.train_and_evaluate(tiny_config(), '', wd_a, max_steps=5, **kw)
+  assert again['final_step'] == 12 and again['steps_this_call'] == 0 and again['complete']
+
+
+def test_early_stopping_after_patience(tmp_path):
+  """With lr 0 the validation loss never improves after the first check: stop after `patience` more."""
+  ds = FakeDataset(make_episodes())
+  kw = dict(model=TinyACT(tiny_config().model), loss_fn=tiny_loss, dataset=ds, progress=False)
+  config = tiny_config(num_steps=40, eval_every=2, checkpoint_every=100, lr=0.0, lr_backbone=0.0,
+                       early_stop_patience=3)
+  wd = str(tmp_path / 'wd')
+  s = train_lib.train_and_evaluate(config, '', wd, **kw)
+  assert s['early_stopped'] and s['complete'] and s['final_step'] == 8  # best at 2; 4, 6, 8 stale
+  rows = [json.loads(l) for l in open(os.path.join(wd, 'metrics.jsonl'))]
+  assert [r['step'] for r in rows if 'val/loss' in r] == [2, 4, 6, 8]
+  assert os.listdir(os.path.join(wd, 'checkpoints', 'best')) == ['2']
+  # the stop is remembered: rerunning does not train further
+  s2 = train_lib.train_and_evaluate(config, '', wd, **kw)
+  assert s2['final_step'] == 8 and s2['steps_this_call'] == 0 and s2['early_stopped']
+
+
 def _dataset_episodes(n, t_len, nq, cams=(), hw=(16, 20)):
   eps = make_episodes(n=n, t_len=t_len, nq=nq, cams=())
   rng = np.random.default_rng(1)

@@ -31,7 +31,12 @@ def training_config(model: ml_collections.ConfigDict) -> ml_collections.ConfigDi
   c.grad_clip_norm = 0.0  # 0 = off (the original does not clip)
   c.log_every = 50
   c.eval_every = 500
-  c.num_val_batches = 2  # 2 x 8 = 16 samples over the 10 validation episodes
+  # 8 x 8 = 64 fixed (episode, t) samples over the 10 validation episodes: the best-checkpoint choice
+  # rests on 64 samples, not on one noisy batch (the original: 10 fresh samples every epoch).
+  c.num_val_batches = 8
+  # Stop once this many validations in a row did not improve the best (0 = off: the original trains a
+  # fixed number of epochs and keeps the best checkpoint, which is what evaluation loads).
+  c.early_stop_patience = 0
   c.checkpoint_every = 500
   c.tensorboard = True
   return c

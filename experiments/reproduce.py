@@ -1,0 +1,286 @@
+"""The paper's simulated experiment for one task: scripted demos -> ACT training -> vmapped evaluation.
+
+  python -m experiments.reproduce --task=transfer_cube [--workdir=runs/reproduce/transfer_cube]
+      [--config=experiments/configs/paper.py --config.num_steps=10000 ...]
+      [--stages=collect,train,eval,report] [--max_train_steps=N] [--time_limit_s=S]
+      [--eval_envs=500] [--eval_modes=temporal_agg,open_loop]
+
+Stages, each runnable on its own (--stages) and each skipped when its output already exists:
+  collect  `--num_episodes` verified scripted demos (seed `--seed`) into WORKDIR/data (or use --dataset)
+  train    the config (default: the paper's) in WORKDIR/train; resumable, so a wall-clock-limited job
+           passes --max_train_steps / --time_limit_s and reruns the same command until training is done
+  eval     the best-validation checkpoint over `--eval_envs` vmapped rollouts per mode in --eval_modes
+           (temporal_agg: query every step + temporal ensemble; open_loop: execute each chunk)
+  report   WORKDIR/report.json and report.md: success rates (paper and strict metric, Wilson 95 %
+           intervals) beside the original's published number, the "Reward >= r" table, stage wall times
+
+WORKDIR/stages.json keeps every stage's status and accumulated wall time across invocations. The
+command exits 0 when everything asked for is done and 3 when training paused at a limit (rerun it).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import time
+from typing import Any
+
+from absl import app, flags, logging
+from ml_collections import config_flags
+
+_CONFIG_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), 'configs')
+STAGES = ('collect', 'train', 'eval', 'report')
+EVAL_MODES = ('temporal_agg', 'open_loop')
+# The original's README numbers (50 scripted demos, paper metric); see ../shared/reference/ACT_FACTS.md.
+PUBLISHED_SUCCESS = {'transfer_cube': 0.90, 'insertion': 0.50}
+EXIT_PAUSED = 3
+
+_TASK = flags.DEFINE_string('task', 'transfer_cube', 'transfer_cube or insertion')
+_WORKDIR = flags.DEFINE_string('workdir', None, 'pipeline folder (default: runs/reproduce/<task>)')
+_STAGES = flags.DEFINE_list('stages', list(STAGES), f'stages to run, of {",".join(STAGES)}')
+_DATASET = flags.DEFINE_string('dataset', None, 'use this collected dataset instead of WORKDIR/data '
+                               '(e.g. to share one set of demos between ablations)')
+_NUM_EPISODES = flags.DEFINE_integer('num_episodes', 50, 'scripted demos to collect (the paper: 50)')
+_COLLECT_ENVS = flags.DEFINE_integer('collect_envs', 64, 'demos simulated at once')
+_SEED = flags.DEFINE_integer('seed', 0, 'demo seed (episode i: fold_in(PRNGKey(seed), i))')
+_MAX_TRAIN_STEPS = flags.DEFINE_integer('max_train_steps', None, 'train at most this many steps per call')
+_TIME_LIMIT = flags.DEFINE_float('time_limit_s', None, 'stop training after about this many seconds of '
+                                 'this call (counted from its start), saving a checkpoint')
+_EVAL_ENVS = flags.DEFINE_integer('eval_envs', 500, 'rollouts per evaluation mode')
+_EVAL_MODES = flags.DEFINE_list('eval_modes', list(EVAL_MODES), f'of {",".join(EVAL_MODES)}')
+_EVAL_SEED = flags.DEFINE_integer('eval_seed', 1000, 'evaluation reset seed (differs from the demo seed)')
+_EVAL_GROUP = flags.DEFINE_integer('eval_group_size', 250, 'envs per jitted evaluation scan (memory bound)')
+_EVAL_LEN = flags.DEFINE_integer('eval_episode_len', None, 'control steps per rollout (default: 400)')
+_NUM_VIDEOS = flags.DEFINE_integer('num_videos', 2, 'mp4s of this many successes and failures per mode')
+_VIDEO_SIZE = flags.DEFINE_string('video_size', '240x320', 'HxW of the rollout videos')
+_PROGRESS = flags.DEFINE_bool('progress', True, 'tqdm progress bar while training')
+config_flags.DEFINE_config_file('config', os.path.join(_CONFIG_DIR, 'paper.py'),
+                                'training config file', lock_config=True)
+
+
+# --------------------------------------------------------------------------- bookkeeping
+def _write_json_atomic(path: str, obj: Any) -> None:
+  tmp = f'{path}.tmp'
+  with open(tmp, 'w') as f:
+    json.dump(obj, f, indent=1)
+  os.replace(tmp, path)
+
+
+class StageLog:
+  """WORKDIR/stages.json: per stage its status, accumulated wall time and number of invocations."""
+
+  def __init__(self, workdir: str):
+    self.path = os.path.join(workdir, 'stages.json')
+    self.data: dict[str, Any] = {}
+    if os.path.exists(self.path):
+      with open(self.path) as f:
+        self.data = json.load(f)
+
+  def record(self, stage: str, status: str, wall_s: float, **extra) -> None:
+    entry = self.data.setdefault(stage, {'wall_s': 0.0, 'invocations': 0})
+    entry['wall_s'] += wall_s
+    entry['invocations'] += 1
+    entry['status'] = status
+    entry.update(extra)
+    _write_json_atomic(self.path, self.data)
+
+  def status(self, stage: str) -> str | None:
+    return self.data.get(stage, {}).get('status')
+
+
+def _device() -> str:
+  import jax  # pylint: disable=import-outside-toplevel
+  d = jax.devices()[0]
+  return f'{jax.device_count()} x {d.device_kind} ({d.platform})'
+
+
+# --------------------------------------------------------------------------- stages
+def run_collect(task: str, out: str, num_episodes: int, num_envs: int, seed: int) -> dict:
+  """Collects the demos unless `out` already holds the dataset; returns the collection summary."""
+  from envs_mjx import dataset  # pylint: disable=import-outside-toplevel
+  from experiments import collect  # pylint: disable=import-outside-toplevel
+  summary_path = os.path.join(out, 'collect_summary.json')
+  if os.path.exists(dataset.dataset_dir(out, task)) and os.path.exists(summary_path):
+    with open(summary_path) as f:
+      summary = json.load(f)
+    if summary.get('episodes') != num_episodes:
+      raise ValueError(f'{out} holds {summary.get("episodes")} demos, not --num_episodes={num_episodes}; '
+                       'use another --workdir or the same --num_episodes.')
+    print(f'[collect] {out} already holds {num_episodes} verified {task} demos', flush=True)
+    return summary
+  return collect.run(task, num_envs, num_episodes, out, seed=seed)
+
+
+def run_train(config, dataset_dir: str, train_dir: str, max_steps: int | None,
+              time_limit_s: float | None, progress: bool) -> dict:
+  from act_jax import train as train_lib  # pylint: disable=import-outside-toplevel
+  return train_lib.train_and_evaluate(config, dataset_dir, train_dir, progress=progress,
+                                      max_steps=max_steps, time_limit_s=time_limit_s)
+
+
+def run_eval(task: str, train_dir: str, out: str, mode: str, num_envs: int, seed: int, group_size: int,
+             episode_len: int | None, num_videos: int, video_size: str) -> tuple[dict, bool]:
+  """Evaluates the best checkpoint -> (results, reused): results.json is reused when it is of the same
+  checkpoint and settings."""
+  from act_jax import checkpoint as ckpt_lib  # pylint: disable=import-outside-toplevel
+  from experiments import eval as eval_cli  # pylint: disable=import-outside-toplevel
+  best_step = ckpt_lib.Checkpointer(train_dir).best.latest_step()
+  results_path = os.path.join(out, 'results.json')
+  if os.path.exists(results_path):
+    with open(results_path) as f:
+      old = json.load(f)
+    if (old['checkpoint']['step'] == best_step and old['num_envs'] == num_envs and old['seed'] == seed
+        and old['mode'] == mode and (episode_len is None or old['episode_len'] == episode_len)):
+      print(f'[eval] {mode}: reusing {results_path} (best step {best_step})', flush=True)
+      return old, True
+  argv = [f'--workdir={train_dir}', f'--task={task}', f'--num_envs={num_envs}', f'--seed={seed}',
+          f'--group_size={group_size}', f'--out={out}', f'--num_videos={num_videos}',
+          f'--video_size={video_size}', '--which=best']
+  if mode == 'temporal_agg':
+    argv.append('--temporal_agg')
+  if episode_len is not None:
+    argv.append(f'--episode_len={episode_len}')
+  return eval_cli.run(eval_cli._parser().parse_args(argv)), False  # pylint: disable=protected-access
+
+
+def _rate_cell(s: dict) -> str:
+  lo, hi = s['ci95']
+  return f"{100 * s['rate']:.1f} % [{100 * lo:.1f}, {100 * hi:.1f}] ({s['successes']}/{s['trials']})"
+
+
+def write_report(workdir: str, task: str, stages: StageLog, train_dir: str,
+                 evals: dict[str, dict]) -> dict:
+  """WORKDIR/report.json (machine-readable) and report.md (the table to paste)."""
+  summary_path = os.path.join(train_dir, 'summary.json')
+  train_summary = {}
+  if os.path.exists(summary_path):
+    with open(summary_path) as f:
+      train_summary = json.load(f)
+  report = {
+      'task': task, 'published_success': PUBLISHED_SUCCESS[task],
+      'train': {k: train_summary.get(k) for k in ('final_step', 'best_val_loss', 'complete', 'early_stopped')},
+      'stages': stages.data,
+      'eval': {m: {k: r[k] for k in ('num_envs', 'seed', 'mode', 'checkpoint', 'success', 'strict_success',
+                                     'reward_at_least', 'mean_return', 'timing', 'chunk_size')
+                   if k in r} for m, r in evals.items()},
+  }
+  _write_json_atomic(os.path.join(workdir, 'report.json'), report)
+  lines = [f'# act-jax reproduction: {task}', '',
+           f"Published (original README, 50 scripted demos): {100 * PUBLISHED_SUCCESS[task]:.0f} %", '',
+           '| mode | rollouts | success (paper metric) [95 % CI] | strict success [95 % CI] | mean return |',
+           '|---|---|---|---|---|']
+  for m, r in evals.items():
+    strict = _rate_cell(r['strict_success']) if 'strict_success' in r else 'n/a'
+    lines.append(f"| {m} | {r['num_envs']} | {_rate_cell(r['success'])} | {strict} | {r['mean_return']:.1f} |")
+  if evals:
+    lines += ['', '| Reward >= | ' + ' | '.join(evals) + ' |', '|---|' + '---|' * len(evals)]
+    for stage in next(iter(evals.values()))['reward_at_least']:
+      lines.append(f'| {stage} | ' + ' | '.join(
+          f"{100 * r['reward_at_least'][stage]['share']:.1f} %" for r in evals.values()) + ' |')
+  ts = report['train']
+  lines += ['', f"Training: step {ts['final_step']}, best validation loss {ts['best_val_loss']}", '',
+            '| stage | status | wall time (s) | invocations | device |', '|---|---|---|---|---|']
+  for name, st in stages.data.items():
+    lines.append(f"| {name} | {st.get('status')} | {st['wall_s']:.1f} | {st['invocations']} | "
+                 f"{st.get('device', '')} |")
+  lines.append(f"| total | | {sum(st['wall_s'] for st in stages.data.values()):.1f} | | |")
+  with open(os.path.join(workdir, 'report.md.tmp'), 'w') as f:
+    f.write('\n'.join(lines) + '\n')
+  os.replace(os.path.join(workdir, 'report.md.tmp'), os.path.join(workdir, 'report.md'))
+  return report
+
+
+def reproduce(config, task: str, workdir: str, *, stages=STAGES, dataset: str | None = None,
+              num_episodes: int = 50, collect_envs: int = 64, seed: int = 0,
+              max_train_steps: int | None = None, time_limit_s: float | None = None,
+              eval_envs: int = 500, eval_modes=EVAL_MODES, eval_seed: int = 1000,
+              eval_group_size: int = 250, eval_episode_len: int | None = None, num_videos: int = 2,
+              video_size: str = '240x320', progress: bool = True) -> dict:
+  """Runs the requested stages in order; returns {'status': 'done'|'paused', 'report': ...}."""
+  from envs_mjx import constants  # pylint: disable=import-outside-toplevel
+  constants.check_task(task)
+  unknown = [s for s in stages if s not in STAGES]
+  if unknown:
+    raise ValueError(f'unknown stage(s) {unknown}; choose from {", ".join(STAGES)}.')
+  bad_modes = [m for m in eval_modes if m not in EVAL_MODES]
+  if bad_modes:
+    raise ValueError(f'unknown eval mode(s) {bad_modes}; choose from {", ".join(EVAL_MODES)}.')
+  if eval_envs < 1:
+    raise ValueError(f'--eval_envs must be >= 1, got {eval_envs}.')
+  t_call = time.time()
+  os.makedirs(workdir, exist_ok=True)
+  log = StageLog(workdir)
+  data_dir = dataset or os.path.join(workdir, 'data')
+  train_dir = os.path.join(workdir, 'train')
+  device = _device()
+
+  if 'collect' in stages and dataset is None:
+    t0 = time.time()
+    summary = run_collect(task, data_dir, num_episodes, collect_envs, seed)
+    if log.status('collect') != 'done':
+      log.record('collect', 'done', time.time() - t0, device=device,
+                 scripted_strict_rate=summary.get('strict_success_rate'),
+                 scripted_paper_rate=summary.get('paper_success_rate'), attempted=summary.get('attempted'))
+
+  if 'train' in stages:
+    t0 = time.time()
+    remaining = None if time_limit_s is None else max(1.0, time_limit_s - (time.time() - t_call))
+    summary = run_train(config, data_dir, train_dir, max_train_steps, remaining, progress)
+    status = 'done' if summary['complete'] else 'paused'
+    if summary['steps_this_call'] or log.status('train') != 'done':
+      log.record('train', status, time.time() - t0, device=device, final_step=summary['final_step'],
+                 steps_per_s=summary['steps_this_call'] / max(summary['call_s'], 1e-9))
+    if status == 'paused':
+      print(f'[train] paused at step {summary["final_step"]} of {config.num_steps}: rerun the same '
+            'command to continue', flush=True)
+      return {'status': 'paused', 'report': None}
+
+  evals: dict[str, dict] = {}
+  if 'eval' in stages or 'report' in stages:
+    for mode in eval_modes:
+      out = os.path.join(workdir, 'eval', mode)
+      if 'eval' not in stages:
+        path = os.path.join(out, 'results.json')
+        if os.path.exists(path):
+          with open(path) as f:
+            evals[mode] = json.load(f)
+        continue
+      t0 = time.time()
+      evals[mode], reused = run_eval(task, train_dir, out, mode, eval_envs, eval_seed, eval_group_size,
+                                     eval_episode_len, num_videos, video_size)
+      if not reused:
+        log.record(f'eval_{mode}', 'done', time.time() - t0, device=device,
+                   env_steps_per_s=evals[mode]['timing']['env_steps_per_s'])
+
+  report = None
+  if 'report' in stages:
+    report = write_report(workdir, task, log, train_dir, evals)
+    with open(os.path.join(workdir, 'report.md')) as f:
+      print(f.read(), flush=True)
+  return {'status': 'done', 'report': report}
+
+
+def main(argv) -> None:
+  if len(argv) > 1:
+    raise app.UsageError(f'unexpected arguments {argv[1:]}; use --flag=value.')
+  logging.set_verbosity(logging.WARNING)
+  config = flags.FLAGS.config
+  workdir = _WORKDIR.value or os.path.join('runs', 'reproduce', _TASK.value)
+  try:
+    out = reproduce(config, _TASK.value, workdir, stages=tuple(_STAGES.value), dataset=_DATASET.value,
+                    num_episodes=_NUM_EPISODES.value, collect_envs=_COLLECT_ENVS.value, seed=_SEED.value,
+                    max_train_steps=_MAX_TRAIN_STEPS.value, time_limit_s=_TIME_LIMIT.value,
+                    eval_envs=_EVAL_ENVS.value, eval_modes=tuple(_EVAL_MODES.value),
+                    eval_seed=_EVAL_SEED.value, eval_group_size=_EVAL_GROUP.value,
+                    eval_episode_len=_EVAL_LEN.value, num_videos=_NUM_VIDEOS.value,
+                    video_size=_VIDEO_SIZE.value, progress=_PROGRESS.value)
+  except (ValueError, FileExistsError, FileNotFoundError, RuntimeError) as e:
+    print(f'error: {e}', file=sys.stderr)
+    sys.exit(2)
+  if out['status'] == 'paused':
+    sys.exit(EXIT_PAUSED)
+
+
+if __name__ == '__main__':
+  app.run(main)

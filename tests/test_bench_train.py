@@ -1,0 +1,37 @@
+"""The FLOP counter behind the training benchmark's MFU, against XLA's own CPU cost analysis."""
+
+import jax
+import jax.numpy as jnp
+import pytest
+
+from experiments import bench_train
+
+
+def _loss(w, x):
+  y = jax.lax.conv_general_dilated(x, w['conv'], (2, 2), 'SAME', dimension_numbers=('NHWC', 'HWIO', 'NHWC'))
+  y = jax.nn.relu(y).reshape(y.shape[0], -1) @ w['dense']  # (4, 10)
+  y = jax.lax.scan(lambda c, _: (c @ w['square'], None), y, None, length=3)[0]
+  return (y ** 2).sum()
+
+
+def test_jaxpr_flops_matches_hand_count_and_xla():
+  w = {'conv': jnp.ones((3, 3, 16, 32)), 'dense': jnp.ones((16 * 16 * 32, 10)), 'square': jnp.ones((10, 10))}
+  x = jnp.ones((4, 32, 32, 16))
+  conv = 2 * 4 * 16 * 16 * 32 * 9 * 16
+  dense = 2 * 4 * 8192 * 10
+  square = 2 * 4 * 10 * 10
+  assert bench_train.jaxpr_flops(jax.make_jaxpr(_loss)(w, x)) == pytest.approx(conv + dense + 3 * square)
+  # forward + backward (weights and input): every product counted three times
+  grad = jax.grad(_loss, argnums=(0, 1))
+  ours = bench_train.jaxpr_flops(jax.make_jaxpr(grad)(w, x))
+  assert ours == pytest.approx(3 * (conv + dense + 3 * square), rel=0.01)
+  xla = bench_train._flops(jax.jit(grad).lower(w, x).compile())  # pylint: disable=protected-access
+  assert ours == pytest.approx(xla, rel=0.06)  # XLA also counts elementwise ops and drops padding
+
+
+def test_peak_flops_per_arithmetic():
+  assert bench_train.peak_flops('NVIDIA H100 80GB HBM3', 'bfloat16', None) == 989e12
+  assert bench_train.peak_flops('NVIDIA H100 80GB HBM3', 'float32', None) == 494e12
+  assert bench_train.peak_flops('NVIDIA H100 80GB HBM3', 'float32-full', None) == 67e12
+  assert bench_train.peak_flops('cpu', 'float32', None) is None
+  assert bench_train.peak_flops('cpu', 'float32', 2.0) == 2e12

@@ -1,0 +1,82 @@
+"""The whole pipeline (experiments.reproduce) end to end on CPU with the tiny preset."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+
+from experiments import reproduce
+from experiments.configs import tiny
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def _tiny_config():
+  c = tiny.get_config()
+  c.num_steps = 20
+  c.log_every = 5
+  c.eval_every = 10
+  c.checkpoint_every = 10
+  c.num_val_batches = 1
+  c.tensorboard = False
+  return c
+
+
+@pytest.mark.slow
+def test_pipeline_end_to_end_and_rerun_skips(tmp_path):
+  wd = str(tmp_path / 'cube')
+  kw = dict(num_episodes=4, collect_envs=8, eval_envs=3, eval_group_size=2, eval_episode_len=12,
+            num_videos=1, video_size='32x40', progress=False)
+  # A call capped at 10 training steps stops after training and says so.
+  out = reproduce.reproduce(_tiny_config(), 'transfer_cube', wd, max_train_steps=10, **kw)
+  assert out['status'] == 'paused' and out['report'] is None
+  stages = json.load(open(os.path.join(wd, 'stages.json')))
+  assert stages['collect']['status'] == 'done' and stages['train']['status'] == 'paused'
+  assert stages['train']['final_step'] == 10 and not os.path.exists(os.path.join(wd, 'eval'))
+
+  out = reproduce.reproduce(_tiny_config(), 'transfer_cube', wd, **kw)
+  assert out['status'] == 'done'
+  report = json.load(open(os.path.join(wd, 'report.json')))
+  assert report['task'] == 'transfer_cube' and report['published_success'] == 0.90
+  assert report['train']['final_step'] == 20 and report['train']['complete']
+  assert set(report['eval']) == {'temporal_agg', 'open_loop'}
+  for mode, r in report['eval'].items():
+    assert r['mode'] == mode and r['num_envs'] == 3 and r['chunk_size'] == 20
+    for metric in ('success', 'strict_success'):
+      s = r[metric]
+      assert s['trials'] == 3 and 0 <= s['successes'] <= 3
+      assert 0.0 <= s['ci95'][0] <= s['rate'] <= s['ci95'][1] <= 1.0
+    assert set(r['reward_at_least']) == {'1', '2', '3', '4'}
+    assert r['timing']['env_steps_per_s'] > 0
+    assert os.path.exists(os.path.join(wd, 'eval', mode, 'results.json'))
+    assert any(f.endswith('.mp4') for f in os.listdir(os.path.join(wd, 'eval', mode)))
+  st = report['stages']
+  assert st['train']['status'] == 'done' and st['train']['invocations'] == 2
+  assert st['collect']['invocations'] == 1 and st['collect']['wall_s'] > 0
+  assert st['eval_temporal_agg']['status'] == 'done' and st['eval_open_loop']['status'] == 'done'
+  md = open(os.path.join(wd, 'report.md')).read()
+  assert '| temporal_agg | 3 |' in md and '| open_loop | 3 |' in md and 'Published' in md
+  assert os.path.exists(os.path.join(wd, 'train', 'loss_curves.png'))
+
+  # Rerunning the finished pipeline trains no further and reuses the evaluations.
+  before = os.path.getmtime(os.path.join(wd, 'eval', 'open_loop', 'results.json'))
+  out = reproduce.reproduce(_tiny_config(), 'transfer_cube', wd, **kw)
+  assert out['status'] == 'done' and out['report']['train']['final_step'] == 20
+  assert os.path.getmtime(os.path.join(wd, 'eval', 'open_loop', 'results.json')) == before
+  assert json.load(open(os.path.join(wd, 'stages.json')))['collect']['invocations'] == 1
+
+
+def test_bad_input_is_a_clear_error(tmp_path):
+  with pytest.raises(ValueError, match='unknown stage'):
+    reproduce.reproduce(_tiny_config(), 'transfer_cube', str(tmp_path), stages=('collect', 'fly'))
+  with pytest.raises(ValueError, match='unknown eval mode'):
+    reproduce.reproduce(_tiny_config(), 'transfer_cube', str(tmp_path), eval_modes=('sometimes',))
+  with pytest.raises(ValueError, match='task'):
+    reproduce.reproduce(_tiny_config(), 'juggling', str(tmp_path))
+  r = subprocess.run([sys.executable, '-m', 'experiments.reproduce', '--stages=fly',
+                      f'--workdir={tmp_path}/w'], cwd=ROOT, capture_output=True, text=True, timeout=300)
+  assert r.returncode == 2 and 'unknown stage' in r.stderr
