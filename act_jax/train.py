@@ -132,7 +132,15 @@ def state_from_variables(config: ml_collections.ConfigDict, variables: Mapping[s
 def create_train_state(config: ml_collections.ConfigDict, rng: jax.Array, model=None) -> TrainState:
   """Initialises parameters and the AdamW state."""
   model = default_model(config) if model is None else model
-  return state_from_variables(config, init_variables(config, rng, model), model)
+  variables = init_variables(config, rng, model)
+  weights = config.get('backbone_weights', '')
+  if weights:  # e.g. torchvision's ImageNet resnet18-f37072fd.pth, as the original starts from
+    from act_jax import convert  # pylint: disable=import-outside-toplevel
+    if not os.path.exists(weights):
+      raise ValueError(f'config.backbone_weights={weights!r} does not exist; pass the path of a '
+                       "torchvision ResNet-18 state dict (.pth/.npz) or '' for random init.")
+    variables = convert.load_backbone_weights(variables, weights)
+  return state_from_variables(config, variables, model)
 
 
 def count_params(params: Any) -> int:

@@ -116,12 +116,27 @@ def _frame_fn(mx, camera, height, width):
   return _FRAME_FNS[key]
 
 
-def write_video(path: str, frames: np.ndarray, fps: float) -> None:
+def write_video(path: str, frames: np.ndarray, fps: float) -> str:
+  """Writes (T, H, W, 3) uint8 frames as an H.264 mp4; returns the path written.
+
+  Without a working ffmpeg (imageio-ffmpeg missing, e.g. on a bare GPU image) it writes an animated
+  GIF beside it instead (same name, .gif) and says so, rather than losing the evaluation's results.
+  """
   import imageio.v2 as imageio  # pylint: disable=import-outside-toplevel
-  with imageio.get_writer(path, fps=fps, codec='libx264', macro_block_size=1,
-                          ffmpeg_log_level='error') as w:
-    for f in frames:
-      w.append_data(f)
+  try:
+    with imageio.get_writer(path, fps=fps, codec='libx264', macro_block_size=1,
+                            ffmpeg_log_level='error') as w:
+      for f in frames:
+        w.append_data(f)
+    return path
+  except Exception as e:  # pylint: disable=broad-except
+    if os.path.exists(path):
+      os.remove(path)
+    gif = os.path.splitext(path)[0] + '.gif'
+    print(f'warning: could not write {os.path.basename(path)} ({type(e).__name__}: {e}); '
+          f'writing {os.path.basename(gif)} instead (pip install imageio-ffmpeg for mp4)', file=sys.stderr)
+    imageio.mimsave(gif, list(frames), duration=1000.0 / fps, loop=0)
+    return gif
 
 
 def plot_joints(path: str, qpos: np.ndarray, targets: np.ndarray, rewards: np.ndarray, title: str) -> None:
@@ -238,7 +253,7 @@ def run(args: argparse.Namespace) -> dict:
     for i in idx:
       frames = render_frames(env.mjx_model, res.physics_qpos[i], vcam, vh, vw)
       path = os.path.join(out_dir, f'{label}_env{int(res.env_ids[i])}.mp4')
-      write_video(path, frames, fps=1.0 / constants.DT)
+      path = write_video(path, frames, fps=1.0 / constants.DT)
       videos.append({'path': path, 'env_id': int(res.env_ids[i]), 'max_reward': int(res.max_reward[i]),
                      'success': bool(res.success[i]),
                      'strict_success': None if res.strict_success is None else bool(res.strict_success[i])})

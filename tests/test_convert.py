@@ -117,3 +117,27 @@ def test_clear_errors():
         convert_resnet18(sd, prefix='nothing.')
     with pytest.raises(ValueError, match='does not exist'):
         convert_resnet18('/nonexistent/resnet18.pth')
+
+
+def test_train_state_starts_from_config_backbone_weights(tmp_path):
+    """config.backbone_weights puts a torchvision state dict into the initial train state."""
+    from act_jax import train as train_lib
+    from act_jax.model import default_config
+    from experiments.configs import paper
+    m = default_config()
+    m.hidden_dim, m.nheads, m.dim_feedforward, m.chunk_size = 16, 2, 32, 4
+    m.enc_layers = m.cvae_enc_layers = 1
+    config = paper.training_config(m)
+    config.data.image_height, config.data.image_width = 64, 64
+    sd = _full_synthetic_state_dict(2)
+    path = tmp_path / 'r18.npz'
+    np.savez(path, **sd)
+    config.backbone_weights = str(path)
+    state = train_lib.create_train_state(config, jax.random.PRNGKey(0))
+    np.testing.assert_array_equal(state.params['backbone']['layer4_0']['conv1']['kernel'],
+                                  sd['layer4.0.conv1.weight'].transpose(2, 3, 1, 0))
+    np.testing.assert_array_equal(state.model_state['frozen_bn']['backbone']['layer1_0']['bn2']['mean'],
+                                  sd['layer1.0.bn2.running_mean'])
+    config.backbone_weights = str(tmp_path / 'missing.pth')
+    with pytest.raises(ValueError, match='backbone_weights'):
+        train_lib.create_train_state(config, jax.random.PRNGKey(0))

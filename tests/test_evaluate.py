@@ -1,6 +1,8 @@
 """Vmapped evaluation: batching/grouping invariance, replay oracle, open loop vs ensemble paths."""
 from __future__ import annotations
 
+import os
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -289,3 +291,21 @@ def test_cli_bad_inputs(tiny_workdir, tmp_path):
     eval_cli.main(['--workdir', tiny_workdir, '--step', '5'])
   with pytest.raises(ValueError, match='num_envs'):
     eval_cli.main(['--workdir', tiny_workdir, '--num_envs', '0'])
+
+
+def test_write_video_mp4_and_gif_fallback(tmp_path, monkeypatch):
+  """mp4 through ffmpeg; without a working ffmpeg a GIF of the same frames instead."""
+  import imageio.v2 as imageio
+  from experiments import eval as eval_cli
+  frames = np.random.default_rng(0).integers(0, 256, (6, 16, 24, 3), dtype=np.uint8)
+  mp4 = eval_cli.write_video(str(tmp_path / 'a.mp4'), frames, fps=50.0)
+  assert mp4.endswith('a.mp4') and len(imageio.mimread(mp4)) == 6
+
+  def no_ffmpeg(*args, **kwargs):
+    raise RuntimeError('ffmpeg not found')
+
+  monkeypatch.setattr(imageio, 'get_writer', no_ffmpeg)
+  gif = eval_cli.write_video(str(tmp_path / 'b.mp4'), frames, fps=50.0)
+  assert gif.endswith('b.gif') and not os.path.exists(tmp_path / 'b.mp4')
+  back = np.asarray(imageio.mimread(gif))
+  assert back.shape[:3] == (6, 16, 24)

@@ -50,7 +50,7 @@ def test_pipeline_end_to_end_and_rerun_skips(tmp_path):
       s = r[metric]
       assert s['trials'] == 3 and 0 <= s['successes'] <= 3
       assert 0.0 <= s['ci95'][0] <= s['rate'] <= s['ci95'][1] <= 1.0
-    assert set(r['reward_at_least']) == {'1', '2', '3', '4'}
+    assert set(r['reward_at_least']) == {'0', '1', '2', '3', '4'}
     assert r['timing']['env_steps_per_s'] > 0
     assert os.path.exists(os.path.join(wd, 'eval', mode, 'results.json'))
     assert any(f.endswith('.mp4') for f in os.listdir(os.path.join(wd, 'eval', mode)))

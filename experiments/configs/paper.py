@@ -22,6 +22,9 @@ def training_config(model: ml_collections.ConfigDict) -> ml_collections.ConfigDi
   c.data.action_offset = 0  # 0: sim data (actions from t); 1: the original's real-robot hack
   c.data.augmentation = 'none'  # 'none' | 'crop_resize' | 'brightness'
   c.seed = 0
+  # torchvision ResNet-18 state dict to start the backbone from ('' = random init). The original uses
+  # torchvision's ImageNet weights; nothing here downloads them: pass a file you have.
+  c.backbone_weights = ''
   c.batch_size = 8
   c.val_batch_size = 8
   c.num_steps = 10_000
