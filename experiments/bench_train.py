@@ -5,7 +5,8 @@
 
 For every (dtype, batch) it times three jitted functions on the same synthetic state-only
 data (physics qpos of the task scene, rendered in-graph like a real run):
-  full   the train step as used in training: sample + render + forward/backward + AdamW;
+  full   the train step as used in training: sample + render + forward/backward + AdamW
+         (timed back to back like the training loop, and one call at a time: sync_ms);
   model  the same step on a pre-rendered batch (no sampling or rendering);
   render sample + render only.
 Model FLOPs are the matmul + convolution FLOPs of the step's jaxpr (forward, backward; counted
@@ -69,6 +70,17 @@ def _time(fn, args, steps: int) -> float:
     times.append(time.perf_counter() - t)
   times.sort()
   return times[len(times) // 2]
+
+
+def _pipelined(fn, args, steps: int) -> float:
+  """Seconds per call when calls are queued back to back, as the training loop runs them (JAX
+  dispatches asynchronously, so the host's per-call dispatch overlaps the previous step's GPU work)."""
+  import jax  # pylint: disable=import-outside-toplevel
+  jax.block_until_ready(fn(*args))
+  t = time.perf_counter()
+  outs = [fn(*args) for _ in range(steps)]
+  jax.block_until_ready(outs)
+  return (time.perf_counter() - t) / steps
 
 
 def _flops(compiled) -> float | None:
@@ -164,14 +176,15 @@ def bench_one(config, batch: int, dtype: str, steps: int, mx_render, nq: int, qp
   full_c = full.lower(state, data, key).compile() if parts == 'full' else None
   compile_s = time.perf_counter() - t0
   flops = jaxpr_flops(jax.make_jaxpr(train_lib.make_train_step(config, mesh=mesh))(state, batch_in, key))
-  t_model = _time(model_c, (state, batch_in, key), steps)
+  t_model = _pipelined(model_c, (state, batch_in, key), steps)
   if parts == 'full':
-    t_full = _time(full_c, (state, data, key), steps)
-    t_render = _time(render_jit, (data, key), steps)
+    t_full = _pipelined(full_c, (state, data, key), steps)
+    t_sync = _time(full_c, (state, data, key), steps)
+    t_render = _pipelined(render_jit, (data, key), steps)
   else:
-    t_full, t_render = t_model, None
-  return dict(t_full=t_full, t_model=t_model, t_render=t_render, flops=flops, compile_s=compile_s,
-              xla_flops=_flops(model_c))
+    t_full, t_render, t_sync = t_model, None, _time(model_c, (state, batch_in, key), steps)
+  return dict(t_full=t_full, t_model=t_model, t_render=t_render, t_sync=t_sync, flops=flops,
+              compile_s=compile_s, xla_flops=_flops(model_c))
 
 
 def main(argv: list[str]) -> None:
@@ -209,7 +222,7 @@ def main(argv: list[str]) -> None:
         f'cameras {tuple(config.model.camera_names)} chunk {config.model.chunk_size} hidden '
         f'{config.model.hidden_dim}; {jax.device_count()} x {kind} ({jax.default_backend()})', flush=True)
   print(f'{"dtype":12} {"batch":>5} {"step_ms":>9} {"samples/s":>10} {"x base":>7} {"model_ms":>9} '
-        f'{"render_ms":>9} {"render%":>8} {"GFLOP/step":>11} {"XLA_GFLOP":>9} {"MFU%":>6} {"compile_s":>9}', flush=True)
+        f'{"render_ms":>9} {"render%":>8} {"GFLOP/step":>11} {"XLA_GFLOP":>9} {"MFU%":>6} {"sync_ms":>8} {"compile_s":>9}', flush=True)
   base = None
   for dtype in dtypes:
     for b in batches:
@@ -230,9 +243,12 @@ def main(argv: list[str]) -> None:
       rend = (f'{1e3 * r["t_render"]:9.1f} {100 * r["t_render"] / r["t_full"]:7.1f}%'
               if r['t_render'] is not None else f'{"-":>9} {"-":>8}')
       print(f'{dtype:12} {b:5d} {1e3 * r["t_full"]:9.1f} {sps:10.1f} {sps / base:7.2f} '
-            f'{1e3 * r["t_model"]:9.1f} {rend} {gfl} {xla} {mfu} {r["compile_s"]:9.1f}', flush=True)
-  print('step_ms: the full step (sample + render + forward/backward + AdamW) with --parts=full, the step '
-        'on a pre-rendered batch with --parts=model. MFU: matmul + convolution FLOPs counted from the '
+            f'{1e3 * r["t_model"]:9.1f} {rend} {gfl} {xla} {mfu} {1e3 * r["t_sync"]:8.1f} '
+            f'{r["compile_s"]:9.1f}', flush=True)
+  print('step_ms: time per step of back-to-back steps (as in training) of the full step (sample + render + '
+        'forward/backward + AdamW) with --parts=full, of the step on a pre-rendered batch with '
+        '--parts=model; model_ms and render_ms likewise; sync_ms: one step waited for on its own '
+        '(dispatch latency included). MFU: matmul + convolution FLOPs counted from the '
         "step's jaxpr (forward, backward) over step_ms, against the dense peak of the row's arithmetic "
         '(H100 SXM: bf16 989, TF32 494, fp32 67 TFLOP/s).')
 

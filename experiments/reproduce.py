@@ -12,7 +12,8 @@ Stages, each runnable on its own (--stages) and each skipped when its output alr
   eval     the best-validation checkpoint over `--eval_envs` vmapped rollouts per mode in --eval_modes
            (temporal_agg: query every step + temporal ensemble; open_loop: execute each chunk)
   report   WORKDIR/report.json and report.md: success rates (paper and strict metric, Wilson 95 %
-           intervals) beside the original's published number, the "Reward >= r" table, stage wall times
+           intervals) beside the original's published number, the "Reward >= r" table, success by
+           distance to the nearest training demo (experiments.failure_map), stage wall times
 
 WORKDIR/stages.json keeps every stage's status and accumulated wall time across invocations. The
 command exits 0 when everything asked for is done and 3 when training paused at a limit (rerun it).
@@ -150,7 +151,7 @@ def _rate_cell(s: dict) -> str:
 
 
 def write_report(workdir: str, task: str, stages: StageLog, train_dir: str,
-                 evals: dict[str, dict]) -> dict:
+                 evals: dict[str, dict], maps: dict[str, dict] | None = None) -> dict:
   """WORKDIR/report.json (machine-readable) and report.md (the table to paste)."""
   summary_path = os.path.join(train_dir, 'summary.json')
   train_summary = {}
@@ -164,6 +165,7 @@ def write_report(workdir: str, task: str, stages: StageLog, train_dir: str,
       'eval': {m: {k: r[k] for k in ('num_envs', 'seed', 'mode', 'checkpoint', 'success', 'strict_success',
                                      'reward_at_least', 'mean_return', 'timing', 'chunk_size')
                    if k in r} for m, r in evals.items()},
+      'failure_map': maps or {},
   }
   _write_json_atomic(os.path.join(workdir, 'report.json'), report)
   lines = [f'# act-jax reproduction: {task}', '',
@@ -178,6 +180,14 @@ def write_report(workdir: str, task: str, stages: StageLog, train_dir: str,
     for stage in next(iter(evals.values()))['reward_at_least']:
       lines.append(f'| {stage} | ' + ' | '.join(
           f"{100 * r['reward_at_least'][stage]['share']:.1f} %" for r in evals.values()) + ' |')
+  if maps:
+    lines += ['', 'Success by distance of the start position to the nearest training demo '
+              '(quartiles of the evaluated envs; eval/<mode>/failure_map.png):', '',
+              '| distance (cm) | ' + ' | '.join(maps) + ' |', '|---|' + '---|' * len(maps)]
+    first = next(iter(maps.values()))['by_nearest_demo_distance']
+    for i, row in enumerate(first):
+      lines.append(f"| {row['from_cm']:.1f}-{row['to_cm']:.1f} | " + ' | '.join(
+          f"{100 * mp['by_nearest_demo_distance'][i]['success']:.1f} %" for mp in maps.values()) + ' |')
   ts = report['train']
   lines += ['', f"Training: step {ts['final_step']}, best validation loss {ts['best_val_loss']}", '',
             '| stage | status | wall time (s) | invocations | device |', '|---|---|---|---|---|']
@@ -255,7 +265,10 @@ def reproduce(config, task: str, workdir: str, *, stages=STAGES, dataset: str | 
 
   report = None
   if 'report' in stages:
-    report = write_report(workdir, task, log, train_dir, evals)
+    from experiments import failure_map  # pylint: disable=import-outside-toplevel
+    maps = {m: failure_map.run(os.path.join(workdir, 'eval', m, 'results.json'), data_dir)
+            for m in evals}
+    report = write_report(workdir, task, log, train_dir, evals, maps)
     with open(os.path.join(workdir, 'report.md')) as f:
       print(f.read(), flush=True)
   return {'status': 'done', 'report': report}

@@ -61,6 +61,12 @@ def test_pipeline_end_to_end_and_rerun_skips(tmp_path):
   md = open(os.path.join(wd, 'report.md')).read()
   assert '| temporal_agg | 3 |' in md and '| open_loop | 3 |' in md and 'Published' in md
   assert os.path.exists(os.path.join(wd, 'train', 'loss_curves.png'))
+  for mode in ('temporal_agg', 'open_loop'):
+    fm = report['failure_map'][mode]
+    assert fm['envs'] == 3 and fm['demos'] == 3 and fm['demos_are'] == 'training split'
+    assert sum(row['envs'] for row in fm['by_nearest_demo_distance']) == 3
+    assert os.path.exists(os.path.join(wd, 'eval', mode, 'failure_map.png'))
+  assert 'nearest training demo' in md
 
   # Rerunning the finished pipeline trains no further and reuses the evaluations.
   before = os.path.getmtime(os.path.join(wd, 'eval', 'open_loop', 'results.json'))

@@ -1,0 +1,138 @@
+"""Where does a policy fail? Evaluation outcomes against the initial object positions and the demos.
+
+  python -m experiments.failure_map --results=WORKDIR/eval/temporal_agg/results.json \
+      --dataset=WORKDIR/data [--out=DIR]
+
+Recomputes every evaluated env's initial object poses from the evaluation seed (env i is reset with
+fold_in(PRNGKey(seed), i)), reads the demos' initial poses from the dataset's episode metadata, and
+writes `failure_map.png` (object positions on the table coloured by the highest reward stage reached,
+demo positions overlaid) and `failure_map.json` (success rate by distance to the nearest demo, in
+quartiles, and by thirds of each axis of the start range). A policy that mostly replays the nearest
+demo instead of locating the object succeeds near demos and fails between them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from typing import Sequence
+
+import numpy as np
+
+
+def eval_object_xy(task: str, seed: int, env_ids: np.ndarray) -> np.ndarray:
+  """(N, n_obj, 2) initial object xy of the evaluated envs (the same draw as the evaluation's reset)."""
+  import jax  # pylint: disable=import-outside-toplevel
+  from act_jax import evaluate  # pylint: disable=import-outside-toplevel
+  from envs_mjx import tasks  # pylint: disable=import-outside-toplevel
+  keys = evaluate.env_keys(seed, int(env_ids.max()) + 1)[np.asarray(env_ids)]
+  poses = jax.vmap(lambda k: tasks.sample_object_poses(task, k))(keys)  # (N, n_obj, 7)
+  return np.asarray(poses)[..., :2]
+
+
+def analyse(eval_xy: np.ndarray, max_reward: np.ndarray, demo_xy: np.ndarray, max_stage: int = 4,
+            start_range: tuple[np.ndarray, np.ndarray] | None = None) -> dict:
+  """Success rate by nearest-demo distance (quartiles) and by thirds of each start-range axis."""
+  success = np.asarray(max_reward) >= max_stage
+  flat_e = eval_xy.reshape(len(eval_xy), -1)
+  flat_d = demo_xy.reshape(len(demo_xy), -1)
+  dist = np.sqrt(((flat_e[:, None] - flat_d[None]) ** 2).sum(-1)).min(1)  # (N,) metres
+  edges = np.quantile(dist, [0.0, 0.25, 0.5, 0.75, 1.0])
+  by_dist = []
+  for i, (lo, hi) in enumerate(zip(edges[:-1], edges[1:])):
+    m = (dist >= lo) & ((dist < hi) if i < 3 else (dist <= hi))
+    by_dist.append({'from_cm': 100 * lo, 'to_cm': 100 * hi, 'envs': int(m.sum()),
+                    'success': float(success[m].mean()) if m.any() else None})
+  out = {'success': float(success.mean()), 'envs': int(len(success)),
+         'by_nearest_demo_distance': by_dist, 'median_nearest_demo_cm': float(100 * np.median(dist))}
+  if start_range is not None:
+    lo, hi = (np.asarray(v) for v in start_range)
+    for ax, name in ((0, 'x'), (1, 'y')):
+      cuts = np.linspace(lo[ax], hi[ax], 4)
+      rows = []
+      for a, b in zip(cuts[:-1], cuts[1:]):
+        m = (eval_xy[:, 0, ax] >= a) & (eval_xy[:, 0, ax] <= b)
+        rows.append({'from': float(a), 'to': float(b), 'envs': int(m.sum()),
+                     'success': float(success[m].mean()) if m.any() else None})
+      out[f'by_{name}_third'] = rows
+  return out
+
+
+def plot(path: str, eval_xy: np.ndarray, max_reward: np.ndarray, demo_xy: np.ndarray, title: str) -> None:
+  import matplotlib  # pylint: disable=import-outside-toplevel
+  matplotlib.use('Agg')
+  import matplotlib.pyplot as plt  # pylint: disable=import-outside-toplevel
+  n_obj = eval_xy.shape[1]
+  fig, axes = plt.subplots(1, n_obj, figsize=(5.5 * n_obj, 5), squeeze=False)
+  for j, ax in enumerate(axes[0]):
+    sc = ax.scatter(eval_xy[:, j, 0], eval_xy[:, j, 1], c=max_reward, cmap='RdYlGn', vmin=0, vmax=4, s=14)
+    ax.scatter(demo_xy[:, j, 0], demo_xy[:, j, 1], marker='x', c='k', s=40, label='demo start')
+    ax.set_xlabel('x (m)')
+    ax.set_ylabel('y (m)')
+    ax.set_aspect('equal')
+    ax.set_title(f'object {j}')
+    ax.legend(loc='upper right', fontsize=8)
+  fig.colorbar(sc, ax=axes[0].tolist(), label='highest reward stage')
+  fig.suptitle(title)
+  fig.savefig(path, dpi=100)
+  plt.close(fig)
+
+
+def _train_episode_ids(workdir: str | None) -> list[int] | None:
+  """The training split recorded in the checkpoint metadata, when the training workdir is at hand."""
+  if not workdir or not os.path.isdir(os.path.join(workdir, 'checkpoints')):
+    return None
+  from act_jax import checkpoint as ckpt_lib  # pylint: disable=import-outside-toplevel
+  meta = ckpt_lib.Checkpointer(workdir).read_meta('best') or {}
+  return meta.get('train_episodes')
+
+
+def run(results_path: str, dataset_dir: str, out_dir: str | None = None) -> dict:
+  from envs_mjx import constants, dataset  # pylint: disable=import-outside-toplevel
+  if not os.path.exists(results_path):
+    raise ValueError(f'{results_path} does not exist; pass the results.json of python -m experiments.eval.')
+  with open(results_path) as f:
+    res = json.load(f)
+  task = res['task']
+  env_ids = np.asarray(res['per_env']['env_id'])
+  max_reward = np.asarray(res['per_env']['max_reward'])
+  episodes = dataset.read_dataset(dataset_dir).episodes
+  demo = np.stack([np.asarray(e['metadata']['init_object_poses'])[..., :2] for e in episodes])
+  train_ids = _train_episode_ids(res.get('workdir'))
+  if train_ids is not None:  # distances to the demos the policy was trained on, not the validation ones
+    demo = demo[np.asarray(train_ids)]
+  ev = eval_object_xy(task, int(res['seed']), env_ids)
+  ranges = {'transfer_cube': constants.CUBE_RANGE, 'insertion': constants.PEG_RANGE}[task]
+  summary = analyse(ev, max_reward, demo, start_range=ranges)
+  summary.update(task=task, mode=res.get('mode'), seed=res['seed'], demos=len(demo),
+                 demos_are='training split' if train_ids is not None else 'all episodes of the dataset')
+  out_dir = out_dir or os.path.dirname(os.path.abspath(results_path))
+  os.makedirs(out_dir, exist_ok=True)
+  plot(os.path.join(out_dir, 'failure_map.png'), ev, max_reward, demo,
+       f'{task} {res.get("mode", "")}: success {100 * summary["success"]:.1f} % of {len(ev)}')
+  with open(os.path.join(out_dir, 'failure_map.json'), 'w') as f:
+    json.dump(summary, f, indent=1)
+  return summary
+
+
+def main(argv: Sequence[str] | None = None) -> dict:
+  p = argparse.ArgumentParser(prog='python -m experiments.failure_map', description=__doc__.split('\n\n')[0])
+  p.add_argument('--results', required=True, help='results.json of an evaluation')
+  p.add_argument('--dataset', required=True, help='the dataset the policy was trained on')
+  p.add_argument('--out', default=None, help='output folder (default: beside results.json)')
+  a = p.parse_args(argv)
+  s = run(a.results, a.dataset, a.out)
+  for row in s['by_nearest_demo_distance']:
+    print(f"nearest demo {row['from_cm']:.1f}-{row['to_cm']:.1f} cm: success {100 * row['success']:.1f} % "
+          f"({row['envs']} envs)")
+  return s
+
+
+if __name__ == '__main__':
+  try:
+    main(sys.argv[1:])
+  except ValueError as e:
+    print(f'error: {e}', file=sys.stderr)
+    sys.exit(2)
