@@ -1,4 +1,4 @@
-"""Benchmarks: `python -m experiments.bench NAME [flags]`, NAME in collect, render, train, infer.
+"""Benchmarks: `python -m experiments.bench NAME [flags]`, NAME in collect, render, train, infer, precision.
 
 Each benchmark lives in experiments/bench_NAME.py and prints ratios against a baseline measured in the
 same run (the C engine, MuJoCo's OpenGL renderer, the original's formulas, ...).
@@ -9,7 +9,7 @@ from __future__ import annotations
 import importlib
 import sys
 
-NAMES = ("collect", "render", "train", "infer")
+NAMES = ("collect", "render", "train", "infer", "precision")
 
 
 def main(argv: list[str]) -> None:

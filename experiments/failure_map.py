@@ -65,7 +65,7 @@ def plot(path: str, eval_xy: np.ndarray, max_reward: np.ndarray, demo_xy: np.nda
   matplotlib.use('Agg')
   import matplotlib.pyplot as plt  # pylint: disable=import-outside-toplevel
   n_obj = eval_xy.shape[1]
-  fig, axes = plt.subplots(1, n_obj, figsize=(5.5 * n_obj, 5), squeeze=False)
+  fig, axes = plt.subplots(1, n_obj, figsize=(6.5 * n_obj, 5.2), squeeze=False)
   for j, ax in enumerate(axes[0]):
     sc = ax.scatter(eval_xy[:, j, 0], eval_xy[:, j, 1], c=max_reward, cmap='RdYlGn', vmin=0, vmax=4, s=14)
     ax.scatter(demo_xy[:, j, 0], demo_xy[:, j, 1], marker='x', c='k', s=40, label='demo start')
@@ -75,7 +75,7 @@ def plot(path: str, eval_xy: np.ndarray, max_reward: np.ndarray, demo_xy: np.nda
     ax.set_title(f'object {j}')
     ax.legend(loc='upper right', fontsize=8)
   fig.colorbar(sc, ax=axes[0].tolist(), label='highest reward stage')
-  fig.suptitle(title)
+  fig.suptitle(title, fontsize=10)
   fig.savefig(path, dpi=100)
   plt.close(fig)
 
