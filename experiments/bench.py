@@ -12,6 +12,22 @@ import sys
 NAMES = ("collect", "render", "train", "infer", "precision")
 
 
+def device_counts(n: int) -> list[int]:
+  """1, 2, 4, ... up to n, and n itself: the device counts a scaling benchmark measures."""
+  if n < 1:
+    raise ValueError(f"--devices must be >= 1, got {n}")
+  counts, k = [], 1
+  while k < n:
+    counts.append(k)
+    k *= 2
+  return counts + [n]
+
+
+def scaling_efficiency(throughput: float, n: int, one_device_throughput: float) -> float:
+  """throughput / (n x one-device throughput)."""
+  return throughput / (n * one_device_throughput)
+
+
 def main(argv: list[str]) -> None:
   if len(argv) < 2 or argv[1] not in NAMES:
     print(f"usage: python -m experiments.bench {{{','.join(NAMES)}}} [flags]", file=sys.stderr)

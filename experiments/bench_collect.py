@@ -86,7 +86,9 @@ def main(argv: list[str]) -> None:
   p.add_argument("--batches", default="64,512", help="comma-separated MJX batch sizes")
   p.add_argument("--native_demos", type=int, default=0, help="demos for the native baseline (0: 4 per core)")
   p.add_argument("--procs", type=int, default=os.cpu_count(), help="native worker processes (default: all cores)")
-  p.add_argument("--devices", type=int, default=1, help="accelerator devices to split the MJX batch over")
+  p.add_argument("--devices", type=int, default=1,
+                 help="measure on 1, 2, 4, ... and this many devices: each batch in --batches is then per "
+                      "device (global batch = batch x devices), with the scaling efficiency against 1 device")
   p.add_argument("--out", default="", help="optional JSON file for the results")
   a = p.parse_args(argv)
   batches = [int(b) for b in a.batches.split(",") if b]
@@ -102,12 +104,23 @@ def main(argv: list[str]) -> None:
     print(f"{r['engine']:28s} {r['batch']:6d} {r['seconds']:8.2f} {r['physics_steps_per_s']:14.3e} "
           f"{r['demos_per_s']:9.2f} {r['verified_per_s']:10.2f} {100 * r['strict']:6.1f}% {ratio:8.2f}", flush=True)
 
+  from experiments.bench import device_counts, scaling_efficiency  # pylint: disable=import-outside-toplevel
+  counts = device_counts(a.devices)
+  if counts[-1] > jax.device_count():
+    raise SystemExit(f"error: --devices={a.devices} but only {jax.device_count()} devices are visible")
   show(rows[0])
   for n in batches:
-    r = bench_mjx(a.task, n, a.devices)
-    rows.append(r)
-    show(r)
-    print(f"    (first call incl. compilation {r['first_call_s']:.1f} s)", flush=True)
+    one = None
+    for d in counts:
+      r = bench_mjx(a.task, n * d, d)
+      one = r if one is None else one
+      r["devices"] = d
+      r["scaling_efficiency"] = scaling_efficiency(r["demos_per_s"], d, one["demos_per_s"])
+      rows.append(r)
+      show(r)
+      print(f"    (first call incl. compilation {r['first_call_s']:.1f} s"
+            + (f"; {d} devices: scaling efficiency {100 * r['scaling_efficiency']:.1f} %)" if d > 1 else ")"),
+            flush=True)
   if a.out:
     with open(a.out, "w") as f:
       json.dump(rows, f, indent=2)

@@ -130,7 +130,7 @@ def jaxpr_flops(jaxpr) -> float:
 
 
 def bench_one(config, batch: int, dtype: str, steps: int, mx_render, nq: int, qpos0,
-              parts: str = 'full'):
+              parts: str = 'full', devices: int = 0):
   import jax  # pylint: disable=import-outside-toplevel
   import jax.numpy as jnp  # pylint: disable=import-outside-toplevel
   import numpy as np  # pylint: disable=import-outside-toplevel
@@ -142,7 +142,7 @@ def bench_one(config, batch: int, dtype: str, steps: int, mx_render, nq: int, qp
     config.model.dtype = 'bfloat16' if dtype == 'bfloat16' else 'float32'
     if dtype in FP32_PRECISION:
       config.model.matmul_precision = FP32_PRECISION[dtype]
-  mesh = train_lib.make_mesh()
+  mesh = train_lib.make_mesh(jax.devices()[:devices] if devices else None)
   train_lib.check_batch_divisible(config, mesh)
   rng = np.random.default_rng(0)
   e_n, t_len = 8, max(2 * config.model.chunk_size, 50)
@@ -201,6 +201,10 @@ def main(argv: list[str]) -> None:
   p.add_argument('--height', type=int, default=0, help='override image height')
   p.add_argument('--width', type=int, default=0, help='override image width')
   p.add_argument('--peak_tflops', type=float, default=0.0, help='peak FLOP/s for MFU on unknown devices')
+  p.add_argument('--devices', type=int, default=0,
+                 help='data-parallel scaling: measure on 1, 2, 4, ... and this many devices, each batch in '
+                      '--batches per device (global batch = batch x devices), with the scaling efficiency '
+                      'against 1 device (default: one run over all devices)')
   a = p.parse_args(argv)
   import jax  # pylint: disable=import-outside-toplevel
   from mujoco import mjx  # pylint: disable=import-outside-toplevel
@@ -223,11 +227,16 @@ def main(argv: list[str]) -> None:
         f'{config.model.hidden_dim}; {jax.device_count()} x {kind} ({jax.default_backend()})', flush=True)
   print(f'{"dtype":12} {"batch":>5} {"step_ms":>9} {"samples/s":>10} {"x base":>7} {"model_ms":>9} '
         f'{"render_ms":>9} {"render%":>8} {"GFLOP/step":>11} {"XLA_GFLOP":>9} {"MFU%":>6} {"sync_ms":>8} {"compile_s":>9}', flush=True)
+  from experiments.bench import device_counts, scaling_efficiency  # pylint: disable=import-outside-toplevel
+  counts = device_counts(a.devices) if a.devices else [0]
+  if counts[-1] > jax.device_count():
+    raise SystemExit(f'error: --devices={a.devices} but only {jax.device_count()} devices are visible')
   base = None
   for dtype in dtypes:
-    for b in batches:
+    for b_dev, d in ((b, d) for b in batches for d in counts):
+      b = b_dev * max(d, 1)
       try:
-        r = bench_one(config, b, dtype, a.steps, render, m.nq, m.qpos0, a.parts)
+        r = bench_one(config, b, dtype, a.steps, render, m.nq, m.qpos0, a.parts, d)
       except Exception as e:  # pylint: disable=broad-except
         msg = str(e)
         if 'RESOURCE_EXHAUSTED' in msg or 'out of memory' in msg.lower():
@@ -236,6 +245,10 @@ def main(argv: list[str]) -> None:
         raise
       sps = b / r['t_full']
       base = sps if base is None else base
+      if d <= 1:
+        one_device = sps
+      eff = (f'  {d} devices: scaling efficiency {100 * scaling_efficiency(sps, d, one_device):.1f} %'
+             if d > 1 else '')
       peak = peak_flops(kind, dtype, a.peak_tflops)
       mfu = (f'{100 * r["flops"] / r["t_full"] / peak:6.2f}' if (peak and r['flops']) else '   n/a')
       gfl = f'{r["flops"] / 1e9:11.1f}' if r['flops'] else '        n/a'
@@ -244,7 +257,7 @@ def main(argv: list[str]) -> None:
               if r['t_render'] is not None else f'{"-":>9} {"-":>8}')
       print(f'{dtype:12} {b:5d} {1e3 * r["t_full"]:9.1f} {sps:10.1f} {sps / base:7.2f} '
             f'{1e3 * r["t_model"]:9.1f} {rend} {gfl} {xla} {mfu} {1e3 * r["t_sync"]:8.1f} '
-            f'{r["compile_s"]:9.1f}', flush=True)
+            f'{r["compile_s"]:9.1f}{eff}', flush=True)
   print('step_ms: time per step of back-to-back steps (as in training) of the full step (sample + render + '
         'forward/backward + AdamW) with --parts=full, of the step on a pre-rendered batch with '
         '--parts=model; model_ms and render_ms likewise; sync_ms: one step waited for on its own '

@@ -98,3 +98,35 @@ def test_mjx_matches_mujoco_c_engine(task, demos):
       t_m = int(np.argmax(d["reward"][i] >= stage))
       assert abs(t_c - t_m) <= 25, (stage, t_c, t_m)
     assert bool(tasks.strict_success(task, ref["strict"])) == bool(d["strict_success"][i])
+
+
+_SPLIT_SCRIPT = """
+import json, sys
+import numpy as np
+import jax
+from envs_mjx import collect
+assert jax.device_count() == 2, jax.devices()
+keys = collect.episode_keys(0, 0, 2)
+one = collect.collect_batch('transfer_cube', keys, episode_len=60, devices=1)
+two = collect.collect_batch('transfer_cube', keys, episode_len=60, devices=2)
+diff = {k: float(np.max(np.abs(np.asarray(one[k], np.float64) - np.asarray(two[k], np.float64))))
+        for k in ('qpos', 'action', 'physics_qpos', 'reward') if k in one}
+print(json.dumps(diff))
+"""
+
+
+def test_collection_split_over_devices_equals_one_device():
+  """Collection sharded over 2 forced host devices gives the single-device demos (float tolerance)."""
+  import json
+  import os
+  import subprocess
+  import sys
+  env = dict(os.environ, XLA_FLAGS='--xla_force_host_platform_device_count=2')
+  root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+  r = subprocess.run([sys.executable, '-c', _SPLIT_SCRIPT], cwd=root, env=env, capture_output=True,
+                     text=True, timeout=2400)
+  assert r.returncode == 0, r.stderr[-3000:]
+  diff = json.loads(r.stdout.strip().splitlines()[-1])
+  assert set(diff) >= {'qpos', 'action', 'reward'}
+  assert diff['reward'] == 0.0
+  assert max(diff.values()) < 1e-4, diff
