@@ -35,3 +35,14 @@ def test_peak_flops_per_arithmetic():
   assert bench_train.peak_flops('NVIDIA H100 80GB HBM3', 'float32-full', None) == 67e12
   assert bench_train.peak_flops('cpu', 'float32', None) is None
   assert bench_train.peak_flops('cpu', 'float32', 2.0) == 2e12
+
+
+def test_device_counts_and_scaling_efficiency():
+  from experiments import bench
+  assert bench.device_counts(1) == [1]
+  assert bench.device_counts(2) == [1, 2]
+  assert bench.device_counts(6) == [1, 2, 4, 6]
+  assert bench.device_counts(8) == [1, 2, 4, 8]
+  assert bench.scaling_efficiency(340.0, 4, 100.0) == pytest.approx(0.85)
+  with pytest.raises(ValueError, match='devices'):
+    bench.device_counts(0)
