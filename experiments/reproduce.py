@@ -37,27 +37,30 @@ EVAL_MODES = ('temporal_agg', 'open_loop')
 PUBLISHED_SUCCESS = {'transfer_cube': 0.90, 'insertion': 0.50}
 EXIT_PAUSED = 3
 
-_TASK = flags.DEFINE_string('task', 'transfer_cube', 'transfer_cube or insertion')
-_WORKDIR = flags.DEFINE_string('workdir', None, 'pipeline folder (default: runs/reproduce/<task>)')
-_STAGES = flags.DEFINE_list('stages', list(STAGES), f'stages to run, of {",".join(STAGES)}')
-_DATASET = flags.DEFINE_string('dataset', None, 'use this collected dataset instead of WORKDIR/data '
-                               '(e.g. to share one set of demos between ablations)')
-_NUM_EPISODES = flags.DEFINE_integer('num_episodes', 50, 'scripted demos to collect (the paper: 50)')
-_COLLECT_ENVS = flags.DEFINE_integer('collect_envs', 64, 'demos simulated at once')
-_SEED = flags.DEFINE_integer('seed', 0, 'demo seed (episode i: fold_in(PRNGKey(seed), i))')
-_MAX_TRAIN_STEPS = flags.DEFINE_integer('max_train_steps', None, 'train at most this many steps per call')
-_TIME_LIMIT = flags.DEFINE_float('time_limit_s', None, 'stop training after about this many seconds of '
-                                 'this call (counted from its start), saving a checkpoint')
-_EVAL_ENVS = flags.DEFINE_integer('eval_envs', 500, 'rollouts per evaluation mode')
-_EVAL_MODES = flags.DEFINE_list('eval_modes', list(EVAL_MODES), f'of {",".join(EVAL_MODES)}')
-_EVAL_SEED = flags.DEFINE_integer('eval_seed', 1000, 'evaluation reset seed (differs from the demo seed)')
-_EVAL_GROUP = flags.DEFINE_integer('eval_group_size', 250, 'envs per jitted evaluation scan (memory bound)')
-_EVAL_LEN = flags.DEFINE_integer('eval_episode_len', None, 'control steps per rollout (default: 400)')
-_NUM_VIDEOS = flags.DEFINE_integer('num_videos', 2, 'mp4s of this many successes and failures per mode')
-_VIDEO_SIZE = flags.DEFINE_string('video_size', '240x320', 'HxW of the rollout videos')
-_PROGRESS = flags.DEFINE_bool('progress', True, 'tqdm progress bar while training')
-config_flags.DEFINE_config_file('config', os.path.join(_CONFIG_DIR, 'paper.py'),
-                                'training config file', lock_config=True)
+def define_flags() -> None:
+  """The command line's flags (defined only when run as a program: importing this module defines none,
+  so tests and other command lines can import it)."""
+  flags.DEFINE_string('task', 'transfer_cube', 'transfer_cube or insertion')
+  flags.DEFINE_string('workdir', None, 'pipeline folder (default: runs/reproduce/<task>)')
+  flags.DEFINE_list('stages', list(STAGES), f'stages to run, of {",".join(STAGES)}')
+  flags.DEFINE_string('dataset', None, 'use this collected dataset instead of WORKDIR/data '
+                      '(e.g. to share one set of demos between ablations)')
+  flags.DEFINE_integer('num_episodes', 50, 'scripted demos to collect (the paper: 50)')
+  flags.DEFINE_integer('collect_envs', 64, 'demos simulated at once')
+  flags.DEFINE_integer('seed', 0, 'demo seed (episode i: fold_in(PRNGKey(seed), i))')
+  flags.DEFINE_integer('max_train_steps', None, 'train at most this many steps per call')
+  flags.DEFINE_float('time_limit_s', None, 'stop training after about this many seconds of '
+                     'this call (counted from its start), saving a checkpoint')
+  flags.DEFINE_integer('eval_envs', 500, 'rollouts per evaluation mode')
+  flags.DEFINE_list('eval_modes', list(EVAL_MODES), f'of {",".join(EVAL_MODES)}')
+  flags.DEFINE_integer('eval_seed', 1000, 'evaluation reset seed (differs from the demo seed)')
+  flags.DEFINE_integer('eval_group_size', 250, 'envs per jitted evaluation scan (memory bound)')
+  flags.DEFINE_integer('eval_episode_len', None, 'control steps per rollout (default: 400)')
+  flags.DEFINE_integer('num_videos', 2, 'mp4s of this many successes and failures per mode')
+  flags.DEFINE_string('video_size', '240x320', 'HxW of the rollout videos')
+  flags.DEFINE_bool('progress', True, 'tqdm progress bar while training')
+  config_flags.DEFINE_config_file('config', os.path.join(_CONFIG_DIR, 'paper.py'),
+                                  'training config file', lock_config=True)
 
 
 # --------------------------------------------------------------------------- bookkeeping
@@ -145,6 +148,10 @@ def run_eval(task: str, train_dir: str, out: str, mode: str, num_envs: int, seed
   return eval_cli.run(eval_cli._parser().parse_args(argv)), False  # pylint: disable=protected-access
 
 
+def _pct(x: float | None) -> str:
+  return 'n/a' if x is None else f'{100 * x:.1f} %'
+
+
 def _rate_cell(s: dict) -> str:
   lo, hi = s['ci95']
   return f"{100 * s['rate']:.1f} % [{100 * lo:.1f}, {100 * hi:.1f}] ({s['successes']}/{s['trials']})"
@@ -187,7 +194,7 @@ def write_report(workdir: str, task: str, stages: StageLog, train_dir: str,
     first = next(iter(maps.values()))['by_nearest_demo_distance']
     for i, row in enumerate(first):
       lines.append(f"| {row['from_cm']:.1f}-{row['to_cm']:.1f} | " + ' | '.join(
-          f"{100 * mp['by_nearest_demo_distance'][i]['success']:.1f} %" for mp in maps.values()) + ' |')
+          _pct(mp['by_nearest_demo_distance'][i]['success']) for mp in maps.values()) + ' |')
   ts = report['train']
   lines += ['', f"Training: step {ts['final_step']}, best validation loss {ts['best_val_loss']}", '',
             '| stage | status | wall time (s) | invocations | device |', '|---|---|---|---|---|']
@@ -278,16 +285,15 @@ def main(argv) -> None:
   if len(argv) > 1:
     raise app.UsageError(f'unexpected arguments {argv[1:]}; use --flag=value.')
   logging.set_verbosity(logging.WARNING)
-  config = flags.FLAGS.config
-  workdir = _WORKDIR.value or os.path.join('runs', 'reproduce', _TASK.value)
+  f = flags.FLAGS
+  workdir = f.workdir or os.path.join('runs', 'reproduce', f.task)
   try:
-    out = reproduce(config, _TASK.value, workdir, stages=tuple(_STAGES.value), dataset=_DATASET.value,
-                    num_episodes=_NUM_EPISODES.value, collect_envs=_COLLECT_ENVS.value, seed=_SEED.value,
-                    max_train_steps=_MAX_TRAIN_STEPS.value, time_limit_s=_TIME_LIMIT.value,
-                    eval_envs=_EVAL_ENVS.value, eval_modes=tuple(_EVAL_MODES.value),
-                    eval_seed=_EVAL_SEED.value, eval_group_size=_EVAL_GROUP.value,
-                    eval_episode_len=_EVAL_LEN.value, num_videos=_NUM_VIDEOS.value,
-                    video_size=_VIDEO_SIZE.value, progress=_PROGRESS.value)
+    out = reproduce(f.config, f.task, workdir, stages=tuple(f.stages), dataset=f.dataset,
+                    num_episodes=f.num_episodes, collect_envs=f.collect_envs, seed=f.seed,
+                    max_train_steps=f.max_train_steps, time_limit_s=f.time_limit_s,
+                    eval_envs=f.eval_envs, eval_modes=tuple(f.eval_modes), eval_seed=f.eval_seed,
+                    eval_group_size=f.eval_group_size, eval_episode_len=f.eval_episode_len,
+                    num_videos=f.num_videos, video_size=f.video_size, progress=f.progress)
   except (ValueError, FileExistsError, FileNotFoundError, RuntimeError) as e:
     print(f'error: {e}', file=sys.stderr)
     sys.exit(2)
@@ -296,4 +302,5 @@ def main(argv) -> None:
 
 
 if __name__ == '__main__':
+  define_flags()
   app.run(main)
