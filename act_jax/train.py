@@ -408,6 +408,10 @@ def train_and_evaluate(config: ml_collections.ConfigDict, dataset_dir: str, work
   if max_steps is not None:
     end_step = min(end_step, start_step + max_steps)
   saved_at = start_step
+
+  def progress_meta(done: int, **extra) -> dict:  # meta of a save at step `done`
+    return dict(meta, step=done, best_val_loss=best_val, stale_validations=stale, **extra)
+
   for step in range(start_step, end_step):
     state, metrics = train_step(state, train_data, rng)
     acc_dev = metrics if acc_dev is None else jax.tree.map(jnp.add, acc_dev, metrics)
@@ -434,15 +438,14 @@ def train_and_evaluate(config: ml_collections.ConfigDict, dataset_dir: str, work
         best_val = last_val['loss']
       stale = 0 if improved else stale + 1
       early_stopped = stale >= patience > 0
-      meta_now = dict(meta, step=done, val_loss=last_val['loss'], best_val_loss=best_val,
-                      stale_validations=stale)
+      meta_now = progress_meta(done, val_loss=last_val['loss'])
       if improved:
         ckpt.save_best(done, state, meta_now)
       if done % config.checkpoint_every == 0 or done == config.num_steps or early_stopped:
         ckpt.save_latest(done, state, meta_now)
         saved_at = done
     elif done % config.checkpoint_every == 0:
-      ckpt.save_latest(done, state, dict(meta, step=done, best_val_loss=best_val, stale_validations=stale))
+      ckpt.save_latest(done, state, progress_meta(done))
       saved_at = done
     if bar is not None:
       bar.update(1)
@@ -456,7 +459,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, dataset_dir: str, work
   done = int(state.step)
   if done > saved_at and done < config.num_steps and not early_stopped:
     # Stopped by max_steps / time_limit_s between checkpoints: save so that a rerun continues here.
-    ckpt.save_latest(done, state, dict(meta, step=done, best_val_loss=best_val, stale_validations=stale))
+    ckpt.save_latest(done, state, progress_meta(done))
   if bar is not None:
     bar.close()
   ckpt.wait()

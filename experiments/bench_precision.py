@@ -11,16 +11,6 @@ tensor cores a default close to the tensorfloat32 row means XLA already uses TF3
 from __future__ import annotations
 
 import argparse
-import time
-
-
-def _rate(fn, args, flops: float, repeats: int) -> float:
-  import jax  # pylint: disable=import-outside-toplevel
-  jax.block_until_ready(fn(*args))
-  t = time.perf_counter()
-  outs = [fn(*args) for _ in range(repeats)]
-  jax.block_until_ready(outs)
-  return flops * repeats / (time.perf_counter() - t)
 
 
 def main(argv: list[str]) -> dict:
@@ -30,6 +20,7 @@ def main(argv: list[str]) -> dict:
   a = p.parse_args(argv)
   import jax  # pylint: disable=import-outside-toplevel
   import jax.numpy as jnp  # pylint: disable=import-outside-toplevel
+  from experiments.bench import time_back_to_back  # pylint: disable=import-outside-toplevel
   n = a.size
   k = jax.random.PRNGKey(0)
   mat = jax.random.normal(k, (n, n), jnp.float32)
@@ -42,7 +33,8 @@ def main(argv: list[str]) -> dict:
       mm = jax.jit(lambda m: m @ m)
       cv = jax.jit(lambda x, w: jax.lax.conv_general_dilated(
           x, w, (1, 1), 'SAME', dimension_numbers=('NHWC', 'HWIO', 'NHWC')))
-      rates[name] = (_rate(mm, (mat,), 2.0 * n ** 3, a.repeats), _rate(cv, (x, w), conv_flops, 5 * a.repeats))
+      rates[name] = (2.0 * n ** 3 / time_back_to_back(mm, (mat,), a.repeats),
+                     conv_flops / time_back_to_back(cv, (x, w), 5 * a.repeats))
   base = rates['float32']
   print(f'bench_precision: {jax.devices()[0].device_kind} ({jax.default_backend()}), jax {jax.__version__}')
   print(f'{"precision":14} {"matmul TFLOP/s":>15} {"x float32":>9} {"conv TFLOP/s":>13} {"x float32":>9}')

@@ -72,17 +72,6 @@ def _time(fn, args, steps: int) -> float:
   return times[len(times) // 2]
 
 
-def _pipelined(fn, args, steps: int) -> float:
-  """Seconds per call when calls are queued back to back, as the training loop runs them (JAX
-  dispatches asynchronously, so the host's per-call dispatch overlaps the previous step's GPU work)."""
-  import jax  # pylint: disable=import-outside-toplevel
-  jax.block_until_ready(fn(*args))
-  t = time.perf_counter()
-  outs = [fn(*args) for _ in range(steps)]
-  jax.block_until_ready(outs)
-  return (time.perf_counter() - t) / steps
-
-
 def _flops(compiled) -> float | None:
   ca = compiled.cost_analysis()
   if isinstance(ca, (list, tuple)):
@@ -176,11 +165,12 @@ def bench_one(config, batch: int, dtype: str, steps: int, mx_render, nq: int, qp
   full_c = full.lower(state, data, key).compile() if parts == 'full' else None
   compile_s = time.perf_counter() - t0
   flops = jaxpr_flops(jax.make_jaxpr(train_lib.make_train_step(config, mesh=mesh))(state, batch_in, key))
-  t_model = _pipelined(model_c, (state, batch_in, key), steps)
+  from experiments.bench import time_back_to_back  # pylint: disable=import-outside-toplevel
+  t_model = time_back_to_back(model_c, (state, batch_in, key), steps)
   if parts == 'full':
-    t_full = _pipelined(full_c, (state, data, key), steps)
+    t_full = time_back_to_back(full_c, (state, data, key), steps)
     t_sync = _time(full_c, (state, data, key), steps)
-    t_render = _pipelined(render_jit, (data, key), steps)
+    t_render = time_back_to_back(render_jit, (data, key), steps)
   else:
     t_full, t_render, t_sync = t_model, None, _time(model_c, (state, batch_in, key), steps)
   return dict(t_full=t_full, t_model=t_model, t_render=t_render, t_sync=t_sync, flops=flops,

@@ -85,7 +85,9 @@ def _train_episode_ids(workdir: str | None) -> list[int] | None:
   if not workdir or not os.path.isdir(os.path.join(workdir, 'checkpoints')):
     return None
   from act_jax import checkpoint as ckpt_lib  # pylint: disable=import-outside-toplevel
-  meta = ckpt_lib.Checkpointer(workdir).read_meta('best') or {}
+  ckpt = ckpt_lib.Checkpointer(workdir)
+  meta = ckpt.read_meta('best') or {}
+  ckpt.close()
   return meta.get('train_episodes')
 
 

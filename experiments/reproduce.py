@@ -64,11 +64,15 @@ def define_flags() -> None:
 
 
 # --------------------------------------------------------------------------- bookkeeping
-def _write_json_atomic(path: str, obj: Any) -> None:
+def _write_atomic(path: str, text: str) -> None:
   tmp = f'{path}.tmp'
   with open(tmp, 'w') as f:
-    json.dump(obj, f, indent=1)
+    f.write(text)
   os.replace(tmp, path)
+
+
+def _write_json_atomic(path: str, obj: Any) -> None:
+  _write_atomic(path, json.dumps(obj, indent=1))
 
 
 class StageLog:
@@ -129,7 +133,9 @@ def run_eval(task: str, train_dir: str, out: str, mode: str, num_envs: int, seed
   checkpoint and settings."""
   from act_jax import checkpoint as ckpt_lib  # pylint: disable=import-outside-toplevel
   from experiments import eval as eval_cli  # pylint: disable=import-outside-toplevel
-  best_step = ckpt_lib.Checkpointer(train_dir).best.latest_step()
+  ckpt = ckpt_lib.Checkpointer(train_dir)
+  best_step = ckpt.best.latest_step()
+  ckpt.close()
   results_path = os.path.join(out, 'results.json')
   if os.path.exists(results_path):
     with open(results_path) as f:
@@ -186,7 +192,7 @@ def write_report(workdir: str, task: str, stages: StageLog, train_dir: str,
     lines += ['', '| Reward >= | ' + ' | '.join(evals) + ' |', '|---|' + '---|' * len(evals)]
     for stage in next(iter(evals.values()))['reward_at_least']:
       lines.append(f'| {stage} | ' + ' | '.join(
-          f"{100 * r['reward_at_least'][stage]['share']:.1f} %" for r in evals.values()) + ' |')
+          _pct(r['reward_at_least'][stage]['share']) for r in evals.values()) + ' |')
   if maps:
     lines += ['', 'Success by distance of the start position to the nearest training demo '
               '(quartiles of the evaluated envs; eval/<mode>/failure_map.png):', '',
@@ -202,9 +208,7 @@ def write_report(workdir: str, task: str, stages: StageLog, train_dir: str,
     lines.append(f"| {name} | {st.get('status')} | {st['wall_s']:.1f} | {st['invocations']} | "
                  f"{st.get('device', '')} |")
   lines.append(f"| total | | {sum(st['wall_s'] for st in stages.data.values()):.1f} | | |")
-  with open(os.path.join(workdir, 'report.md.tmp'), 'w') as f:
-    f.write('\n'.join(lines) + '\n')
-  os.replace(os.path.join(workdir, 'report.md.tmp'), os.path.join(workdir, 'report.md'))
+  _write_atomic(os.path.join(workdir, 'report.md'), '\n'.join(lines) + '\n')
   return report
 
 
