@@ -270,19 +270,33 @@ def sample_batch(data: EpisodeData, rng: jax.Array, step: jax.Array | int, batch
 # --------------------------------------------------------------------------- images
 
 
-def make_render_fn(mx: Any, cameras: Sequence[str], height: int,
-                   width: int) -> Callable[[jax.Array], jax.Array]:
-  """(B, nq) physics qpos -> (B, N_cam, H, W, 3) uint8 via envs_mjx.render.render_qpos."""
+def make_render_fn(mx: Any, cameras: Sequence[str], height: int, width: int,
+                   rays_per_step: int | None = None) -> Callable[[jax.Array], jax.Array]:
+  """(B, nq) physics qpos -> (B, N_cam, H, W, 3) uint8 via envs_mjx.render.render_qpos.
+
+  rays_per_step: rays the renderer casts per step over the whole batch (None: the renderer's
+  RAYS_PER_STEP; 0: fixed blocks of MIN_BLOCK_SIZE rays per image, the renderer's own default).
+  """
   from envs_mjx import render as render_lib  # pylint: disable=import-outside-toplevel
   cameras = tuple(cameras)
   multi = getattr(render_lib, 'render_qpos_cameras', None)  # one kinematics pass for all cameras
 
-  def one(q):  # (nq,) -> (N_cam, H, W, 3)
+  def one(q, block_size):  # (nq,) -> (N_cam, H, W, 3)
     if multi is not None and len(cameras) > 1:
-      return multi(mx, q, cameras, height, width)
-    return jnp.stack([render_lib.render_qpos(mx, q, c, height, width) for c in cameras])
+      return multi(mx, q, cameras, height, width, block_size=block_size)
+    return jnp.stack([render_lib.render_qpos(mx, q, c, height, width, block_size=block_size)
+                      for c in cameras])
 
-  return jax.vmap(one)
+  def render_batch(qpos: jax.Array) -> jax.Array:  # (B, nq) -> (B, N_cam, H, W, 3)
+    # rays per renderer step spread over the whole batch (a batch of 8 at 480x640: one block)
+    if rays_per_step == 0:
+      bs = render_lib.MIN_BLOCK_SIZE
+    else:
+      bs = render_lib.block_size_for(qpos.shape[0] * len(cameras), height * width,
+                                     rays_per_step or render_lib.RAYS_PER_STEP)
+    return jax.vmap(lambda q: one(q, bs))(qpos)
+
+  return render_batch
 
 
 AUGMENTATIONS = ('none', 'crop_resize', 'brightness')

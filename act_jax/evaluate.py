@@ -79,7 +79,8 @@ def env_keys(seed: int, num_envs: int, first_env: int = 0) -> jax.Array:
   return jax.vmap(lambda i: jax.random.fold_in(base, i))(ids)
 
 
-def render_physics(mx, data, camera: str, height: int, width: int) -> jax.Array:
+def render_physics(mx, data, camera: str, height: int, width: int,
+                   block_size: int | None = None) -> jax.Array:
   """Camera image (H, W, 3) uint8 of the current physics qpos.
 
   Renders through ``render_qpos`` (kinematics on ``data.qpos``) rather than the kinematics cached in
@@ -87,7 +88,8 @@ def render_physics(mx, data, camera: str, height: int, width: int) -> jax.Array:
   training images are rendered from the stored physics qpos.
   """
   from envs_mjx import render as render_lib  # imported lazily: state-only policies need no renderer
-  return render_lib.render_qpos(mx, data.qpos, camera, height, width)
+  kw = {} if block_size is None else {'block_size': block_size}
+  return render_lib.render_qpos(mx, data.qpos, camera, height, width, **kw)
 
 
 def _policy_obs(env, state, t, env_ids, cameras, image_size, render_fn):
@@ -98,6 +100,9 @@ def _policy_obs(env, state, t, env_ids, cameras, image_size, render_fn):
   if cameras:
     h, w = image_size
     mx = env.mjx_model
+    if render_fn is render_physics:  # spread the renderer's rays per step over the group
+      from envs_mjx import render as render_lib  # pylint: disable=import-outside-toplevel
+      render_fn = functools.partial(render_physics, block_size=render_lib.block_size_for(b, h * w))
     imgs = [jax.vmap(lambda d, c=cam: render_fn(mx, d, c, h, w))(state.data) for cam in cameras]
     obs['images'] = jnp.stack(imgs, axis=1)  # (B, N_cam, H, W, 3) uint8
   return obs

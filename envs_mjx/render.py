@@ -700,6 +700,33 @@ def _render_block(fr, st, idx, height, width, want_rgb, shadows, geom_loop):
   return out
 
 
+# Rays cast per lax.map step summed over a batch (see `block_size_for`): large enough that a GPU
+# step is not launch-bound at small batches, small enough that a step's (rays x geoms) intermediates
+# stay around a hundred MB.
+RAYS_PER_STEP = 1 << 22
+MIN_BLOCK_SIZE = 8192
+
+
+def block_size_for(batch: int, n_pixels: int, rays_per_step: int = RAYS_PER_STEP) -> int:
+  """Block size for `render` under a vmap over `batch` images of `n_pixels` each.
+
+  The renderer walks an image's pixels in blocks with `lax.map`, so each step casts
+  batch x block rays. With the fixed default (8192) a batch of 8 480x640 images takes 38 sequential
+  steps of 65k rays each, which leaves a GPU mostly idle between kernel launches. This spreads
+  `rays_per_step` over the batch instead (blocks of about `MIN_BLOCK_SIZE` or more, at most one per
+  image, the pixels spread evenly over the blocks so that little padding is cast).
+  The images do not depend on the block size.
+  """
+  batch, n_pixels = max(int(batch), 1), int(n_pixels)
+  if n_pixels <= 0 or rays_per_step <= 0:
+    raise ValueError(f"block_size_for: n_pixels and rays_per_step must be positive, got {n_pixels}, {rays_per_step}")
+  per_image = max(MIN_BLOCK_SIZE, rays_per_step // batch)
+  if per_image >= n_pixels:
+    return n_pixels
+  nb = -(-n_pixels // per_image)  # blocks per image; spread the pixels evenly over them
+  return -(-n_pixels // nb)
+
+
 def render(mx: mjx.Model, data: mjx.Data, camera: str | int | jax.Array, height: int, width: int, *,
            rgb: bool = True, depth: bool = False, segmentation: bool = False, shadows: bool = True,
            block_size: int = 8192, geom_loop: str = "vectorized", options: RenderOptions | None = None,

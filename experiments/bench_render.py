@@ -55,6 +55,7 @@ def bench_jax(mx, states: np.ndarray, camera: str, height: int, width: int, repe
   import jax.numpy as jnp  # pylint: disable=import-outside-toplevel
   from envs_mjx import render as R  # pylint: disable=import-outside-toplevel
   cam = R.camera_id(mx, camera)
+  kw.setdefault("block_size", R.block_size_for(states.shape[0], height * width))
   fn = jax.jit(jax.vmap(lambda q: R.render_qpos(mx, q, cam, height, width, **kw)))
   q = jnp.asarray(states)
   t0 = time.perf_counter()
@@ -95,7 +96,7 @@ def main(argv: list[str]) -> None:
   p.add_argument("--sizes", default="240x320,480x640")
   p.add_argument("--batches", default="1,64,512")
   p.add_argument("--repeats", type=int, default=3, help="timed calls per (size, batch) after the warm-up")
-  p.add_argument("--block_size", type=int, default=None, help="rays per lax.map step (default: the renderer's)")
+  p.add_argument("--block_size", type=int, default=None, help="rays per lax.map step per image (default: envs_mjx.render.block_size_for the batch)")
   p.add_argument("--geom_loop", default="vectorized", choices=("vectorized", "unrolled"),
                  help="loop order over geoms inside a pixel block (see docs/notes/render.md)")
   p.add_argument("--no_shadows", action="store_true")

@@ -187,6 +187,9 @@ def main(argv: list[str]) -> None:
   p.add_argument('--parts', default='full', choices=('full', 'model'),
                  help='full: also time the step with in-graph rendering and rendering alone; '
                       'model: only the step on a pre-rendered batch (faster to compile)')
+  p.add_argument('--rays_per_step', default='',
+                 help='comma-separated renderer rays per step over the batch, one row each (default: the '
+                      "renderer's RAYS_PER_STEP; 0: fixed 8192-ray blocks per image, the earlier behaviour)")
   p.add_argument('--steps', type=int, default=10, help='timed calls per function (median)')
   p.add_argument('--height', type=int, default=0, help='override image height')
   p.add_argument('--width', type=int, default=0, help='override image width')
@@ -209,13 +212,15 @@ def main(argv: list[str]) -> None:
   batches = [int(b) for b in a.batches.split(',') if b]
   dtypes = [d for d in a.dtypes.split(',') if d]
   m = scene.make_model('transfer_cube')
-  render = data_lib.make_render_fn(mjx.put_model(m), tuple(config.model.camera_names),
-                                   config.data.image_height, config.data.image_width)
+  rays = [int(r) for r in a.rays_per_step.split(',') if r] or [None]
+  renders = {r: data_lib.make_render_fn(mjx.put_model(m), tuple(config.model.camera_names),
+                                        config.data.image_height, config.data.image_width,
+                                        rays_per_step=r) for r in rays}
   kind = jax.devices()[0].device_kind
   print(f'bench_train: config={a.config} images {config.data.image_height}x{config.data.image_width} '
         f'cameras {tuple(config.model.camera_names)} chunk {config.model.chunk_size} hidden '
         f'{config.model.hidden_dim}; {jax.device_count()} x {kind} ({jax.default_backend()})', flush=True)
-  print(f'{"dtype":12} {"batch":>5} {"step_ms":>9} {"samples/s":>10} {"x base":>7} {"model_ms":>9} '
+  print(f'{"dtype":12} {"rays/step":>9} {"batch":>5} {"step_ms":>9} {"samples/s":>10} {"x base":>7} {"model_ms":>9} '
         f'{"render_ms":>9} {"render%":>8} {"GFLOP/step":>11} {"XLA_GFLOP":>9} {"MFU%":>6} {"sync_ms":>8} {"compile_s":>9}', flush=True)
   from experiments.bench import device_counts, scaling_efficiency  # pylint: disable=import-outside-toplevel
   counts = device_counts(a.devices) if a.devices else [0]
@@ -223,7 +228,9 @@ def main(argv: list[str]) -> None:
     raise SystemExit(f'error: --devices={a.devices} but only {jax.device_count()} devices are visible')
   base = None
   for dtype in dtypes:
-    for b_dev, d in ((b, d) for b in batches for d in counts):
+    for r_step, b_dev, d in ((r, b, d) for r in rays for b in batches for d in counts):
+      render = renders[r_step]
+      r_name = 'default' if r_step is None else str(r_step)
       b = b_dev * max(d, 1)
       try:
         r = bench_one(config, b, dtype, a.steps, render, m.nq, m.qpos0, a.parts, d)
@@ -245,7 +252,7 @@ def main(argv: list[str]) -> None:
       xla = f'{r["xla_flops"] / 1e9:9.1f}' if r['xla_flops'] else '      n/a'
       rend = (f'{1e3 * r["t_render"]:9.1f} {100 * r["t_render"] / r["t_full"]:7.1f}%'
               if r['t_render'] is not None else f'{"-":>9} {"-":>8}')
-      print(f'{dtype:12} {b:5d} {1e3 * r["t_full"]:9.1f} {sps:10.1f} {sps / base:7.2f} '
+      print(f'{dtype:12} {r_name:>9} {b:5d} {1e3 * r["t_full"]:9.1f} {sps:10.1f} {sps / base:7.2f} '
             f'{1e3 * r["t_model"]:9.1f} {rend} {gfl} {xla} {mfu} {1e3 * r["t_sync"]:8.1f} '
             f'{r["compile_s"]:9.1f}{eff}', flush=True)
   print('step_ms: time per step of back-to-back steps (as in training) of the full step (sample + render + '
