@@ -513,3 +513,32 @@ def test_project_scenes_get_their_visual_settings_without_registration():
   other = mujoco.MjModel.from_xml_string('<mujoco><worldbody><geom size="1"/></worldbody></mujoco>')
   with pytest.warns(UserWarning, match="not registered"):
     assert R.options_for(mjx.put_model(other)) == R.RenderOptions()
+
+
+def test_block_size_for_spreads_rays_over_the_batch():
+  n = 480 * 640
+  assert R.block_size_for(8, n) == n  # 8 x 307200 rays fit in one 4M-ray step: one block per image
+  assert R.block_size_for(1, 5000) == 5000  # never more than the image
+  for batch in (14, 64, 250, 512, 4096):
+    bs = R.block_size_for(batch, n)
+    blocks = -(-n // bs)
+    assert bs * blocks - n < blocks  # pixels spread evenly: less than one padded ray per block
+    per_image = max(R.MIN_BLOCK_SIZE, R.RAYS_PER_STEP // batch)  # the budget, or the minimum block
+    assert bs <= per_image and blocks == -(-n // per_image)  # as few blocks as the budget allows
+  with pytest.raises(ValueError, match="positive"):
+    R.block_size_for(8, 0)
+
+
+def test_batch_render_fn_images_do_not_depend_on_the_block_size():
+  """act_jax.data.make_render_fn with 8192-ray blocks (2 per 96x128 image) equals one block per image."""
+  from act_jax import data as data_lib
+  from envs_mjx import scene
+  m = scene.make_model("transfer_cube")
+  mx = mjx.put_model(m)
+  q = np.tile(m.qpos0[None].astype(np.float32), (3, 1))
+  q[:, :6] += 0.1 * np.random.default_rng(0).normal(size=(3, 6))
+  fixed = jax.jit(data_lib.make_render_fn(mx, ("top",), 96, 128, rays_per_step=0))(q)
+  spread = jax.jit(data_lib.make_render_fn(mx, ("top",), 96, 128))(q)
+  assert fixed.shape == (3, 1, 96, 128, 3)
+  assert (fixed > 0).any()
+  np.testing.assert_array_equal(np.asarray(fixed), np.asarray(spread))
