@@ -274,8 +274,9 @@ def make_render_fn(mx: Any, cameras: Sequence[str], height: int, width: int,
                    rays_per_step: int | None = None) -> Callable[[jax.Array], jax.Array]:
   """(B, nq) physics qpos -> (B, N_cam, H, W, 3) uint8 via envs_mjx.render.render_qpos.
 
-  rays_per_step: rays the renderer casts per step over the whole batch (None: the renderer's
-  RAYS_PER_STEP; 0: fixed blocks of MIN_BLOCK_SIZE rays per image, the renderer's own default).
+  rays_per_step: rays the renderer casts per step over the whole batch (None: the backend's default
+  of `envs_mjx.render.block_size_for`; 0: fixed blocks of MIN_BLOCK_SIZE rays per image, the
+  renderer's own default).
   """
   from envs_mjx import render as render_lib  # pylint: disable=import-outside-toplevel
   cameras = tuple(cameras)
@@ -292,8 +293,7 @@ def make_render_fn(mx: Any, cameras: Sequence[str], height: int, width: int,
     if rays_per_step == 0:
       bs = render_lib.MIN_BLOCK_SIZE
     else:
-      bs = render_lib.block_size_for(qpos.shape[0] * len(cameras), height * width,
-                                     rays_per_step or render_lib.RAYS_PER_STEP)
+      bs = render_lib.block_size_for(qpos.shape[0] * len(cameras), height * width, rays_per_step)
     return jax.vmap(lambda q: one(q, bs))(qpos)
 
   return render_batch

@@ -700,23 +700,26 @@ def _render_block(fr, st, idx, height, width, want_rgb, shadows, geom_loop):
   return out
 
 
-# Rays cast per lax.map step summed over a batch (see `block_size_for`): large enough that a GPU
-# step is not launch-bound at small batches, small enough that a step's (rays x geoms) intermediates
-# stay around a hundred MB.
+# Rays cast per lax.map step summed over a batch on an accelerator (see `block_size_for`): large
+# enough that a step at a small batch is not a few kernel launches on a mostly idle GPU, small enough
+# that a step's (rays x geoms) intermediates stay around a hundred MB.
 RAYS_PER_STEP = 1 << 22
-MIN_BLOCK_SIZE = 8192
+MIN_BLOCK_SIZE = 8192  # per image; also the block size on CPU, where larger blocks measured slower
 
 
-def block_size_for(batch: int, n_pixels: int, rays_per_step: int = RAYS_PER_STEP) -> int:
+def block_size_for(batch: int, n_pixels: int, rays_per_step: int | None = None) -> int:
   """Block size for `render` under a vmap over `batch` images of `n_pixels` each.
 
   The renderer walks an image's pixels in blocks with `lax.map`, so each step casts
-  batch x block rays. With the fixed default (8192) a batch of 8 480x640 images takes 38 sequential
-  steps of 65k rays each, which leaves a GPU mostly idle between kernel launches. This spreads
-  `rays_per_step` over the batch instead (blocks of about `MIN_BLOCK_SIZE` or more, at most one per
-  image, the pixels spread evenly over the blocks so that little padding is cast).
-  The images do not depend on the block size.
+  batch x block rays. With a fixed 8192-ray block a batch of 8 480x640 images takes 38 sequential
+  steps of 65k rays each. This spreads `rays_per_step` over the batch instead (blocks of about
+  `MIN_BLOCK_SIZE` or more, at most one per image, the pixels spread evenly over the blocks so that
+  little padding is cast). rays_per_step=None: `RAYS_PER_STEP` on GPU/TPU; on CPU blocks of about
+  `MIN_BLOCK_SIZE` per image (one 480x640 block ran at 0.77x the speed of 8192-ray blocks on the
+  2-core CPU box, cache-bound). The images do not depend on the block size.
   """
+  if rays_per_step is None:
+    rays_per_step = MIN_BLOCK_SIZE * max(int(batch), 1) if jax.default_backend() == "cpu" else RAYS_PER_STEP
   batch, n_pixels = max(int(batch), 1), int(n_pixels)
   if n_pixels <= 0 or rays_per_step <= 0:
     raise ValueError(f"block_size_for: n_pixels and rays_per_step must be positive, got {n_pixels}, {rays_per_step}")

@@ -516,11 +516,13 @@ def test_project_scenes_get_their_visual_settings_without_registration():
 
 
 def test_block_size_for_spreads_rays_over_the_batch():
-  n = 480 * 640
-  assert R.block_size_for(8, n) == n  # 8 x 307200 rays fit in one 4M-ray step: one block per image
-  assert R.block_size_for(1, 5000) == 5000  # never more than the image
+  n, budget = 480 * 640, R.RAYS_PER_STEP
+  assert R.block_size_for(8, n, budget) == n  # 8 x 307200 rays fit in one 4M-ray step: one block per image
+  assert R.block_size_for(1, 5000, budget) == 5000  # never more than the image
+  if jax.default_backend() == "cpu":  # CPU default: about MIN_BLOCK_SIZE per image, whatever the batch
+    assert R.block_size_for(8, n) == R.block_size_for(1, n) == -(-n // 38)
   for batch in (14, 64, 250, 512, 4096):
-    bs = R.block_size_for(batch, n)
+    bs = R.block_size_for(batch, n, budget)
     blocks = -(-n // bs)
     assert bs * blocks - n < blocks  # pixels spread evenly: less than one padded ray per block
     per_image = max(R.MIN_BLOCK_SIZE, R.RAYS_PER_STEP // batch)  # the budget, or the minimum block
@@ -538,7 +540,7 @@ def test_batch_render_fn_images_do_not_depend_on_the_block_size():
   q = np.tile(m.qpos0[None].astype(np.float32), (3, 1))
   q[:, :6] += 0.1 * np.random.default_rng(0).normal(size=(3, 6))
   fixed = jax.jit(data_lib.make_render_fn(mx, ("top",), 96, 128, rays_per_step=0))(q)
-  spread = jax.jit(data_lib.make_render_fn(mx, ("top",), 96, 128))(q)
+  spread = jax.jit(data_lib.make_render_fn(mx, ("top",), 96, 128, rays_per_step=R.RAYS_PER_STEP))(q)
   assert fixed.shape == (3, 1, 96, 128, 3)
   assert (fixed > 0).any()
   np.testing.assert_array_equal(np.asarray(fixed), np.asarray(spread))
