@@ -55,12 +55,20 @@ class ContactIndex:
     return {n: any_hit[..., i] for i, n in enumerate(self.names)}
 
 
+@jax.jit
+def _contact_slot_geoms(mx: mjx.Model) -> tuple[jax.Array, jax.Array]:
+  """(geom1, geom2) of every MJX contact slot, from one forward pass at the model's default state.
+
+  Jitted rather than run op by op: XLA drops everything but the two slot arrays, so this takes about
+  a second where the eager forward pass took about a minute on CPU.
+  """
+  d = mjx.forward(mx, mjx.make_data(mx))
+  return d._impl.contact.geom1, d._impl.contact.geom2  # pylint: disable=protected-access
+
+
 def make_contact_index(task: str, mj_model: mujoco.MjModel, mx: mjx.Model) -> ContactIndex:
   """Maps the task's contact groups to MJX contact slots (the slot order is fixed per model)."""
-  with jax.ensure_compile_time_eval():
-    d = mjx.forward(mx, mjx.make_data(mx))
-  g1 = np.asarray(d._impl.contact.geom1)
-  g2 = np.asarray(d._impl.contact.geom2)
+  g1, g2 = (np.asarray(g) for g in _contact_slot_geoms(mx))
   names, masks = [], []
   for name, (side_a, side_b) in _GROUPS[task].items():
     ids_a = [mj_model.geom(g).id for g in side_a]
