@@ -68,7 +68,11 @@ def _contact_slot_geoms(mx: mjx.Model) -> tuple[jax.Array, jax.Array]:
 
 def make_contact_index(task: str, mj_model: mujoco.MjModel, mx: mjx.Model) -> ContactIndex:
   """Maps the task's contact groups to MJX contact slots (the slot order is fixed per model)."""
-  g1, g2 = (np.asarray(g) for g in _contact_slot_geoms(mx))
+  try:
+    g1, g2 = (np.asarray(g) for g in _contact_slot_geoms(mx))
+  except jax.errors.TracerArrayConversionError:  # env first built inside a trace: op by op, slower
+    with jax.ensure_compile_time_eval():
+      g1, g2 = (np.asarray(g) for g in _contact_slot_geoms(mx))
   names, masks = [], []
   for name, (side_a, side_b) in _GROUPS[task].items():
     ids_a = [mj_model.geom(g).id for g in side_a]

@@ -121,3 +121,20 @@ def test_start_distributions_match_the_original():
   assert peg[:, 0].min() >= 0.1 and peg[:, 0].max() <= 0.2 and sock[:, 0].max() <= -0.1
   assert np.all(poses[:, :, 2] == pytest.approx(0.05)) and poses[:, :, 1].min() >= 0.4
   assert peg[:, 0].std() > 0.02  # really spread, not a constant
+
+
+def test_contact_index_is_the_same_when_built_inside_a_trace():
+  """The slot index comes from a jitted forward pass; an env first built inside a trace still gets it."""
+  m = scene.make_model("transfer_cube", "joint")
+  mx = mjx.put_model(m)
+  outside = tasks.make_contact_index("transfer_cube", m, mx)
+  seen = {}
+
+  def traced(x):
+    seen["inside"] = tasks.make_contact_index("transfer_cube", m, mx)
+    return x
+
+  jax.jit(traced)(0.0)
+  assert seen["inside"].names == outside.names == ("left_cube", "right_cube", "cube_table")
+  np.testing.assert_array_equal(seen["inside"].masks, outside.masks)
+  assert outside.masks.any(axis=1).all()  # every contact group has a slot
