@@ -2,6 +2,7 @@
 
   python -m experiments.bench train [--config=paper|tiny|PATH] [--batches=8,64,128]
       [--dtypes=float32,bfloat16] [--steps=10] [--height=H --width=W] [--peak_tflops=X]
+      [--rays_per_step=0,4194304]   (renderer block sizes to compare, one row each)
 
 For every (dtype, batch) it times three jitted functions on the same synthetic state-only
 data (physics qpos of the task scene, rendered in-graph like a real run):
@@ -189,7 +190,8 @@ def main(argv: list[str]) -> None:
                       'model: only the step on a pre-rendered batch (faster to compile)')
   p.add_argument('--rays_per_step', default='',
                  help='comma-separated renderer rays per step over the batch, one row each (default: the '
-                      "renderer's RAYS_PER_STEP; 0: fixed 8192-ray blocks per image, the earlier behaviour)")
+                      "backend's, see envs_mjx.render.block_size_for; 0: fixed 8192-ray blocks per image, "
+                      'the earlier behaviour)')
   p.add_argument('--steps', type=int, default=10, help='timed calls per function (median)')
   p.add_argument('--height', type=int, default=0, help='override image height')
   p.add_argument('--width', type=int, default=0, help='override image width')
@@ -237,7 +239,8 @@ def main(argv: list[str]) -> None:
       except Exception as e:  # pylint: disable=broad-except
         msg = str(e)
         if 'RESOURCE_EXHAUSTED' in msg or 'out of memory' in msg.lower():
-          print(f'{dtype:12} {b:5d}  out of memory: the largest batch that fits is the row above', flush=True)
+          print(f'{dtype:12} {r_name:>9} {b:5d}  out of memory: the largest batch that fits is the row above',
+                flush=True)
           break
         raise
       sps = b / r['t_full']
