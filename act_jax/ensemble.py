@@ -97,12 +97,9 @@ def open_loop_init(chunk_size: int, action_dim: int, batch_shape: tuple[int, ...
       period=period)
 
 
-def _ensemble_single(chunks: jax.Array, made_at: jax.Array, chunk: jax.Array, t: jax.Array, m):
-  """One rollout: chunks (K, K, A), made_at (K,), chunk (K, A), t (), m float or traced ()."""
+def _predictions_for_step(chunks: jax.Array, made_at: jax.Array, t: jax.Array, m):
+  """(weights (K,), predictions (K, A)) of every buffered prediction for step t; weight 0 = none."""
   k = chunks.shape[0]
-  slot = t % k
-  chunks = chunks.at[slot].set(chunk.astype(chunks.dtype))  # (K, K, A)
-  made_at = made_at.at[slot].set(t)  # (K,)
   age = t - made_at  # (K,) how many steps ago each slot's chunk was queried
   valid = (made_at >= 0) & (age >= 0) & (age < k)
   preds = jnp.take_along_axis(chunks, jnp.clip(age, 0, k - 1)[:, None, None], axis=1)[:, 0]  # (K, A)
@@ -113,6 +110,15 @@ def _ensemble_single(chunks: jax.Array, made_at: jax.Array, chunk: jax.Array, t:
   n = jnp.sum(valid)
   rank = (n - 1 - age).astype(preds.dtype)  # (K,) meaningful where valid
   w = jnp.where(valid, jnp.exp(-m * rank), 0.0)  # (K,)
+  return w, preds
+
+
+def _ensemble_single(chunks: jax.Array, made_at: jax.Array, chunk: jax.Array, t: jax.Array, m):
+  """One rollout: chunks (K, K, A), made_at (K,), chunk (K, A), t (), m float or traced ()."""
+  slot = t % chunks.shape[0]
+  chunks = chunks.at[slot].set(chunk.astype(chunks.dtype))  # (K, K, A)
+  made_at = made_at.at[slot].set(t)  # (K,)
+  w, preds = _predictions_for_step(chunks, made_at, t, m)
   action = jnp.sum(w[:, None] * preds, axis=0) / jnp.sum(w)  # (A,)
   return chunks, made_at, action
 
@@ -158,6 +164,29 @@ def update(buffer: Buffer, chunk: jax.Array, t) -> tuple[Buffer, jax.Array]:
   for _ in range(nb):
     fn = jax.vmap(fn, in_axes=(0, 0, t_axis))
   return fn(buffer, chunk, t)
+
+
+def spread(buffer: EnsembleBuffer, t) -> jax.Array:
+  """Weighted standard deviation (*B, A) of the predictions the ensemble averaged at step ``t``.
+
+  Call with the buffer returned by ``update`` at step t. It measures how much the chunks queried at
+  t-K+1 .. t disagree about step t (0 where they agree), with the ensemble's own weights. A
+  diagnostic: large values show where averaging blends different plans (e.g. when to close a gripper).
+  """
+  if not isinstance(buffer, EnsembleBuffer):
+    raise ValueError(f'spread() needs an EnsembleBuffer, got {type(buffer).__name__}.')
+
+  def single(chunks, made_at, tt):
+    w, preds = _predictions_for_step(chunks, made_at, tt, buffer.m)
+    w = w / jnp.sum(w)
+    mean = jnp.sum(w[:, None] * preds, axis=0)  # (A,)
+    return jnp.sqrt(jnp.maximum(jnp.sum(w[:, None] * (preds - mean) ** 2, axis=0), 0.0))
+
+  t = jnp.asarray(t, jnp.int32)
+  fn, t_axis = single, (0 if t.ndim else None)
+  for _ in range(len(buffer.batch_shape)):
+    fn = jax.vmap(fn, in_axes=(0, 0, t_axis))
+  return fn(buffer.chunks, buffer.made_at, t)
 
 
 def needs_query(buffer: Buffer, t) -> jax.Array:

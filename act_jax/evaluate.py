@@ -50,6 +50,9 @@ class EvalResult:
   compile_s: float
   run_s: float  # wall time of the rollouts, compile excluded
   group_size: int
+  # (N, T, 14) weighted std of the predictions the temporal ensemble averaged (ensemble.spread);
+  # None in open loop or without record
+  ensemble_spread: np.ndarray | None = None
 
   @property
   def num_envs(self) -> int:
@@ -156,6 +159,8 @@ def make_rollout(env, policy_fn: PolicyFn, *, chunk_size: int, episode_len: int,
       buf, action = ensemble.update(buf, chunk, t)  # (B, 14)
       out = {}
       if record:
+        if temporal_agg:  # how much the averaged chunks disagree about this step
+          out['ensemble_spread'] = ensemble.spread(buf, t)  # (B, 14)
         out['qpos'] = state.obs['qpos'].astype(jnp.float32)
         out['physics_qpos'] = state.data.qpos
         out['targets'] = action
@@ -262,7 +267,8 @@ def evaluate(env, policy_fn: PolicyFn, params, *, chunk_size: int, num_envs: int
       success=max_reward >= max_stage,
       strict_success=strict, strict_flags=cat.get('strict'),
       targets=cat.get('targets'), qpos=cat.get('qpos'), physics_qpos=cat.get('physics_qpos'),
-      max_stage=max_stage, compile_s=compile_s, run_s=run_s, group_size=g)
+      max_stage=max_stage, compile_s=compile_s, run_s=run_s, group_size=g,
+      ensemble_spread=cat.get('ensemble_spread'))
 
 
 def replay_policy(actions: np.ndarray, chunk_size: int) -> tuple[PolicyFn, jax.Array]:

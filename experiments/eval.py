@@ -139,8 +139,12 @@ def write_video(path: str, frames: np.ndarray, fps: float) -> str:
     return gif
 
 
-def plot_joints(path: str, qpos: np.ndarray, targets: np.ndarray, rewards: np.ndarray, title: str) -> None:
-  """14 panels: commanded joint target and observed qpos over time (like the original's plots)."""
+def plot_joints(path: str, qpos: np.ndarray, targets: np.ndarray, rewards: np.ndarray, title: str,
+                spread: np.ndarray | None = None) -> None:
+  """14 panels: commanded joint target and observed qpos over time (like the original's plots).
+
+  spread (T, 14), with temporal ensembling: target +- the weighted std of the averaged predictions.
+  """
   import matplotlib  # pylint: disable=import-outside-toplevel
   matplotlib.use('Agg')
   import matplotlib.pyplot as plt  # pylint: disable=import-outside-toplevel
@@ -150,6 +154,9 @@ def plot_joints(path: str, qpos: np.ndarray, targets: np.ndarray, rewards: np.nd
   for j, name in enumerate(constants.JOINT_NAMES):
     ax = axes[j % 7, j // 7]
     ax.plot(t, targets[:, j], label='target (action)', lw=1.2)
+    if spread is not None:
+      ax.fill_between(t, targets[:, j] - spread[:, j], targets[:, j] + spread[:, j], alpha=0.25,
+                      lw=0, label='+- ensemble spread')
     ax.plot(t, qpos[:, j], label='observed qpos', lw=1.0, ls='--')
     ax.set_title(name, fontsize=9)
     ax.tick_params(labelsize=7)
@@ -164,6 +171,22 @@ def plot_joints(path: str, qpos: np.ndarray, targets: np.ndarray, rewards: np.nd
   fig.tight_layout()
   fig.savefig(path, dpi=90)
   plt.close(fig)
+
+
+def spread_summary(res) -> dict | None:
+  """Mean temporal-ensemble spread per joint (weighted std of the averaged predictions, in joint units)
+  over all steps, for the successful and the failed rollouts; None in open loop."""
+  if res.ensemble_spread is None:
+    return None
+  from envs_mjx import constants  # pylint: disable=import-outside-toplevel
+  sp = np.asarray(res.ensemble_spread, np.float64)  # (N, T, 14)
+
+  def mean(mask):
+    return [round(float(v), 6) for v in sp[mask].mean(axis=(0, 1))] if mask.any() else None
+
+  return {'joint_names': list(constants.JOINT_NAMES), 'all': mean(np.ones(len(sp), bool)),
+          'success': mean(res.success), 'failure': mean(~res.success),
+          'what': 'mean over steps of the weighted std of the predictions averaged at each step'}
 
 
 def summarize(res, task: str) -> dict:
@@ -260,7 +283,8 @@ def run(args: argparse.Namespace) -> dict:
   plot_env = int(ok[0]) if len(ok) else 0
   plot_path = os.path.join(out_dir, f'joints_env{int(res.env_ids[plot_env])}.png')
   plot_joints(plot_path, res.qpos[plot_env], res.targets[plot_env], res.rewards[plot_env],
-              f'{task} env {int(res.env_ids[plot_env])} ({mode}), max stage {int(res.max_reward[plot_env])}')
+              f'{task} env {int(res.env_ids[plot_env])} ({mode}), max stage {int(res.max_reward[plot_env])}',
+              spread=None if res.ensemble_spread is None else res.ensemble_spread[plot_env])
   media_s = time.perf_counter() - t_media
 
   results = {
@@ -277,6 +301,7 @@ def run(args: argparse.Namespace) -> dict:
                  'total_s': time.perf_counter() - t_start, 'group_size': res.group_size,
                  'device': jax.devices()[0].device_kind, 'num_devices': jax.device_count()},
       'videos': videos, 'joint_plot': plot_path,
+      'ensemble_spread': spread_summary(res),
       'per_env': {'env_id': res.env_ids.tolist(), 'max_reward': res.max_reward.tolist(),
                   'return': res.episode_return.tolist(),
                   'strict_success': None if res.strict_success is None else res.strict_success.tolist()},

@@ -111,6 +111,11 @@ def test_replay_oracle_reproduces_open_loop_actions(temporal_agg):
   res = evaluate.evaluate(env, pol, params, chunk_size=k, num_envs=n, episode_len=t_len,
                           temporal_agg=temporal_agg)
   np.testing.assert_allclose(res.targets, demos, rtol=1e-5, atol=1e-5)
+  if temporal_agg:  # every averaged prediction of a step is the same demo action: no spread
+    assert res.ensemble_spread.shape == (n, t_len, 14)
+    np.testing.assert_allclose(res.ensemble_spread, 0.0, atol=1e-5)
+  else:
+    assert res.ensemble_spread is None
 
 
 def test_open_loop_queries_only_every_period():
@@ -270,6 +275,9 @@ def test_cli_end_to_end(tiny_workdir, tmp_path):
   frames = imageio.mimread(vids[0])
   assert len(frames) == 12 and frames[0].shape == (32, 64, 3)
   assert os.path.getsize(saved['joint_plot']) > 0 and saved['joint_plot'].endswith('.png')
+  spread = saved['ensemble_spread']  # a trained (noisy) policy's successive chunks disagree a little
+  assert len(spread['joint_names']) == len(spread['all']) == 14
+  assert all(v >= 0 for v in spread['all']) and max(spread['all']) > 0
   assert res['out_dir'] == out
 
 
