@@ -97,9 +97,16 @@ def open_loop_init(chunk_size: int, action_dim: int, batch_shape: tuple[int, ...
       period=period)
 
 
-def _predictions_for_step(chunks: jax.Array, made_at: jax.Array, t: jax.Array, m):
-  """(weights (K,), predictions (K, A)) of every buffered prediction for step t; weight 0 = none."""
+def _ensemble_single(chunks: jax.Array, made_at: jax.Array, chunk: jax.Array, t: jax.Array, m):
+  """One rollout: chunks (K, K, A), made_at (K,), chunk (K, A), t (), m float or traced ().
+
+  Returns (chunks, made_at, action (A,), spread (A,)): spread is the weighted standard deviation of
+  the predictions averaged into the action (0 where they all agree).
+  """
   k = chunks.shape[0]
+  slot = t % k
+  chunks = chunks.at[slot].set(chunk.astype(chunks.dtype))  # (K, K, A)
+  made_at = made_at.at[slot].set(t)  # (K,)
   age = t - made_at  # (K,) how many steps ago each slot's chunk was queried
   valid = (made_at >= 0) & (age >= 0) & (age < k)
   preds = jnp.take_along_axis(chunks, jnp.clip(age, 0, k - 1)[:, None, None], axis=1)[:, 0]  # (K, A)
@@ -110,17 +117,10 @@ def _predictions_for_step(chunks: jax.Array, made_at: jax.Array, t: jax.Array, m
   n = jnp.sum(valid)
   rank = (n - 1 - age).astype(preds.dtype)  # (K,) meaningful where valid
   w = jnp.where(valid, jnp.exp(-m * rank), 0.0)  # (K,)
-  return w, preds
-
-
-def _ensemble_single(chunks: jax.Array, made_at: jax.Array, chunk: jax.Array, t: jax.Array, m):
-  """One rollout: chunks (K, K, A), made_at (K,), chunk (K, A), t (), m float or traced ()."""
-  slot = t % chunks.shape[0]
-  chunks = chunks.at[slot].set(chunk.astype(chunks.dtype))  # (K, K, A)
-  made_at = made_at.at[slot].set(t)  # (K,)
-  w, preds = _predictions_for_step(chunks, made_at, t, m)
-  action = jnp.sum(w[:, None] * preds, axis=0) / jnp.sum(w)  # (A,)
-  return chunks, made_at, action
+  total = jnp.sum(w)
+  action = jnp.sum(w[:, None] * preds, axis=0) / total  # (A,)
+  var = jnp.sum(w[:, None] * (preds - action) ** 2, axis=0) / total  # (A,)
+  return chunks, made_at, action, jnp.sqrt(jnp.maximum(var, 0.0))
 
 
 def _open_loop_single(buffer: OpenLoopBuffer, chunk: jax.Array, t: jax.Array):
@@ -131,22 +131,16 @@ def _open_loop_single(buffer: OpenLoopBuffer, chunk: jax.Array, t: jax.Array):
   return buffer.replace(chunk=new_chunk, made_at=made_at), new_chunk[offset]
 
 
-def update(buffer: Buffer, chunk: jax.Array, t) -> tuple[Buffer, jax.Array]:
-  """Insert the chunk queried at step ``t`` and return the action to execute at ``t``.
-
-  buffer: from ``init`` (temporal ensemble) or ``open_loop_init``; chunk: (*B, K, A) un-normalised
-  predictions for steps t .. t+K-1; t: int scalar (shared by the batch) or (*B,) int array. Steps
-  must be passed in increasing order, once each. For an ``OpenLoopBuffer`` the chunk is only taken
-  when ``needs_query(buffer, t)``; otherwise it is ignored (pass anything of the right shape).
-  Returns (buffer, action (*B, A)).
-  """
+def _update(buffer: Buffer, chunk: jax.Array, t) -> tuple[Buffer, jax.Array, jax.Array | None]:
+  """`update`, plus the ensemble spread (*B, A) (None for an OpenLoopBuffer)."""
   if isinstance(buffer, EnsembleBuffer):
     def single(buf, c, tt):
-      chunks, made_at, action = _ensemble_single(buf.chunks, buf.made_at, c, tt, buf.m)
-      return buf.replace(chunks=chunks, made_at=made_at), action
+      chunks, made_at, action, spread = _ensemble_single(buf.chunks, buf.made_at, c, tt, buf.m)
+      return buf.replace(chunks=chunks, made_at=made_at), action, spread
     expected = buffer.batch_shape + (buffer.chunks.shape[-2], buffer.chunks.shape[-1])
   elif isinstance(buffer, OpenLoopBuffer):
-    single = _open_loop_single
+    def single(buf, c, tt):
+      return (*_open_loop_single(buf, c, tt), None)  # no spread: one chunk, nothing averaged
     expected = buffer.chunk.shape
   else:
     raise ValueError(f'update() needs an EnsembleBuffer or OpenLoopBuffer, got {type(buffer).__name__}; '
@@ -166,27 +160,30 @@ def update(buffer: Buffer, chunk: jax.Array, t) -> tuple[Buffer, jax.Array]:
   return fn(buffer, chunk, t)
 
 
-def spread(buffer: EnsembleBuffer, t) -> jax.Array:
-  """Weighted standard deviation (*B, A) of the predictions the ensemble averaged at step ``t``.
+def update(buffer: Buffer, chunk: jax.Array, t) -> tuple[Buffer, jax.Array]:
+  """Insert the chunk queried at step ``t`` and return the action to execute at ``t``.
 
-  Call with the buffer returned by ``update`` at step t. It measures how much the chunks queried at
-  t-K+1 .. t disagree about step t (0 where they agree), with the ensemble's own weights. A
-  diagnostic: large values show where averaging blends different plans (e.g. when to close a gripper).
+  buffer: from ``init`` (temporal ensemble) or ``open_loop_init``; chunk: (*B, K, A) un-normalised
+  predictions for steps t .. t+K-1; t: int scalar (shared by the batch) or (*B,) int array. Steps
+  must be passed in increasing order, once each. For an ``OpenLoopBuffer`` the chunk is only taken
+  when ``needs_query(buffer, t)``; otherwise it is ignored (pass anything of the right shape).
+  Returns (buffer, action (*B, A)).
+  """
+  buffer, action, _ = _update(buffer, chunk, t)
+  return buffer, action
+
+
+def update_with_spread(buffer: EnsembleBuffer, chunk: jax.Array, t) -> tuple[EnsembleBuffer, jax.Array, jax.Array]:
+  """`update` for the temporal ensemble, also returning the spread (*B, A) of step ``t``.
+
+  The spread is the weighted standard deviation of the predictions averaged into the action, with the
+  ensemble's own weights: how much the chunks queried at t-K+1 .. t disagree about step t (0 where
+  they agree). A diagnostic: large values show where averaging blends different plans (e.g. when to
+  close a gripper).
   """
   if not isinstance(buffer, EnsembleBuffer):
-    raise ValueError(f'spread() needs an EnsembleBuffer, got {type(buffer).__name__}.')
-
-  def single(chunks, made_at, tt):
-    w, preds = _predictions_for_step(chunks, made_at, tt, buffer.m)
-    w = w / jnp.sum(w)
-    mean = jnp.sum(w[:, None] * preds, axis=0)  # (A,)
-    return jnp.sqrt(jnp.maximum(jnp.sum(w[:, None] * (preds - mean) ** 2, axis=0), 0.0))
-
-  t = jnp.asarray(t, jnp.int32)
-  fn, t_axis = single, (0 if t.ndim else None)
-  for _ in range(len(buffer.batch_shape)):
-    fn = jax.vmap(fn, in_axes=(0, 0, t_axis))
-  return fn(buffer.chunks, buffer.made_at, t)
+    raise ValueError(f'update_with_spread() needs an EnsembleBuffer, got {type(buffer).__name__}.')
+  return _update(buffer, chunk, t)
 
 
 def needs_query(buffer: Buffer, t) -> jax.Array:
@@ -224,7 +221,7 @@ def _ensemble_episode(chunks: jax.Array, m: jax.Array) -> jax.Array:
 
   def body(carry, xs):
     chunk, t = xs
-    buf_chunks, made_at, action = _ensemble_single(*carry, chunk, t, m)
+    buf_chunks, made_at, action, _ = _ensemble_single(*carry, chunk, t, m)
     return (buf_chunks, made_at), action
 
   buf0 = init(k, a, dtype=chunks.dtype)

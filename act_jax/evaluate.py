@@ -50,7 +50,8 @@ class EvalResult:
   compile_s: float
   run_s: float  # wall time of the rollouts, compile excluded
   group_size: int
-  # (N, T, 14) weighted std of the predictions the temporal ensemble averaged (ensemble.spread);
+  # (N, T, 14) weighted std of the predictions the temporal ensemble averaged
+  # (ensemble.update_with_spread);
   # None in open loop or without record
   ensemble_spread: np.ndarray | None = None
 
@@ -103,7 +104,7 @@ def _policy_obs(env, state, t, env_ids, cameras, image_size, render_fn):
   if cameras:
     h, w = image_size
     mx = env.mjx_model
-    if render_fn is render_physics:  # spread the renderer's rays per step over the group
+    if render_fn is None:  # render_physics, the renderer's rays per step spread over the group
       from envs_mjx import render as render_lib  # pylint: disable=import-outside-toplevel
       render_fn = functools.partial(render_physics, block_size=render_lib.block_size_for(b, h * w))
     imgs = [jax.vmap(lambda d, c=cam: render_fn(mx, d, c, h, w))(state.data) for cam in cameras]
@@ -127,8 +128,6 @@ def make_rollout(env, policy_fn: PolicyFn, *, chunk_size: int, episode_len: int,
   if cameras:
     if image_size is None or len(image_size) != 2:
       raise ValueError(f'image_size (H, W) is required when cameras are rendered, got {image_size!r}.')
-    if render_fn is None:
-      render_fn = render_physics
   if episode_len < 1:
     raise ValueError(f'episode_len must be >= 1, got {episode_len}.')
 
@@ -156,11 +155,12 @@ def make_rollout(env, policy_fn: PolicyFn, *, chunk_size: int, episode_len: int,
       else:  # skip rendering and the policy between queries (t is not batched, so cond really skips)
         chunk = jax.lax.cond(t % period == 0, lambda s: query(s, t),
                              lambda s: jnp.zeros((b, chunk_size, action_dim), jnp.float32), state)
-      buf, action = ensemble.update(buf, chunk, t)  # (B, 14)
       out = {}
+      if record and temporal_agg:  # also how much the averaged chunks disagree about this step
+        buf, action, out['ensemble_spread'] = ensemble.update_with_spread(buf, chunk, t)  # (B, 14) x 2
+      else:
+        buf, action = ensemble.update(buf, chunk, t)  # (B, 14)
       if record:
-        if temporal_agg:  # how much the averaged chunks disagree about this step
-          out['ensemble_spread'] = ensemble.spread(buf, t)  # (B, 14)
         out['qpos'] = state.obs['qpos'].astype(jnp.float32)
         out['physics_qpos'] = state.data.qpos
         out['targets'] = action
@@ -207,7 +207,7 @@ def evaluate(env, policy_fn: PolicyFn, params, *, chunk_size: int, num_envs: int
   to the policy in ``obs['env_id']`` (a replay oracle uses them to look its demo up). The last group
   is padded to ``group_size`` (with copies of its last env, dropped afterwards) so every group runs
   the same compiled scan; ``group_size`` defaults to N. ``render_fn(mx, data, camera, H, W)``
-  defaults to :func:`render_physics`.
+  defaults to :func:`render_physics` with a block size for the group (`envs_mjx.render.block_size_for`).
   """
   if reset_keys is None:
     if num_envs is None or num_envs < 1:

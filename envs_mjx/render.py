@@ -718,9 +718,9 @@ def block_size_for(batch: int, n_pixels: int, rays_per_step: int | None = None) 
   `MIN_BLOCK_SIZE` per image (one 480x640 block ran at 0.77x the speed of 8192-ray blocks on the
   2-core CPU box, cache-bound). The images do not depend on the block size.
   """
-  if rays_per_step is None:
-    rays_per_step = MIN_BLOCK_SIZE * max(int(batch), 1) if jax.default_backend() == "cpu" else RAYS_PER_STEP
   batch, n_pixels = max(int(batch), 1), int(n_pixels)
+  if rays_per_step is None:
+    rays_per_step = MIN_BLOCK_SIZE * batch if jax.default_backend() == "cpu" else RAYS_PER_STEP
   if n_pixels <= 0 or rays_per_step <= 0:
     raise ValueError(f"block_size_for: n_pixels and rays_per_step must be positive, got {n_pixels}, {rays_per_step}")
   per_image = max(MIN_BLOCK_SIZE, rays_per_step // batch)

@@ -147,12 +147,15 @@ def test_bad_inputs():
 def test_spread_is_the_weighted_std_of_the_original_populated_predictions():
   t_len, k, a, m = 30, 8, 3, 0.2
   chunks = random_chunks(11, t_len, k, a)
-  buf = ensemble.init(k, a, (2,), m=m)
+  buf = prev = ensemble.init(k, a, (2,), m=m)
   both = np.stack([chunks, -chunks], axis=1)  # (T, 2, K, A): two rollouts
   all_time = np.zeros((t_len, t_len + k, a), np.float64)
   for t in range(t_len):
-    buf, _ = ensemble.update(buf, both[t], t)
-    got = np.asarray(ensemble.spread(buf, t))  # (2, A)
+    buf, action, got = ensemble.update_with_spread(buf, both[t], t)
+    got = np.asarray(got)  # (2, A)
+    _, plain = ensemble.update(prev, both[t], t)  # the same action as without the spread
+    np.testing.assert_array_equal(np.asarray(action), np.asarray(plain))
+    prev = buf
     all_time[t, t:t + k] = chunks[t]
     preds = all_time[:, t][np.all(all_time[:, t] != 0, axis=1)]  # the original's populated rows
     w = np.exp(-m * np.arange(len(preds)))
@@ -161,12 +164,12 @@ def test_spread_is_the_weighted_std_of_the_original_populated_predictions():
     ref = np.sqrt((w[:, None] * (preds - mean) ** 2).sum(0))
     np.testing.assert_allclose(got[0], ref, rtol=1e-4, atol=1e-5)
     np.testing.assert_allclose(got[1], ref, rtol=1e-4, atol=1e-5)  # sign flip: same spread
-  assert np.all(np.asarray(ensemble.spread(buf, t_len - 1)) > 0)
+  assert np.all(got > 0)  # the last step's predictions really disagree
   # identical predictions for a step: zero spread
   same = ensemble.init(k, a, m=m)
   const = np.ones((k, a), np.float32)
   for t in range(5):
-    same, _ = ensemble.update(same, const, t)
-  np.testing.assert_allclose(np.asarray(ensemble.spread(same, 4)), 0.0, atol=1e-6)
+    same, _, sp = ensemble.update_with_spread(same, const, t)
+  np.testing.assert_allclose(np.asarray(sp), 0.0, atol=1e-6)
   with pytest.raises(ValueError, match='EnsembleBuffer'):
-    ensemble.spread(ensemble.open_loop_init(k, a), 0)
+    ensemble.update_with_spread(ensemble.open_loop_init(k, a), const, 0)
