@@ -1,0 +1,261 @@
+"""The paper's ablations on one task: every variant is a whole `experiments.reproduce` pipeline on one
+shared set of demos, and the study ends with one table and one plot.
+
+  python -m experiments.ablate --task=transfer_cube --study=chunk_size [--values=1,10,50,100]
+  python -m experiments.ablate --task=transfer_cube --study=cvae          # CVAE on, CVAE off (z = 0)
+      [--workdir=runs/ablate/<task>] [--dataset=DIR] [--eval_envs=500] [--time_limit_s=540]
+      [--config=experiments/configs/paper.py --config.num_steps=... ...]
+
+Every variant is evaluated with temporal ensembling and open loop on the same start states, so the
+paper's third ablation (temporal ensembling on / off) is a column of every study. Variant V of study S
+lives in WORKDIR/S/V (its own stages.json, training workdir, evaluations and report); the demos are
+collected once into WORKDIR/data unless --dataset is given. Rerunning the same command skips what is
+done and resumes training where it stopped. With --time_limit_s each variant's training gets what is
+left of the call's budget; the command exits 3 when a variant paused (rerun it) and 0 when every
+variant has its report. WORKDIR/S.json, S.md and S.png hold the study's table: success (paper metric
+and strict, Wilson 95 % intervals) per variant and mode, beside the paper's finding.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import os
+import sys
+import time
+from typing import Any, Sequence
+
+from absl import app, flags, logging
+from ml_collections import config_flags
+
+from experiments import reproduce
+from experiments.atomic_io import write_json_atomic, write_text_atomic
+
+_CONFIG_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), 'configs')
+# study -> (config field, the paper's values, parser of one --values entry, what the paper found;
+# the findings are from ../shared/reference/ACT_FACTS.md).
+STUDIES: dict[str, dict[str, Any]] = {
+    'chunk_size': {'field': 'model.chunk_size', 'values': (1, 10, 50, 100), 'label': 'chunk',
+                   'paper': 'success rises with chunk size up to about 100'},
+    'cvae': {'field': 'model.use_cvae', 'values': (True, False), 'label': 'cvae',
+             'paper': 'removing the CVAE: no change on scripted data (35.3 % -> 2 % on human data)'},
+}
+MIN_CALL_S = 30.0  # below this much time left, a variant is not started (the rerun picks it up)
+
+
+def parse_values(study: str, text: str | None) -> tuple:
+  """The variants of `study`: --values parsed to the field's type, or the paper's values."""
+  if study not in STUDIES:
+    raise ValueError(f'unknown study {study!r}; choose from {", ".join(STUDIES)}.')
+  if not text:
+    return STUDIES[study]['values']
+  out = []
+  for item in (s.strip() for s in text.split(',')):
+    if study == 'chunk_size':
+      try:
+        v = int(item)
+      except ValueError:
+        raise ValueError(f'--values for chunk_size takes integers, got {item!r}.') from None
+      if v < 1:
+        raise ValueError(f'chunk sizes must be >= 1, got {v}.')
+    else:
+      if item.lower() not in ('true', 'false', 'on', 'off'):
+        raise ValueError(f'--values for cvae takes true/false (or on/off), got {item!r}.')
+      v = item.lower() in ('true', 'on')
+    out.append(v)
+  if len(set(out)) != len(out):
+    raise ValueError(f'--values repeats a value: {text!r}.')
+  return tuple(out)
+
+
+def variant_name(study: str, value) -> str:
+  """Folder name of one variant, e.g. 'chunk_10', 'cvae_off'."""
+  label = STUDIES[study]['label']
+  if isinstance(value, bool):
+    return f"{label}_{'on' if value else 'off'}"
+  return f'{label}_{value}'
+
+
+def variant_config(config, study: str, value):
+  """A copy of `config` with the study's field set to `value`."""
+  c = copy.deepcopy(config)
+  *parents, leaf = STUDIES[study]['field'].split('.')
+  node = c
+  for p in parents:
+    node = node[p]
+  node[leaf] = value
+  return c
+
+
+def _summary_row(name: str, value, report: dict | None, status: str) -> dict:
+  row: dict[str, Any] = {'variant': name, 'value': value, 'status': status}
+  if report is None:
+    return row
+  row['train'] = report['train']
+  row['eval'] = {m: {'success': r['success'], 'strict_success': r.get('strict_success'),
+                     'num_envs': r['num_envs']} for m, r in report['eval'].items()}
+  pm = (report.get('paired') or {}).get('paper_metric')
+  if pm:
+    row['paired_mcnemar_p'] = pm['mcnemar_exact_p']
+  return row
+
+
+def write_summary(workdir: str, task: str, study: str, rows: list[dict]) -> dict:
+  """WORKDIR/<study>.json, .md and .png from the variants' rows (those without a report are pending)."""
+  info = STUDIES[study]
+  summary = {'task': task, 'study': study, 'field': info['field'], 'paper_finding': info['paper'],
+             'variants': rows}
+  write_json_atomic(os.path.join(workdir, f'{study}.json'), summary)
+  modes = [m for m in reproduce.EVAL_MODES if any(m in r.get('eval', {}) for r in rows)]
+  lines = [f'# act-jax ablation on {task}: {study} (`config.{info["field"]}`)', '',
+           f"The paper: {info['paper']}.", '',
+           '| variant | ' + ' | '.join(f'{m}, paper metric [95 % CI] | {m}, strict' for m in modes)
+           + ' | best val loss | step |',
+           '|---|' + '---|---|' * len(modes) + '---|---|']
+  for r in rows:
+    if 'eval' not in r:
+      lines.append(f"| {r['variant']} | " + ' | '.join(['not done'] * (2 * len(modes))) + ' | | |')
+      continue
+    cells = []
+    for m in modes:
+      e = r['eval'].get(m)
+      cells += (['n/a', 'n/a'] if e is None else
+                [reproduce._rate_cell(e['success']),  # pylint: disable=protected-access
+                 'n/a' if e['strict_success'] is None else
+                 reproduce._rate_cell(e['strict_success'])])  # pylint: disable=protected-access
+    t = r['train']
+    loss = t.get('best_val_loss')
+    loss = f'{loss:.4g}' if isinstance(loss, (int, float)) else 'n/a'
+    lines.append(f"| {r['variant']} | " + ' | '.join(cells) + f" | {loss} | {t.get('final_step')} |")
+  write_text_atomic(os.path.join(workdir, f'{study}.md'), '\n'.join(lines) + '\n')
+  if any('eval' in r for r in rows):
+    _plot(os.path.join(workdir, f'{study}.png'), task, study, rows, modes)
+  return summary
+
+
+def _plot(path: str, task: str, study: str, rows: list[dict], modes: list[str]) -> None:
+  import matplotlib  # pylint: disable=import-outside-toplevel
+  matplotlib.use('Agg')
+  import matplotlib.pyplot as plt  # pylint: disable=import-outside-toplevel
+  import numpy as np  # pylint: disable=import-outside-toplevel
+  fig, ax = plt.subplots(figsize=(1.6 + 1.3 * len(rows), 3.8))
+  x = np.arange(len(rows))
+  width = 0.8 / max(2 * len(modes), 1)
+  k = 0
+  for m in modes:
+    for metric, hatch in (('success', None), ('strict_success', '//')):
+      rates, err = [], [[], []]
+      for r in rows:
+        e = r.get('eval', {}).get(m, {}).get(metric)
+        rate = 100 * e['rate'] if e else np.nan
+        lo, hi = (100 * e['ci95'][0], 100 * e['ci95'][1]) if e else (np.nan, np.nan)
+        rates.append(rate)
+        err[0].append(rate - lo)
+        err[1].append(hi - rate)
+      ax.bar(x + (k - (2 * len(modes) - 1) / 2) * width, rates, width, yerr=err, capsize=2,
+             hatch=hatch, color=f'C{modes.index(m)}', alpha=0.9 if hatch is None else 0.5,
+             label=f"{m}, {'paper metric' if metric == 'success' else 'strict'}")
+      k += 1
+  ax.set_xticks(x, [r['variant'] for r in rows])
+  ax.set_ylim(0, 100)
+  ax.set_ylabel('success (%), 95 % CI')
+  ax.set_title(f'{task}: {study} ablation')
+  ax.legend(fontsize=7, loc='upper left')
+  fig.tight_layout()
+  tmp = path + '.tmp.png'
+  fig.savefig(tmp, dpi=120)
+  plt.close(fig)
+  os.replace(tmp, path)
+
+
+def ablate(config, task: str, study: str, workdir: str, *, values: Sequence | None = None,
+           dataset: str | None = None, time_limit_s: float | None = None,
+           **pipeline_kw) -> dict:
+  """Runs (or resumes) every variant of `study`, then writes the summary.
+
+  Returns {'status': 'done'|'paused', 'summary': ...}; 'paused' when a variant's training stopped at
+  the time limit or there was no time left to start one. `pipeline_kw` goes to `reproduce.reproduce`
+  (num_episodes, eval_envs, eval_group_size, ...), the same for every variant.
+  """
+  if study not in STUDIES:
+    raise ValueError(f'unknown study {study!r}; choose from {", ".join(STUDIES)}.')
+  values = STUDIES[study]['values'] if values is None else tuple(values)
+  if not values:
+    raise ValueError(f'no variants given for study {study!r}.')
+  t_call = time.time()
+  os.makedirs(workdir, exist_ok=True)
+  if dataset is None:  # one set of demos for every variant
+    dataset = os.path.join(workdir, 'data')
+    reproduce.run_collect(task, dataset, pipeline_kw.get('num_episodes', 50),
+                          pipeline_kw.get('collect_envs', 64), pipeline_kw.get('seed', 0))
+  elif not os.path.isdir(dataset):
+    raise FileNotFoundError(f'--dataset={dataset!r} is not a folder; collect demos first '
+                            '(python -m experiments.collect) or leave --dataset out.')
+  rows, status = [], 'done'
+  for v in values:
+    name = variant_name(study, v)
+    vdir = os.path.join(workdir, study, name)
+    left = None if time_limit_s is None else time_limit_s - (time.time() - t_call)
+    report_path = os.path.join(vdir, 'report.json')
+    if left is not None and left < MIN_CALL_S and not os.path.exists(report_path):
+      print(f'[ablate] {name}: not started, {left:.0f} s left of --time_limit_s (rerun)', flush=True)
+      rows.append(_summary_row(name, v, None, 'pending'))
+      status = 'paused'
+      continue
+    print(f'[ablate] {study} = {v!r}: {vdir}', flush=True)
+    out = reproduce.reproduce(variant_config(config, study, v), task, vdir, dataset=dataset,
+                              time_limit_s=left, **pipeline_kw)
+    if out['status'] == 'paused':
+      status = 'paused'
+    rows.append(_summary_row(name, v, out['report'], out['status']))
+  summary = write_summary(workdir, task, study, rows)
+  with open(os.path.join(workdir, f'{study}.md')) as f:
+    print(f.read(), flush=True)
+  return {'status': status, 'summary': summary}
+
+
+def define_flags() -> None:
+  """The command line's flags (defined only when run as a program)."""
+  flags.DEFINE_string('task', 'transfer_cube', 'transfer_cube or insertion')
+  flags.DEFINE_enum('study', 'chunk_size', list(STUDIES), 'which ablation')
+  flags.DEFINE_string('values', None, "comma-separated variants (default: the paper's)")
+  flags.DEFINE_string('workdir', None, 'study folder (default: runs/ablate/<task>)')
+  flags.DEFINE_string('dataset', None, 'collected demos shared by the variants (default: collect '
+                      'into WORKDIR/data)')
+  flags.DEFINE_integer('num_episodes', 50, 'scripted demos to collect (the paper: 50)')
+  flags.DEFINE_integer('collect_envs', 64, 'demos simulated at once')
+  flags.DEFINE_integer('seed', 0, 'demo seed')
+  flags.DEFINE_float('time_limit_s', None, 'stop after about this many seconds of this call '
+                     '(training is checkpointed; exit 3 = rerun)')
+  flags.DEFINE_integer('eval_envs', 500, 'rollouts per evaluation mode and variant')
+  flags.DEFINE_integer('eval_group_size', 250, 'envs per jitted evaluation scan (memory bound)')
+  flags.DEFINE_integer('eval_episode_len', None, 'control steps per rollout (default: 400)')
+  flags.DEFINE_integer('num_videos', 2, 'mp4s of this many successes and failures per evaluation')
+  flags.DEFINE_bool('progress', True, 'tqdm progress bar while training')
+  config_flags.DEFINE_config_file('config', os.path.join(_CONFIG_DIR, 'paper.py'),
+                                  'training config file (the study field is set per variant)',
+                                  lock_config=True)
+
+
+def main(argv) -> None:
+  if len(argv) > 1:
+    raise app.UsageError(f'unexpected arguments {argv[1:]}; use --flag=value.')
+  logging.set_verbosity(logging.WARNING)
+  f = flags.FLAGS
+  try:
+    values = parse_values(f.study, f.values)
+    out = ablate(f.config, f.task, f.study, f.workdir or os.path.join('runs', 'ablate', f.task),
+                 values=values, dataset=f.dataset, time_limit_s=f.time_limit_s,
+                 num_episodes=f.num_episodes, collect_envs=f.collect_envs, seed=f.seed,
+                 eval_envs=f.eval_envs, eval_group_size=f.eval_group_size,
+                 eval_episode_len=f.eval_episode_len, num_videos=f.num_videos, progress=f.progress)
+  except (ValueError, FileExistsError, FileNotFoundError, RuntimeError) as e:
+    print(f'error: {e}', file=sys.stderr)
+    sys.exit(2)
+  if out['status'] == 'paused':
+    sys.exit(reproduce.EXIT_PAUSED)
+
+
+if __name__ == '__main__':
+  define_flags()
+  app.run(main)
