@@ -5,7 +5,8 @@ action per control step:
 
 * Temporal ensemble (paper Sec. IV-B): query every step; the action for step t is the weighted mean
   of every prediction made for t, i.e. chunk_s[t - s] for the chunks made at s in (t-K, t], with
-  weights exp(-m * i), i = 0 the OLDEST of those predictions, normalised. The original code keeps a
+  weights exp(-m * i), i = 0 the OLDEST of those predictions, normalised (m >= 0 as in the original;
+  m < 0 weights the newest most, a diagnostic the original does not have). The original code keeps a
   T x (T+K) x A array of all predictions; here a ring buffer of the last K chunks holds the same
   information in O(K^2 A) memory independent of the episode length.
 * Open loop: query every ``period`` steps (``period = K`` in the original without ensembling) and
@@ -17,6 +18,7 @@ passed at step t is used at all (so the caller may skip the policy query).
 """
 from __future__ import annotations
 
+import math
 from typing import Union
 
 import jax
@@ -68,12 +70,17 @@ def _check_sizes(chunk_size: int, action_dim: int) -> None:
     raise ValueError(f'action_dim must be >= 1, got {action_dim}.')
 
 
+def _check_m(m) -> None:
+  if not math.isfinite(float(m)):
+    raise ValueError(f'ensemble decay m must be a finite number (0 = plain mean, > 0 favours the oldest '
+                     f'predictions as in the original, < 0 the newest), got {m}.')
+
+
 def init(chunk_size: int, action_dim: int, batch_shape: tuple[int, ...] = (), m: float = DEFAULT_M,
          dtype=jnp.float32) -> EnsembleBuffer:
   """Empty temporal-ensemble buffer for ``batch_shape`` independent rollouts."""
   _check_sizes(chunk_size, action_dim)
-  if float(m) < 0:
-    raise ValueError(f'ensemble decay m must be >= 0 (0 = plain mean), got {m}.')
+  _check_m(m)
   batch_shape = tuple(batch_shape)
   k = int(chunk_size)
   return EnsembleBuffer(
@@ -116,7 +123,10 @@ def _ensemble_single(chunks: jax.Array, made_at: jax.Array, chunk: jax.Array, t:
   # ranking K x K pairs (the oldest valid prediction keeps weight 1, so no weight underflows to 0/0).
   n = jnp.sum(valid)
   rank = (n - 1 - age).astype(preds.dtype)  # (K,) meaningful where valid
-  w = jnp.where(valid, jnp.exp(-m * rank), 0.0)  # (K,)
+  # For m < 0 the newest prediction (rank n - 1) has the largest weight: its exponent is subtracted so
+  # nothing overflows. For m >= 0 the shift is 0 and the weights are the original's exp(-m i) exactly.
+  shift = jnp.where(m < 0, -m * (n - 1).astype(preds.dtype), 0.0)
+  w = jnp.where(valid, jnp.exp(-m * rank - shift), 0.0)  # (K,)
   total = jnp.sum(w)
   action = jnp.sum(w[:, None] * preds, axis=0) / total  # (A,)
   var = jnp.sum(w[:, None] * (preds - action) ** 2, axis=0) / total  # (A,)
@@ -235,8 +245,7 @@ def ensemble_episode(chunks: jax.Array, m: float = DEFAULT_M) -> jax.Array:
   chunks = jnp.asarray(chunks)
   if chunks.ndim != 3:
     raise ValueError(f'chunks must be (T, K, A), got shape {chunks.shape}.')
-  if float(m) < 0:
-    raise ValueError(f'ensemble decay m must be >= 0, got {m}.')
+  _check_m(m)
   return _ensemble_episode(chunks, jnp.asarray(m, chunks.dtype))
 
 

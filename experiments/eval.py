@@ -36,7 +36,8 @@ def _parser() -> argparse.ArgumentParser:
   p.add_argument('--seed', type=int, default=0, help='env i is reset with fold_in(PRNGKey(seed), i)')
   p.add_argument('--temporal_agg', action='store_true',
                  help='temporal ensemble (query every step); default: open loop, query every chunk')
-  p.add_argument('--ensemble_m', type=float, default=0.01, help='temporal-ensemble decay m')
+  p.add_argument('--ensemble_m', type=float, default=0.01, help='temporal-ensemble decay m: weights exp(-m i), i = 0 the oldest '
+                 'prediction (0 = plain mean; < 0 favours the newest, a diagnostic)')
   p.add_argument('--query_period', type=int, default=None,
                  help='open-loop query period in steps (default: chunk size, as the original)')
   p.add_argument('--episode_len', type=int, default=None, help='control steps (default: the env, 400)')

@@ -45,6 +45,8 @@ def random_chunks(seed: int, t_len: int, k: int, a: int) -> np.ndarray:
     (50, 16, 5, 0.5),  # steep decay: strong preference for the oldest prediction
     (25, 25, 2, 0.1),  # episode exactly one chunk long
     (130, 100, 2, 1.0),  # paper chunk, weights down to exp(-99): no underflow to 0/0
+    (60, 20, 3, -0.1),  # m < 0: the newest prediction weighs most
+    (130, 100, 2, -1.0),  # ... steeply, weights up to exp(99) before normalising: no overflow
 ])
 def test_ring_buffer_matches_original_formula(t_len, k, a, m):
   chunks = random_chunks(t_len * 1000 + k, t_len, k, a)
@@ -131,8 +133,10 @@ def test_temporal_ensemble_always_needs_query():
 def test_bad_inputs():
   with pytest.raises(ValueError, match='chunk_size'):
     ensemble.init(0, 14)
-  with pytest.raises(ValueError, match='m must be >= 0'):
-    ensemble.init(10, 14, m=-1.0)
+  with pytest.raises(ValueError, match='m must be a finite number'):
+    ensemble.init(10, 14, m=float('nan'))
+  with pytest.raises(ValueError, match='m must be a finite number'):
+    ensemble.ensemble_episode(jnp.ones((3, 2, 1)), m=float('inf'))
   with pytest.raises(ValueError, match='period'):
     ensemble.open_loop_init(10, 14, period=11)
   buf = ensemble.init(10, 14)
