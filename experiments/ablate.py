@@ -21,7 +21,6 @@ from __future__ import annotations
 import copy
 import json
 import os
-import sys
 import time
 from typing import Any, Sequence
 
@@ -242,18 +241,12 @@ def main(argv) -> None:
     raise app.UsageError(f'unexpected arguments {argv[1:]}; use --flag=value.')
   logging.set_verbosity(logging.WARNING)
   f = flags.FLAGS
-  try:
-    values = parse_values(f.study, f.values)
-    out = ablate(f.config, f.task, f.study, f.workdir or os.path.join('runs', 'ablate', f.task),
-                 values=values, dataset=f.dataset, time_limit_s=f.time_limit_s,
-                 num_episodes=f.num_episodes, collect_envs=f.collect_envs, seed=f.seed,
-                 eval_envs=f.eval_envs, eval_group_size=f.eval_group_size,
-                 eval_episode_len=f.eval_episode_len, num_videos=f.num_videos, progress=f.progress)
-  except (ValueError, FileExistsError, FileNotFoundError, RuntimeError) as e:
-    print(f'error: {e}', file=sys.stderr)
-    sys.exit(2)
-  if out['status'] == 'paused':
-    sys.exit(reproduce.EXIT_PAUSED)
+  reproduce.run_or_exit(lambda: ablate(
+      f.config, f.task, f.study, f.workdir or os.path.join('runs', 'ablate', f.task),
+      values=parse_values(f.study, f.values), dataset=f.dataset, time_limit_s=f.time_limit_s,
+      num_episodes=f.num_episodes, collect_envs=f.collect_envs, seed=f.seed,
+      eval_envs=f.eval_envs, eval_group_size=f.eval_group_size,
+      eval_episode_len=f.eval_episode_len, num_videos=f.num_videos, progress=f.progress))
 
 
 if __name__ == '__main__':

@@ -295,13 +295,20 @@ def main(argv) -> None:
   logging.set_verbosity(logging.WARNING)
   f = flags.FLAGS
   workdir = f.workdir or os.path.join('runs', 'reproduce', f.task)
+  run_or_exit(lambda: reproduce(
+      f.config, f.task, workdir, stages=tuple(f.stages), dataset=f.dataset,
+      num_episodes=f.num_episodes, collect_envs=f.collect_envs, seed=f.seed,
+      max_train_steps=f.max_train_steps, time_limit_s=f.time_limit_s,
+      eval_envs=f.eval_envs, eval_modes=tuple(f.eval_modes), eval_seed=f.eval_seed,
+      eval_group_size=f.eval_group_size, eval_episode_len=f.eval_episode_len,
+      num_videos=f.num_videos, video_size=f.video_size, progress=f.progress))
+
+
+def run_or_exit(job) -> None:
+  """Runs `job() -> {'status': 'done'|'paused', ...}` for a command line: bad input is one line on stderr
+  and exit 2, a pause (training stopped at a limit) exit 3, done exit 0."""
   try:
-    out = reproduce(f.config, f.task, workdir, stages=tuple(f.stages), dataset=f.dataset,
-                    num_episodes=f.num_episodes, collect_envs=f.collect_envs, seed=f.seed,
-                    max_train_steps=f.max_train_steps, time_limit_s=f.time_limit_s,
-                    eval_envs=f.eval_envs, eval_modes=tuple(f.eval_modes), eval_seed=f.eval_seed,
-                    eval_group_size=f.eval_group_size, eval_episode_len=f.eval_episode_len,
-                    num_videos=f.num_videos, video_size=f.video_size, progress=f.progress)
+    out = job()
   except (ValueError, FileExistsError, FileNotFoundError, RuntimeError) as e:
     print(f'error: {e}', file=sys.stderr)
     sys.exit(2)
