@@ -237,15 +237,19 @@ def unit_images(images_u8: jax.Array) -> jax.Array:
   return images_u8.astype(jnp.float32) / 255.0
 
 
+def _model_images(config, batch, images_u8) -> jax.Array:
+  """(B, N, H, W, 3) float images in [0, 1] for the model; zeros for a state-only setup."""
+  if images_u8 is None:
+    b = batch['qpos'].shape[0]
+    return jnp.zeros((b, num_cameras(config), config.data.image_height, config.data.image_width, 3),
+                     jnp.float32)
+  return unit_images(images_u8)
+
+
 def _forward_loss(config, apply_fn, loss_fn, variables, batch, images_u8, rngs, train: bool):
   """Forward + loss; returns (loss, metrics). Compute dtype is config.model.dtype (the model
   casts internally and keeps float32 parameters), the loss is computed in float32."""
-  b = batch['qpos'].shape[0]
-  if images_u8 is None:
-    images = jnp.zeros((b, num_cameras(config), config.data.image_height, config.data.image_width, 3),
-                       jnp.float32)
-  else:
-    images = unit_images(images_u8)  # (B, N, H, W, 3) in [0, 1]
+  images = _model_images(config, batch, images_u8)
   aug_rng = rngs.pop('augment', None)
   if train and images_u8 is not None and config.data.augmentation != 'none':
     images = data_lib.augment_images(images, aug_rng, config.data.augmentation)
@@ -318,9 +322,39 @@ def make_eval_step(config: ml_collections.ConfigDict, *, loss_fn: Callable | Non
     rngs = {'latent': jax.random.fold_in(jax.random.fold_in(rng, index), _LATENT)}
     loss, metrics = _forward_loss(config, state.apply_fn, loss_fn, state.variables(), batch, images,
                                   rngs, train=False)
-    return dict(metrics, loss=loss)
+    return dict(metrics, loss=loss, **_prior_l1_by_horizon(config, state, batch, images))
 
   return eval_step
+
+
+# Horizon bands of the prior-L1 diagnostic, as fractions of the chunk: [0, 0.1), [0.1, 0.5), [0.5, 1].
+HORIZON_BANDS = (('near', 0.0, 0.1), ('mid', 0.1, 0.5), ('far', 0.5, 1.0))
+
+
+def _prior_l1_by_horizon(config, state: TrainState, batch, images_u8) -> dict[str, jax.Array]:
+  """L1 of the chunk predicted as at inference (z = 0, no CVAE encoder), overall and per horizon band.
+
+  Not part of the loss or of checkpoint selection. Temporal ensembling averages, for each executed step,
+  predictions made at horizons 0..K-1 with near-equal weights (m = 0.01), so how fast this error grows
+  with the horizon bears on how much the ensemble blurs; the validation loss itself runs the CVAE
+  encoder on the true chunk (as the original) and does not show it. Padded steps are left out
+  (a masked mean, unlike the loss's mean over all steps).
+  """
+  images = _model_images(config, batch, images_u8)
+  with model_lib.precision_scope(config.model):
+    a_hat, _ = state.apply_fn(state.variables(), batch['qpos'], images, None, None, train=False)
+  err = jnp.abs(batch['actions'].astype(jnp.float32) - a_hat.astype(jnp.float32)).mean(-1)  # (B, K)
+  keep = ~batch['is_pad'].astype(bool)  # (B, K)
+  k = err.shape[1]
+  h = jnp.arange(k)
+  out = {'prior_l1': jnp.sum(jnp.where(keep, err, 0.0)) / jnp.maximum(jnp.sum(keep), 1)}
+  for name, lo, hi in HORIZON_BANDS:
+    first, end = int(lo * k), int(round(hi * k))
+    if end <= first:  # a band with no horizon at this chunk size (e.g. 'near' for K < 10) is left out
+      continue
+    band = keep & ((h >= first) & (h < end))[None]  # (B, K)
+    out[f'prior_l1_{name}'] = jnp.sum(jnp.where(band, err, 0.0)) / jnp.maximum(jnp.sum(band), 1)
+  return out
 
 
 def make_mesh(devices=None) -> Mesh:

@@ -177,6 +177,32 @@ def test_grad_clip_in_optimizer_and_eval_step():
   assert float(e1['loss']) != float(e3['loss'])  # batch index walks the validation episodes
 
 
+@pytest.mark.parametrize('chunk,bands', [(20, ('near', 'mid', 'far')), (5, ('mid', 'far'))])
+def test_validation_reports_inference_l1_by_horizon(chunk, bands):
+  config, arr, state = setup(tiny_config())
+  config.model.chunk_size = chunk
+  state = train_lib.state_from_variables(
+      config, train_lib.init_variables(config, jax.random.PRNGKey(0), TinyACT(config.model)),
+      TinyACT(config.model))
+  batch = dict(data_lib.sample_batch(arr, jax.random.PRNGKey(3), 0, 8, chunk))
+  # the last steps of sample 0 marked padded (as past an episode end), so leaving them out is exercised
+  batch['is_pad'] = jnp.asarray(batch['is_pad']).at[0, -2:].set(True)
+  m = jax.jit(train_lib.make_eval_step(config, loss_fn=tiny_loss))(state, batch, jax.random.PRNGKey(5), 0)
+  assert sorted(k for k in m if k.startswith('prior_l1_')) == sorted(f'prior_l1_{b}' for b in bands)
+  # Reference: the inference forward (z = 0) written out in numpy, padded steps left out.
+  a_hat, _ = state.apply_fn(state.variables(), batch['qpos'], train_lib.unit_images(batch['images']),
+                            train=False)
+  err = np.abs(np.asarray(batch['actions']) - np.asarray(a_hat)).mean(-1)  # (B, K)
+  keep = ~np.asarray(batch['is_pad'])
+  np.testing.assert_allclose(float(m['prior_l1']), err[keep].mean(), rtol=1e-5)
+  limits = {'near': (0, chunk // 10), 'mid': (chunk // 10, chunk // 2), 'far': (chunk // 2, chunk)}
+  for b in bands:
+    lo, hi = limits[b]
+    np.testing.assert_allclose(float(m[f'prior_l1_{b}']), err[:, lo:hi][keep[:, lo:hi]].mean(), rtol=1e-5)
+  # z = 0 is not the posterior sample the loss uses, so the two L1s differ
+  assert abs(float(m['prior_l1']) - float(m['l1'])) > 0
+
+
 def test_render_path_in_graph():
   config = tiny_config()
   eps = make_episodes(cams=())
