@@ -165,7 +165,8 @@ def write_report(workdir: str, task: str, stages: StageLog, train_dir: str,
       train_summary = json.load(f)
   report = {
       'task': task, 'published_success': PUBLISHED_SUCCESS[task],
-      'train': {k: train_summary.get(k) for k in ('final_step', 'best_val_loss', 'complete', 'early_stopped')},
+      'train': {k: train_summary.get(k) for k in ('final_step', 'best_val_loss', 'complete', 'early_stopped',
+                                                  'last_val')},
       'stages': stages.data,
       'eval': {m: {k: r[k] for k in ('num_envs', 'seed', 'mode', 'checkpoint', 'success', 'strict_success',
                                      'reward_at_least', 'mean_return', 'timing', 'chunk_size')
@@ -201,7 +202,13 @@ def write_report(workdir: str, task: str, stages: StageLog, train_dir: str,
       lines.append(f"| {row['from_cm']:.1f}-{row['to_cm']:.1f} | " + ' | '.join(
           _pct(mp['by_nearest_demo_distance'][i]['success']) for mp in maps.values()) + ' |')
   ts = report['train']
-  lines += ['', f"Training: step {ts['final_step']}, best validation loss {ts['best_val_loss']}", '',
+  lines += ['', f"Training: step {ts['final_step']}, best validation loss {ts['best_val_loss']}"]
+  bands = [(b, (ts.get('last_val') or {}).get(f'prior_l1_{b}')) for b in ('near', 'mid', 'far')]
+  if any(v is not None for _, v in bands):
+    lines += ['', 'Last validation, L1 of the chunk predicted as at inference (z = 0) by horizon '
+              '(near [0, 0.1 K), mid [0.1 K, 0.5 K), far [0.5 K, K)): '
+              + ', '.join(f'{b} {v:.4f}' for b, v in bands if v is not None)]
+  lines += ['',
             '| stage | status | wall time (s) | invocations | device |', '|---|---|---|---|---|']
   for name, st in stages.data.items():
     lines.append(f"| {name} | {st.get('status')} | {st['wall_s']:.1f} | {st['invocations']} | "

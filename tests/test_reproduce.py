@@ -61,6 +61,10 @@ def test_pipeline_end_to_end_and_rerun_skips(tmp_path):
   md = open(os.path.join(wd, 'report.md')).read()
   assert '| temporal_agg | 3 |' in md and '| open_loop | 3 |' in md and 'Published' in md
   assert os.path.exists(os.path.join(wd, 'train', 'loss_curves.png'))
+  # the inference-mode L1 by horizon band reaches the report (chunk 20: all three bands exist)
+  lv = report['train']['last_val']
+  assert {f'prior_l1_{b}' for b in ('near', 'mid', 'far')} <= set(lv) and lv['prior_l1_far'] > 0
+  assert f"by horizon (near [0, 0.1 K), mid [0.1 K, 0.5 K), far [0.5 K, K)): near {lv['prior_l1_near']:.4f}" in md
   for mode in ('temporal_agg', 'open_loop'):
     fm = report['failure_map'][mode]
     assert fm['envs'] == 3 and fm['demos'] == 3 and fm['demos_are'] == 'training split'
