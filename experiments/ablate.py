@@ -28,7 +28,7 @@ from absl import app, flags, logging
 from ml_collections import config_flags
 
 from experiments import reproduce
-from experiments.atomic_io import write_json_atomic, write_text_atomic
+from experiments.atomic_io import save_figure_atomic, write_json_atomic, write_text_atomic
 
 _CONFIG_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), 'configs')
 # study -> (config field, the paper's values, parser of one --values entry, what the paper found;
@@ -161,10 +161,8 @@ def _plot(path: str, task: str, study: str, rows: list[dict], modes: list[str]) 
   ax.set_title(f'{task}: {study} ablation')
   ax.legend(fontsize=7, loc='upper left')
   fig.tight_layout()
-  tmp = path + '.tmp.png'
-  fig.savefig(tmp, dpi=120)
+  save_figure_atomic(fig, path, dpi=120)
   plt.close(fig)
-  os.replace(tmp, path)
 
 
 def ablate(config, task: str, study: str, workdir: str, *, values: Sequence | None = None,

@@ -1,7 +1,7 @@
-"""Whole-or-nothing writes of the command lines' small text and JSON outputs (reports, comparisons).
+"""Whole-or-nothing writes of the command lines' small outputs: text, JSON and figures (reports, comparisons).
 
-The text goes to PATH.tmp first and is renamed over PATH, so a kill mid-write leaves the previous
-file (or none), never a truncated one.
+The output goes to a temporary file beside PATH first and is renamed over PATH, so a kill mid-write
+leaves the previous file (or none), never a truncated one.
 """
 
 from __future__ import annotations
@@ -20,3 +20,11 @@ def write_text_atomic(path: str, text: str) -> None:
 
 def write_json_atomic(path: str, obj: Any) -> None:
   write_text_atomic(path, json.dumps(obj, indent=1))
+
+
+def save_figure_atomic(fig, path: str, dpi: int) -> None:
+  """matplotlib `fig` -> PATH through a temporary file of the same extension (the format follows it)."""
+  root, ext = os.path.splitext(path)
+  tmp = f'{root}.tmp{ext}'
+  fig.savefig(tmp, dpi=dpi)
+  os.replace(tmp, path)

@@ -24,7 +24,7 @@ from typing import Sequence
 
 import numpy as np
 
-from experiments.atomic_io import write_json_atomic
+from experiments.atomic_io import save_figure_atomic, write_json_atomic
 
 
 def mcnemar_exact_p(a_only: int, b_only: int) -> float:
@@ -130,7 +130,7 @@ def _plot(path: str, out: dict) -> None:
                f"B {100 * pm['b_rate']:.1f} %\nA only {pm['a_only']}, B only {pm['b_only']}, "
                f"McNemar p = {pm['mcnemar_exact_p']:.2g}", fontsize=9)
   fig.tight_layout()
-  fig.savefig(path, dpi=120)
+  save_figure_atomic(fig, path, dpi=120)
   plt.close(fig)
 
 
