@@ -27,7 +27,7 @@ from typing import Any, Sequence
 from absl import app, flags, logging
 from ml_collections import config_flags
 
-from experiments import reproduce
+from experiments import compile_cache, reproduce
 from experiments.atomic_io import save_figure_atomic, write_json_atomic, write_text_atomic
 
 _CONFIG_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), 'configs')
@@ -232,6 +232,7 @@ def define_flags() -> None:
   config_flags.DEFINE_config_file('config', os.path.join(_CONFIG_DIR, 'paper.py'),
                                   'training config file (the study field is set per variant)',
                                   lock_config=True)
+  compile_cache.define_absl_flag()
 
 
 def main(argv) -> None:
@@ -244,7 +245,8 @@ def main(argv) -> None:
       values=parse_values(f.study, f.values), dataset=f.dataset, time_limit_s=f.time_limit_s,
       num_episodes=f.num_episodes, collect_envs=f.collect_envs, seed=f.seed,
       eval_envs=f.eval_envs, eval_group_size=f.eval_group_size,
-      eval_episode_len=f.eval_episode_len, num_videos=f.num_videos, progress=f.progress))
+      eval_episode_len=f.eval_episode_len, num_videos=f.num_videos, progress=f.progress),
+      compilation_cache=f.compilation_cache)
 
 
 if __name__ == '__main__':

@@ -21,6 +21,7 @@ from absl import flags
 import numpy as np
 
 from envs_mjx import constants as c
+from experiments import compile_cache
 
 FLAGS = flags.FLAGS
 
@@ -37,6 +38,7 @@ def define_flags() -> None:
   flags.DEFINE_string("image_size", "480x640", "HxW of stored images when --cameras is given")
   flags.DEFINE_bool("overwrite", False, "replace an existing dataset or unrelated files in --out")
   flags.DEFINE_integer("max_batches", 0, "give up after this many batches (0: enough for a 50 % pass rate)")
+  compile_cache.define_absl_flag()
 
 
 def _save_atomic(path: str, **arrays) -> None:
@@ -166,6 +168,7 @@ def run(task: str, num_envs: int, num_episodes: int, out: str, seed: int = 0, no
 def main(argv) -> None:
   del argv
   try:
+    compile_cache.enable(FLAGS.compilation_cache)
     run(FLAGS.task, FLAGS.num_envs, FLAGS.num_episodes, FLAGS.out or os.path.join("data", FLAGS.task),
         seed=FLAGS.seed, noise=FLAGS.noise, cameras=c.check_cameras(FLAGS.cameras) if FLAGS.cameras else (),
         image_size=c.parse_image_size(FLAGS.image_size), overwrite=FLAGS.overwrite, max_batches=FLAGS.max_batches)

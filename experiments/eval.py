@@ -21,6 +21,7 @@ from typing import Sequence
 import numpy as np
 
 from envs_mjx.constants import parse_image_size
+from experiments import compile_cache
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -51,6 +52,7 @@ def _parser() -> argparse.ArgumentParser:
   p.add_argument('--video_size', default=None,
                  help="HxW of the videos, e.g. 240x320 (default: the policy's training image size)")
   p.add_argument('--quiet', action='store_true')
+  compile_cache.add_argparse_flag(p)
   return p
 
 
@@ -320,6 +322,7 @@ def run(args: argparse.Namespace) -> dict:
 
 def main(argv: Sequence[str] | None = None) -> dict:
   args = _parser().parse_args(argv)
+  compile_cache.enable(args.compilation_cache)
   return run(args)
 
 

@@ -17,6 +17,7 @@ import time
 import numpy as np
 
 from envs_mjx.constants import parse_image_size
+from experiments import compile_cache
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -31,6 +32,7 @@ def _parser() -> argparse.ArgumentParser:
   p.add_argument("--batch", type=int, default=16, help="frames rendered per vmapped call")
   p.add_argument("--no_shadows", action="store_true", help="render without shadow rays")
   p.add_argument("--compare", action="store_true", help="put the stored images of --camera next to the renders")
+  compile_cache.add_argparse_flag(p)
   return p
 
 
@@ -42,6 +44,7 @@ def main(argv: list[str] | None = None) -> str:
       raise ValueError("--stride and --batch must be >= 1 and --fps > 0")
     if not args.out.lower().endswith(".mp4"):
       raise ValueError(f"--out={args.out} must end in .mp4")
+    compile_cache.enable(args.compilation_cache)
     return _render_episode(args, height, width)
   except (ValueError, FileNotFoundError) as e:
     sys.exit(f"experiments.render: {e}")

@@ -30,6 +30,7 @@ from typing import Any
 from absl import app, flags, logging
 from ml_collections import config_flags
 
+from experiments import compile_cache
 from experiments.atomic_io import write_json_atomic, write_text_atomic
 
 _CONFIG_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), 'configs')
@@ -63,6 +64,7 @@ def define_flags() -> None:
   flags.DEFINE_bool('progress', True, 'tqdm progress bar while training')
   config_flags.DEFINE_config_file('config', os.path.join(_CONFIG_DIR, 'paper.py'),
                                   'training config file', lock_config=True)
+  compile_cache.define_absl_flag()
 
 
 # --------------------------------------------------------------------------- bookkeeping
@@ -308,13 +310,16 @@ def main(argv) -> None:
       max_train_steps=f.max_train_steps, time_limit_s=f.time_limit_s,
       eval_envs=f.eval_envs, eval_modes=tuple(f.eval_modes), eval_seed=f.eval_seed,
       eval_group_size=f.eval_group_size, eval_episode_len=f.eval_episode_len,
-      num_videos=f.num_videos, video_size=f.video_size, progress=f.progress))
+      num_videos=f.num_videos, video_size=f.video_size, progress=f.progress),
+      compilation_cache=f.compilation_cache)
 
 
-def run_or_exit(job) -> None:
-  """Runs `job() -> {'status': 'done'|'paused', ...}` for a command line: bad input is one line on stderr
-  and exit 2, a pause (training stopped at a limit) exit 3, done exit 0."""
+def run_or_exit(job, compilation_cache: str | None = None) -> None:
+  """Runs `job() -> {'status': 'done'|'paused', ...}` for a command line, after pointing JAX's
+  compilation cache at `compilation_cache` (`experiments.compile_cache.enable`): bad input is one line
+  on stderr and exit 2, a pause (training stopped at a limit) exit 3, done exit 0."""
   try:
+    compile_cache.enable(compilation_cache)
     out = job()
   except (ValueError, FileExistsError, FileNotFoundError, RuntimeError) as e:
     print(f'error: {e}', file=sys.stderr)

@@ -16,6 +16,8 @@ import sys
 from absl import app, flags, logging
 from ml_collections import config_flags
 
+from experiments import compile_cache
+
 _CONFIG_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), 'configs')
 
 _DATASET = flags.DEFINE_string('dataset', None, 'dataset directory (envs_mjx.dataset.write_dataset).')
@@ -29,6 +31,7 @@ _TIME_LIMIT = flags.DEFINE_float('time_limit_s', None, 'stop this call after abo
 config_flags.DEFINE_config_file('config', os.path.join(_CONFIG_DIR, 'paper.py'),
                                 'training config file (experiments/configs/paper.py or tiny.py).',
                                 lock_config=True)
+compile_cache.define_absl_flag()
 
 
 def main(argv):
@@ -38,6 +41,11 @@ def main(argv):
     raise app.UsageError('pass both --dataset=DIR and --workdir=DIR.')
   logging.set_verbosity(logging.WARNING)  # orbax logs every save at INFO
   import jax  # pylint: disable=import-outside-toplevel
+  try:
+    compile_cache.enable(flags.FLAGS.compilation_cache)
+  except ValueError as e:
+    print(f'error: {e}', file=sys.stderr)
+    sys.exit(2)
   if _MULTIHOST.value:
     jax.distributed.initialize()
   from act_jax import train as train_lib  # pylint: disable=import-outside-toplevel

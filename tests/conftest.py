@@ -2,7 +2,14 @@
 
 from __future__ import annotations
 
+import os
+
 import pytest
+
+# The command lines keep JAX's compilation cache under ~/.cache by default; the tests (and the command
+# lines they start as subprocesses, which inherit this) never write there. tests/test_compile_cache.py
+# turns it on explicitly.
+os.environ['ACT_JAX_COMPILATION_CACHE'] = 'none'
 
 N_DEMOS = 64  # the demo count for the scripted success check
 

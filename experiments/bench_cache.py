@@ -1,0 +1,102 @@
+"""What the persistent compilation cache saves: one command run with the cache off, cold and warm.
+
+  python -m experiments.bench cache --cmd="experiments.eval --workdir=W --num_envs=4 --episode_len=30"
+  python -m experiments.bench cache --cmd="experiments.train --dataset=D --workdir={run}/w \
+      --config=experiments/configs/tiny.py --config.num_steps=20"
+
+`--cmd` is a module of this project and its flags, run as `python -m` in a fresh process three times,
+the cache chosen through $ACT_JAX_COMPILATION_CACHE (which every command line reads): off (`none`, the
+baseline), cold (an empty cache directory, filled by that run) and warm (the same directory again).
+`{run}` in --cmd becomes a fresh folder per run, for commands that would otherwise resume from the
+previous run's output. Prints wall seconds per run, and the compile seconds where the command writes a
+results.json with timing (experiments.eval), with each run's ratio to the baseline.
+"""
+
+from __future__ import annotations
+
+import argparse
+import glob
+import json
+import os
+import shlex
+import subprocess
+import sys
+import tempfile
+import time
+
+MODES = ('off', 'cold', 'warm')
+
+
+def _compile_s(out_dirs: list[str], since: float) -> float | None:
+  """compile_s of the newest results.json written under `out_dirs` after `since` (epoch s), if any."""
+  found = []
+  for d in out_dirs:
+    found += glob.glob(os.path.join(d, '**', 'results.json'), recursive=True)
+  found = [p for p in found if os.path.getmtime(p) >= since]
+  if not found:
+    return None
+  with open(max(found, key=os.path.getmtime)) as f:
+    return json.load(f).get('timing', {}).get('compile_s')
+
+
+def run_modes(cmd: str, work: str, *, timeout_s: float = 3600) -> list[dict]:
+  """Runs `python -m cmd` with the cache off, cold and warm; returns one row per mode."""
+  cache = os.path.join(work, 'xla_cache')
+  rows = []
+  for mode in MODES:
+    run_dir = os.path.join(work, f'run_{mode}')
+    os.makedirs(run_dir)
+    argv = [sys.executable, '-m', *shlex.split(cmd.replace('{run}', run_dir))]
+    env = dict(os.environ, ACT_JAX_COMPILATION_CACHE='none' if mode == 'off' else cache)
+    env.pop('JAX_COMPILATION_CACHE_DIR', None)
+    since, t = time.time(), time.perf_counter()
+    r = subprocess.run(argv, env=env, capture_output=True, text=True, timeout=timeout_s)
+    wall = time.perf_counter() - t
+    if r.returncode != 0:
+      raise RuntimeError(f'bench cache: {shlex.join(argv)} ({mode}) exited {r.returncode}:\n'
+                         f'{r.stderr[-3000:]}')
+    out_dirs = [run_dir] + [a.split('=', 1)[1] for a in argv if a.startswith(('--out=', '--workdir='))]
+    entries = len(os.listdir(cache)) if os.path.isdir(cache) else 0
+    rows.append({'mode': mode, 'wall_s': wall, 'compile_s': _compile_s(out_dirs, since),
+                 'cache_entries': entries})
+  base = rows[0]
+  for row in rows:
+    row['x_wall_vs_off'] = row['wall_s'] / base['wall_s']
+    if row['compile_s'] is not None and base['compile_s']:
+      row['x_compile_vs_off'] = row['compile_s'] / base['compile_s']
+  return rows
+
+
+def format_table(rows: list[dict]) -> str:
+  lines = ['| cache | wall s | x off | compile s | x off | cache entries |', '|---|---|---|---|---|---|']
+  for r in rows:
+    comp = '' if r['compile_s'] is None else f"{r['compile_s']:.1f}"
+    xc = f"{r['x_compile_vs_off']:.2f}" if 'x_compile_vs_off' in r else ''
+    lines.append(f"| {r['mode']} | {r['wall_s']:.1f} | {r['x_wall_vs_off']:.2f} | {comp} | {xc} | "
+                 f"{r['cache_entries']} |")
+  return '\n'.join(lines)
+
+
+def main(argv: list[str] | None = None) -> list[dict]:
+  p = argparse.ArgumentParser(prog='python -m experiments.bench cache', description=__doc__.split('\n\n')[0])
+  p.add_argument('--cmd', required=True, help="module and flags to run with python -m; {run} = a fresh "
+                 'folder per run')
+  p.add_argument('--work', default=None, help='folder for the runs and the cache (default: a temp dir)')
+  p.add_argument('--json', default=None, help='also write the rows to this JSON file')
+  args = p.parse_args(argv)
+  if not args.cmd.strip() or args.cmd.strip().startswith('-'):
+    raise SystemExit('bench cache: --cmd needs a module first, e.g. --cmd="experiments.eval --workdir=W"')
+  work = args.work or tempfile.mkdtemp(prefix='bench_cache_')
+  if os.path.exists(os.path.join(work, 'xla_cache')):
+    raise SystemExit(f'bench cache: {work} already holds a cache; pass an empty --work folder')
+  rows = run_modes(args.cmd, work)
+  print(f'python -m {args.cmd}')
+  print(format_table(rows))
+  if args.json:
+    with open(args.json, 'w') as f:
+      json.dump({'cmd': args.cmd, 'rows': rows}, f, indent=1)
+  return rows
+
+
+if __name__ == '__main__':
+  main()

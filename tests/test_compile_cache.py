@@ -1,0 +1,92 @@
+"""The command lines' persistent compilation cache (experiments/compile_cache.py)."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+
+import pytest
+
+from experiments import compile_cache
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+# One process = one command line: enable the cache the way the CLIs do, then compile a program.
+# JAX stores only programs compiling for >= 1 s; the snippet lowers that bar to store this small one.
+_SNIPPET = r'''
+import sys
+import jax, jax.numpy as jnp
+from experiments import compile_cache
+used = compile_cache.enable(None)
+jax.config.update('jax_persistent_cache_min_compile_time_secs', 0.0)
+f = jax.jit(lambda x: jnp.sin(x) @ jnp.cos(x).T + 3.0)
+print(used, float(f(jnp.arange(12.0).reshape(3, 4)).sum()))
+'''
+
+
+def _run_snippet(cache_env: str) -> tuple[str, str]:
+  env = dict(os.environ, ACT_JAX_COMPILATION_CACHE=cache_env, JAX_PLATFORMS='cpu')
+  r = subprocess.run([sys.executable, '-c', _SNIPPET], cwd=ROOT, env=env, capture_output=True, text=True,
+                     timeout=300)
+  assert r.returncode == 0, r.stderr[-3000:]
+  used, value = r.stdout.split()
+  return used, value
+
+
+def test_default_dir_precedence(monkeypatch):
+  monkeypatch.delenv(compile_cache.ENV_VAR, raising=False)
+  monkeypatch.delenv('JAX_COMPILATION_CACHE_DIR', raising=False)
+  assert compile_cache.default_dir() == compile_cache.DEFAULT_DIR
+  monkeypatch.setenv('JAX_COMPILATION_CACHE_DIR', '/tmp/jaxs_own')
+  assert compile_cache.default_dir() == '/tmp/jaxs_own'
+  monkeypatch.setenv(compile_cache.ENV_VAR, '/tmp/ours')
+  assert compile_cache.default_dir() == '/tmp/ours'
+
+
+def test_second_process_loads_what_the_first_compiled(tmp_path):
+  cache = tmp_path / 'xla'
+  used, first = _run_snippet(str(cache))
+  assert used == str(cache)
+  entries = sorted(os.listdir(cache))
+  assert entries, 'the first run stored no compiled program'
+  used, second = _run_snippet(str(cache))
+  assert second == first
+  assert sorted(os.listdir(cache)) == entries, 'the second run compiled again instead of loading'
+
+
+def test_none_turns_it_off(tmp_path, monkeypatch):
+  monkeypatch.setenv('JAX_COMPILATION_CACHE_DIR', str(tmp_path / 'jax'))  # off wins over JAX's own
+  used, _ = _run_snippet('none')
+  assert used == 'None'
+  assert not (tmp_path / 'jax').exists() or not os.listdir(tmp_path / 'jax')
+
+
+def test_unwritable_dir_is_a_clear_error(tmp_path):
+  blocker = tmp_path / 'a_file'
+  blocker.write_text('x')
+  with pytest.raises(ValueError, match='compilation_cache.*none'):
+    compile_cache.enable(str(blocker / 'cache'))
+  with pytest.raises(ValueError, match='not a writable directory'):
+    compile_cache.enable(str(blocker))
+
+
+@pytest.mark.parametrize('cli, args, code', [
+    ('experiments.eval', ['--workdir', 'unused'], 2),
+    ('experiments.train', ['--dataset=unused', '--workdir=unused'], 2),
+    ('experiments.collect', ['--num_episodes=1', '--out=unused'], 2),
+    ('experiments.reproduce', ['--workdir=unused'], 2),
+    ('experiments.ablate', ['--workdir=unused'], 2),
+    ('experiments.render', ['--dataset=unused', '--out=unused.mp4'], 1),  # render's errors exit 1
+])
+def test_command_lines_take_the_flag(tmp_path, cli, args, code):
+  """Every command line reads --compilation_cache before its work starts: a bad one is an error exit
+  with a hint."""
+  blocker = tmp_path / 'a_file'
+  blocker.write_text('x')
+  r = subprocess.run([sys.executable, '-m', cli, *args, f'--compilation_cache={blocker}'], cwd=tmp_path,
+                     env=dict(os.environ, PYTHONPATH=ROOT, JAX_PLATFORMS='cpu'), capture_output=True,
+                     text=True, timeout=300)
+  assert r.returncode == code, (r.returncode, r.stderr[-2000:])
+  assert 'not a writable directory' in r.stderr and '--compilation_cache=none' in r.stderr
+  assert not os.path.exists(tmp_path / 'unused'), 'the command started working before checking the flag'
