@@ -1,6 +1,7 @@
 """What the persistent compilation cache saves: one command run with the cache off, cold and warm.
 
-  python -m experiments.bench cache --cmd="experiments.eval --workdir=W --num_envs=4 --episode_len=30"
+  python -m experiments.bench cache --cmd="experiments.eval --workdir=W --num_envs=4 --episode_len=30 \
+      --out={run}/eval"
   python -m experiments.bench cache --cmd="experiments.train --dataset=D --workdir={run}/w \
       --config=experiments/configs/tiny.py --config.num_steps=20"
 
@@ -8,7 +9,8 @@
 the cache chosen through $ACT_JAX_COMPILATION_CACHE (which every command line reads): off (`none`, the
 baseline), cold (an empty cache directory, filled by that run) and warm (the same directory again).
 `{run}` in --cmd becomes a fresh folder per run, for commands that would otherwise resume from the
-previous run's output. Prints wall seconds per run, and the compile seconds where the command writes a
+previous run's output or overwrite the user's: an `experiments.eval` command without `--out` gets
+`--out={run}/eval`, so the bench never writes into the checkpoint's own eval/ folder. Prints wall seconds per run, and the compile seconds where the command writes a
 results.json with timing (experiments.eval), with each run's ratio to the baseline.
 """
 
@@ -39,6 +41,14 @@ def _compile_s(out_dirs: list[str], since: float) -> float | None:
     return json.load(f).get('timing', {}).get('compile_s')
 
 
+def command_argv(cmd: str, run_dir: str) -> list[str]:
+  """`python -m cmd` with {run} = run_dir; an evaluation without --out writes under run_dir."""
+  argv = [sys.executable, '-m', *shlex.split(cmd.replace('{run}', run_dir))]
+  if argv[2] == 'experiments.eval' and not any(a == '--out' or a.startswith('--out=') for a in argv):
+    argv.append(f'--out={os.path.join(run_dir, "eval")}')
+  return argv
+
+
 def run_modes(cmd: str, work: str, *, timeout_s: float = 3600) -> list[dict]:
   """Runs `python -m cmd` with the cache off, cold and warm; returns one row per mode."""
   cache = os.path.join(work, 'xla_cache')
@@ -46,7 +56,7 @@ def run_modes(cmd: str, work: str, *, timeout_s: float = 3600) -> list[dict]:
   for mode in MODES:
     run_dir = os.path.join(work, f'run_{mode}')
     os.makedirs(run_dir)
-    argv = [sys.executable, '-m', *shlex.split(cmd.replace('{run}', run_dir))]
+    argv = command_argv(cmd, run_dir)
     env = dict(os.environ, ACT_JAX_COMPILATION_CACHE='none' if mode == 'off' else cache)
     env.pop('JAX_COMPILATION_CACHE_DIR', None)
     since, t = time.time(), time.perf_counter()

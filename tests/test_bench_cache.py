@@ -56,3 +56,12 @@ def test_bad_input(tmp_path):
   with pytest.raises(RuntimeError, match='exited'):
     bench_cache.main(['--cmd', 'experiments.eval --workdir=' + str(tmp_path / 'missing'),
                       '--work', str(tmp_path / 'w')])
+
+
+def test_command_argv_keeps_evaluations_out_of_the_workdir():
+  argv = bench_cache.command_argv('experiments.eval --workdir=W --num_envs=4', '/r')
+  assert argv[1:] == ['-m', 'experiments.eval', '--workdir=W', '--num_envs=4', '--out=/r/eval']
+  argv = bench_cache.command_argv('experiments.eval --workdir=W --out={run}/o', '/r')
+  assert argv[-1] == '--out=/r/o'
+  argv = bench_cache.command_argv('experiments.train --workdir={run}/w', '/r')
+  assert argv[1:] == ['-m', 'experiments.train', '--workdir=/r/w']
