@@ -69,6 +69,7 @@ def run_modes(cmd: str, work: str, *, timeout_s: float = 3600) -> list[dict]:
     entries = len(os.listdir(cache)) if os.path.isdir(cache) else 0
     rows.append({'mode': mode, 'wall_s': wall, 'compile_s': _compile_s(out_dirs, since),
                  'cache_entries': entries})
+    print(f'  cache {mode}: {wall:.1f} s, {entries} cache entries', flush=True)
   base = rows[0]
   for row in rows:
     row['x_wall_vs_off'] = row['wall_s'] / base['wall_s']
@@ -97,8 +98,9 @@ def main(argv: list[str] | None = None) -> list[dict]:
   if not args.cmd.strip() or args.cmd.strip().startswith('-'):
     raise SystemExit('bench cache: --cmd needs a module first, e.g. --cmd="experiments.eval --workdir=W"')
   work = args.work or tempfile.mkdtemp(prefix='bench_cache_')
-  if os.path.exists(os.path.join(work, 'xla_cache')):
-    raise SystemExit(f'bench cache: {work} already holds a cache; pass an empty --work folder')
+  if os.path.isdir(work) and os.listdir(work):
+    raise SystemExit(f'bench cache: {work} is not empty (a cache or runs of an earlier bench); pass an '
+                     'empty or new --work folder')
   rows = run_modes(args.cmd, work)
   print(f'python -m {args.cmd}')
   print(format_table(rows))

@@ -44,6 +44,7 @@ def test_off_cold_warm(tmp_path, monkeypatch, capsys):
   assert off['x_wall_vs_off'] == 1.0 and warm['x_compile_vs_off'] == pytest.approx(1 / 3)
   out = capsys.readouterr().out
   assert out.count('\n| ') == 4  # header + 3 rows (the separator line starts with |-)
+  assert 'cache warm:' in out  # progress while the runs go
   assert json.load(open(tmp_path / 'b.json'))['rows'][2]['mode'] == 'warm'
 
 
@@ -51,7 +52,7 @@ def test_bad_input(tmp_path):
   with pytest.raises(SystemExit, match='module first'):
     bench_cache.main(['--cmd=--workdir=x'])
   (tmp_path / 'xla_cache').mkdir()
-  with pytest.raises(SystemExit, match='already holds a cache'):
+  with pytest.raises(SystemExit, match='is not empty'):
     bench_cache.main(['--cmd', 'experiments.eval', '--work', str(tmp_path)])
   with pytest.raises(RuntimeError, match='exited'):
     bench_cache.main(['--cmd', 'experiments.eval --workdir=' + str(tmp_path / 'missing'),
