@@ -10,8 +10,9 @@ the cache chosen through $ACT_JAX_COMPILATION_CACHE (which every command line re
 baseline), cold (an empty cache directory, filled by that run) and warm (the same directory again).
 `{run}` in --cmd becomes a fresh folder per run, for commands that would otherwise resume from the
 previous run's output or overwrite the user's: an `experiments.eval` command without `--out` gets
-`--out={run}/eval`, so the bench never writes into the checkpoint's own eval/ folder. Prints wall seconds per run, and the compile seconds where the command writes a
-results.json with timing (experiments.eval), with each run's ratio to the baseline.
+`--out={run}/eval`, so the bench never writes into the checkpoint's own eval/ folder. Prints wall
+seconds per run, and the compile seconds where the command writes a results.json with timing under
+its run folder or --out (experiments.eval), with each run's ratio to the baseline.
 """
 
 from __future__ import annotations
@@ -65,7 +66,7 @@ def run_modes(cmd: str, work: str, *, timeout_s: float = 3600) -> list[dict]:
     if r.returncode != 0:
       raise RuntimeError(f'bench cache: {shlex.join(argv)} ({mode}) exited {r.returncode}:\n'
                          f'{r.stderr[-3000:]}')
-    out_dirs = [run_dir] + [a.split('=', 1)[1] for a in argv if a.startswith(('--out=', '--workdir='))]
+    out_dirs = [run_dir] + [a.split('=', 1)[1] for a in argv if a.startswith('--out=')]
     entries = len(os.listdir(cache)) if os.path.isdir(cache) else 0
     rows.append({'mode': mode, 'wall_s': wall, 'compile_s': _compile_s(out_dirs, since),
                  'cache_entries': entries})
