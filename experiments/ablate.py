@@ -226,6 +226,8 @@ def define_flags() -> None:
                      '(training is checkpointed; exit 3 = rerun)')
   flags.DEFINE_integer('eval_envs', 500, 'rollouts per evaluation mode and variant')
   flags.DEFINE_integer('eval_group_size', 250, 'envs per jitted evaluation scan (memory bound)')
+  flags.DEFINE_float('ensemble_m', 0.01, 'temporal-ensemble decay m of the temporal_agg evaluations '
+                     '(the original: 0.01)')
   flags.DEFINE_integer('eval_episode_len', None, 'control steps per rollout (default: 400)')
   flags.DEFINE_integer('num_videos', 2, 'mp4s of this many successes and failures per evaluation')
   flags.DEFINE_bool('progress', True, 'tqdm progress bar while training')
@@ -245,7 +247,8 @@ def main(argv) -> None:
       values=parse_values(f.study, f.values), dataset=f.dataset, time_limit_s=f.time_limit_s,
       num_episodes=f.num_episodes, collect_envs=f.collect_envs, seed=f.seed,
       eval_envs=f.eval_envs, eval_group_size=f.eval_group_size,
-      eval_episode_len=f.eval_episode_len, num_videos=f.num_videos, progress=f.progress),
+      eval_episode_len=f.eval_episode_len, num_videos=f.num_videos, progress=f.progress,
+      ensemble_m=f.ensemble_m),
       compilation_cache=f.compilation_cache)
 
 

@@ -8,11 +8,14 @@ independent reset keys (vmapped, in groups of ``group_size``, one jitted scan pe
 95 % intervals; the original's "Reward >= r" table; mean return; timing), mp4 videos of a few
 successful and failed rollouts and a PNG of the joint targets of one rollout. Output goes to
 ``WORKDIR/eval/<checkpoint>_<mode>_n<N>_seed<S>/`` unless ``--out`` is given.
+
+A comma-separated ``--ensemble_m`` (with ``--temporal_agg``) or ``--query_period`` runs one evaluation
+per value on the same start states, each in OUT/<label>/, and writes the comparison table
+OUT/sweep.json, sweep.md and sweep.png (``experiments.eval_sweep``).
 """
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import time
@@ -21,7 +24,8 @@ from typing import Sequence
 import numpy as np
 
 from envs_mjx.constants import parse_image_size
-from experiments import compile_cache
+from experiments import compile_cache, eval_sweep
+from experiments.atomic_io import write_json_atomic
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -37,10 +41,13 @@ def _parser() -> argparse.ArgumentParser:
   p.add_argument('--seed', type=int, default=0, help='env i is reset with fold_in(PRNGKey(seed), i)')
   p.add_argument('--temporal_agg', action='store_true',
                  help='temporal ensemble (query every step); default: open loop, query every chunk')
-  p.add_argument('--ensemble_m', type=float, default=0.01, help='temporal-ensemble decay m: weights exp(-m i), i = 0 the oldest '
-                 'prediction (0 = plain mean; < 0 favours the newest, a diagnostic)')
-  p.add_argument('--query_period', type=int, default=None,
-                 help='open-loop query period in steps (default: chunk size, as the original)')
+  p.add_argument('--ensemble_m', default=None,
+                 help='temporal-ensemble decay m: weights exp(-m i), i = 0 the oldest prediction (default '
+                 '0.01, the original; 0 = plain mean; < 0 favours the newest, a diagnostic). A comma-'
+                 'separated list runs a sweep: one evaluation per value on the same starts, and a table')
+  p.add_argument('--query_period', default=None,
+                 help='open-loop query period in steps (default: chunk size, as the original); a comma-'
+                 'separated list runs a sweep')
   p.add_argument('--episode_len', type=int, default=None, help='control steps (default: the env, 400)')
   p.add_argument('--group_size', type=int, default=50, help='envs per jitted scan (memory bound)')
   p.add_argument('--cameras', default=None,
@@ -228,8 +235,10 @@ def format_summary(summary: dict, n: int) -> str:
 
 
 def run(args: argparse.Namespace) -> dict:
+  """Evaluates the checkpoint as the flags say; returns results.json's dict (plus 'out_dir'), or for a
+  sweep {'sweep': the table, 'runs': each setting's results, 'out_dir': OUT}."""
   import jax  # pylint: disable=import-outside-toplevel
-  from act_jax import evaluate, policy as policy_lib  # pylint: disable=import-outside-toplevel
+  from act_jax import policy as policy_lib  # pylint: disable=import-outside-toplevel
   from envs_mjx import constants, registry  # pylint: disable=import-outside-toplevel
 
   t_start = time.perf_counter()
@@ -239,39 +248,64 @@ def run(args: argparse.Namespace) -> dict:
     raise ValueError(f'--group_size must be >= 1, got {args.group_size}.')
   if args.num_videos < 0:
     raise ValueError(f'--num_videos must be >= 0, got {args.num_videos}.')
+  sweep = eval_sweep.settings(args.temporal_agg, args.ensemble_m, args.query_period)
   video_size = _parse_size(args.video_size) if args.video_size else None
   if args.video_camera is not None:
     constants.check_cameras((args.video_camera,))
 
   pol = policy_lib.load_policy(args.workdir, which=args.which, step=args.step, bf16=args.bf16)
+  eval_sweep.check_periods(sweep, pol.chunk_size)
   task = resolve_task(pol.task, args.task, args.workdir)
   cameras = resolve_cameras(pol.cameras, args.cameras)
   env = registry.make(task, 'joint')
   episode_len = int(args.episode_len or env.config.episode_len)
-  if args.query_period is not None and args.temporal_agg:
-    raise ValueError('--query_period is for open-loop execution; drop it or --temporal_agg.')
   load_s = time.perf_counter() - t_start
 
   mode = 'temporal_agg' if args.temporal_agg else 'open_loop'
-  out_dir = args.out or os.path.join(
-      args.workdir, 'eval', f'{pol.which}{pol.step}_{mode}_n{args.num_envs}_seed{args.seed}')
+  ctx = dict(pol=pol, task=task, cameras=cameras, env=env, episode_len=episode_len, load_s=load_s,
+             video_size=video_size, device=jax.devices()[0].device_kind)
+  name = f'{pol.which}{pol.step}_{mode}'
+  if len(sweep) == 1:
+    out_dir = args.out or os.path.join(args.workdir, 'eval', f'{name}_n{args.num_envs}_seed{args.seed}')
+    return _run_one(args, ctx, sweep[0], out_dir)
+  out_dir = args.out or os.path.join(args.workdir, 'eval', f'{name}_sweep_n{args.num_envs}_seed{args.seed}')
+  if not args.quiet:
+    print(f'act-jax eval sweep: {len(sweep)} settings ('
+          f'{", ".join(eval_sweep.describe(s, pol.chunk_size) for s in sweep)}) into {out_dir}', flush=True)
+  runs = [_run_one(args, ctx, s, os.path.join(out_dir, s['label'])) for s in sweep]
+  table = eval_sweep.summarize(out_dir, sweep, runs)
+  if not args.quiet:
+    print(eval_sweep.format_table(table))
+    print(f'Wrote {out_dir}/sweep.json, sweep.md, sweep.png')
+  return {'sweep': table, 'runs': runs, 'out_dir': out_dir}
+
+
+def _run_one(args: argparse.Namespace, ctx: dict, setting: dict, out_dir: str) -> dict:
+  """One evaluation of the loaded policy with one execution setting; writes OUT_DIR/results.json."""
+  from act_jax import evaluate  # pylint: disable=import-outside-toplevel
+  from envs_mjx import constants  # pylint: disable=import-outside-toplevel
+  t_start = time.perf_counter()
+  pol, task, cameras, env = ctx['pol'], ctx['task'], ctx['cameras'], ctx['env']
+  episode_len, temporal_agg = ctx['episode_len'], setting['temporal_agg']
+  mode = 'temporal_agg' if temporal_agg else 'open_loop'
   os.makedirs(out_dir, exist_ok=True)
   if not args.quiet:
-    print(f'act-jax eval: {task}, checkpoint {pol.which} step {pol.step}, {mode}, {args.num_envs} envs '
+    print(f'act-jax eval: {task}, checkpoint {pol.which} step {pol.step}, '
+          f'{eval_sweep.describe(setting, pol.chunk_size)}, {args.num_envs} envs '
           f'(groups of {min(args.group_size, args.num_envs)}), cameras {cameras} at '
-          f'{pol.image_size[0]}x{pol.image_size[1]}, device {jax.devices()[0].device_kind}', flush=True)
+          f'{pol.image_size[0]}x{pol.image_size[1]}, device {ctx["device"]}', flush=True)
 
   res = evaluate.evaluate(
       env, pol.act, pol.params, chunk_size=pol.chunk_size, num_envs=args.num_envs, seed=args.seed,
       episode_len=episode_len, group_size=min(args.group_size, args.num_envs), cameras=cameras,
-      image_size=pol.image_size, temporal_agg=args.temporal_agg, m=args.ensemble_m,
-      query_period=args.query_period, verbose=not args.quiet)
+      image_size=pol.image_size, temporal_agg=temporal_agg, m=setting['m'],
+      query_period=setting['query_period'], verbose=not args.quiet)
   summary = summarize(res, task)
 
   # Media: a few successes and failures, and the joint targets of one rollout.
   t_media = time.perf_counter()
   vcam = args.video_camera or cameras[0]
-  vh, vw = video_size or pol.image_size
+  vh, vw = ctx['video_size'] or pol.image_size
   ok = np.flatnonzero(res.success)[:args.num_videos]
   bad = np.flatnonzero(~res.success)[:args.num_videos]
   videos = []
@@ -290,27 +324,28 @@ def run(args: argparse.Namespace) -> dict:
               spread=None if res.ensemble_spread is None else res.ensemble_spread[plot_env])
   media_s = time.perf_counter() - t_media
 
+  import jax  # pylint: disable=import-outside-toplevel
   results = {
       'task': task, 'workdir': os.path.abspath(args.workdir),
       'checkpoint': {'which': pol.which, 'step': pol.step, 'dataset_task': pol.task},
       'num_envs': res.num_envs, 'seed': args.seed, 'episode_len': episode_len,
-      'mode': mode, 'ensemble_m': args.ensemble_m if args.temporal_agg else None,
-      'query_period': None if args.temporal_agg else (args.query_period or pol.chunk_size),
+      'mode': mode, 'ensemble_m': setting['m'] if temporal_agg else None,
+      'query_period': None if temporal_agg else (setting['query_period'] or pol.chunk_size),
       'chunk_size': pol.chunk_size, 'cameras': list(cameras), 'image_size': list(pol.image_size),
       'bf16': bool(args.bf16),
       **summary,
-      'timing': {'load_s': load_s, 'compile_s': res.compile_s, 'rollout_s': res.run_s,
+      # load_s: loading the checkpoint and building the env, once per command (shared by a sweep's runs)
+      'timing': {'load_s': ctx['load_s'], 'compile_s': res.compile_s, 'rollout_s': res.run_s,
                  'env_steps_per_s': res.env_steps_per_s, 'media_s': media_s,
-                 'total_s': time.perf_counter() - t_start, 'group_size': res.group_size,
-                 'device': jax.devices()[0].device_kind, 'num_devices': jax.device_count()},
+                 'total_s': ctx['load_s'] + time.perf_counter() - t_start, 'group_size': res.group_size,
+                 'device': ctx['device'], 'num_devices': jax.device_count()},
       'videos': videos, 'joint_plot': plot_path,
       'ensemble_spread': spread_summary(res),
       'per_env': {'env_id': res.env_ids.tolist(), 'max_reward': res.max_reward.tolist(),
                   'return': res.episode_return.tolist(),
                   'strict_success': None if res.strict_success is None else res.strict_success.tolist()},
   }
-  with open(os.path.join(out_dir, 'results.json'), 'w') as f:
-    json.dump(results, f, indent=1)
+  write_json_atomic(os.path.join(out_dir, 'results.json'), results)
   if not args.quiet:
     print(format_summary(summary, res.num_envs))
     print(f"Timing: compile {res.compile_s:.1f} s, rollouts {res.run_s:.1f} s "

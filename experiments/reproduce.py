@@ -3,7 +3,7 @@
   python -m experiments.reproduce --task=transfer_cube [--workdir=runs/reproduce/transfer_cube]
       [--config=experiments/configs/paper.py --config.num_steps=10000 ...]
       [--stages=collect,train,eval,report] [--max_train_steps=N] [--time_limit_s=S]
-      [--eval_envs=500] [--eval_modes=temporal_agg,open_loop]
+      [--eval_envs=500] [--eval_modes=temporal_agg,open_loop] [--ensemble_m=0.01]
 
 Stages, each runnable on its own (--stages) and each skipped when its output already exists:
   collect  `--num_episodes` verified scripted demos (seed `--seed`) into WORKDIR/data (or use --dataset)
@@ -58,6 +58,8 @@ def define_flags() -> None:
   flags.DEFINE_list('eval_modes', list(EVAL_MODES), f'of {",".join(EVAL_MODES)}')
   flags.DEFINE_integer('eval_seed', 1000, 'evaluation reset seed (differs from the demo seed)')
   flags.DEFINE_integer('eval_group_size', 250, 'envs per jitted evaluation scan (memory bound)')
+  flags.DEFINE_float('ensemble_m', 0.01, 'temporal-ensemble decay m of the temporal_agg evaluation: '
+                     'weights exp(-m i), i = 0 the oldest prediction (the original: 0.01)')
   flags.DEFINE_integer('eval_episode_len', None, 'control steps per rollout (default: 400)')
   flags.DEFINE_integer('num_videos', 2, 'mp4s of this many successes and failures per mode')
   flags.DEFINE_string('video_size', '240x320', 'HxW of the rollout videos')
@@ -121,9 +123,10 @@ def run_train(config, dataset_dir: str, train_dir: str, max_steps: int | None,
 
 
 def run_eval(task: str, train_dir: str, out: str, mode: str, num_envs: int, seed: int, group_size: int,
-             episode_len: int | None, num_videos: int, video_size: str) -> tuple[dict, bool]:
+             episode_len: int | None, num_videos: int, video_size: str,
+             ensemble_m: float = 0.01) -> tuple[dict, bool]:
   """Evaluates the best checkpoint -> (results, reused): results.json is reused when it is of the same
-  checkpoint and settings."""
+  checkpoint and settings (for temporal_agg, the same ensemble m)."""
   from act_jax import checkpoint as ckpt_lib  # pylint: disable=import-outside-toplevel
   from experiments import eval as eval_cli  # pylint: disable=import-outside-toplevel
   ckpt = ckpt_lib.Checkpointer(train_dir)
@@ -134,14 +137,15 @@ def run_eval(task: str, train_dir: str, out: str, mode: str, num_envs: int, seed
     with open(results_path) as f:
       old = json.load(f)
     if (old['checkpoint']['step'] == best_step and old['num_envs'] == num_envs and old['seed'] == seed
-        and old['mode'] == mode and (episode_len is None or old['episode_len'] == episode_len)):
+        and old['mode'] == mode and (episode_len is None or old['episode_len'] == episode_len)
+        and (mode != 'temporal_agg' or old.get('ensemble_m') == ensemble_m)):
       print(f'[eval] {mode}: reusing {results_path} (best step {best_step})', flush=True)
       return old, True
   argv = [f'--workdir={train_dir}', f'--task={task}', f'--num_envs={num_envs}', f'--seed={seed}',
           f'--group_size={group_size}', f'--out={out}', f'--num_videos={num_videos}',
           f'--video_size={video_size}', '--which=best']
   if mode == 'temporal_agg':
-    argv.append('--temporal_agg')
+    argv += ['--temporal_agg', f'--ensemble_m={ensemble_m!r}']
   if episode_len is not None:
     argv.append(f'--episode_len={episode_len}')
   return eval_cli.run(eval_cli._parser().parse_args(argv)), False  # pylint: disable=protected-access
@@ -171,7 +175,8 @@ def write_report(workdir: str, task: str, stages: StageLog, train_dir: str,
                                                   'last_val')},
       'stages': stages.data,
       'eval': {m: {k: r[k] for k in ('num_envs', 'seed', 'mode', 'checkpoint', 'success', 'strict_success',
-                                     'reward_at_least', 'mean_return', 'timing', 'chunk_size')
+                                     'reward_at_least', 'mean_return', 'timing', 'chunk_size',
+                                     'ensemble_m', 'query_period')
                    if k in r} for m, r in evals.items()},
       'failure_map': maps or {},
       'paired': paired or {},
@@ -184,6 +189,10 @@ def write_report(workdir: str, task: str, stages: StageLog, train_dir: str,
   for m, r in evals.items():
     strict = _rate_cell(r['strict_success']) if 'strict_success' in r else 'n/a'
     lines.append(f"| {m} | {r['num_envs']} | {_rate_cell(r['success'])} | {strict} | {r['mean_return']:.1f} |")
+  if 'temporal_agg' in evals:
+    lines += ['', f"temporal_agg: a query every step, the temporal ensemble with m = "
+              f"{evals['temporal_agg'].get('ensemble_m')} (weights exp(-m i), i = 0 the oldest prediction; "
+              'the original: 0.01).']
   if evals:
     lines += ['', '| Reward >= | ' + ' | '.join(evals) + ' |', '|---|' + '---|' * len(evals)]
     for stage in next(iter(evals.values()))['reward_at_least']:
@@ -225,7 +234,7 @@ def reproduce(config, task: str, workdir: str, *, stages=STAGES, dataset: str | 
               max_train_steps: int | None = None, time_limit_s: float | None = None,
               eval_envs: int = 500, eval_modes=EVAL_MODES, eval_seed: int = 1000,
               eval_group_size: int = 250, eval_episode_len: int | None = None, num_videos: int = 2,
-              video_size: str = '240x320', progress: bool = True) -> dict:
+              video_size: str = '240x320', progress: bool = True, ensemble_m: float = 0.01) -> dict:
   """Runs the requested stages in order; returns {'status': 'done'|'paused', 'report': ...}."""
   from envs_mjx import constants  # pylint: disable=import-outside-toplevel
   constants.check_task(task)
@@ -277,7 +286,7 @@ def reproduce(config, task: str, workdir: str, *, stages=STAGES, dataset: str | 
         continue
       t0 = time.time()
       evals[mode], reused = run_eval(task, train_dir, out, mode, eval_envs, eval_seed, eval_group_size,
-                                     eval_episode_len, num_videos, video_size)
+                                     eval_episode_len, num_videos, video_size, ensemble_m)
       if not reused:
         log.record(f'eval_{mode}', 'done', time.time() - t0, device=device,
                    env_steps_per_s=evals[mode]['timing']['env_steps_per_s'])
@@ -310,7 +319,7 @@ def main(argv) -> None:
       max_train_steps=f.max_train_steps, time_limit_s=f.time_limit_s,
       eval_envs=f.eval_envs, eval_modes=tuple(f.eval_modes), eval_seed=f.eval_seed,
       eval_group_size=f.eval_group_size, eval_episode_len=f.eval_episode_len,
-      num_videos=f.num_videos, video_size=f.video_size, progress=f.progress),
+      num_videos=f.num_videos, video_size=f.video_size, progress=f.progress, ensemble_m=f.ensemble_m),
       compilation_cache=f.compilation_cache)
 
 

@@ -281,6 +281,37 @@ def test_cli_end_to_end(tiny_workdir, tmp_path):
   assert res['out_dir'] == out
 
 
+@pytest.mark.slow
+def test_cli_ensemble_m_sweep(tiny_workdir, tmp_path):
+  """A comma-separated --ensemble_m: one evaluation per m on the same starts, each equal to the
+  single-m command, and the sweep table over them."""
+  import json
+  from experiments import eval as eval_cli
+  common = ['--workdir', tiny_workdir, '--num_envs', '3', '--group_size', '3', '--episode_len', '12',
+            '--temporal_agg', '--seed', '2', '--num_videos', '0', '--quiet']
+  out = str(tmp_path / 'sweep')
+  res = eval_cli.main(common + ['--ensemble_m', '0.01,2', '--out', out])
+  assert res['out_dir'] == out and [r['ensemble_m'] for r in res['runs']] == [0.01, 2.0]
+  with open(os.path.join(out, 'sweep.json')) as f:
+    table = json.load(f)
+  assert [r['label'] for r in table['rows']] == ['m0.01', 'm2']
+  runs = []
+  for label in ('m0.01', 'm2'):
+    with open(os.path.join(out, label, 'results.json')) as f:
+      runs.append(json.load(f))
+  assert [r['ensemble_m'] for r in runs] == [0.01, 2.0]
+  assert table['rows'][1]['success'] == runs[1]['success']
+  assert os.path.exists(os.path.join(out, 'sweep.md')) and os.path.getsize(os.path.join(out, 'sweep.png')) > 0
+  # m changes what is executed: the averaged predictions' spread differs (m = 2 is nearly the oldest alone)
+  assert runs[0]['ensemble_spread']['all'] != runs[1]['ensemble_spread']['all']
+  one = eval_cli.main(common + ['--ensemble_m', '2', '--out', str(tmp_path / 'one')])
+  assert one['per_env'] == runs[1]['per_env'] and one['ensemble_spread'] == runs[1]['ensemble_spread']
+  # A bad period of an open-loop sweep is refused before anything runs (chunk size 5).
+  with pytest.raises(ValueError, match='outside'):
+    eval_cli.main(['--workdir', tiny_workdir, '--query_period', '2,6', '--out', str(tmp_path / 'bad')])
+  assert not os.path.exists(tmp_path / 'bad')
+
+
 def test_cli_bad_inputs(tiny_workdir, tmp_path):
   from experiments import eval as eval_cli
   with pytest.raises(ValueError, match='does not exist'):

@@ -85,6 +85,15 @@ def test_pipeline_end_to_end_and_rerun_skips(tmp_path):
   assert out['status'] == 'done' and out['report']['train']['final_step'] == 20
   assert os.path.getmtime(os.path.join(wd, 'eval', 'open_loop', 'results.json')) == before
   assert json.load(open(os.path.join(wd, 'stages.json')))['collect']['invocations'] == 1
+  assert 'the temporal ensemble with m = 0.01' in open(os.path.join(wd, 'report.md')).read()
+
+  # Another ensemble m re-evaluates temporal_agg only; the open-loop results stay.
+  te_path = os.path.join(wd, 'eval', 'temporal_agg', 'results.json')
+  out = reproduce.reproduce(_tiny_config(), 'transfer_cube', wd, stages=('eval', 'report'), ensemble_m=0.5, **kw)
+  assert out['status'] == 'done' and out['report']['eval']['temporal_agg']['ensemble_m'] == 0.5
+  assert json.load(open(te_path))['ensemble_m'] == 0.5
+  assert os.path.getmtime(os.path.join(wd, 'eval', 'open_loop', 'results.json')) == before
+  assert 'the temporal ensemble with m = 0.5' in open(os.path.join(wd, 'report.md')).read()
 
 
 def test_bad_input_is_a_clear_error(tmp_path):
