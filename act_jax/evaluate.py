@@ -249,7 +249,9 @@ def evaluate(env, policy_fn: PolicyFn, params, *, chunk_size: int, num_envs: int
     parts.append(jax.tree.map(lambda x, c=count: np.asarray(x)[:c], out))
     done += count
     if verbose:
-      print(f'  envs {done}/{n}  ({run_s:.1f} s, {done * episode_len / run_s:.0f} env-steps/s)', flush=True)
+      eta = run_s / done * (n - done)  # the remaining groups at this group's pace (compile excluded)
+      print(f'  envs {done}/{n}  ({run_s:.1f} s, {done * episode_len / run_s:.0f} env-steps/s, '
+            f'{done / run_s:.1f} episodes/s, ETA {eta:.0f} s)', flush=True)
 
   cat = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
   rewards = cat['rewards']

@@ -131,6 +131,18 @@ def test_open_loop_queries_only_every_period():
   assert calls == list(range(0, t_len, 4))
 
 
+def test_verbose_progress_per_group(capsys):
+  """Each group prints envs done, env-steps/s, episodes/s and the ETA of the groups left."""
+  env, k = _ToyEnv(), 4
+  pol = lambda p, o: _toy_policy({'k': k, 'w': p}, o)
+  evaluate.evaluate(env, pol, jnp.float32(0.2), chunk_size=k, num_envs=5, episode_len=6,
+                    group_size=2, verbose=True)
+  lines = [l for l in capsys.readouterr().out.splitlines() if l.strip().startswith('envs ')]
+  assert [l.split()[1] for l in lines] == ['2/5', '4/5', '5/5']
+  assert all('env-steps/s' in l and 'episodes/s' in l and 'ETA' in l for l in lines)
+  assert lines[-1].rstrip().endswith('ETA 0 s)')
+
+
 def test_stage_shares_and_strict_fn():
   env, k, n, t_len = _ToyEnv(), 4, 5, 15
   pol = lambda p, o: _toy_policy(_toy_params(k), o)
