@@ -19,11 +19,11 @@ import argparse
 import json
 import math
 import os
-import sys
 from typing import Sequence
 
 import numpy as np
 
+from experiments import cli
 from experiments.atomic_io import save_figure_atomic, write_json_atomic
 
 
@@ -158,8 +158,4 @@ def main(argv: Sequence[str] | None = None) -> dict:
 
 
 if __name__ == '__main__':
-  try:
-    main(sys.argv[1:])
-  except ValueError as e:
-    print(f'error: {e}', file=sys.stderr)
-    sys.exit(2)
+  cli.run_main(main)

@@ -24,7 +24,7 @@ from typing import Sequence
 import numpy as np
 
 from envs_mjx.constants import parse_image_size
-from experiments import compile_cache, eval_sweep
+from experiments import cli, compile_cache, eval_sweep
 from experiments.atomic_io import write_json_atomic
 
 
@@ -362,8 +362,4 @@ def main(argv: Sequence[str] | None = None) -> dict:
 
 
 if __name__ == '__main__':
-  try:
-    main(sys.argv[1:])
-  except ValueError as e:  # bad input: one clear line, no traceback
-    print(f'error: {e}', file=sys.stderr)
-    sys.exit(2)
+  cli.run_main(main)

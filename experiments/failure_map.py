@@ -16,10 +16,11 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import sys
 from typing import Sequence
 
 import numpy as np
+
+from experiments import cli
 
 
 def eval_object_xy(task: str, seed: int, env_ids: np.ndarray) -> np.ndarray:
@@ -133,8 +134,4 @@ def main(argv: Sequence[str] | None = None) -> dict:
 
 
 if __name__ == '__main__':
-  try:
-    main(sys.argv[1:])
-  except ValueError as e:
-    print(f'error: {e}', file=sys.stderr)
-    sys.exit(2)
+  cli.run_main(main)

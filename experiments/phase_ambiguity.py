@@ -13,11 +13,11 @@ median phase error and the share above 10 steps per window of the episode.
 from __future__ import annotations
 
 import argparse
-import sys
 from typing import Sequence
 
 import numpy as np
 
+from experiments import cli
 from experiments.atomic_io import write_json_atomic
 
 
@@ -86,8 +86,4 @@ def main(argv: Sequence[str] | None = None) -> dict:
 
 
 if __name__ == '__main__':
-  try:
-    main(sys.argv[1:])
-  except ValueError as e:
-    print(f'error: {e}', file=sys.stderr)
-    sys.exit(2)
+  cli.run_main(main)
