@@ -100,6 +100,7 @@ def summarize(out_dir: str, sweep: Sequence[dict], results: Sequence[dict]) -> d
   table = {'task': first['task'], 'seed': first['seed'], 'num_envs': first['num_envs'],
            'checkpoint': first['checkpoint'], 'episode_len': first['episode_len'],
            'baseline': rows[0]['label'], 'rows': rows}
+  os.makedirs(out_dir, exist_ok=True)
   write_json_atomic(os.path.join(out_dir, 'sweep.json'), table)
   write_text_atomic(os.path.join(out_dir, 'sweep.md'), format_table(table) + '\n')
   _plot(os.path.join(out_dir, 'sweep.png'), table)

@@ -54,7 +54,7 @@ def test_summarize_the_session7_sweep(tmp_path):
   the env-by-env counts equal compare_evals' on the same files, the files are written."""
   runs = [_load('temporal_agg_m0.1.json'), _load('temporal_agg_m0.5.json')]
   sweep = eval_sweep.settings(True, '0.1,0.5', None)
-  table = eval_sweep.summarize(str(tmp_path), sweep, runs)
+  table = eval_sweep.summarize(str(tmp_path / 'new'), sweep, runs)  # the folder is made if missing
   assert [r['label'] for r in table['rows']] == ['m0.1', 'm0.5'] and table['baseline'] == 'm0.1'
   assert table['num_envs'] == 500 and table['seed'] == 0
   assert table['rows'][1]['success']['successes'] == 324 and table['rows'][0]['success']['successes'] == 290
@@ -64,12 +64,12 @@ def test_summarize_the_session7_sweep(tmp_path):
   assert (vs['a_only'], vs['b_only'], vs['both'], vs['neither']) == (58, 24, 266, 152)
   assert vs == ref['paper_metric'] and table['rows'][1]['vs_first_strict'] == ref['strict']
   assert table['rows'][0]['vs_first']['a_only'] == 0 == table['rows'][0]['vs_first']['b_only']
-  with open(tmp_path / 'sweep.json') as f:
+  with open(tmp_path / 'new' / 'sweep.json') as f:
     assert json.load(f)['rows'][1]['label'] == 'm0.5'
-  md = (tmp_path / 'sweep.md').read_text()
+  md = (tmp_path / 'new' / 'sweep.md').read_text()
   assert 'temporal ensembling m=0.5 | 64.8 % [60.5, 68.9] | 53.0 % [48.6, 57.3]' in md
   assert '+58 / -24, p = 0.00022' in md
-  assert os.path.getsize(tmp_path / 'sweep.png') > 0
+  assert os.path.getsize(tmp_path / 'new' / 'sweep.png') > 0
 
 
 def test_summarize_refuses_different_starts(tmp_path):
