@@ -263,7 +263,7 @@ def run(args: argparse.Namespace) -> dict:
 
   mode = 'temporal_agg' if args.temporal_agg else 'open_loop'
   ctx = dict(pol=pol, task=task, cameras=cameras, env=env, episode_len=episode_len, load_s=load_s,
-             video_size=video_size, device=jax.devices()[0].device_kind)
+             video_size=video_size, device=jax.devices()[0].device_kind, num_devices=jax.device_count())
   name = f'{pol.which}{pol.step}_{mode}'
   if len(sweep) == 1:
     out_dir = args.out or os.path.join(args.workdir, 'eval', f'{name}_n{args.num_envs}_seed{args.seed}')
@@ -271,7 +271,7 @@ def run(args: argparse.Namespace) -> dict:
   out_dir = args.out or os.path.join(args.workdir, 'eval', f'{name}_sweep_n{args.num_envs}_seed{args.seed}')
   if not args.quiet:
     print(f'act-jax eval sweep: {len(sweep)} settings ('
-          f'{", ".join(eval_sweep.describe(s, pol.chunk_size) for s in sweep)}) into {out_dir}', flush=True)
+          f'{"; ".join(eval_sweep.describe(s, pol.chunk_size) for s in sweep)}) into {out_dir}', flush=True)
   runs = [_run_one(args, ctx, s, os.path.join(out_dir, s['label'])) for s in sweep]
   table = eval_sweep.summarize(out_dir, sweep, runs)
   if not args.quiet:
@@ -324,7 +324,6 @@ def _run_one(args: argparse.Namespace, ctx: dict, setting: dict, out_dir: str) -
               spread=None if res.ensemble_spread is None else res.ensemble_spread[plot_env])
   media_s = time.perf_counter() - t_media
 
-  import jax  # pylint: disable=import-outside-toplevel
   results = {
       'task': task, 'workdir': os.path.abspath(args.workdir),
       'checkpoint': {'which': pol.which, 'step': pol.step, 'dataset_task': pol.task},
@@ -338,7 +337,7 @@ def _run_one(args: argparse.Namespace, ctx: dict, setting: dict, out_dir: str) -
       'timing': {'load_s': ctx['load_s'], 'compile_s': res.compile_s, 'rollout_s': res.run_s,
                  'env_steps_per_s': res.env_steps_per_s, 'media_s': media_s,
                  'total_s': ctx['load_s'] + time.perf_counter() - t_start, 'group_size': res.group_size,
-                 'device': ctx['device'], 'num_devices': jax.device_count()},
+                 'device': ctx['device'], 'num_devices': ctx['num_devices']},
       'videos': videos, 'joint_plot': plot_path,
       'ensemble_spread': spread_summary(res),
       'per_env': {'env_id': res.env_ids.tolist(), 'max_reward': res.max_reward.tolist(),

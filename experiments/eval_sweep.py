@@ -19,13 +19,12 @@ import numpy as np
 
 from experiments.atomic_io import save_figure_atomic, write_json_atomic, write_text_atomic
 
-DEFAULT_M = 0.01  # the original's decay (act_jax.ensemble.DEFAULT_M; kept here so parsing needs no JAX)
 MAX_STAGE = 4
 
 
 def _parse_list(text: str, kind: type, flag: str) -> tuple:
   items = [s.strip() for s in str(text).split(',')]
-  if not items or any(not s for s in items):
+  if any(not s for s in items):
     raise ValueError(f'{flag} takes one value or a comma-separated list, got {text!r}.')
   out = []
   for s in items:
@@ -43,6 +42,7 @@ def settings(temporal_agg: bool, ensemble_m: str | None, query_period: str | Non
 
   ensemble_m / query_period: the raw flag text (one value or a comma-separated list) or None.
   """
+  from act_jax.ensemble import DEFAULT_M  # pylint: disable=import-outside-toplevel
   if temporal_agg:
     if query_period is not None:
       raise ValueError('--query_period is for open-loop execution; drop it or --temporal_agg.')

@@ -13,6 +13,7 @@ median phase error and the share above 10 steps per window of the episode.
 from __future__ import annotations
 
 import argparse
+import os
 from typing import Sequence
 
 import numpy as np
@@ -62,7 +63,6 @@ def main(argv: Sequence[str] | None = None) -> dict:
   p.add_argument('--window', type=int, default=50, help='steps per row of the table')
   p.add_argument('--out', default=None, help='write the table as JSON here')
   args = p.parse_args(argv)
-  import os  # pylint: disable=import-outside-toplevel
   if not os.path.exists(args.dataset):
     raise ValueError(f'dataset directory {args.dataset!r} does not exist; pass --dataset=DIR written by '
                      'python -m experiments.collect.')
