@@ -4,6 +4,7 @@
       [--dtypes=float32,bfloat16] [--steps=10] [--height=H --width=W] [--peak_tflops=X]
       [--rays_per_step=0,4194304]   (renderer block sizes to compare, one row each)
       [--geom_loop=vectorized,unrolled]   (renderer loop orders to compare, one row each)
+      [--profile=DIR]   (trace each row's steps; prints device time by kernel and category)
 
 For every (dtype, batch) it times three jitted functions on the same synthetic state-only
 data (physics qpos of the task scene, rendered in-graph like a real run):
@@ -121,7 +122,7 @@ def jaxpr_flops(jaxpr) -> float:
 
 
 def bench_one(config, batch: int, dtype: str, steps: int, mx_render, nq: int, qpos0,
-              parts: str = 'full', devices: int = 0):
+              parts: str = 'full', devices: int = 0, profile_dir: str | None = None):
   import jax  # pylint: disable=import-outside-toplevel
   import jax.numpy as jnp  # pylint: disable=import-outside-toplevel
   import numpy as np  # pylint: disable=import-outside-toplevel
@@ -175,8 +176,23 @@ def bench_one(config, batch: int, dtype: str, steps: int, mx_render, nq: int, qp
     t_render = time_back_to_back(render_jit, (data, key), steps)
   else:
     t_full, t_render, t_sync = t_model, None, _time(model_c, (state, batch_in, key), steps)
+  if profile_dir:  # trace `steps` back-to-back calls of the row's step (see experiments.profile_trace)
+    fn, args = (full_c, (state, data, key)) if parts == 'full' else (model_c, (state, batch_in, key))
+    with jax.profiler.trace(profile_dir):
+      jax.block_until_ready([fn(*args) for _ in range(steps)])
   return dict(t_full=t_full, t_model=t_model, t_render=t_render, t_sync=t_sync, flops=flops,
               compile_s=compile_s, xla_flops=_flops(model_c))
+
+
+def print_profile(folder: str, steps: int) -> None:
+  """Where a profiled row's device time went; a trace without a device timeline (CPU) says so."""
+  from experiments import profile_trace  # pylint: disable=import-outside-toplevel
+  try:
+    table = profile_trace.format_tables(profile_trace.kernel_table(profile_trace.load_events(folder)),
+                                        top=15, steps=steps)
+  except ValueError as e:
+    table = f'no kernel table: {e}'
+  print(f'profile ({folder}):\n' + '\n'.join('  ' + l for l in table.splitlines()), flush=True)
 
 
 def main(argv: list[str]) -> None:
@@ -198,6 +214,9 @@ def main(argv: list[str]) -> None:
   p.add_argument('--steps', type=int, default=10, help='timed calls per function (median)')
   p.add_argument('--height', type=int, default=0, help='override image height')
   p.add_argument('--width', type=int, default=0, help='override image width')
+  p.add_argument('--profile', default='',
+                 help='folder: also trace --steps back-to-back steps of each row with jax.profiler into '
+                      'FOLDER/<row>/ and print where the device time goes (experiments.profile_trace)')
   p.add_argument('--peak_tflops', type=float, default=0.0, help='peak FLOP/s for MFU on unknown devices')
   p.add_argument('--devices', type=int, default=0,
                  help='data-parallel scaling: measure on 1, 2, 4, ... and this many devices, each batch in '
@@ -246,7 +265,8 @@ def main(argv: list[str]) -> None:
         r_name += '/' + loop[0]  # v: vectorized, u: unrolled
       b = b_dev * max(d, 1)
       try:
-        r = bench_one(config, b, dtype, a.steps, render, m.nq, m.qpos0, a.parts, d)
+        prof = (os.path.join(a.profile, f'{dtype}_b{b}_{r_name.replace("/", "-")}') if a.profile else None)
+        r = bench_one(config, b, dtype, a.steps, render, m.nq, m.qpos0, a.parts, d, prof)
       except Exception as e:  # pylint: disable=broad-except
         msg = str(e)
         if 'RESOURCE_EXHAUSTED' in msg or 'out of memory' in msg.lower():
@@ -269,6 +289,8 @@ def main(argv: list[str]) -> None:
       print(f'{dtype:12} {r_name:>9} {b:5d} {1e3 * r["t_full"]:9.1f} {sps:10.1f} {sps / base:7.2f} '
             f'{1e3 * r["t_model"]:9.1f} {rend} {gfl} {xla} {mfu} {1e3 * r["t_sync"]:8.1f} '
             f'{r["compile_s"]:9.1f}{eff}', flush=True)
+      if prof:
+        print_profile(prof, a.steps)
   print('step_ms: time per step of back-to-back steps (as in training) of the full step (sample + render + '
         'forward/backward + AdamW) with --parts=full, of the step on a pre-rendered batch with '
         '--parts=model; model_ms and render_ms likewise; sync_ms: one step waited for on its own '

@@ -1,0 +1,159 @@
+"""ResNet-18 training throughput, ours against torchvision's on the same device: the MFU ceiling.
+
+  python -m experiments.bench backbone [--batches=8,64,128] [--dtypes=float32,bfloat16]
+      [--height=480 --width=640] [--steps=10] [--torch=auto|off|only]
+
+Times one forward + backward pass (gradients of every convolution kernel, input not differentiated,
+frozen batch norm) of the ACT backbone, `act_jax.backbone.ResNet18`, jitted, and of torchvision's
+`resnet18(norm_layer=FrozenBatchNorm2d)` trunk (avgpool and fc removed, as ACT does) in PyTorch on the
+same device, inputs and dtype: eager PyTorch, channels-last, `cudnn.benchmark`, bf16 by autocast,
+float32 with TF32 allowed (PyTorch's default for convolutions, and our `matmul_precision`). Both rows
+get the same FLOP count, the convolution FLOPs of our pass's jaxpr, so their MFU columns compare
+directly and the ratio column is ours / torchvision's step time. The backbone is most of the paper
+model's FLOPs at 480x640, so what cuDNN reaches here through either framework bounds the model FLOP
+utilisation `bench train` can report. PyTorch is optional (not a dependency): without it the
+torchvision rows are skipped and said so.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+
+TORCH_MODES = ('auto', 'off', 'only')
+
+
+def jax_backbone_pass(batch: int, height: int, width: int, dtype: str):
+  """(jitted fn, args, FLOPs) of ResNet18's forward + backward w.r.t. its kernels."""
+  import jax  # pylint: disable=import-outside-toplevel
+  import jax.numpy as jnp  # pylint: disable=import-outside-toplevel
+  from act_jax.backbone import ResNet18  # pylint: disable=import-outside-toplevel
+  from experiments.bench_train import jaxpr_flops  # pylint: disable=import-outside-toplevel
+  net = ResNet18(dtype=jnp.bfloat16 if dtype == 'bfloat16' else jnp.float32)
+  x = jax.random.normal(jax.random.PRNGKey(0), (batch, height, width, 3), jnp.float32)
+  variables = net.init(jax.random.PRNGKey(1), x[:1])
+  params, frozen = variables['params'], {k: v for k, v in variables.items() if k != 'params'}
+
+  def loss(p, x):
+    return jnp.sum(net.apply({'params': p, **frozen}, x).astype(jnp.float32))
+
+  prec = 'tensorfloat32' if dtype == 'float32' else None
+  with jax.default_matmul_precision(prec):
+    grad = jax.jit(jax.grad(loss))
+    flops = jaxpr_flops(jax.make_jaxpr(jax.grad(loss))(params, x))
+    compiled = grad.lower(params, x).compile()
+  return compiled, (params, x), flops
+
+
+def time_torch(batch: int, height: int, width: int, dtype: str, steps: int) -> float:
+  """Seconds per forward + backward of torchvision's ResNet-18 trunk, back to back (CUDA synced)."""
+  import torch  # pylint: disable=import-outside-toplevel
+  import torchvision  # pylint: disable=import-outside-toplevel
+  from torchvision.ops.misc import FrozenBatchNorm2d  # pylint: disable=import-outside-toplevel
+  if not torch.cuda.is_available():
+    raise RuntimeError('PyTorch sees no CUDA device')
+  torch.backends.cudnn.benchmark = True
+  torch.backends.cudnn.allow_tf32 = True
+  torch.backends.cuda.matmul.allow_tf32 = True
+  net = torchvision.models.resnet18(weights=None, norm_layer=FrozenBatchNorm2d)
+  trunk = torch.nn.Sequential(*list(net.children())[:-2]).cuda().to(memory_format=torch.channels_last)
+  x = torch.randn(batch, 3, height, width, device='cuda').to(memory_format=torch.channels_last)
+  bf16 = dtype == 'bfloat16'
+
+  def step():
+    for p in trunk.parameters():
+      p.grad = None
+    with torch.autocast('cuda', dtype=torch.bfloat16, enabled=bf16):
+      y = trunk(x)
+    y.float().sum().backward()
+
+  for _ in range(3):  # cudnn.benchmark picks its algorithms on the first calls
+    step()
+  torch.cuda.synchronize()
+  t = time.perf_counter()
+  for _ in range(steps):
+    step()
+  torch.cuda.synchronize()
+  out = (time.perf_counter() - t) / steps
+  del trunk, x
+  torch.cuda.empty_cache()
+  return out
+
+
+def torch_available() -> str | None:
+  """None if PyTorch + torchvision with CUDA can run the reference, else why not."""
+  try:
+    import torch  # pylint: disable=import-outside-toplevel
+    import torchvision  # noqa: F401  pylint: disable=import-outside-toplevel,unused-import
+  except ImportError as e:
+    return f'PyTorch/torchvision not importable ({e})'
+  if not torch.cuda.is_available():
+    return 'PyTorch sees no CUDA device'
+  return None
+
+
+def main(argv: list[str]) -> list[dict]:
+  p = argparse.ArgumentParser(prog='python -m experiments.bench backbone', description=__doc__,
+                              formatter_class=argparse.RawDescriptionHelpFormatter)
+  p.add_argument('--batches', default='8,64,128', help='comma-separated')
+  p.add_argument('--dtypes', default='float32,bfloat16', help='float32 (TF32) and/or bfloat16')
+  p.add_argument('--height', type=int, default=480)
+  p.add_argument('--width', type=int, default=640)
+  p.add_argument('--steps', type=int, default=10, help='timed passes per row')
+  p.add_argument('--torch', default='auto', choices=TORCH_MODES,
+                 help='auto: torchvision rows where PyTorch with CUDA is importable; off; only')
+  p.add_argument('--peak_tflops', type=float, default=0.0, help='peak FLOP/s for MFU on unknown devices')
+  a = p.parse_args(argv)
+  batches = [int(b) for b in a.batches.split(',') if b]
+  dtypes = [d for d in a.dtypes.split(',') if d]
+  bad = [d for d in dtypes if d not in ('float32', 'bfloat16')]
+  if bad or not dtypes or not batches or min(batches) < 1 or a.steps < 1:
+    raise SystemExit(f'error: --dtypes takes float32 and/or bfloat16 (got {a.dtypes!r}); --batches '
+                     f'positive integers (got {a.batches!r}); --steps >= 1 (got {a.steps}).')
+  # both frameworks share the GPU: XLA must not take 75 % of its memory up front
+  os.environ.setdefault('XLA_PYTHON_CLIENT_PREALLOCATE', 'false')
+  import jax  # pylint: disable=import-outside-toplevel
+  from experiments.bench import time_back_to_back  # pylint: disable=import-outside-toplevel
+  from experiments.bench_train import peak_flops  # pylint: disable=import-outside-toplevel
+  why_not = torch_available() if a.torch != 'off' else 'switched off (--torch=off)'
+  if a.torch == 'only' and why_not:
+    raise SystemExit(f'error: --torch=only but {why_not}.')
+  kind = jax.devices()[0].device_kind
+  print(f'bench_backbone: ResNet-18 trunk forward+backward, {a.height}x{a.width}, {kind} '
+        f'({jax.default_backend()}), jax {jax.__version__}', flush=True)
+  if why_not:
+    print(f'torchvision reference skipped: {why_not}', flush=True)
+  print(f'{"dtype":9} {"batch":>5} {"impl":12} {"step_ms":>9} {"img/s":>9} {"GFLOP":>9} {"TFLOP/s":>8} '
+        f'{"MFU%":>6} {"x torch":>8}', flush=True)
+  rows = []
+  for dtype in dtypes:
+    for b in batches:
+      try:
+        fn, args, flops = jax_backbone_pass(b, a.height, a.width, dtype)
+        t_jax = None if a.torch == 'only' else time_back_to_back(fn, args, a.steps)
+        del fn, args
+        t_torch = None if why_not else time_torch(b, a.height, a.width, dtype, a.steps)
+      except Exception as e:  # pylint: disable=broad-except
+        msg = str(e)
+        if 'RESOURCE_EXHAUSTED' in msg or 'out of memory' in msg.lower():
+          print(f'{dtype:9} {b:5d}  out of memory: the largest batch that fits is the row above', flush=True)
+          break
+        raise
+      peak = peak_flops(kind, dtype, a.peak_tflops)
+      for impl, t in (('act_jax', t_jax), ('torchvision', t_torch)):
+        if t is None:
+          continue
+        ratio = f'{t / t_torch:8.2f}' if t_torch else f'{"n/a":>8}'
+        mfu = f'{100 * flops / t / peak:6.2f}' if peak else f'{"n/a":>6}'
+        print(f'{dtype:9} {b:5d} {impl:12} {1e3 * t:9.2f} {b / t:9.1f} {flops / 1e9:9.1f} '
+              f'{flops / t / 1e12:8.1f} {mfu} {ratio}', flush=True)
+        rows.append(dict(dtype=dtype, batch=b, impl=impl, step_s=t, flops=flops))
+  print('x torch: step time over torchvision\'s in the same run (below 1: ours is faster). FLOPs: '
+        'convolution FLOPs of the pass counted from our jaxpr, used for both rows.')
+  return rows
+
+
+if __name__ == '__main__':
+  import sys
+  main(sys.argv[1:])

@@ -1,0 +1,52 @@
+"""The backbone benchmark: its FLOP count against a hand count of ResNet-18, and its CLI."""
+
+import pytest
+
+from experiments import bench_backbone
+
+# (in, out, kernel, stride) of every ResNet-18 convolution, with the output's downsampling factor
+def _resnet18_convs():
+  convs = [(3, 64, 7, 2, 2)]  # stem conv, output at /2 (max pool then /4)
+  c_in, scale = 64, 4
+  for width, stride in ((64, 1), (128, 2), (256, 2), (512, 2)):
+    scale *= stride
+    for b in range(2):
+      s = stride if b == 0 else 1
+      cin = c_in if b == 0 else width
+      convs.append((cin, width, 3, s, scale))
+      convs.append((width, width, 3, 1, scale))
+      if b == 0 and (s != 1 or cin != width):
+        convs.append((cin, width, 1, s, scale))
+    c_in = width
+  return convs
+
+
+def test_flops_are_three_passes_of_every_conv_but_the_stems_input_grad():
+  n, h, w = 2, 64, 96
+  fwd = [2.0 * n * (h // sc) * (w // sc) * co * k * k * ci for ci, co, k, _, sc in _resnet18_convs()]
+  assert len(fwd) == 20  # 17 3x3/7x7 convs + 3 downsample convs
+  # forward, kernel gradient and input gradient of each conv; the image itself is not differentiated
+  want = 3 * sum(fwd) - fwd[0]
+  _, _, flops = bench_backbone.jax_backbone_pass(n, h, w, 'float32')
+  assert flops == pytest.approx(want, rel=1e-6)
+
+
+def test_cli_rows_and_bad_flags(capsys):
+  rows = bench_backbone.main(['--batches=1', '--dtypes=bfloat16', '--height=32', '--width=32',
+                              '--steps=1', '--torch=off', '--peak_tflops=1'])
+  out = capsys.readouterr().out
+  assert 'torchvision reference skipped: switched off' in out
+  assert [(r['impl'], r['dtype'], r['batch']) for r in rows] == [('act_jax', 'bfloat16', 1)]
+  assert rows[0]['step_s'] > 0 and rows[0]['flops'] > 0
+  with pytest.raises(SystemExit, match='--dtypes takes float32 and/or bfloat16'):
+    bench_backbone.main(['--dtypes=float16'])
+  with pytest.raises(SystemExit, match='--batches'):
+    bench_backbone.main(['--batches=0'])
+
+
+def test_torch_only_without_torch_is_a_clear_error():
+  why = bench_backbone.torch_available()
+  if why is None:
+    pytest.skip('PyTorch with CUDA is available here')
+  with pytest.raises(SystemExit, match='--torch=only but'):
+    bench_backbone.main(['--torch=only', '--batches=1', '--height=32', '--width=32'])
