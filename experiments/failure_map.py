@@ -1,7 +1,7 @@
 """Where does a policy fail? Evaluation outcomes against the initial object positions and the demos.
 
   python -m experiments.failure_map --results=WORKDIR/eval/temporal_agg/results.json \
-      --dataset=WORKDIR/data [--out=DIR]
+      --dataset=WORKDIR/data [--out=DIR] [--train_config=TRAIN_WORKDIR/config.json]
 
 Recomputes every evaluated env's initial object poses from the evaluation seed (env i is reset with
 fold_in(PRNGKey(seed), i)), reads the demos' initial poses from the dataset's episode metadata, and
@@ -34,8 +34,12 @@ def eval_object_xy(task: str, seed: int, env_ids: np.ndarray) -> np.ndarray:
 
 
 def analyse(eval_xy: np.ndarray, max_reward: np.ndarray, demo_xy: np.ndarray, max_stage: int = 4,
-            start_range: tuple[np.ndarray, np.ndarray] | None = None) -> dict:
-  """Success rate by nearest-demo distance (quartiles) and by thirds of each start-range axis."""
+            start_range=None) -> dict:
+  """Success rate by nearest-demo distance (quartiles) and by thirds of each start-range axis.
+
+  `start_range` is one object's (lo, hi) or a sequence of them, one per object; with it the result
+  has `by_object` (each object's x and y thirds) and object 0's thirds at the top level.
+  """
   success = np.asarray(max_reward) >= max_stage
   flat_e = eval_xy.reshape(len(eval_xy), -1)
   flat_d = demo_xy.reshape(len(demo_xy), -1)
@@ -49,15 +53,26 @@ def analyse(eval_xy: np.ndarray, max_reward: np.ndarray, demo_xy: np.ndarray, ma
   out = {'success': float(success.mean()), 'envs': int(len(success)),
          'by_nearest_demo_distance': by_dist, 'median_nearest_demo_cm': float(100 * np.median(dist))}
   if start_range is not None:
-    lo, hi = (np.asarray(v) for v in start_range)
-    for ax, name in ((0, 'x'), (1, 'y')):
-      cuts = np.linspace(lo[ax], hi[ax], 4)
-      rows = []
-      for a, b in zip(cuts[:-1], cuts[1:]):
-        m = (eval_xy[:, 0, ax] >= a) & (eval_xy[:, 0, ax] <= b)
-        rows.append({'from': float(a), 'to': float(b), 'envs': int(m.sum()),
-                     'success': float(success[m].mean()) if m.any() else None})
-      out[f'by_{name}_third'] = rows
+    # one (lo, hi) range for object 0, or one per object (insertion: peg, socket)
+    ranges = [start_range] if np.ndim(start_range[0]) == 1 else list(start_range)
+    out['by_object'] = [dict(object=j, **_thirds(eval_xy[:, j], success, r)) for j, r in enumerate(ranges)]
+    out.update(out['by_object'][0])  # by_x_third / by_y_third of object 0 at the top level too
+    del out['object']
+  return out
+
+
+def _thirds(xy: np.ndarray, success: np.ndarray, start_range) -> dict:
+  """Success by thirds of each axis of one object's start range; xy (N, 2)."""
+  lo, hi = (np.asarray(v) for v in start_range)
+  out = {}
+  for ax, name in ((0, 'x'), (1, 'y')):
+    cuts = np.linspace(lo[ax], hi[ax], 4)
+    rows = []
+    for a, b in zip(cuts[:-1], cuts[1:]):
+      m = (xy[:, ax] >= a) & (xy[:, ax] <= b)
+      rows.append({'from': float(a), 'to': float(b), 'envs': int(m.sum()),
+                   'success': float(success[m].mean()) if m.any() else None})
+    out[f'by_{name}_third'] = rows
   return out
 
 
@@ -92,7 +107,21 @@ def _train_episode_ids(workdir: str | None) -> list[int] | None:
   return meta.get('train_episodes')
 
 
-def run(results_path: str, dataset_dir: str, out_dir: str | None = None) -> dict:
+def _split_from_config(config_path: str, num_episodes: int) -> list[int]:
+  """The training split a run's config.json implies (act_jax.data.split_episodes of its data fields)."""
+  from act_jax import data as data_lib  # pylint: disable=import-outside-toplevel
+  if not os.path.isfile(config_path):
+    raise ValueError(f'{config_path} does not exist; pass the config.json a training run wrote beside '
+                     'its checkpoints.')
+  with open(config_path) as f:
+    d = json.load(f).get('data', {})
+  if 'split_seed' not in d or 'train_ratio' not in d:
+    raise ValueError(f'{config_path} has no data.split_seed / data.train_ratio: is it a training config.json?')
+  return data_lib.split_episodes(num_episodes, int(d['split_seed']), float(d['train_ratio']))[0].tolist()
+
+
+def run(results_path: str, dataset_dir: str, out_dir: str | None = None,
+        train_config: str | None = None) -> dict:
   from envs_mjx import constants, dataset  # pylint: disable=import-outside-toplevel
   if not os.path.exists(results_path):
     raise ValueError(f'{results_path} does not exist; pass the results.json of python -m experiments.eval.')
@@ -104,10 +133,13 @@ def run(results_path: str, dataset_dir: str, out_dir: str | None = None) -> dict
   episodes = dataset.read_dataset(dataset_dir).episodes
   demo = np.stack([np.asarray(e['metadata']['init_object_poses'])[..., :2] for e in episodes])
   train_ids = _train_episode_ids(res.get('workdir'))
+  if train_ids is None and train_config:  # the checkpoint is not at hand, but the run's config is
+    train_ids = _split_from_config(train_config, len(demo))
   if train_ids is not None:  # distances to the demos the policy was trained on, not the validation ones
     demo = demo[np.asarray(train_ids)]
   ev = eval_object_xy(task, int(res['seed']), env_ids)
-  ranges = {'transfer_cube': constants.CUBE_RANGE, 'insertion': constants.PEG_RANGE}[task]
+  ranges = {'transfer_cube': [constants.CUBE_RANGE],
+            'insertion': [constants.PEG_RANGE, constants.SOCKET_RANGE]}[task]
   summary = analyse(ev, max_reward, demo, start_range=ranges)
   summary.update(task=task, mode=res.get('mode'), seed=res['seed'], demos=len(demo),
                  demos_are='training split' if train_ids is not None else 'all episodes of the dataset')
@@ -125,11 +157,20 @@ def main(argv: Sequence[str] | None = None) -> dict:
   p.add_argument('--results', required=True, help='results.json of an evaluation')
   p.add_argument('--dataset', required=True, help='the dataset the policy was trained on')
   p.add_argument('--out', default=None, help='output folder (default: beside results.json)')
+  p.add_argument('--train_config', default=None,
+                 help="the training run's config.json, for the training split when the results' "
+                      'checkpoint is not on this machine (default: all episodes of the dataset)')
   a = p.parse_args(argv)
-  s = run(a.results, a.dataset, a.out)
+  s = run(a.results, a.dataset, a.out, a.train_config)
   for row in s['by_nearest_demo_distance']:
     print(f"nearest demo {row['from_cm']:.1f}-{row['to_cm']:.1f} cm: success {100 * row['success']:.1f} % "
           f"({row['envs']} envs)")
+  for obj in s.get('by_object', []):
+    for name in ('x', 'y'):
+      cells = ', '.join(f"{r['from']:.3f}-{r['to']:.3f}: "
+                        + (f"{100 * r['success']:.1f} %" if r['success'] is not None else '-') + f" ({r['envs']})"
+                        for r in obj[f'by_{name}_third'])
+      print(f"object {obj['object']} {name} thirds: {cells}")
   return s
 
 

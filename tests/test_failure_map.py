@@ -29,3 +29,40 @@ def test_eval_positions_are_the_evaluation_reset():
   keys = evaluate.env_keys(5, 8)
   want = np.asarray(jax.jit(jax.vmap(env.reset))(keys[ids]).info['object_poses'])[..., :2]
   np.testing.assert_allclose(failure_map.eval_object_xy('transfer_cube', 5, ids), want, atol=1e-7)
+
+
+def test_analyse_splits_every_object_by_its_own_range():
+  # two objects (insertion: peg at x in [.1, .2], socket at x in [-.2, -.1]); success only when the
+  # socket starts in the first third of its y range, whatever the peg does
+  peg_range = (np.array([0.1, 0.4, 0.05]), np.array([0.2, 0.6, 0.05]))
+  socket_range = (np.array([-0.2, 0.4, 0.05]), np.array([-0.1, 0.6, 0.05]))
+  socket_y = np.array([0.41, 0.42, 0.45, 0.5, 0.52, 0.55, 0.58, 0.59])
+  peg_y = np.array([0.41, 0.59, 0.5, 0.42, 0.58, 0.45, 0.55, 0.41])
+  ev = np.stack([np.stack([np.full(8, 0.15), peg_y], -1), np.stack([np.full(8, -0.15), socket_y], -1)], 1)
+  stages = np.where(socket_y < 0.4 + 0.2 / 3, 4, 1)
+  demo = ev[:2]
+  out = failure_map.analyse(ev, stages, demo, start_range=[peg_range, socket_range])
+  assert [o['object'] for o in out['by_object']] == [0, 1]
+  sock = out['by_object'][1]['by_y_third']
+  assert [r['envs'] for r in sock] == [3, 2, 3] and [r['success'] for r in sock] == [1.0, 0.0, 0.0]
+  peg = out['by_object'][0]['by_y_third']
+  assert [r['envs'] for r in peg] == [4, 1, 3]  # envs {0, 3, 5, 7}, {2}, {1, 4, 6}
+  assert [r['success'] for r in peg] == [1 / 4, 1.0, 1 / 3]  # envs 0, 1, 2 succeed
+  assert out['by_y_third'] == peg and 'object' not in out  # object 0 also at the top level
+  assert [r['envs'] for r in out['by_object'][1]['by_x_third']] == [0, 8, 0]
+
+
+def test_training_split_from_a_config_json(tmp_path):
+  import json
+  import pytest
+  from act_jax import data as data_lib
+  cfg = tmp_path / 'config.json'
+  cfg.write_text(json.dumps({'data': {'split_seed': 3, 'train_ratio': 0.8}}))
+  ids = failure_map._split_from_config(str(cfg), 50)  # pylint: disable=protected-access
+  assert ids == data_lib.split_episodes(50, 3, 0.8)[0].tolist() and len(ids) == 40
+  assert ids != data_lib.split_episodes(50, 0, 0.8)[0].tolist()  # the seed is read, not assumed
+  (tmp_path / 'bad.json').write_text(json.dumps({'model': {}}))
+  with pytest.raises(ValueError, match='no data.split_seed'):
+    failure_map._split_from_config(str(tmp_path / 'bad.json'), 50)  # pylint: disable=protected-access
+  with pytest.raises(ValueError, match='does not exist'):
+    failure_map._split_from_config(str(tmp_path / 'none.json'), 50)  # pylint: disable=protected-access
