@@ -122,7 +122,8 @@ def jaxpr_flops(jaxpr) -> float:
 
 
 def bench_one(config, batch: int, dtype: str, steps: int, mx_render, nq: int, qpos0,
-              parts: str = 'full', devices: int = 0, profile_dir: str | None = None):
+              parts: str = 'full', devices: int = 0, profile_dir: str | None = None,
+              profile_steps: int = 3):
   import jax  # pylint: disable=import-outside-toplevel
   import jax.numpy as jnp  # pylint: disable=import-outside-toplevel
   import numpy as np  # pylint: disable=import-outside-toplevel
@@ -176,10 +177,10 @@ def bench_one(config, batch: int, dtype: str, steps: int, mx_render, nq: int, qp
     t_render = time_back_to_back(render_jit, (data, key), steps)
   else:
     t_full, t_render, t_sync = t_model, None, _time(model_c, (state, batch_in, key), steps)
-  if profile_dir:  # trace `steps` back-to-back calls of the row's step (see experiments.profile_trace)
+  if profile_dir:  # trace back-to-back calls of the row's step (see experiments.profile_trace)
     fn, args = (full_c, (state, data, key)) if parts == 'full' else (model_c, (state, batch_in, key))
     with jax.profiler.trace(profile_dir):
-      jax.block_until_ready([fn(*args) for _ in range(steps)])
+      jax.block_until_ready([fn(*args) for _ in range(profile_steps)])
   return dict(t_full=t_full, t_model=t_model, t_render=t_render, t_sync=t_sync, flops=flops,
               compile_s=compile_s, xla_flops=_flops(model_c))
 
@@ -215,14 +216,17 @@ def main(argv: list[str]) -> None:
   p.add_argument('--height', type=int, default=0, help='override image height')
   p.add_argument('--width', type=int, default=0, help='override image width')
   p.add_argument('--profile', default='',
-                 help='folder: also trace --steps back-to-back steps of each row with jax.profiler into '
-                      'FOLDER/<row>/ and print where the device time goes (experiments.profile_trace)')
+                 help='folder: also trace --profile_steps back-to-back steps of each row with jax.profiler '
+                      'into FOLDER/<row>/ and print where the device time goes (experiments.profile_trace)')
+  p.add_argument('--profile_steps', type=int, default=3, help='steps traced per row with --profile')
   p.add_argument('--peak_tflops', type=float, default=0.0, help='peak FLOP/s for MFU on unknown devices')
   p.add_argument('--devices', type=int, default=0,
                  help='data-parallel scaling: measure on 1, 2, 4, ... and this many devices, each batch in '
                       '--batches per device (global batch = batch x devices), with the scaling efficiency '
                       'against 1 device (default: one run over all devices)')
   a = p.parse_args(argv)
+  if a.profile_steps < 1:
+    raise SystemExit(f'error: --profile_steps must be >= 1, got {a.profile_steps}')
   import jax  # pylint: disable=import-outside-toplevel
   from mujoco import mjx  # pylint: disable=import-outside-toplevel
   from envs_mjx import scene  # pylint: disable=import-outside-toplevel
@@ -266,7 +270,7 @@ def main(argv: list[str]) -> None:
       b = b_dev * max(d, 1)
       try:
         prof = (os.path.join(a.profile, f'{dtype}_b{b}_{r_name.replace("/", "-")}') if a.profile else None)
-        r = bench_one(config, b, dtype, a.steps, render, m.nq, m.qpos0, a.parts, d, prof)
+        r = bench_one(config, b, dtype, a.steps, render, m.nq, m.qpos0, a.parts, d, prof, a.profile_steps)
       except Exception as e:  # pylint: disable=broad-except
         msg = str(e)
         if 'RESOURCE_EXHAUSTED' in msg or 'out of memory' in msg.lower():
@@ -290,7 +294,7 @@ def main(argv: list[str]) -> None:
             f'{1e3 * r["t_model"]:9.1f} {rend} {gfl} {xla} {mfu} {1e3 * r["t_sync"]:8.1f} '
             f'{r["compile_s"]:9.1f}{eff}', flush=True)
       if prof:
-        print_profile(prof, a.steps)
+        print_profile(prof, a.profile_steps)
   print('step_ms: time per step of back-to-back steps (as in training) of the full step (sample + render + '
         'forward/backward + AdamW) with --parts=full, of the step on a pre-rendered batch with '
         '--parts=model; model_ms and render_ms likewise; sync_ms: one step waited for on its own '

@@ -46,3 +46,16 @@ def test_device_counts_and_scaling_efficiency():
   assert bench.scaling_efficiency(340.0, 4, 100.0) == pytest.approx(0.85)
   with pytest.raises(ValueError, match='devices'):
     bench.device_counts(0)
+
+
+def test_profile_writes_a_trace_per_row(tmp_path, capsys):
+  from experiments import profile_trace
+  bench_train.main(['--config=tiny', '--batches=2', '--dtypes=float32', '--steps=1', '--parts=model',
+                    f'--profile={tmp_path}', '--profile_steps=1'])
+  out = capsys.readouterr().out
+  row = tmp_path / 'float32_b2_default'
+  assert profile_trace.find_trace(str(row)).endswith('.trace.json.gz')
+  # the CPU trace has no device timeline: the bench says so instead of printing an empty table
+  assert f'profile ({row})' in out and 'no kernel table: the trace has no device timeline' in out
+  with pytest.raises(SystemExit, match='--profile_steps must be >= 1'):
+    bench_train.main(['--profile_steps=0'])
