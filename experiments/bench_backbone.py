@@ -124,6 +124,11 @@ def main(argv: list[str]) -> list[dict]:
         f'({jax.default_backend()}), jax {jax.__version__}', flush=True)
   if why_not:
     print(f'torchvision reference skipped: {why_not}', flush=True)
+  else:
+    import torch  # pylint: disable=import-outside-toplevel
+    import torchvision  # pylint: disable=import-outside-toplevel
+    print(f'torchvision reference: torch {torch.__version__} (CUDA {torch.version.cuda}, cuDNN '
+          f'{torch.backends.cudnn.version()}), torchvision {torchvision.__version__}', flush=True)
   print(f'{"dtype":9} {"batch":>5} {"impl":12} {"step_ms":>9} {"img/s":>9} {"GFLOP":>9} {"TFLOP/s":>8} '
         f'{"MFU%":>6} {"x torch":>8}', flush=True)
   rows = []
