@@ -7,7 +7,7 @@ Recomputes every evaluated env's initial object poses from the evaluation seed (
 fold_in(PRNGKey(seed), i)), reads the demos' initial poses from the dataset's episode metadata, and
 writes `failure_map.png` (object positions on the table coloured by the highest reward stage reached,
 demo positions overlaid) and `failure_map.json` (success rate by distance to the nearest demo, in
-quartiles, and by thirds of each axis of the start range). A policy that mostly replays the nearest
+quartiles, and by thirds of each axis of every object's start range). A policy that mostly replays the nearest
 demo instead of locating the object succeeds near demos and fails between them.
 """
 
