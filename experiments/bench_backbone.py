@@ -29,7 +29,7 @@ def jax_backbone_pass(batch: int, height: int, width: int, dtype: str):
   import jax  # pylint: disable=import-outside-toplevel
   import jax.numpy as jnp  # pylint: disable=import-outside-toplevel
   from act_jax.backbone import ResNet18  # pylint: disable=import-outside-toplevel
-  from experiments.bench_train import jaxpr_flops  # pylint: disable=import-outside-toplevel
+  from experiments.bench_train import FP32_PRECISION, jaxpr_flops  # pylint: disable=import-outside-toplevel
   net = ResNet18(dtype=jnp.bfloat16 if dtype == 'bfloat16' else jnp.float32)
   x = jax.random.normal(jax.random.PRNGKey(0), (batch, height, width, 3), jnp.float32)
   variables = net.init(jax.random.PRNGKey(1), x[:1])
@@ -38,8 +38,7 @@ def jax_backbone_pass(batch: int, height: int, width: int, dtype: str):
   def loss(p, x):
     return jnp.sum(net.apply({'params': p, **frozen}, x).astype(jnp.float32))
 
-  prec = 'tensorfloat32' if dtype == 'float32' else None
-  with jax.default_matmul_precision(prec):
+  with jax.default_matmul_precision(FP32_PRECISION.get(dtype)):  # TF32 for float32, as bench train
     grad = jax.jit(jax.grad(loss))
     flops = jaxpr_flops(jax.make_jaxpr(jax.grad(loss))(params, x))
     compiled = grad.lower(params, x).compile()
@@ -115,7 +114,7 @@ def main(argv: list[str]) -> list[dict]:
   os.environ.setdefault('XLA_PYTHON_CLIENT_PREALLOCATE', 'false')
   import jax  # pylint: disable=import-outside-toplevel
   from experiments.bench import time_back_to_back  # pylint: disable=import-outside-toplevel
-  from experiments.bench_train import peak_flops  # pylint: disable=import-outside-toplevel
+  from experiments.bench_train import is_out_of_memory, peak_flops  # pylint: disable=import-outside-toplevel
   why_not = torch_available() if a.torch != 'off' else 'switched off (--torch=off)'
   if a.torch == 'only' and why_not:
     raise SystemExit(f'error: --torch=only but {why_not}.')
@@ -140,8 +139,7 @@ def main(argv: list[str]) -> list[dict]:
         del fn, args
         t_torch = None if why_not else time_torch(b, a.height, a.width, dtype, a.steps)
       except Exception as e:  # pylint: disable=broad-except
-        msg = str(e)
-        if 'RESOURCE_EXHAUSTED' in msg or 'out of memory' in msg.lower():
+        if is_out_of_memory(e):
           print(f'{dtype:9} {b:5d}  out of memory: the largest batch that fits is the row above', flush=True)
           break
         raise

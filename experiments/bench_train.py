@@ -40,6 +40,12 @@ PEAK_FLOPS = (
 FP32_PRECISION = {'float32': 'tensorfloat32', 'float32-full': 'float32'}
 
 
+def is_out_of_memory(e: BaseException) -> bool:
+  """Whether an exception is the device running out of memory (XLA's or PyTorch's wording)."""
+  msg = str(e)
+  return 'RESOURCE_EXHAUSTED' in msg or 'out of memory' in msg.lower()
+
+
 def peak_flops(device_kind: str, dtype: str, override_tflops: float | None) -> float | None:
   if override_tflops:
     return override_tflops * 1e12
@@ -272,8 +278,7 @@ def main(argv: list[str]) -> None:
         prof = (os.path.join(a.profile, f'{dtype}_b{b}_{r_name.replace("/", "-")}') if a.profile else None)
         r = bench_one(config, b, dtype, a.steps, render, m.nq, m.qpos0, a.parts, d, prof, a.profile_steps)
       except Exception as e:  # pylint: disable=broad-except
-        msg = str(e)
-        if 'RESOURCE_EXHAUSTED' in msg or 'out of memory' in msg.lower():
+        if is_out_of_memory(e):
           print(f'{dtype:12} {r_name:>9} {b:5d}  out of memory: the largest batch that fits is the row above',
                 flush=True)
           break
