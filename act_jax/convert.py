@@ -223,6 +223,31 @@ def convert_resnet18(source: str | os.PathLike | Mapping[str, Any], *, prefix: s
     return out
 
 
+def export_resnet18(backbone: Mapping[str, Any], *, stages: int = 4) -> dict[str, np.ndarray]:
+    """The inverse of :func:`convert_resnet18`: a Flax backbone -> a torchvision-layout state dict.
+
+    ``backbone`` is {'params': ..., 'frozen_bn': ...} of the ResNet18 module alone (e.g.
+    ``variables[c]['backbone']`` for each collection c of an ACT model). Kernels go HWIO -> OIHW; every
+    key of torchvision's resnet18 trunk is written (no ``fc``), so the result loads with
+    ``convert_resnet18`` / ``config.backbone_weights`` and, through ``torch.from_numpy``, into torchvision.
+    """
+    out: dict[str, np.ndarray] = {}
+    for key, (collection, path, shape) in resnet18_key_map(stages).items():
+        node: Any = backbone.get(collection)
+        for name in path:
+            if not isinstance(node, Mapping) or name not in node:
+                raise ValueError(f'backbone has no {collection}/{"/".join(path)} (for {key}); pass the '
+                                 "ResNet18 module's own variables, e.g. variables['params']['backbone'].")
+            node = node[name]
+        value = np.asarray(node, dtype=np.float32)
+        if value.ndim == 4:
+            value = value.transpose(3, 2, 0, 1)  # HWIO -> OIHW
+        if value.shape != shape:
+            raise ValueError(f'{key}: got shape {value.shape}, expected {shape} for a ResNet-18.')
+        out[key] = value
+    return out
+
+
 def load_backbone_weights(variables: Mapping[str, Any], source: str | os.PathLike | Mapping[str, Any], *,
                           prefix: str = '', module: str = 'backbone') -> dict[str, Any]:
     """Returns a copy of ACT ``variables`` whose backbone conv kernels and frozen BN come from ``source``."""

@@ -1,0 +1,142 @@
+"""Pretrain ACT's ResNet-18 on scene-state regression from rendered frames (stand-in for ImageNet weights).
+
+  python -m experiments.pretrain_backbone --dataset=DIR --out=backbone.npz \
+      [--config=experiments/configs/paper.py] [--pretrain.steps=3000 --pretrain.batch_size=16 ...]
+  python -m experiments.train --dataset=DIR --workdir=W --config.backbone_weights=backbone.npz
+
+The camera, image size, compute dtype, matmul precision and train/validation split come from the ACT
+--config, so the backbone sees exactly the frames ACT training will render. Writes OUT (a
+torchvision-layout ResNet-18 state dict, written whole or not at all), OUT's stem + '.json' (settings,
+held-out object and joint errors before and after, the whole history) and + '.png' (the curves). An
+existing OUT is kept and the command says so, unless --overwrite. See act_jax/pretrain.py for the
+method and BUILD_NOTES.md for why it exists.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+
+from absl import app, flags
+from ml_collections import config_flags
+
+from experiments import compile_cache
+
+_CONFIG_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), 'configs')
+
+_DATASET = flags.DEFINE_string('dataset', None, 'state-only dataset directory (experiments.collect).')
+_OUT = flags.DEFINE_string('out', None, 'output .npz file (torchvision ResNet-18 state dict).')
+_OVERWRITE = flags.DEFINE_bool('overwrite', False, 'replace an existing --out instead of keeping it.')
+config_flags.DEFINE_config_file('config', os.path.join(_CONFIG_DIR, 'paper.py'),
+                                'ACT training config (camera, image size, dtype, split).', lock_config=True)
+
+
+def _pretrain_config():
+  from act_jax import pretrain  # pylint: disable=import-outside-toplevel
+  return pretrain.default_config()
+
+
+config_flags.DEFINE_config_dict('pretrain', _pretrain_config(), 'pretraining settings (act_jax/pretrain.py).')
+compile_cache.define_absl_flag()
+
+
+def _format(row: dict) -> str:
+  parts = [f'step {row["step"]}']
+  for key, label, fmt in (('train/loss', 'loss', '.4f'), ('train/object_err_cm', 'object err', '.2f'),
+                          ('val/loss', 'val loss', '.4f'), ('val/object_err_cm', 'val object err', '.2f'),
+                          ('val/arm_err', 'val arm err', '.4f'), ('steps_per_s', 'steps/s', '.2f')):
+    if key in row:
+      parts.append(f'{label} {row[key]:{fmt}}{" cm" if key.endswith("_cm") else ""}')
+  if 'eta_s' in row:
+    parts.append(f'ETA {row["eta_s"]:.0f} s')
+  return ', '.join(parts)
+
+
+def plot_history(history: list[dict], png_path: str) -> None:
+  """Loss and object position error (train and held-out) against step."""
+  import matplotlib  # pylint: disable=import-outside-toplevel
+  matplotlib.use('Agg')
+  import matplotlib.pyplot as plt  # pylint: disable=import-outside-toplevel
+  from experiments import atomic_io  # pylint: disable=import-outside-toplevel
+  fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
+  for ax, key, label in ((axes[0], 'loss', 'loss (MSE, normalised)'), (axes[1], 'object_err_cm', 'object error (cm)')):
+    for split, style in (('train', '-'), ('val', 'o-')):
+      pts = [(r['step'], r[f'{split}/{key}']) for r in history if f'{split}/{key}' in r]
+      if pts:
+        ax.plot(*zip(*pts), style, label='held-out' if split == 'val' else split, markersize=3)
+    ax.set_xlabel('step')
+    ax.set_ylabel(label)
+    ax.set_yscale('log')
+    ax.grid(alpha=0.3)
+    ax.legend()
+  fig.tight_layout()
+  atomic_io.save_figure_atomic(fig, png_path, dpi=100)
+  plt.close(fig)
+
+
+def run(config, cfg, dataset_dir: str, out: str, *, overwrite: bool = False, log=print) -> dict:
+  """Pretrains and writes OUT, OUT.json, OUT.png; returns the summary (or None if OUT was kept)."""
+  import time  # pylint: disable=import-outside-toplevel
+
+  import numpy as np  # pylint: disable=import-outside-toplevel
+
+  from act_jax import convert, pretrain, train as train_lib  # pylint: disable=import-outside-toplevel
+  from act_jax import data as data_lib  # pylint: disable=import-outside-toplevel
+  from experiments import atomic_io  # pylint: disable=import-outside-toplevel
+
+  if not out.endswith('.npz'):
+    raise ValueError(f'--out={out!r} must name a .npz file.')
+  if os.path.exists(out) and not overwrite:
+    log(f'{out} exists: kept (pass --overwrite to pretrain again).')
+    return None
+  if not config.model.camera_names:
+    raise ValueError('the ACT config has no cameras, so there is no image backbone to pretrain.')
+  t0 = time.time()
+  loaded = data_lib.load_training_data(
+      dataset_dir, cameras=tuple(config.model.camera_names),
+      image_size=(config.data.image_height, config.data.image_width), chunk_size=1,
+      seed=config.data.split_seed, train_ratio=config.data.train_ratio)
+  if loaded.image_source != 'render':
+    raise ValueError(f'{dataset_dir!r} stores images; pretraining renders moved-object frames from '
+                     'stored physics states, so it needs a state-only dataset (experiments.collect).')
+  render_fn = train_lib.make_scene_render_fn(config, loaded.task)
+  log(f'pretraining the backbone on {loaded.task}: {len(loaded.train_ids)} train / {len(loaded.val_ids)} '
+      f'held-out episodes, {cfg.steps} steps of batch {cfg.batch_size}, camera(s) '
+      f'{",".join(config.model.camera_names)} at {config.data.image_height}x{config.data.image_width}')
+  backbone, history = pretrain.pretrain_backbone(config, cfg, loaded, render_fn,
+                                                 log=lambda r: log(_format(r)))
+  state_dict = convert.export_resnet18(backbone)
+  os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
+  tmp = f'{out}.tmp.npz'
+  with open(tmp, 'wb') as f:
+    np.savez(f, **state_dict)
+  os.replace(tmp, out)
+  result = {**pretrain.summary(history), 'task': loaded.task, 'wall_s': time.time() - t0,
+            'train_episodes': loaded.train_ids.tolist(), 'val_episodes': loaded.val_ids.tolist(),
+            'pretrain_config': cfg.to_dict(), 'camera_names': list(config.model.camera_names),
+            'image_size': [config.data.image_height, config.data.image_width], 'history': history}
+  stem = os.path.splitext(out)[0]
+  atomic_io.write_json_atomic(stem + '.json', result)
+  plot_history(history, stem + '.png')
+  s, e = result['val_at_start'], result['val_at_end']
+  log(f'held-out object error {s["object_err_cm"]:.2f} -> {e["object_err_cm"]:.2f} cm, arm error '
+      f'{s["arm_err"]:.4f} -> {e["arm_err"]:.4f}; wrote {out} ({result["wall_s"]:.0f} s). Train ACT with '
+      f'--config.backbone_weights={out}')
+  return result
+
+
+def main(argv):
+  if len(argv) > 1:
+    raise app.UsageError(f'unexpected arguments {argv[1:]}; use --flag=value.')
+  if not _DATASET.value or not _OUT.value:
+    raise app.UsageError('pass both --dataset=DIR and --out=FILE.npz.')
+  try:
+    compile_cache.enable(flags.FLAGS.compilation_cache)
+    run(flags.FLAGS.config, flags.FLAGS.pretrain, _DATASET.value, _OUT.value, overwrite=_OVERWRITE.value)
+  except ValueError as e:
+    print(f'error: {e}', file=sys.stderr)
+    sys.exit(2)
+
+
+if __name__ == '__main__':
+  app.run(main)
