@@ -141,3 +141,22 @@ def test_train_state_starts_from_config_backbone_weights(tmp_path):
     config.backbone_weights = str(tmp_path / 'missing.pth')
     with pytest.raises(ValueError, match='backbone_weights'):
         train_lib.create_train_state(config, jax.random.PRNGKey(0))
+
+
+def test_export_resnet18_is_the_inverse_of_convert():
+  """Flax backbone -> torchvision-layout state dict -> Flax backbone gives the same arrays back."""
+  from act_jax.backbone import ResNet18
+  from act_jax.convert import export_resnet18
+  variables = ResNet18().init(jax.random.PRNGKey(3), jnp.zeros((1, 32, 32, 3)))
+  rng = np.random.default_rng(0)
+  frozen = jax.tree.map(lambda x: rng.normal(size=x.shape).astype(np.float32), variables['frozen_bn'])
+  backbone = {'params': variables['params'], 'frozen_bn': frozen}
+  sd = export_resnet18(backbone)
+  assert set(sd) == set(resnet18_key_map())
+  assert sd['layer2.0.downsample.0.weight'].shape == (128, 64, 1, 1)
+  back = convert_resnet18(sd)
+  for col in ('params', 'frozen_bn'):
+    for a, b in zip(jax.tree.leaves(backbone[col]), jax.tree.leaves(back[col])):
+      np.testing.assert_array_equal(np.asarray(a), b)
+  with pytest.raises(ValueError, match='backbone has no'):
+    export_resnet18({'params': {}, 'frozen_bn': {}})
