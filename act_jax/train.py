@@ -412,9 +412,13 @@ def make_scene_render_fn(config, task: str) -> Callable:
   from envs_mjx import scene  # pylint: disable=import-outside-toplevel
   if not task:
     raise ValueError('the dataset names no task, so the scene to render cannot be built.')
+  from envs_mjx import render as render_lib  # pylint: disable=import-outside-toplevel
+  geom_loop = config.data.get('geom_loop', 'vectorized')
+  if geom_loop not in render_lib.GEOM_LOOPS:
+    raise ValueError(f'config.data.geom_loop={geom_loop!r}: choose one of {", ".join(render_lib.GEOM_LOOPS)}.')
   mx = mjx.put_model(scene.make_model(task))
   return data_lib.make_render_fn(mx, tuple(config.model.camera_names), config.data.image_height,
-                                 config.data.image_width)
+                                 config.data.image_width, geom_loop=geom_loop)
 
 
 def evaluate(eval_step, state, val_data, config, rng) -> dict[str, float]:

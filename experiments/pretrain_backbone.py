@@ -24,20 +24,18 @@ from experiments import compile_cache
 
 _CONFIG_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), 'configs')
 
-_DATASET = flags.DEFINE_string('dataset', None, 'state-only dataset directory (experiments.collect).')
-_OUT = flags.DEFINE_string('out', None, 'output .npz file (torchvision ResNet-18 state dict).')
-_OVERWRITE = flags.DEFINE_bool('overwrite', False, 'replace an existing --out instead of keeping it.')
-config_flags.DEFINE_config_file('config', os.path.join(_CONFIG_DIR, 'paper.py'),
-                                'ACT training config (camera, image size, dtype, split).', lock_config=True)
-
-
-def _pretrain_config():
+def define_flags() -> None:
+  """The command line's flags (defined only when run as a program, so that other command lines, such as
+  experiments.reproduce, can import this module)."""
+  flags.DEFINE_string('dataset', None, 'state-only dataset directory (experiments.collect).')
+  flags.DEFINE_string('out', None, 'output .npz file (torchvision ResNet-18 state dict).')
+  flags.DEFINE_bool('overwrite', False, 'replace an existing --out instead of keeping it.')
+  config_flags.DEFINE_config_file('config', os.path.join(_CONFIG_DIR, 'paper.py'),
+                                  'ACT training config (camera, image size, dtype, split).', lock_config=True)
   from act_jax import pretrain  # pylint: disable=import-outside-toplevel
-  return pretrain.default_config()
-
-
-config_flags.DEFINE_config_dict('pretrain', _pretrain_config(), 'pretraining settings (act_jax/pretrain.py).')
-compile_cache.define_absl_flag()
+  config_flags.DEFINE_config_dict('pretrain', pretrain.default_config(),
+                                  'pretraining settings (act_jax/pretrain.py).')
+  compile_cache.define_absl_flag()
 
 
 def _format(row: dict) -> str:
@@ -128,15 +126,17 @@ def run(config, cfg, dataset_dir: str, out: str, *, overwrite: bool = False, log
 def main(argv):
   if len(argv) > 1:
     raise app.UsageError(f'unexpected arguments {argv[1:]}; use --flag=value.')
-  if not _DATASET.value or not _OUT.value:
+  f = flags.FLAGS
+  if not f.dataset or not f.out:
     raise app.UsageError('pass both --dataset=DIR and --out=FILE.npz.')
   try:
-    compile_cache.enable(flags.FLAGS.compilation_cache)
-    run(flags.FLAGS.config, flags.FLAGS.pretrain, _DATASET.value, _OUT.value, overwrite=_OVERWRITE.value)
+    compile_cache.enable(f.compilation_cache)
+    run(f.config, f.pretrain, f.dataset, f.out, overwrite=f.overwrite)
   except ValueError as e:
     print(f'error: {e}', file=sys.stderr)
     sys.exit(2)
 
 
 if __name__ == '__main__':
+  define_flags()
   app.run(main)

@@ -2,11 +2,14 @@
 
   python -m experiments.reproduce --task=transfer_cube [--workdir=runs/reproduce/transfer_cube]
       [--config=experiments/configs/paper.py --config.num_steps=10000 ...]
-      [--stages=collect,train,eval,report] [--max_train_steps=N] [--time_limit_s=S]
-      [--eval_envs=500] [--eval_modes=temporal_agg,open_loop] [--ensemble_m=0.01]
+      [--stages=collect,pretrain,train,eval,report] [--max_train_steps=N] [--time_limit_s=S]
+      [--pretrain_steps=0] [--eval_envs=500] [--eval_modes=temporal_agg,open_loop] [--ensemble_m=0.01]
 
 Stages, each runnable on its own (--stages) and each skipped when its output already exists:
   collect  `--num_episodes` verified scripted demos (seed `--seed`) into WORKDIR/data (or use --dataset)
+  pretrain only with --pretrain_steps=N > 0 (off by default, a deviation from the paper): N steps of
+           sim-supervised backbone pretraining (experiments.pretrain_backbone) into
+           WORKDIR/backbone.npz, which the train stage then starts from (config.backbone_weights)
   train    the config (default: the paper's) in WORKDIR/train; resumable, so a wall-clock-limited job
            passes --max_train_steps / --time_limit_s and reruns the same command until training is done
   eval     the best-validation checkpoint over `--eval_envs` vmapped rollouts per mode in --eval_modes
@@ -34,7 +37,7 @@ from experiments import compile_cache
 from experiments.atomic_io import write_json_atomic, write_text_atomic
 
 _CONFIG_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), 'configs')
-STAGES = ('collect', 'train', 'eval', 'report')
+STAGES = ('collect', 'pretrain', 'train', 'eval', 'report')
 EVAL_MODES = ('temporal_agg', 'open_loop')
 # The original's README numbers (50 scripted demos, paper metric); see ../shared/reference/ACT_FACTS.md.
 PUBLISHED_SUCCESS = {'transfer_cube': 0.90, 'insertion': 0.50}
@@ -51,6 +54,8 @@ def define_flags() -> None:
   flags.DEFINE_integer('num_episodes', 50, 'scripted demos to collect (the paper: 50)')
   flags.DEFINE_integer('collect_envs', 64, 'demos simulated at once')
   flags.DEFINE_integer('seed', 0, 'demo seed (episode i: fold_in(PRNGKey(seed), i))')
+  flags.DEFINE_integer('pretrain_steps', 0, 'steps of sim-supervised backbone pretraining before '
+                       'training (0: off, the paper\'s random init here; see experiments.pretrain_backbone)')
   flags.DEFINE_integer('max_train_steps', None, 'train at most this many steps per call')
   flags.DEFINE_float('time_limit_s', None, 'stop training after about this many seconds of '
                      'this call (counted from its start), saving a checkpoint')
@@ -113,6 +118,16 @@ def run_collect(task: str, out: str, num_episodes: int, num_envs: int, seed: int
     print(f'[collect] {out} already holds {num_episodes} verified {task} demos', flush=True)
     return summary
   return collect.run(task, num_envs, num_episodes, out, seed=seed)
+
+
+def run_pretrain(config, dataset_dir: str, out: str, steps: int, pretrain_config=None) -> dict | None:
+  """Pretrains the backbone into `out` unless it exists; returns the pretraining summary (None if kept)."""
+  from act_jax import pretrain  # pylint: disable=import-outside-toplevel
+  from experiments import pretrain_backbone  # pylint: disable=import-outside-toplevel
+  cfg = (pretrain_config or pretrain.default_config()).copy_and_resolve_references()
+  cfg.steps = steps
+  return pretrain_backbone.run(config, cfg, dataset_dir, out,
+                               log=lambda line: print(f'[pretrain] {line}', flush=True))
 
 
 def run_train(config, dataset_dir: str, train_dir: str, max_steps: int | None,
@@ -214,6 +229,11 @@ def write_report(workdir: str, task: str, stages: StageLog, train_dir: str,
           _pct(mp['by_nearest_demo_distance'][i]['success']) for mp in maps.values()) + ' |')
   ts = report['train']
   lines += ['', f"Training: step {ts['final_step']}, best validation loss {ts['best_val_loss']}"]
+  pre = stages.data.get('pretrain')
+  if pre:
+    lines += ['', f"Backbone: sim-supervised pretraining ({pre.get('steps')} steps, held-out object error "
+              f"{pre.get('object_err_cm', float('nan')):.2f} cm; experiments.pretrain_backbone), not the "
+              "paper's ImageNet weights or random init."]
   bands = [(b, (ts.get('last_val') or {}).get(f'prior_l1_{b}')) for b in ('near', 'mid', 'far')]
   if any(v is not None for _, v in bands):
     lines += ['', 'Last validation, L1 of the chunk predicted as at inference (z = 0) by horizon '
@@ -234,7 +254,8 @@ def reproduce(config, task: str, workdir: str, *, stages=STAGES, dataset: str | 
               max_train_steps: int | None = None, time_limit_s: float | None = None,
               eval_envs: int = 500, eval_modes=EVAL_MODES, eval_seed: int = 1000,
               eval_group_size: int = 250, eval_episode_len: int | None = None, num_videos: int = 2,
-              video_size: str = '240x320', progress: bool = True, ensemble_m: float = 0.01) -> dict:
+              video_size: str = '240x320', progress: bool = True, ensemble_m: float = 0.01,
+              pretrain_steps: int = 0, pretrain_config=None) -> dict:
   """Runs the requested stages in order; returns {'status': 'done'|'paused', 'report': ...}."""
   from envs_mjx import constants  # pylint: disable=import-outside-toplevel
   constants.check_task(task)
@@ -246,6 +267,11 @@ def reproduce(config, task: str, workdir: str, *, stages=STAGES, dataset: str | 
     raise ValueError(f'unknown eval mode(s) {bad_modes}; choose from {", ".join(EVAL_MODES)}.')
   if eval_envs < 1:
     raise ValueError(f'--eval_envs must be >= 1, got {eval_envs}.')
+  if pretrain_steps < 0:
+    raise ValueError(f'--pretrain_steps must be >= 0, got {pretrain_steps}.')
+  if pretrain_steps and config.get('backbone_weights', ''):
+    raise ValueError('--pretrain_steps and --config.backbone_weights both choose the starting backbone; '
+                     'pass one of them.')
   t_call = time.time()
   os.makedirs(workdir, exist_ok=True)
   log = StageLog(workdir)
@@ -260,6 +286,21 @@ def reproduce(config, task: str, workdir: str, *, stages=STAGES, dataset: str | 
       log.record('collect', 'done', time.time() - t0, device=device,
                  scripted_strict_rate=summary.get('strict_success_rate'),
                  scripted_paper_rate=summary.get('paper_success_rate'), attempted=summary.get('attempted'))
+
+  backbone_file = os.path.join(workdir, 'backbone.npz')
+  if pretrain_steps and 'pretrain' in stages:
+    t0 = time.time()
+    result = run_pretrain(config, data_dir, backbone_file, pretrain_steps, pretrain_config)
+    if result is not None:
+      log.record('pretrain', 'done', time.time() - t0, device=device, steps=pretrain_steps,
+                 object_err_cm=result['val_at_end']['object_err_cm'])
+  if pretrain_steps:
+    if 'train' in stages and not os.path.exists(backbone_file):
+      raise ValueError(f'{backbone_file} does not exist: run the pretrain stage first '
+                       '(--stages=pretrain,train or the default stages).')
+    config = config.copy_and_resolve_references()
+    with config.unlocked():
+      config.backbone_weights = backbone_file
 
   if 'train' in stages:
     t0 = time.time()
@@ -319,7 +360,8 @@ def main(argv) -> None:
       max_train_steps=f.max_train_steps, time_limit_s=f.time_limit_s,
       eval_envs=f.eval_envs, eval_modes=tuple(f.eval_modes), eval_seed=f.eval_seed,
       eval_group_size=f.eval_group_size, eval_episode_len=f.eval_episode_len,
-      num_videos=f.num_videos, video_size=f.video_size, progress=f.progress, ensemble_m=f.ensemble_m),
+      num_videos=f.num_videos, video_size=f.video_size, progress=f.progress, ensemble_m=f.ensemble_m,
+      pretrain_steps=f.pretrain_steps),
       compilation_cache=f.compilation_cache)
 
 

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 import os
+import subprocess
+import sys
 
 import jax
 import jax.numpy as jnp
@@ -68,9 +70,8 @@ def test_spatial_soft_argmax_finds_a_peak():
 
 
 @pytest.mark.slow
-def test_pretraining_learns_the_cube_position_and_loads_into_act(tmp_path, capsys):
+def test_pretraining_learns_the_cube_position_and_loads_into_act(tmp_path):
   """On rendered frames the held-out cube error ends well below the constant guess; the .npz loads."""
-  from absl import flags
   from envs_mjx import dataset as ds_lib, scene
   from experiments import pretrain_backbone as cli
   from act_jax import train as train_lib
@@ -118,13 +119,10 @@ def test_pretraining_learns_the_cube_position_and_loads_into_act(tmp_path, capsy
   before = os.path.getmtime(out)
   assert cli.run(config, cfg, ds_dir, out, log=lines.append) is None and 'kept' in lines[-1]
   assert os.path.getmtime(out) == before
-  try:
-    flags.FLAGS(['pretrain_backbone', f'--dataset={ds_dir}', f'--out={tmp_path / "bb.pth"}'])
-    with pytest.raises(SystemExit) as exit_info:
-      cli.main(['pretrain_backbone'])
-    assert exit_info.value.code == 2 and '.npz' in capsys.readouterr().err
-  finally:
-    flags.FLAGS.unparse_flags()
+  r = subprocess.run([sys.executable, '-m', 'experiments.pretrain_backbone', f'--dataset={ds_dir}',
+                      f'--out={tmp_path / "bb.pth"}'], capture_output=True, text=True, timeout=300,
+                     cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+  assert r.returncode == 2 and 'must name a .npz file' in r.stderr, r.stderr[-2000:]
 
 
 def test_images_only_dataset_is_refused():

@@ -103,6 +103,14 @@ def test_bad_input_is_a_clear_error(tmp_path):
     reproduce.reproduce(_tiny_config(), 'transfer_cube', str(tmp_path), eval_modes=('sometimes',))
   with pytest.raises(ValueError, match='task'):
     reproduce.reproduce(_tiny_config(), 'juggling', str(tmp_path))
+  with pytest.raises(ValueError, match='pretrain_steps must be'):
+    reproduce.reproduce(_tiny_config(), 'transfer_cube', str(tmp_path), pretrain_steps=-1)
+  both = _tiny_config()
+  both.backbone_weights = str(tmp_path / 'imagenet.pth')
+  with pytest.raises(ValueError, match='both choose the starting backbone'):
+    reproduce.reproduce(both, 'transfer_cube', str(tmp_path), pretrain_steps=10)
+  with pytest.raises(ValueError, match='run the pretrain stage first'):  # train alone, nothing pretrained
+    reproduce.reproduce(_tiny_config(), 'transfer_cube', str(tmp_path), stages=('train',), pretrain_steps=10)
   r = subprocess.run([sys.executable, '-m', 'experiments.reproduce', '--stages=fly',
                       f'--workdir={tmp_path}/w'], cwd=ROOT, capture_output=True, text=True, timeout=300)
   assert r.returncode == 2 and 'unknown stage' in r.stderr

@@ -21,6 +21,7 @@ def training_config(model: ml_collections.ConfigDict) -> ml_collections.ConfigDi
   c.data.episode_sampling = 'epoch'  # 'epoch' (every episode once per epoch) | 'uniform'
   c.data.action_offset = 0  # 0: sim data (actions from t); 1: the original's real-robot hack
   c.data.augmentation = 'none'  # 'none' | 'crop_resize' | 'brightness'
+  c.data.geom_loop = 'vectorized'  # renderer loop order over geoms for in-graph rendering: 'vectorized' | 'unrolled' (same images)
   c.seed = 0
   # torchvision ResNet-18 state dict to start the backbone from ('' = random init). The original uses
   # torchvision's ImageNet weights; nothing here downloads them: pass a file you have.
