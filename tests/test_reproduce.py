@@ -114,3 +114,42 @@ def test_bad_input_is_a_clear_error(tmp_path):
   r = subprocess.run([sys.executable, '-m', 'experiments.reproduce', '--stages=fly',
                       f'--workdir={tmp_path}/w'], cwd=ROOT, capture_output=True, text=True, timeout=300)
   assert r.returncode == 2 and 'unknown stage' in r.stderr
+
+
+@pytest.mark.slow
+def test_pretrain_stage_feeds_the_training_backbone(tmp_path):
+  """--pretrain_steps: WORKDIR/backbone.npz is made once and the train stage starts from it."""
+  import numpy as np
+  from act_jax import pretrain
+  from envs_mjx import dataset as ds_lib, scene
+  m = scene.make_model('transfer_cube')
+  eps = []
+  for i in range(5):
+    q = np.tile(scene.start_qpos(m, np.array([[0.05 * (i % 4), 0.45 + 0.03 * i, 0.05, 1, 0, 0, 0]]))[None],
+                (24, 1)).astype(np.float32)
+    z = np.zeros((24, 14), np.float32)
+    eps.append({'qpos': z, 'qvel': z, 'action': z, 'physics_qpos': q, 'reward': np.zeros(24, np.int32),
+                'images': {}, 'metadata': {'task': 'transfer_cube', 'seed': i, 'episode_index': i,
+                                           'init_object_poses': q[0, 16:23][None], 'success': True,
+                                           'strict_success': True, 'max_reward': 4}})
+  ds_dir = str(tmp_path / 'ds')
+  ds_lib.write_dataset(ds_dir, 'transfer_cube', eps)
+  wd = str(tmp_path / 'w')
+  config = _tiny_config()
+  config.num_steps = 2
+  pcfg = pretrain.default_config()
+  pcfg.batch_size, pcfg.eval_every, pcfg.log_every, pcfg.eval_batches, pcfg.calibration_frames = 4, 2, 1, 1, 8
+  run = lambda: reproduce.reproduce(config, 'transfer_cube', wd, stages=('pretrain', 'train', 'report'),
+                                    dataset=ds_dir, pretrain_steps=2, pretrain_config=pcfg, progress=False)
+  assert run()['status'] == 'done'
+  npz = os.path.join(wd, 'backbone.npz')
+  assert os.path.exists(npz) and os.path.exists(os.path.join(wd, 'backbone.json'))
+  saved = json.load(open(os.path.join(wd, 'train', 'config.json')))
+  assert saved['backbone_weights'] == npz and config.backbone_weights == ''  # the caller's config untouched
+  st = json.load(open(os.path.join(wd, 'stages.json')))
+  assert st['pretrain']['status'] == 'done' and st['pretrain']['steps'] == 2
+  assert 'Backbone: sim-supervised pretraining (2 steps' in open(os.path.join(wd, 'report.md')).read()
+  before = os.path.getmtime(npz)
+  run()  # a rerun keeps the pretrained file and the finished training
+  assert os.path.getmtime(npz) == before
+  assert json.load(open(os.path.join(wd, 'stages.json')))['pretrain']['invocations'] == 1
