@@ -16,6 +16,7 @@ from __future__ import annotations
 from typing import Any
 
 import flax.linen as nn
+import jax
 import jax.numpy as jnp
 
 # torchvision FrozenBatchNorm2d / DETR's copy use this epsilon.
@@ -44,14 +45,16 @@ class FrozenBatchNorm(nn.Module):
     dtype: Any = jnp.float32
 
     @nn.compact
-    def __call__(self, x: jnp.ndarray) -> jnp.ndarray:
-        c = x.shape[-1]
+    def __call__(self, x: jnp.ndarray | None, channels: int | None = None) -> Any:
+        """Normalises ``x``; with ``x=None`` returns the float32 (multiplier, shift) of ``channels``
+        channels instead, for folding into the preceding convolution (:class:`ResNet18` ``fold_bn``)."""
+        c = x.shape[-1] if x is not None else channels
         col = FROZEN_BN_COLLECTION
         scale = self.variable(col, 'scale', lambda: jnp.ones((c,), jnp.float32)).value
         bias = self.variable(col, 'bias', lambda: jnp.zeros((c,), jnp.float32)).value
         mean_v = self.variable(col, 'mean', lambda: jnp.zeros((c,), jnp.float32))
         var_v = self.variable(col, 'var', lambda: jnp.ones((c,), jnp.float32))
-        if self.is_mutable_collection(CALIBRATE_COLLECTION) and not self.is_initializing():
+        if x is not None and self.is_mutable_collection(CALIBRATE_COLLECTION) and not self.is_initializing():
             # Calibration pass (see calibrate_frozen_bn): store this
             # batch's per-channel statistics and normalise with them, like one train-mode BN pass, so
             # every later layer is calibrated on already-normalised inputs.
@@ -63,7 +66,39 @@ class FrozenBatchNorm(nn.Module):
         # Fold into one multiply-add, computed in float32 then cast to the compute dtype.
         mult = scale * jnp.reciprocal(jnp.sqrt(var + FROZEN_BN_EPS))
         add = bias - mean * mult
+        if x is None:
+            return mult, add
         return x * mult.astype(self.dtype) + add.astype(self.dtype)
+
+
+class _ConvKernel(nn.Module):
+    """Just the 'kernel' parameter of an ``nn.Conv`` of the same name (same path, shape and init), so that
+    a folded pass keeps the unfolded pass's variables."""
+
+    shape: tuple[int, ...]
+
+    @nn.compact
+    def __call__(self) -> jnp.ndarray:
+        return self.param('kernel', _conv_init, self.shape, jnp.float32)
+
+
+def _conv_bn(x: jnp.ndarray, features: int, kernel: int, stride: int, conv_name: str, bn_name: str,
+             dtype: Any, fold: bool, calibrating: bool) -> jnp.ndarray:
+    """Convolution then frozen batch norm, inside a compact ``__call__`` (variables named as in torchvision).
+
+    fold=True scales the kernel's output channels by the BN multiplier and adds the BN shift as a bias:
+    the same function in exact arithmetic, but one convolution + bias for XLA/cuDNN instead of a
+    convolution and a separate multiply-add pass over the activations, forward and backward.
+    Calibration passes (which need the convolution's raw statistics) never fold.
+    """
+    if not fold or calibrating:
+        return FrozenBatchNorm(dtype, name=bn_name)(_conv(features, kernel, stride, conv_name, dtype)(x))
+    w = _ConvKernel((kernel, kernel, x.shape[-1], features), name=conv_name)()  # (k, k, C_in, C_out) float32
+    mult, add = FrozenBatchNorm(dtype, name=bn_name)(None, channels=features)  # (C_out,) each
+    pad = kernel // 2
+    y = jax.lax.conv_general_dilated(x.astype(dtype), (w * mult).astype(dtype), (stride, stride),
+                                     ((pad, pad), (pad, pad)), dimension_numbers=('NHWC', 'HWIO', 'NHWC'))
+    return y + add.astype(dtype)
 
 
 def _conv(features: int, kernel: int, stride: int, name: str, dtype: Any) -> nn.Conv:
@@ -78,17 +113,17 @@ class BasicBlock(nn.Module):
     features: int
     stride: int = 1
     dtype: Any = jnp.float32
+    fold_bn: bool = False
 
     @nn.compact
     def __call__(self, x: jnp.ndarray) -> jnp.ndarray:
+        cb = lambda v, k, s, conv, bn: _conv_bn(v, self.features, k, s, conv, bn, self.dtype, self.fold_bn,
+                                                self.is_mutable_collection(CALIBRATE_COLLECTION))
         shortcut = x
-        y = _conv(self.features, 3, self.stride, 'conv1', self.dtype)(x)
-        y = nn.relu(FrozenBatchNorm(self.dtype, name='bn1')(y))
-        y = _conv(self.features, 3, 1, 'conv2', self.dtype)(y)
-        y = FrozenBatchNorm(self.dtype, name='bn2')(y)
+        y = nn.relu(cb(x, 3, self.stride, 'conv1', 'bn1'))
+        y = cb(y, 3, 1, 'conv2', 'bn2')
         if self.stride != 1 or x.shape[-1] != self.features:
-            shortcut = _conv(self.features, 1, self.stride, 'downsample_conv', self.dtype)(x)
-            shortcut = FrozenBatchNorm(self.dtype, name='downsample_bn')(shortcut)
+            shortcut = cb(x, 1, self.stride, 'downsample_conv', 'downsample_bn')
         return nn.relu(y + shortcut)
 
 
@@ -99,10 +134,13 @@ class ResNet18(nn.Module):
       stages: how many residual stages to build (4 = the full network, stride 32, 512 channels). Fewer
         stages exist only so a partial torchvision state dict (the test fixture) can be checked.
       dtype: compute dtype; parameters and frozen statistics stay float32.
+      fold_bn: fold each frozen BN into its convolution (same variables, same function; fewer passes
+        over the activations on GPU). Off by default.
     """
 
     stages: int = 4
     dtype: Any = jnp.float32
+    fold_bn: bool = False
 
     @nn.compact
     def __call__(self, x: jnp.ndarray, *, return_stages: bool = False) -> Any:
@@ -114,13 +152,13 @@ class ResNet18(nn.Module):
             raise ValueError(f'ResNet18 expects NHWC images with 3 channels, got shape {x.shape}.')
         outs = {}
         x = x.astype(self.dtype)
-        x = _conv(64, 7, 2, 'conv1', self.dtype)(x)
-        x = nn.relu(FrozenBatchNorm(self.dtype, name='bn1')(x))
+        x = nn.relu(_conv_bn(x, 64, 7, 2, 'conv1', 'bn1', self.dtype, self.fold_bn,
+                             self.is_mutable_collection(CALIBRATE_COLLECTION)))
         x = nn.max_pool(x, (3, 3), strides=(2, 2), padding=((1, 1), (1, 1)))  # (N, H/4, W/4, 64)
         outs['stem'] = x
         for s, (width, stride) in enumerate(RESNET18_STAGES[:self.stages], start=1):
             for b in range(BLOCKS_PER_STAGE):
-                x = BasicBlock(width, stride if b == 0 else 1, self.dtype, name=f'layer{s}_{b}')(x)
+                x = BasicBlock(width, stride if b == 0 else 1, self.dtype, self.fold_bn, name=f'layer{s}_{b}')(x)
             outs[f'layer{s}'] = x
         return outs if return_stages else x
 

@@ -24,6 +24,9 @@ from act_jax import data as data_lib
 
 # config fields that must agree for a checkpoint to be resumed with a config
 _COMPAT_KEYS = ('model', 'data.image_height', 'data.image_width')
+# Fields under those keys that change how the same parameters are computed with, not what they are:
+# a checkpoint resumes across them (and older checkpoints, written before the field, lack it).
+_COMPAT_IGNORED = ('model.fold_frozen_bn',)
 
 
 def _flatten(d: Mapping[str, Any], prefix: str = '') -> dict[str, Any]:
@@ -41,7 +44,7 @@ def config_differences(saved: Mapping[str, Any], current: Mapping[str, Any]) -> 
   """'key: saved -> current' for every resume-relevant field that differs."""
   fs, fc = _flatten(saved), _flatten(current)
   keys = sorted(k for k in set(fs) | set(fc)
-                if any(k == c or k.startswith(c + '.') for c in _COMPAT_KEYS))
+                if any(k == c or k.startswith(c + '.') for c in _COMPAT_KEYS) and k not in _COMPAT_IGNORED)
   return [f'{k}: {fs.get(k, "<missing>")!r} -> {fc.get(k, "<missing>")!r}' for k in keys
           if fs.get(k, '<missing>') != fc.get(k, '<missing>')]
 

@@ -74,6 +74,9 @@ def default_config() -> ml_collections.ConfigDict:
     # bfloat16): 'tensorfloat32' is what the original's PyTorch does for its convolutions by default
     # (torch.backends.cudnn.allow_tf32 = True); 'float32' forces full precision; 'default' leaves XLA's.
     c.matmul_precision = 'tensorfloat32'
+    # Fold each frozen batch norm into its convolution (the same function; fewer passes over the
+    # activations on GPU, see BUILD_NOTES issue 4). Changes no parameter, so checkpoints move freely.
+    c.fold_frozen_bn = False
     c.kl_weight = 10.0
     return c
 
@@ -176,7 +179,8 @@ class ACT(nn.Module):
             x = x / 255.0
         x = (x - jnp.asarray(IMAGENET_MEAN)) / jnp.asarray(IMAGENET_STD)
         x = x.reshape((bsz * n_cam, height, width, 3))  # (B*N, H, W, 3)
-        feat = ResNet18(dtype=dtype, name='backbone')(x)  # (B*N, h, w, 512)
+        feat = ResNet18(dtype=dtype, fold_bn=bool(cfg.get('fold_frozen_bn', False)),
+                        name='backbone')(x)  # (B*N, h, w, 512)
         feat = nn.Conv(d, (1, 1), kernel_init=torch_linear_kernel, bias_init=torch_linear_bias(BACKBONE_CHANNELS),
                        dtype=dtype, param_dtype=jnp.float32, name='input_proj')(feat)  # (B*N, h, w, D)
         fh, fw = feat.shape[1], feat.shape[2]

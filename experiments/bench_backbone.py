@@ -24,13 +24,13 @@ import time
 TORCH_MODES = ('auto', 'off', 'only')
 
 
-def jax_backbone_pass(batch: int, height: int, width: int, dtype: str):
+def jax_backbone_pass(batch: int, height: int, width: int, dtype: str, fold_bn: bool = False):
   """(jitted fn, args, FLOPs) of ResNet18's forward + backward w.r.t. its kernels."""
   import jax  # pylint: disable=import-outside-toplevel
   import jax.numpy as jnp  # pylint: disable=import-outside-toplevel
   from act_jax.backbone import ResNet18  # pylint: disable=import-outside-toplevel
   from experiments.bench_train import FP32_PRECISION, jaxpr_flops  # pylint: disable=import-outside-toplevel
-  net = ResNet18(dtype=jnp.bfloat16 if dtype == 'bfloat16' else jnp.float32)
+  net = ResNet18(dtype=jnp.bfloat16 if dtype == 'bfloat16' else jnp.float32, fold_bn=fold_bn)
   x = jax.random.normal(jax.random.PRNGKey(0), (batch, height, width, 3), jnp.float32)
   variables = net.init(jax.random.PRNGKey(1), x[:1])
   params, frozen = variables['params'], {k: v for k, v in variables.items() if k != 'params'}
@@ -100,6 +100,7 @@ def main(argv: list[str]) -> list[dict]:
   p.add_argument('--height', type=int, default=480)
   p.add_argument('--width', type=int, default=640)
   p.add_argument('--steps', type=int, default=10, help='timed passes per row')
+  p.add_argument('--fold_bn', action='store_true', help='fold the frozen BNs into their convolutions')
   p.add_argument('--torch', default='auto', choices=TORCH_MODES,
                  help='auto: torchvision rows where PyTorch with CUDA is importable; off; only')
   p.add_argument('--peak_tflops', type=float, default=0.0, help='peak FLOP/s for MFU on unknown devices')
@@ -120,7 +121,8 @@ def main(argv: list[str]) -> list[dict]:
     raise SystemExit(f'error: --torch=only but {why_not}.')
   kind = jax.devices()[0].device_kind
   print(f'bench_backbone: ResNet-18 trunk forward+backward, {a.height}x{a.width}, {kind} '
-        f'({jax.default_backend()}), jax {jax.__version__}', flush=True)
+        f'({jax.default_backend()}), jax {jax.__version__}, frozen BN {"folded" if a.fold_bn else "separate"}',
+        flush=True)
   if why_not:
     print(f'torchvision reference skipped: {why_not}', flush=True)
   else:
@@ -134,7 +136,7 @@ def main(argv: list[str]) -> list[dict]:
   for dtype in dtypes:
     for b in batches:
       try:
-        fn, args, flops = jax_backbone_pass(b, a.height, a.width, dtype)
+        fn, args, flops = jax_backbone_pass(b, a.height, a.width, dtype, a.fold_bn)
         t_jax = None if a.torch == 'only' else time_back_to_back(fn, args, a.steps)
         del fn, args
         t_torch = None if why_not else time_torch(b, a.height, a.width, dtype, a.steps)

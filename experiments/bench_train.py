@@ -218,6 +218,8 @@ def main(argv: list[str]) -> None:
                       'the earlier behaviour)')
   p.add_argument('--geom_loop', default='vectorized',
                  help='comma-separated renderer loop orders over geoms (vectorized, unrolled), one row each')
+  p.add_argument('--fold_bn', action='store_true',
+                 help='fold the frozen batch norms into their convolutions (config.model.fold_frozen_bn)')
   p.add_argument('--steps', type=int, default=10, help='timed calls per function (median)')
   p.add_argument('--height', type=int, default=0, help='override image height')
   p.add_argument('--width', type=int, default=0, help='override image width')
@@ -240,6 +242,8 @@ def main(argv: list[str]) -> None:
   from act_jax import data as data_lib  # pylint: disable=import-outside-toplevel
 
   config = load_config(a.config)
+  if a.fold_bn:
+    config.model.fold_frozen_bn = True
   if a.height:
     config.data.image_height = a.height
   if a.width:
@@ -259,7 +263,8 @@ def main(argv: list[str]) -> None:
   kind = jax.devices()[0].device_kind
   print(f'bench_train: config={a.config} images {config.data.image_height}x{config.data.image_width} '
         f'cameras {tuple(config.model.camera_names)} chunk {config.model.chunk_size} hidden '
-        f'{config.model.hidden_dim}; {jax.device_count()} x {kind} ({jax.default_backend()})', flush=True)
+        f'{config.model.hidden_dim}, frozen BN {"folded" if config.model.get("fold_frozen_bn") else "separate"}; '
+        f'{jax.device_count()} x {kind} ({jax.default_backend()})', flush=True)
   print(f'{"dtype":12} {"rays/step":>9} {"batch":>5} {"step_ms":>9} {"samples/s":>10} {"x base":>7} {"model_ms":>9} '
         f'{"render_ms":>9} {"render%":>8} {"GFLOP/step":>11} {"XLA_GFLOP":>9} {"MFU%":>6} {"sync_ms":>8} {"compile_s":>9}', flush=True)
   from experiments.bench import device_counts, scaling_efficiency  # pylint: disable=import-outside-toplevel

@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from act_jax import backbone
-from act_jax.backbone import FROZEN_BN_EPS, FrozenBatchNorm, ResNet18
+from act_jax.backbone import FROZEN_BN_EPS, FrozenBatchNorm, ResNet18, calibrate_frozen_bn
 
 
 def test_output_stride_and_channels():
@@ -66,3 +66,33 @@ def test_calibrate_frozen_bn_stores_batch_statistics_and_normalises():
   changed = [not np.allclose(a, b) for a, b in zip(jax.tree.leaves(nv['frozen_bn']),
                                                     jax.tree.leaves(calibrated['frozen_bn']))]
   assert sum(changed) == 2 * len(jax.tree.leaves(calibrated['frozen_bn'])) // 4  # every mean and var
+
+
+def test_folded_batch_norm_same_variables_outputs_gradients_and_calibration():
+    """fold_bn=True: the same variables (init included), outputs and kernel gradients as the unfolded
+    network, to float32 rounding; calibration passes run unfolded and store the same statistics."""
+    x = jax.random.normal(jax.random.PRNGKey(0), (2, 64, 96, 3))
+    plain, folded = ResNet18(), ResNet18(fold_bn=True)
+    v_plain, v_folded = plain.init(jax.random.PRNGKey(1), x), folded.init(jax.random.PRNGKey(1), x)
+    assert jax.tree.structure(v_plain) == jax.tree.structure(v_folded)
+    for a, b in zip(jax.tree.leaves(v_plain), jax.tree.leaves(v_folded)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    rng = np.random.default_rng(0)
+    frozen = jax.tree.map(lambda v: jnp.asarray(rng.uniform(0.5, 1.5, v.shape), jnp.float32), v_plain['frozen_bn'])
+    variables = {'params': v_plain['params'], 'frozen_bn': frozen}
+
+    def loss(net, params):
+        return jnp.mean(jnp.square(net.apply({'params': params, 'frozen_bn': frozen}, x)))
+
+    with jax.default_matmul_precision('float32'):
+        y_plain, y_folded = plain.apply(variables, x), folded.apply(variables, x)
+        g_plain = jax.grad(lambda p: loss(plain, p))(variables['params'])
+        g_folded = jax.grad(lambda p: loss(folded, p))(variables['params'])
+    scale = float(jnp.max(jnp.abs(y_plain)))
+    np.testing.assert_allclose(np.asarray(y_folded), np.asarray(y_plain), atol=1e-5 * scale)
+    for a, b in zip(jax.tree.leaves(g_plain), jax.tree.leaves(g_folded)):
+        np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-3, atol=1e-4 * float(jnp.max(jnp.abs(a))))
+    cal_plain = calibrate_frozen_bn(plain.apply, v_plain, x)['frozen_bn']
+    cal_folded = calibrate_frozen_bn(folded.apply, v_folded, x)['frozen_bn']
+    for a, b in zip(jax.tree.leaves(cal_plain), jax.tree.leaves(cal_folded)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))

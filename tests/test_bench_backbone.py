@@ -29,12 +29,15 @@ def test_flops_are_three_passes_of_every_conv_but_the_stems_input_grad():
   want = 3 * sum(fwd) - fwd[0]
   _, _, flops = bench_backbone.jax_backbone_pass(n, h, w, 'float32')
   assert flops == pytest.approx(want, rel=1e-6)
+  _, _, folded = bench_backbone.jax_backbone_pass(n, h, w, 'float32', fold_bn=True)
+  assert folded == pytest.approx(want, rel=1e-6)  # folding moves no convolution FLOPs
 
 
 def test_cli_rows_and_bad_flags(capsys):
   rows = bench_backbone.main(['--batches=1', '--dtypes=bfloat16', '--height=32', '--width=32',
-                              '--steps=1', '--torch=off', '--peak_tflops=1'])
+                              '--steps=1', '--torch=off', '--peak_tflops=1', '--fold_bn'])
   out = capsys.readouterr().out
+  assert 'frozen BN folded' in out
   assert 'torchvision reference skipped: switched off' in out
   assert [(r['impl'], r['dtype'], r['batch']) for r in rows] == [('act_jax', 'bfloat16', 1)]
   assert rows[0]['step_s'] > 0 and rows[0]['flops'] > 0

@@ -51,8 +51,9 @@ def test_device_counts_and_scaling_efficiency():
 def test_profile_writes_a_trace_per_row(tmp_path, capsys):
   from experiments import profile_trace
   bench_train.main(['--config=tiny', '--batches=2', '--dtypes=float32', '--steps=1', '--parts=model',
-                    f'--profile={tmp_path}', '--profile_steps=1'])
+                    f'--profile={tmp_path}', '--profile_steps=1', '--fold_bn'])
   out = capsys.readouterr().out
+  assert 'frozen BN folded' in out
   row = tmp_path / 'float32_b2_default'
   assert profile_trace.find_trace(str(row)).endswith('.trace.json.gz')
   # the CPU trace has no device timeline: the bench says so instead of printing an empty table

@@ -101,3 +101,12 @@ def test_incompatible_config_clear_error(tmp_path, trained):
   ck.close()
   with pytest.raises(ValueError, match='no checkpoints'):
     ckpt_lib.load_checkpoint(str(tmp_path / 'nothing'))
+
+
+def test_fold_frozen_bn_does_not_block_a_resume():
+  """model.fold_frozen_bn changes how, not what: checkpoints resume across it, and older ones lack it."""
+  saved = {'model': {'hidden_dim': 32}, 'data': {'image_height': 8}}
+  assert ckpt_lib.config_differences(saved, {'model': {'hidden_dim': 32, 'fold_frozen_bn': True},
+                                             'data': {'image_height': 8}}) == []
+  assert ckpt_lib.config_differences(saved, {'model': {'hidden_dim': 16, 'fold_frozen_bn': False},
+                                             'data': {'image_height': 8}}) == ['model.hidden_dim: 32 -> 16']

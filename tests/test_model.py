@@ -341,3 +341,19 @@ def test_gradients_reach_every_parameter(tiny):
             assert np.abs(g[:2 * d]).max() == 0.0 and np.abs(g[2 * d:]).max() > 0, name
         else:
             assert np.abs(g).max() > 0, f'no gradient reaches {name}'
+
+
+def test_folded_frozen_bn_gives_the_same_predictions(tiny):
+    """config.fold_frozen_bn computes the same function with the same variables (float32 arithmetic)."""
+    cfg, variables = tiny
+    rng = np.random.default_rng(5)
+    # non-trivial frozen statistics, as ImageNet weights or calibration would give
+    stats = jax.tree.map(lambda v: jnp.asarray(rng.uniform(0.5, 1.5, v.shape), jnp.float32), variables['frozen_bn'])
+    variables = {**variables, 'frozen_bn': stats}
+    folded_cfg = tiny_config(fold_frozen_bn=True)
+    qpos, images, actions, is_pad = _inputs(2, 1)
+    with jax.default_matmul_precision('float32'):
+        ref = ACT(cfg).apply(variables, qpos, images, actions, is_pad, train=False, rngs={'latent': KEY(3)})
+        got = ACT(folded_cfg).apply(variables, qpos, images, actions, is_pad, train=False, rngs={'latent': KEY(3)})
+    for x, y in zip(jax.tree_util.tree_leaves(ref), jax.tree_util.tree_leaves(got)):
+        np.testing.assert_allclose(np.asarray(x), np.asarray(y), atol=1e-4, rtol=1e-4)
