@@ -242,6 +242,17 @@ def make_steps(net: SceneStateNet, tx: optax.GradientTransformation, render_fn: 
   return jax.jit(train_step, donate_argnums=0), jax.jit(eval_step)
 
 
+def check_config(cfg: ml_collections.ConfigDict) -> None:
+  """Raises ValueError for settings pretraining cannot run with."""
+  if cfg.steps <= 0 or cfg.batch_size <= 0:
+    raise ValueError(f'pretraining needs steps > 0 and batch_size > 0, got {cfg.steps} and {cfg.batch_size}.')
+  if not 0.0 <= cfg.move_prob <= 1.0:
+    raise ValueError(f'pretrain move_prob must be in [0, 1], got {cfg.move_prob}.')
+  for key in ('eval_every', 'log_every', 'eval_batches', 'num_keypoints'):
+    if cfg[key] <= 0:
+      raise ValueError(f'pretrain {key} must be positive, got {cfg[key]}.')
+
+
 def pretrain_backbone(act_config: ml_collections.ConfigDict, cfg: ml_collections.ConfigDict,
                       loaded: data_lib.LoadedData, render_fn: Callable, *,
                       log: Callable[[dict], None] | None = None) -> tuple[dict, list[dict]]:
@@ -251,10 +262,7 @@ def pretrain_backbone(act_config: ml_collections.ConfigDict, cfg: ml_collections
   held-out metrics from its validation split). The backbone variables are
   {'params': ..., 'frozen_bn': ...} for :func:`act_jax.convert.export_resnet18`.
   """
-  if cfg.steps <= 0 or cfg.batch_size <= 0:
-    raise ValueError(f'pretraining needs steps > 0 and batch_size > 0, got {cfg.steps} and {cfg.batch_size}.')
-  if not 0.0 <= cfg.move_prob <= 1.0:
-    raise ValueError(f'move_prob must be in [0, 1], got {cfg.move_prob}.')
+  check_config(cfg)
   task = loaded.task
   train_sampler = make_frame_sampler(loaded.train, task, cfg.move_prob)
   val_sampler = make_frame_sampler(loaded.val, task, cfg.move_prob)

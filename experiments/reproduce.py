@@ -56,6 +56,9 @@ def define_flags() -> None:
   flags.DEFINE_integer('seed', 0, 'demo seed (episode i: fold_in(PRNGKey(seed), i))')
   flags.DEFINE_integer('pretrain_steps', 0, 'steps of sim-supervised backbone pretraining before '
                        'training (0: off, the paper\'s random init here; see experiments.pretrain_backbone)')
+  from act_jax import pretrain  # pylint: disable=import-outside-toplevel
+  config_flags.DEFINE_config_dict('pretrain', pretrain.default_config(), 'pretraining settings '
+                                  '(act_jax/pretrain.py) for --pretrain_steps; its steps field is ignored')
   flags.DEFINE_integer('max_train_steps', None, 'train at most this many steps per call')
   flags.DEFINE_float('time_limit_s', None, 'stop training after about this many seconds of '
                      'this call (counted from its start), saving a checkpoint')
@@ -125,7 +128,8 @@ def run_pretrain(config, dataset_dir: str, out: str, steps: int, pretrain_config
   from act_jax import pretrain  # pylint: disable=import-outside-toplevel
   from experiments import pretrain_backbone  # pylint: disable=import-outside-toplevel
   cfg = (pretrain_config or pretrain.default_config()).copy_and_resolve_references()
-  cfg.steps = steps
+  with cfg.unlocked():
+    cfg.steps = steps
   return pretrain_backbone.run(config, cfg, dataset_dir, out,
                                log=lambda line: print(f'[pretrain] {line}', flush=True))
 
@@ -272,6 +276,12 @@ def reproduce(config, task: str, workdir: str, *, stages=STAGES, dataset: str | 
   if pretrain_steps and config.get('backbone_weights', ''):
     raise ValueError('--pretrain_steps and --config.backbone_weights both choose the starting backbone; '
                      'pass one of them.')
+  if pretrain_steps:
+    from act_jax import pretrain  # pylint: disable=import-outside-toplevel
+    pretrain_config = (pretrain_config or pretrain.default_config()).copy_and_resolve_references()
+    with pretrain_config.unlocked():
+      pretrain_config.steps = pretrain_steps
+    pretrain.check_config(pretrain_config)
   t_call = time.time()
   os.makedirs(workdir, exist_ok=True)
   log = StageLog(workdir)
@@ -361,7 +371,7 @@ def main(argv) -> None:
       eval_envs=f.eval_envs, eval_modes=tuple(f.eval_modes), eval_seed=f.eval_seed,
       eval_group_size=f.eval_group_size, eval_episode_len=f.eval_episode_len,
       num_videos=f.num_videos, video_size=f.video_size, progress=f.progress, ensemble_m=f.ensemble_m,
-      pretrain_steps=f.pretrain_steps),
+      pretrain_steps=f.pretrain_steps, pretrain_config=f.pretrain),
       compilation_cache=f.compilation_cache)
 
 

@@ -138,6 +138,10 @@ def test_bad_settings_are_refused():
   cfg.move_prob = 1.5
   with pytest.raises(ValueError, match='move_prob'):
     pretrain.pretrain_backbone(None, cfg, None, None)
+  cfg.move_prob, cfg.eval_every = 0.5, 0
+  with pytest.raises(ValueError, match='eval_every'):
+    pretrain.check_config(cfg)
+  cfg.eval_every = 250
   cfg.move_prob, cfg.steps = 0.5, 0
   with pytest.raises(ValueError, match='steps'):
     pretrain.pretrain_backbone(None, cfg, None, None)

@@ -114,6 +114,11 @@ def test_bad_input_is_a_clear_error(tmp_path):
   r = subprocess.run([sys.executable, '-m', 'experiments.reproduce', '--stages=fly',
                       f'--workdir={tmp_path}/w'], cwd=ROOT, capture_output=True, text=True, timeout=300)
   assert r.returncode == 2 and 'unknown stage' in r.stderr
+  # the pretraining settings are flags of the pipeline too, checked before any stage runs
+  r = subprocess.run([sys.executable, '-m', 'experiments.reproduce', '--pretrain_steps=5',
+                      '--pretrain.move_prob=1.5', f'--workdir={tmp_path}/w'], cwd=ROOT, capture_output=True,
+                     text=True, timeout=300)
+  assert r.returncode == 2 and 'move_prob must be in [0, 1]' in r.stderr, r.stderr[-2000:]
 
 
 @pytest.mark.slow
