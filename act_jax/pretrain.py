@@ -68,7 +68,7 @@ def default_config() -> ml_collections.ConfigDict:
 def object_ranges(task: str) -> tuple[np.ndarray, np.ndarray]:
   """(lo, hi), each (n_obj, 3): the task's start ranges, in the order of the objects' free joints."""
   from envs_mjx import constants as c  # pylint: disable=import-outside-toplevel
-  ranges = {'transfer_cube': (c.CUBE_RANGE,), 'insertion': (c.PEG_RANGE, c.SOCKET_RANGE)}[c.check_task(task)]
+  ranges = c.OBJECT_START_RANGES[c.check_task(task)]
   lo = np.stack([np.asarray(r[0], np.float32) for r in ranges])
   hi = np.stack([np.asarray(r[1], np.float32) for r in ranges])
   return lo, hi

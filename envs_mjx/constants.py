@@ -40,6 +40,8 @@ CAMERA_NAMES = ("top", "angle", "left_wrist", "right_wrist", "front_close", "lef
 CUBE_RANGE = (np.array([0.0, 0.4, 0.05]), np.array([0.2, 0.6, 0.05]))
 PEG_RANGE = (np.array([0.1, 0.4, 0.05]), np.array([0.2, 0.6, 0.05]))
 SOCKET_RANGE = (np.array([-0.2, 0.4, 0.05]), np.array([-0.1, 0.6, 0.05]))
+# Each task's objects' start ranges, in the order of their free joints in qpos.
+OBJECT_START_RANGES = {"transfer_cube": (CUBE_RANGE,), "insertion": (PEG_RANGE, SOCKET_RANGE)}
 
 # Initial mocap (tool) poses of the end-effector scene: xyz, identity orientation.
 INIT_MOCAP_LEFT = np.array([-0.31718881, 0.5, 0.29525084])

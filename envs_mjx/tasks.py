@@ -139,7 +139,7 @@ def strict_success(task: str, strict_flags: jax.Array) -> jax.Array:
 
 def sample_object_poses(task: str, rng: jax.Array) -> jax.Array:
   """Initial object poses (n_obj, 7: xyz + wxyz quaternion) from the original's start distributions."""
-  ranges = {"transfer_cube": (c.CUBE_RANGE,), "insertion": (c.PEG_RANGE, c.SOCKET_RANGE)}[c.check_task(task)]
+  ranges = c.OBJECT_START_RANGES[c.check_task(task)]
   keys = jax.random.split(rng, len(ranges))
   poses = []
   for k, (lo, hi) in zip(keys, ranges):

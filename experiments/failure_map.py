@@ -138,8 +138,7 @@ def run(results_path: str, dataset_dir: str, out_dir: str | None = None,
   if train_ids is not None:  # distances to the demos the policy was trained on, not the validation ones
     demo = demo[np.asarray(train_ids)]
   ev = eval_object_xy(task, int(res['seed']), env_ids)
-  ranges = {'transfer_cube': [constants.CUBE_RANGE],
-            'insertion': [constants.PEG_RANGE, constants.SOCKET_RANGE]}[task]
+  ranges = list(constants.OBJECT_START_RANGES[task])
   summary = analyse(ev, max_reward, demo, start_range=ranges)
   summary.update(task=task, mode=res.get('mode'), seed=res['seed'], demos=len(demo),
                  demos_are='training split' if train_ids is not None else 'all episodes of the dataset')

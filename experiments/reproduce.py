@@ -123,14 +123,10 @@ def run_collect(task: str, out: str, num_episodes: int, num_envs: int, seed: int
   return collect.run(task, num_envs, num_episodes, out, seed=seed)
 
 
-def run_pretrain(config, dataset_dir: str, out: str, steps: int, pretrain_config=None) -> dict | None:
+def run_pretrain(config, dataset_dir: str, out: str, pretrain_config) -> dict | None:
   """Pretrains the backbone into `out` unless it exists; returns the pretraining summary (None if kept)."""
-  from act_jax import pretrain  # pylint: disable=import-outside-toplevel
   from experiments import pretrain_backbone  # pylint: disable=import-outside-toplevel
-  cfg = (pretrain_config or pretrain.default_config()).copy_and_resolve_references()
-  with cfg.unlocked():
-    cfg.steps = steps
-  return pretrain_backbone.run(config, cfg, dataset_dir, out,
+  return pretrain_backbone.run(config, pretrain_config, dataset_dir, out,
                                log=lambda line: print(f'[pretrain] {line}', flush=True))
 
 
@@ -300,7 +296,7 @@ def reproduce(config, task: str, workdir: str, *, stages=STAGES, dataset: str | 
   backbone_file = os.path.join(workdir, 'backbone.npz')
   if pretrain_steps and 'pretrain' in stages:
     t0 = time.time()
-    result = run_pretrain(config, data_dir, backbone_file, pretrain_steps, pretrain_config)
+    result = run_pretrain(config, data_dir, backbone_file, pretrain_config)
     if result is not None:
       log.record('pretrain', 'done', time.time() - t0, device=device, steps=pretrain_steps,
                  object_err_cm=result['val_at_end']['object_err_cm'])
