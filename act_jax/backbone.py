@@ -29,6 +29,8 @@ CALIBRATE_COLLECTION = 'calibrate_frozen_bn'
 # (width, stride of the first block) for layer1..layer4; two BasicBlocks per stage in ResNet-18.
 RESNET18_STAGES = ((64, 1), (128, 2), (256, 2), (512, 2))
 BLOCKS_PER_STAGE = 2
+# ResNet18.maxpool_impl choices (see max_pool_3x3_s2)
+MAXPOOL_IMPLS = ('reduce_window', 'strided_max')
 
 # torchvision's init for ResNet convolutions: kaiming_normal_(mode='fan_out', nonlinearity='relu').
 _conv_init = nn.initializers.variance_scaling(2.0, 'fan_out', 'normal')
@@ -83,22 +85,89 @@ class _ConvKernel(nn.Module):
 
 
 def _conv_bn(x: jnp.ndarray, features: int, kernel: int, stride: int, conv_name: str, bn_name: str,
-             dtype: Any, fold: bool, calibrating: bool) -> jnp.ndarray:
+             dtype: Any, fold: bool, calibrating: bool, space_to_depth: bool = False) -> jnp.ndarray:
     """Convolution then frozen batch norm, inside a compact ``__call__`` (variables named as in torchvision).
 
     fold=True scales the kernel's output channels by the BN multiplier and adds the BN shift as a bias:
     the same function in exact arithmetic, but one convolution + bias for XLA/cuDNN instead of a
     convolution and a separate multiply-add pass over the activations, forward and backward.
     Calibration passes (which need the convolution's raw statistics) never fold.
+    space_to_depth=True (stride 2 only) computes the same convolution as :func:`_s2d_conv`; the
+    kernel variable is the same either way.
     """
-    if not fold or calibrating:
+    if not space_to_depth and (not fold or calibrating):
         return FrozenBatchNorm(dtype, name=bn_name)(_conv(features, kernel, stride, conv_name, dtype)(x))
     w = _ConvKernel((kernel, kernel, x.shape[-1], features), name=conv_name)()  # (k, k, C_in, C_out) float32
-    mult, add = FrozenBatchNorm(dtype, name=bn_name)(None, channels=features)  # (C_out,) each
+    bn = FrozenBatchNorm(dtype, name=bn_name)
     pad = kernel // 2
-    y = jax.lax.conv_general_dilated(x.astype(dtype), (w * mult).astype(dtype), (stride, stride),
-                                     ((pad, pad), (pad, pad)), dimension_numbers=('NHWC', 'HWIO', 'NHWC'))
-    return y + add.astype(dtype)
+
+    def conv(w_eff: jnp.ndarray) -> jnp.ndarray:
+        if space_to_depth:
+            return _s2d_conv(x.astype(dtype), w_eff.astype(dtype), stride, pad)
+        return jax.lax.conv_general_dilated(x.astype(dtype), w_eff.astype(dtype), (stride, stride),
+                                            ((pad, pad), (pad, pad)), dimension_numbers=('NHWC', 'HWIO', 'NHWC'))
+
+    if not fold or calibrating:
+        return bn(conv(w))
+    mult, add = bn(None, channels=features)  # (C_out,) each
+    return conv(w * mult) + add.astype(dtype)
+
+
+def _s2d_conv(x: jnp.ndarray, w: jnp.ndarray, stride: int, pad: int) -> jnp.ndarray:
+    """A stride-2 convolution with symmetric zero padding ``pad``, computed as a space-to-depth 2x2 of
+    the padded input followed by a stride-1 VALID convolution (the same function).
+
+    With the k x k kernel zero-padded to an even size 2t (t = ceil(k/2)), output row i is
+    sum_{u<2t} xpad[2i+u] w[u]; writing u = 2a+b (a < t, b < 2) makes it sum_a s[i+a, b] w[2a+b], a t-tap
+    stride-1 convolution over s = xpad reshaped to (H/2, 2, ...), with the b's moved into the channels;
+    likewise for columns. For a 3-channel stem this trades a 7x7 conv on 3 channels (poor for tensor
+    cores) for a 4x4 conv on 12. Works for any H, W: the bottom/right padding is whatever makes the
+    padded size even and long enough (the extra rows/columns are zeros met only by zero kernel taps
+    or by no output), so odd sizes need no fallback.
+    """
+    if stride != 2:
+        raise ValueError(f'_s2d_conv is a stride-2 convolution, got stride {stride}.')
+    n, h, wd, c = x.shape
+    k = w.shape[0]
+    t = (k + 1) // 2
+    ho, wo = (h + 2 * pad - k) // 2 + 1, (wd + 2 * pad - k) // 2 + 1
+    hp, wp = 2 * (ho + t - 1), 2 * (wo + t - 1)  # padded sizes the t-tap stride-1 conv needs
+    # Lower-right padding is at least `pad` whenever the original conv reads there; cropping instead
+    # of padding is never needed for the stem's sizes, but handle it for generality.
+    xp = jnp.pad(x, ((0, 0), (pad, max(hp - h - pad, 0)), (pad, max(wp - wd - pad, 0)), (0, 0)))[:, :hp, :wp]
+    s = xp.reshape(n, hp // 2, 2, wp // 2, 2, c).transpose(0, 1, 3, 2, 4, 5).reshape(n, hp // 2, wp // 2, 4 * c)
+    w2 = jnp.pad(w, ((0, 2 * t - k), (0, 2 * t - k), (0, 0), (0, 0)))  # (2t, 2t, C, O)
+    o = w.shape[-1]
+    # (2a+b_h, 2a'+b_w, C, O) -> (a, a', (b_h, b_w, C), O): the same channel order as s above
+    w2 = w2.reshape(t, 2, t, 2, c, o).transpose(0, 2, 1, 3, 4, 5).reshape(t, t, 4 * c, o)
+    return jax.lax.conv_general_dilated(s, w2, (1, 1), 'VALID', dimension_numbers=('NHWC', 'HWIO', 'NHWC'))
+
+
+def max_pool_3x3_s2(x: jnp.ndarray, impl: str = 'reduce_window') -> jnp.ndarray:
+    """The stem's 3x3, stride-2, pad-1 max pool (NHWC), as ``nn.max_pool`` ('reduce_window') or as
+    ``jnp.maximum`` over the 9 strided slices of the -inf padded input ('strided_max').
+
+    Both give exactly the same values. Their gradients differ only where a window's maximum is tied:
+    reduce_window's select-and-scatter sends the whole gradient to one of the tied entries, jnp.maximum
+    splits it between them (both are valid subgradients, with the same sum). In the stem the pool follows
+    a ReLU, so ties at 0 get zero gradient through the ReLU either way; ties between equal positive
+    values (more likely in bfloat16) are split. 'strided_max' differentiates to elementwise selects,
+    which XLA fuses, instead of a select-and-scatter kernel.
+    """
+    if impl == 'reduce_window':
+        return nn.max_pool(x, (3, 3), strides=(2, 2), padding=((1, 1), (1, 1)))
+    if impl != 'strided_max':
+        raise ValueError(f"maxpool_impl must be one of {MAXPOOL_IMPLS}, got {impl!r}.")
+    n, h, w, c = x.shape
+    ho, wo = (h - 1) // 2 + 1, (w - 1) // 2 + 1
+    xp = jnp.pad(x, ((0, 0), (1, 1), (1, 1), (0, 0)), constant_values=-jnp.inf)
+    out = None
+    for dy in range(3):
+        for dx in range(3):
+            sl = jax.lax.slice(xp, (0, dy, dx, 0), (n, dy + 2 * (ho - 1) + 1, dx + 2 * (wo - 1) + 1, c),
+                               (1, 2, 2, 1))
+            out = sl if out is None else jnp.maximum(out, sl)
+    return out
 
 
 def _conv(features: int, kernel: int, stride: int, name: str, dtype: Any) -> nn.Conv:
@@ -136,11 +205,17 @@ class ResNet18(nn.Module):
       dtype: compute dtype; parameters and frozen statistics stay float32.
       fold_bn: fold each frozen BN into its convolution (same variables, same function; fewer passes
         over the activations on GPU). Off by default.
+      stem_space_to_depth: compute the 7x7 stride-2 stem conv as a space-to-depth 2x2 and a 4x4 conv
+        on 12 channels (:func:`_s2d_conv`; same kernel variable, same function, any H and W). Off by
+        default. Composes with fold_bn and with calibration passes.
+      maxpool_impl: the stem max pool's implementation, see :func:`max_pool_3x3_s2` (same values).
     """
 
     stages: int = 4
     dtype: Any = jnp.float32
     fold_bn: bool = False
+    stem_space_to_depth: bool = False
+    maxpool_impl: str = 'reduce_window'
 
     @nn.compact
     def __call__(self, x: jnp.ndarray, *, return_stages: bool = False) -> Any:
@@ -153,8 +228,8 @@ class ResNet18(nn.Module):
         outs = {}
         x = x.astype(self.dtype)
         x = nn.relu(_conv_bn(x, 64, 7, 2, 'conv1', 'bn1', self.dtype, self.fold_bn,
-                             self.is_mutable_collection(CALIBRATE_COLLECTION)))
-        x = nn.max_pool(x, (3, 3), strides=(2, 2), padding=((1, 1), (1, 1)))  # (N, H/4, W/4, 64)
+                             self.is_mutable_collection(CALIBRATE_COLLECTION), self.stem_space_to_depth))
+        x = max_pool_3x3_s2(x, self.maxpool_impl)  # (N, H/4, W/4, 64)
         outs['stem'] = x
         for s, (width, stride) in enumerate(RESNET18_STAGES[:self.stages], start=1):
             for b in range(BLOCKS_PER_STAGE):

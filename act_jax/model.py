@@ -32,7 +32,7 @@ import jax.numpy as jnp
 import ml_collections
 import numpy as np
 
-from act_jax.backbone import FROZEN_BN_COLLECTION, ResNet18
+from act_jax.backbone import FROZEN_BN_COLLECTION, MAXPOOL_IMPLS, ResNet18
 from act_jax.transformer import (TransformerDecoder, TransformerEncoder, normal_embedding,
                                  sine_position_embedding_2d, sinusoid_table, torch_dense, torch_linear_bias,
                                  torch_linear_kernel)
@@ -77,6 +77,11 @@ def default_config() -> ml_collections.ConfigDict:
     # Fold each frozen batch norm into its convolution (the same function; fewer passes over the
     # activations on GPU, see BUILD_NOTES issue 4). Changes no parameter, so checkpoints move freely.
     c.fold_frozen_bn = False
+    # The stem's 7x7 stride-2 conv as a space-to-depth 2x2 and a 4x4 conv on 12 channels, and its max
+    # pool's implementation ('reduce_window' | 'strided_max'): see act_jax.backbone.ResNet18. The same
+    # function and the same parameters either way (off / 'reduce_window' by default).
+    c.stem_space_to_depth = False
+    c.maxpool_impl = 'reduce_window'
     c.kl_weight = 10.0
     return c
 
@@ -104,6 +109,8 @@ def validate_config(config: ml_collections.ConfigDict) -> None:
                          f'got {config.matmul_precision!r}.')
     if config.dtype not in _DTYPES:
         raise ValueError(f'config.dtype must be one of {sorted(_DTYPES)}, got {config.dtype!r}.')
+    if config.get('maxpool_impl', 'reduce_window') not in MAXPOOL_IMPLS:
+        raise ValueError(f'config.maxpool_impl must be one of {MAXPOOL_IMPLS}, got {config.maxpool_impl!r}.')
 
 
 class ACT(nn.Module):
@@ -180,7 +187,8 @@ class ACT(nn.Module):
         x = (x - jnp.asarray(IMAGENET_MEAN)) / jnp.asarray(IMAGENET_STD)
         x = x.reshape((bsz * n_cam, height, width, 3))  # (B*N, H, W, 3)
         feat = ResNet18(dtype=dtype, fold_bn=bool(cfg.get('fold_frozen_bn', False)),
-                        name='backbone')(x)  # (B*N, h, w, 512)
+                        stem_space_to_depth=bool(cfg.get('stem_space_to_depth', False)),
+                        maxpool_impl=cfg.get('maxpool_impl', 'reduce_window'), name='backbone')(x)  # (B*N, h, w, 512)
         feat = nn.Conv(d, (1, 1), kernel_init=torch_linear_kernel, bias_init=torch_linear_bias(BACKBONE_CHANNELS),
                        dtype=dtype, param_dtype=jnp.float32, name='input_proj')(feat)  # (B*N, h, w, D)
         fh, fw = feat.shape[1], feat.shape[2]

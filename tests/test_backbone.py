@@ -3,6 +3,7 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from act_jax import backbone
 from act_jax.backbone import FROZEN_BN_EPS, FrozenBatchNorm, ResNet18, calibrate_frozen_bn
@@ -96,3 +97,75 @@ def test_folded_batch_norm_same_variables_outputs_gradients_and_calibration():
     cal_folded = calibrate_frozen_bn(folded.apply, v_folded, x)['frozen_bn']
     for a, b in zip(jax.tree.leaves(cal_plain), jax.tree.leaves(cal_folded)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_space_to_depth_conv_matches_strided_conv_values_and_gradients():
+    """_s2d_conv is the 7x7 stride-2 pad-3 convolution (even and odd sizes), values and gradients."""
+    rng = np.random.default_rng(0)
+    w = jnp.asarray(rng.normal(size=(7, 7, 3, 8)), jnp.float32)
+
+    def plain(x, w):
+        return jax.lax.conv_general_dilated(x, w, (2, 2), ((3, 3), (3, 3)),
+                                            dimension_numbers=('NHWC', 'HWIO', 'NHWC'))
+
+    for shape in ((2, 32, 48, 3), (1, 15, 22, 3)):
+        x = jnp.asarray(rng.normal(size=shape), jnp.float32)
+        with jax.default_matmul_precision('float32'):
+            ref, got = plain(x, w), backbone._s2d_conv(x, w, 2, 3)  # pylint: disable=protected-access
+            g_ref = jax.grad(lambda w: jnp.sum(jnp.sin(plain(x, w))))(w)
+            g_got = jax.grad(lambda w: jnp.sum(jnp.sin(backbone._s2d_conv(x, w, 2, 3))))(w)  # pylint: disable=protected-access
+        assert got.shape == ref.shape
+        scale = float(jnp.max(jnp.abs(ref)))
+        np.testing.assert_allclose(np.asarray(got), np.asarray(ref), atol=1e-5 * scale)
+        np.testing.assert_allclose(np.asarray(g_got), np.asarray(g_ref), atol=1e-5 * float(jnp.max(jnp.abs(g_ref))))
+
+
+def test_resnet_stem_options_same_variables_outputs_and_gradients():
+    """stem_space_to_depth and maxpool_impl='strided_max' (alone, with fold_bn, in calibration): the
+    same variables, outputs and kernel gradients as the default network."""
+    x = jax.random.normal(jax.random.PRNGKey(0), (2, 32, 48, 3))
+    plain = ResNet18(stages=2)
+    v = plain.init(jax.random.PRNGKey(1), x)
+    rng = np.random.default_rng(0)
+    frozen = jax.tree.map(lambda a: jnp.asarray(rng.uniform(0.5, 1.5, a.shape), jnp.float32), v['frozen_bn'])
+    variables = {'params': v['params'], 'frozen_bn': frozen}
+
+    def run(net):
+        loss = lambda p: jnp.mean(jnp.square(net.apply({'params': p, 'frozen_bn': frozen}, x)))
+        with jax.default_matmul_precision('float32'):
+            return net.apply(variables, x), jax.grad(loss)(variables['params'])
+
+    y_ref, g_ref = run(plain)
+    scale = float(jnp.max(jnp.abs(y_ref)))
+    for kw in ({'stem_space_to_depth': True}, {'maxpool_impl': 'strided_max'},
+               {'stem_space_to_depth': True, 'maxpool_impl': 'strided_max', 'fold_bn': True}):
+        net = ResNet18(stages=2, **kw)
+        v_net = net.init(jax.random.PRNGKey(1), x)
+        assert jax.tree.structure(v_net) == jax.tree.structure(v)
+        for a, b in zip(jax.tree.leaves(v), jax.tree.leaves(v_net)):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+        y, g = run(net)
+        np.testing.assert_allclose(np.asarray(y), np.asarray(y_ref), atol=1e-5 * scale, err_msg=str(kw))
+        for a, b in zip(jax.tree.leaves(g_ref), jax.tree.leaves(g)):
+            np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-3,
+                                       atol=1e-4 * float(jnp.max(jnp.abs(a))), err_msg=str(kw))
+        cal_ref = calibrate_frozen_bn(plain.apply, v, x)['frozen_bn']
+        cal = calibrate_frozen_bn(net.apply, v_net, x)['frozen_bn']
+        for a, b in zip(jax.tree.leaves(cal_ref), jax.tree.leaves(cal)):
+            np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-4, atol=1e-5, err_msg=str(kw))
+
+
+def test_strided_max_pool_values_and_gradients():
+    """'strided_max': exactly nn.max_pool's values; the same gradient without ties (random floats) and
+    through a ReLU whose zeros tie in many windows."""
+    x = jax.random.normal(jax.random.PRNGKey(0), (2, 15, 22, 4))
+    pool = backbone.max_pool_3x3_s2
+    for inp in (x, jax.nn.relu(x)):
+        np.testing.assert_array_equal(np.asarray(pool(inp, 'strided_max')), np.asarray(pool(inp)))
+    ct = jax.random.normal(jax.random.PRNGKey(1), pool(x).shape)
+    for f in (lambda v, impl: pool(v, impl), lambda v, impl: pool(jax.nn.relu(v), impl)):
+        g_ref = jax.grad(lambda v: jnp.sum(f(v, 'reduce_window') * ct))(x)
+        g = jax.grad(lambda v: jnp.sum(f(v, 'strided_max') * ct))(x)
+        np.testing.assert_array_equal(np.asarray(g), np.asarray(g_ref))
+    with pytest.raises(ValueError, match='strided_max'):
+        pool(x, 'avg')

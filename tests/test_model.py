@@ -244,6 +244,8 @@ def test_bad_inputs_raise(tiny):
         init_params(tiny_config(nheads=5), KEY(0), (H, W))
     with pytest.raises(ValueError, match='dtype'):
         init_params(tiny_config(dtype='float16'), KEY(0), (H, W))
+    with pytest.raises(ValueError, match='maxpool_impl must be one of'):
+        init_params(tiny_config(maxpool_impl='avg'), KEY(0), (H, W))
 
 
 def test_position_encodings_match_their_formulas():
@@ -343,14 +345,19 @@ def test_gradients_reach_every_parameter(tiny):
             assert np.abs(g).max() > 0, f'no gradient reaches {name}'
 
 
-def test_folded_frozen_bn_gives_the_same_predictions(tiny):
-    """config.fold_frozen_bn computes the same function with the same variables (float32 arithmetic)."""
+@pytest.mark.parametrize('options', [
+    {'fold_frozen_bn': True},
+    {'fold_frozen_bn': True, 'stem_space_to_depth': True, 'maxpool_impl': 'strided_max'},
+])
+def test_folded_frozen_bn_gives_the_same_predictions(tiny, options):
+    """config.fold_frozen_bn (alone, and with the stem options stem_space_to_depth and
+    maxpool_impl='strided_max') computes the same function with the same variables (float32 arithmetic)."""
     cfg, variables = tiny
     rng = np.random.default_rng(5)
     # non-trivial frozen statistics, as ImageNet weights or calibration would give
     stats = jax.tree.map(lambda v: jnp.asarray(rng.uniform(0.5, 1.5, v.shape), jnp.float32), variables['frozen_bn'])
     variables = {**variables, 'frozen_bn': stats}
-    folded_cfg = tiny_config(fold_frozen_bn=True)
+    folded_cfg = tiny_config(**options)
     qpos, images, actions, is_pad = _inputs(2, 1)
     with jax.default_matmul_precision('float32'):
         ref = ACT(cfg).apply(variables, qpos, images, actions, is_pad, train=False, rngs={'latent': KEY(3)})
