@@ -26,7 +26,9 @@ from act_jax import data as data_lib
 _COMPAT_KEYS = ('model', 'data.image_height', 'data.image_width')
 # Fields under those keys that change how the same parameters are computed with, not what they are:
 # a checkpoint resumes across them (and older checkpoints, written before the field, lack it).
-_COMPAT_IGNORED = ('model.fold_frozen_bn',)
+# (The top-level dropout_rng_impl is not under _COMPAT_KEYS, so it never blocks a resume: it changes
+# the dropout masks' stream from then on, not what the parameters mean.)
+_COMPAT_IGNORED = ('model.fold_frozen_bn', 'model.stem_space_to_depth', 'model.maxpool_impl')
 
 
 def _flatten(d: Mapping[str, Any], prefix: str = '') -> dict[str, Any]:

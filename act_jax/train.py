@@ -34,6 +34,8 @@ from act_jax import model as model_lib
 
 # rng stream tags (fold_in constants), fixed so that a resumed run replays the same stream
 _SAMPLE, _DROPOUT, _LATENT, _AUGMENT, _VAL, _CALIBRATE = 0, 1, 2, 3, 4, 5
+# config.dropout_rng_impl: the PRNG implementation of the dropout masks (see dropout_key).
+DROPOUT_RNG_IMPLS = ('threefry', 'rbg', 'unsafe_rbg')
 
 
 @flax.struct.dataclass
@@ -85,6 +87,26 @@ def backbone_train_from(config: ml_collections.ConfigDict) -> str:
     raise ValueError(f'config.backbone_train_from={value!r} is not one of {", ".join(BACKBONE_TRAIN_FROM)} '
                      "('stem' trains the whole backbone, as ACT does; 'layer2' is DETR's choice).")
   return value
+
+
+def dropout_rng_impl(config: ml_collections.ConfigDict) -> str:
+  """config.dropout_rng_impl, checked ('threefry' when the config predates the field)."""
+  impl = str(config.get('dropout_rng_impl', 'threefry'))
+  if impl not in DROPOUT_RNG_IMPLS:
+    raise ValueError(f'config.dropout_rng_impl={impl!r} is not one of {", ".join(DROPOUT_RNG_IMPLS)}.')
+  return impl
+
+
+def dropout_key(impl: str, key: jax.Array) -> jax.Array:
+  """The step's dropout key in PRNG implementation ``impl``, derived deterministically from the
+  (threefry) ``key``: 'threefry' returns it as it is; 'rbg' / 'unsafe_rbg' wrap threefry bits of it as
+  a typed key of that implementation, whose random bits come from XLA's RngBitGenerator (cheaper
+  than threefry's hashing for dropout-sized masks, but a different stream, and one JAX does not
+  promise to be identical across backends or shardings)."""
+  if impl == 'threefry':
+    return key
+  shape = jax.eval_shape(lambda: jax.random.key_data(jax.random.key(0, impl=impl))).shape
+  return jax.random.wrap_key_data(jax.random.bits(key, shape, jnp.uint32), impl=impl)
 
 
 def _backbone_stage(child: str) -> str | None:
@@ -280,6 +302,7 @@ def make_train_step(config: ml_collections.ConfigDict, *, loss_fn: Callable | No
   checkpoint replays exactly the same stream.
   """
   loss_fn = default_loss() if loss_fn is None else loss_fn
+  dropout_impl = dropout_rng_impl(config)
 
   def train_step(state: TrainState, data_or_batch, rng: jax.Array):
     step_rng = jax.random.fold_in(rng, state.step)
@@ -289,7 +312,7 @@ def make_train_step(config: ml_collections.ConfigDict, *, loss_fn: Callable | No
     images = prepare_images(batch, render_fn)  # (B, N, H, W, 3) uint8
 
     def loss_of(params):
-      rngs = {'dropout': jax.random.fold_in(step_rng, _DROPOUT),
+      rngs = {'dropout': dropout_key(dropout_impl, jax.random.fold_in(step_rng, _DROPOUT)),
               'latent': jax.random.fold_in(step_rng, _LATENT),
               'augment': jax.random.fold_in(step_rng, _AUGMENT)}
       return _forward_loss(config, state.apply_fn, loss_fn, state.variables(params), batch, images,

@@ -104,9 +104,11 @@ def test_incompatible_config_clear_error(tmp_path, trained):
 
 
 def test_fold_frozen_bn_does_not_block_a_resume():
-  """model.fold_frozen_bn changes how, not what: checkpoints resume across it, and older ones lack it."""
+  """model.fold_frozen_bn (and the stem options, and dropout_rng_impl) change how, not what:
+  checkpoints resume across them, and older ones lack them."""
   saved = {'model': {'hidden_dim': 32}, 'data': {'image_height': 8}}
-  assert ckpt_lib.config_differences(saved, {'model': {'hidden_dim': 32, 'fold_frozen_bn': True},
-                                             'data': {'image_height': 8}}) == []
+  assert ckpt_lib.config_differences(saved, {'model': {'hidden_dim': 32, 'fold_frozen_bn': True,
+                                                       'stem_space_to_depth': True, 'maxpool_impl': 'strided_max'},
+                                             'data': {'image_height': 8}, 'dropout_rng_impl': 'rbg'}) == []
   assert ckpt_lib.config_differences(saved, {'model': {'hidden_dim': 16, 'fold_frozen_bn': False},
                                              'data': {'image_height': 8}}) == ['model.hidden_dim: 32 -> 16']

@@ -133,6 +133,25 @@ def test_jit_equals_unjitted():
   assert int(s_jit.step) == 1 and int(s_eager.step) == 1
 
 
+def test_dropout_rng_impl_steps_are_deterministic_and_change_the_stream():
+  """config.dropout_rng_impl: each implementation trains; the same (state, batch, rng) gives the same
+  step (resume determinism); 'rbg' draws other masks than 'threefry'; unknown values are refused."""
+  config, arr, state = setup()
+  batch = jax.jit(lambda r: data_lib.sample_batch(arr, r, 0, 8, 5))(jax.random.PRNGKey(2))
+  batch = {k: batch[k] for k in ('qpos', 'actions', 'is_pad', 'images')}
+  rng = jax.random.PRNGKey(3)
+  losses = {}
+  for impl in train_lib.DROPOUT_RNG_IMPLS:
+    step = jax.jit(train_lib.make_train_step(tiny_config(dropout_rng_impl=impl), loss_fn=tiny_loss))
+    (s1, m1), (s2, m2) = step(state, batch, rng), step(state, batch, rng)
+    assert np.isfinite(float(m1['loss'])) and float(m1['loss']) == float(m2['loss']), impl
+    jax.tree.map(np.testing.assert_array_equal, s1.params, s2.params)
+    losses[impl] = float(m1['loss'])
+  assert losses['rbg'] != losses['threefry']
+  with pytest.raises(ValueError, match='threefry, rbg, unsafe_rbg'):
+    train_lib.make_train_step(tiny_config(dropout_rng_impl='philox'), loss_fn=tiny_loss)
+
+
 def test_overfits_single_batch_and_backbone_lr():
   config = tiny_config(lr_backbone=0.0, lr=1e-2)
   config.model.dropout = 0.0

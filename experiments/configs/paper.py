@@ -23,6 +23,10 @@ def training_config(model: ml_collections.ConfigDict) -> ml_collections.ConfigDi
   c.data.augmentation = 'none'  # 'none' | 'crop_resize' | 'brightness'
   c.data.geom_loop = 'vectorized'  # renderer loop order over geoms for in-graph rendering: 'vectorized' | 'unrolled' (same images)
   c.seed = 0
+  # PRNG implementation of the dropout masks: 'threefry' (JAX's default, the stream of earlier runs) |
+  # 'rbg' | 'unsafe_rbg' (XLA's RngBitGenerator: cheaper bits on GPU, another stream; see
+  # act_jax.train.dropout_key). Derived from the same per-step key, so resuming replays the same masks.
+  c.dropout_rng_impl = 'threefry'
   # torchvision ResNet-18 state dict to start the backbone from ('' = random init). The original uses
   # torchvision's ImageNet weights; nothing here downloads them: pass a file you have.
   c.backbone_weights = ''
