@@ -5,6 +5,8 @@
       [--rays_per_step=0,4194304]   (renderer block sizes to compare, one row each)
       [--geom_loop=vectorized,unrolled]   (renderer loop orders to compare, one row each)
       [--profile=DIR]   (trace each row's steps; prints device time by kernel and category)
+      [--set KEY=VALUE ...]   (config overrides for every row, e.g. --set model.maxpool_impl=strided_max)
+      [--variants='base;KEY=VALUE,KEY=VALUE;...']   (config variants to compare, one row group each)
 
 For every (dtype, batch) it times three jitted functions on the same synthetic state-only
 data (physics qpos of the task scene, rendered in-graph like a real run):
@@ -19,7 +21,14 @@ time / dense peak of the row's arithmetic: bf16 tensor cores for bfloat16, TF32 
 float32 (the paper config's `matmul_precision='tensorfloat32'`), plain fp32 for float32-full.
 Batches run in increasing order; the first that does not fit in memory ends the
 list for that dtype ("largest batch that fits" is the last one printed). Ratios are
-against the first (dtype, batch) of the run.
+against the first (variant, dtype, batch) of the run.
+
+--variants: ';'-separated variants, each 'base' (no change) or a ','-separated list of KEY=VALUE
+config overrides (applied on top of --config, --set and --fold_bn); every variant runs all rows,
+labelled v0, v1, ... (legend printed first) so that 'x base' compares them in one process, e.g.
+  --variants='base;model.fold_frozen_bn=True;model.fold_frozen_bn=True,model.stem_space_to_depth=True'
+VALUEs are Python literals where they parse as one (True, 3, 0.5, ('top',)), true/false as booleans,
+anything else a string; KEY must be an existing config field.
 """
 
 from __future__ import annotations
@@ -66,6 +75,51 @@ def load_config(name: str):
   mod = importlib.util.module_from_spec(spec)
   spec.loader.exec_module(mod)
   return mod.get_config()
+
+
+def parse_overrides(items) -> list[tuple[str, object]]:
+  """['model.x=True', ...] -> [('model.x', True), ...] (values as in the module docstring)."""
+  import ast  # pylint: disable=import-outside-toplevel
+  out = []
+  for item in items:
+    key, sep, text = item.partition('=')
+    if not sep or not key.strip():
+      raise ValueError(f'config override {item!r} is not KEY=VALUE.')
+    text = text.strip()
+    if text.lower() in ('true', 'false'):
+      value = text.lower() == 'true'
+    else:
+      try:
+        value = ast.literal_eval(text)
+      except (ValueError, SyntaxError):
+        value = text
+    out.append((key.strip(), value))
+  return out
+
+
+def apply_overrides(config, overrides) -> None:
+  """Sets each (dotted key, value) on `config` in place; unknown keys and ill-typed values raise
+  ValueError naming the key."""
+  for key, value in overrides:
+    *parents, leaf = key.split('.')
+    node = config
+    for name in parents:
+      node = node.get(name) if hasattr(node, 'get') else None
+    if node is None or not hasattr(node, 'keys') or leaf not in node.keys():
+      raise ValueError(f'unknown config key {key!r} (no such field in the config).')
+    try:
+      node[leaf] = value
+    except TypeError as e:
+      raise ValueError(f'config key {key!r} cannot take {value!r}: {e}') from e
+
+
+def parse_variants(spec: str) -> list[tuple[str, list[tuple[str, object]]]]:
+  """--variants -> [(label, overrides), ...]; '' -> one unlabelled base variant."""
+  parts = [v.strip() for v in spec.split(';') if v.strip()]
+  if not parts:
+    return [('base', [])]
+  return [(f'v{i}', [] if v == 'base' else parse_overrides(x for x in v.split(',') if x.strip()))
+          for i, v in enumerate(parts)]
 
 
 def _time(fn, args, steps: int) -> float:
@@ -220,12 +274,19 @@ def main(argv: list[str]) -> None:
                  help='comma-separated renderer loop orders over geoms (vectorized, unrolled), one row each')
   p.add_argument('--fold_bn', action='store_true',
                  help='fold the frozen batch norms into their convolutions (config.model.fold_frozen_bn)')
+  p.add_argument('--set', dest='overrides', action='append', default=[], metavar='KEY=VALUE',
+                 help='config override for every row (repeatable), e.g. --set model.stem_space_to_depth=True '
+                      '--set dropout_rng_impl=rbg')
+  p.add_argument('--variants', default='',
+                 help="';'-separated config variants, one row group each: 'base' or KEY=VALUE[,KEY=VALUE...] "
+                      '(see above)')
   p.add_argument('--steps', type=int, default=10, help='timed calls per function (median)')
   p.add_argument('--height', type=int, default=0, help='override image height')
   p.add_argument('--width', type=int, default=0, help='override image width')
   p.add_argument('--profile', default='',
                  help='folder: also trace --profile_steps back-to-back steps of each row with jax.profiler '
-                      'into FOLDER/<row>/ and print where the device time goes (experiments.profile_trace)')
+                      'into FOLDER/<row>/ (FOLDER/<variant>_<row>/ with --variants) and print where the '
+                      'device time goes (experiments.profile_trace)')
   p.add_argument('--profile_steps', type=int, default=3, help='steps traced per row with --profile')
   p.add_argument('--peak_tflops', type=float, default=0.0, help='peak FLOP/s for MFU on unknown devices')
   p.add_argument('--devices', type=int, default=0,
@@ -248,6 +309,15 @@ def main(argv: list[str]) -> None:
     config.data.image_height = a.height
   if a.width:
     config.data.image_width = a.width
+  try:
+    apply_overrides(config, parse_overrides(a.overrides))
+    variant_configs = []
+    for label, overrides in parse_variants(a.variants):
+      vc = config.copy_and_resolve_references()
+      apply_overrides(vc, overrides)
+      variant_configs.append((label, overrides, vc))
+  except ValueError as e:
+    raise SystemExit(f'error: {e}') from e
   batches = [int(b) for b in a.batches.split(',') if b]
   dtypes = [d for d in a.dtypes.split(',') if d]
   m = scene.make_model('transfer_cube')
@@ -257,34 +327,45 @@ def main(argv: list[str]) -> None:
     raise SystemExit(f'error: --geom_loop takes {" and/or ".join(render_lib.GEOM_LOOPS)}, got {a.geom_loop!r}')
   variants = [(r, g) for r in rays for g in loops]
   mx = mjx.put_model(m)
-  renders = {(r, g): data_lib.make_render_fn(mx, tuple(config.model.camera_names),
-                                             config.data.image_height, config.data.image_width,
-                                             rays_per_step=r, geom_loop=g) for r, g in variants}
+  renders = {}
+
+  def render_fn(cfg, r, g):  # one per (cameras, image size, rays, loop), shared by the config variants
+    key = (tuple(cfg.model.camera_names), cfg.data.image_height, cfg.data.image_width, r, g)
+    if key not in renders:
+      renders[key] = data_lib.make_render_fn(mx, key[0], key[1], key[2], rays_per_step=r, geom_loop=g)
+    return renders[key]
+
   kind = jax.devices()[0].device_kind
   print(f'bench_train: config={a.config} images {config.data.image_height}x{config.data.image_width} '
         f'cameras {tuple(config.model.camera_names)} chunk {config.model.chunk_size} hidden '
         f'{config.model.hidden_dim}, frozen BN {"folded" if config.model.get("fold_frozen_bn") else "separate"}; '
         f'{jax.device_count()} x {kind} ({jax.default_backend()})', flush=True)
-  print(f'{"dtype":12} {"rays/step":>9} {"batch":>5} {"step_ms":>9} {"samples/s":>10} {"x base":>7} {"model_ms":>9} '
+  if a.overrides:
+    print(f'config overrides (every row): {", ".join(a.overrides)}', flush=True)
+  if a.variants:
+    for label, overrides, _ in variant_configs:
+      print(f'variant {label}: {", ".join(f"{k}={v!r}" for k, v in overrides) or "base (no change)"}', flush=True)
+  print(f'{"variant":7} {"dtype":12} {"rays/step":>9} {"batch":>5} {"step_ms":>9} {"samples/s":>10} {"x base":>7} {"model_ms":>9} '
         f'{"render_ms":>9} {"render%":>8} {"GFLOP/step":>11} {"XLA_GFLOP":>9} {"MFU%":>6} {"sync_ms":>8} {"compile_s":>9}', flush=True)
   from experiments.bench import device_counts, scaling_efficiency  # pylint: disable=import-outside-toplevel
   counts = device_counts(a.devices) if a.devices else [0]
   if counts[-1] > jax.device_count():
     raise SystemExit(f'error: --devices={a.devices} but only {jax.device_count()} devices are visible')
   base = None
-  for dtype in dtypes:
+  for (label, _, vconfig), dtype in ((v, dt) for v in variant_configs for dt in dtypes):
     for (r_step, loop), b_dev, d in ((v, b, d) for v in variants for b in batches for d in counts):
-      render = renders[(r_step, loop)]
+      render = render_fn(vconfig, r_step, loop)
       r_name = 'default' if r_step is None else str(r_step)
       if len(loops) > 1:
         r_name += '/' + loop[0]  # v: vectorized, u: unrolled
       b = b_dev * max(d, 1)
       try:
-        prof = (os.path.join(a.profile, f'{dtype}_b{b}_{r_name.replace("/", "-")}') if a.profile else None)
-        r = bench_one(config, b, dtype, a.steps, render, m.nq, m.qpos0, a.parts, d, prof, a.profile_steps)
+        row = f'{dtype}_b{b}_{r_name.replace("/", "-")}'
+        prof = (os.path.join(a.profile, f'{label}_{row}' if a.variants else row) if a.profile else None)
+        r = bench_one(vconfig, b, dtype, a.steps, render, m.nq, m.qpos0, a.parts, d, prof, a.profile_steps)
       except Exception as e:  # pylint: disable=broad-except
         if is_out_of_memory(e):
-          print(f'{dtype:12} {r_name:>9} {b:5d}  out of memory: the largest batch that fits is the row above',
+          print(f'{label:7} {dtype:12} {r_name:>9} {b:5d}  out of memory: the largest batch that fits is the row above',
                 flush=True)
           break
         raise
@@ -300,7 +381,7 @@ def main(argv: list[str]) -> None:
       xla = f'{r["xla_flops"] / 1e9:9.1f}' if r['xla_flops'] else '      n/a'
       rend = (f'{1e3 * r["t_render"]:9.1f} {100 * r["t_render"] / r["t_full"]:7.1f}%'
               if r['t_render'] is not None else f'{"-":>9} {"-":>8}')
-      print(f'{dtype:12} {r_name:>9} {b:5d} {1e3 * r["t_full"]:9.1f} {sps:10.1f} {sps / base:7.2f} '
+      print(f'{label:7} {dtype:12} {r_name:>9} {b:5d} {1e3 * r["t_full"]:9.1f} {sps:10.1f} {sps / base:7.2f} '
             f'{1e3 * r["t_model"]:9.1f} {rend} {gfl} {xla} {mfu} {1e3 * r["t_sync"]:8.1f} '
             f'{r["compile_s"]:9.1f}{eff}', flush=True)
       if prof:

@@ -60,3 +60,33 @@ def test_profile_writes_a_trace_per_row(tmp_path, capsys):
   assert f'profile ({row})' in out and 'no kernel table: the trace has no device timeline' in out
   with pytest.raises(SystemExit, match='--profile_steps must be >= 1'):
     bench_train.main(['--profile_steps=0'])
+
+
+def test_variants_run_as_labelled_row_groups_with_their_own_traces(tmp_path, capsys):
+  bench_train.main(['--config=tiny', '--batches=2', '--dtypes=float32', '--steps=1', '--parts=model',
+                    f'--profile={tmp_path}', '--profile_steps=1', '--set', 'dropout_rng_impl=rbg',
+                    '--variants=base;model.stem_space_to_depth=True,model.maxpool_impl=strided_max'])
+  out = capsys.readouterr().out
+  assert 'config overrides (every row): dropout_rng_impl=rbg' in out
+  assert 'variant v0: base (no change)' in out
+  assert "variant v1: model.stem_space_to_depth=True, model.maxpool_impl='strided_max'" in out
+  rows = [l.split() for l in out.splitlines() if l.startswith(('v0 ', 'v1 '))]
+  assert [r[0] for r in rows] == ['v0', 'v1'] and rows[0][6] == '1.00'  # 'x base' of the first variant
+  assert {p.name for p in tmp_path.iterdir()} == {'v0_float32_b2_default', 'v1_float32_b2_default'}
+
+
+def test_config_overrides_parse_and_refuse_unknown_keys():
+  assert bench_train.parse_overrides(['model.fold_frozen_bn=true', 'batch_size=3', 'lr=0.5', 'x=rbg']) == [
+      ('model.fold_frozen_bn', True), ('batch_size', 3), ('lr', 0.5), ('x', 'rbg')]
+  assert bench_train.parse_variants('base; model.dropout=0.2') == [('v0', []), ('v1', [('model.dropout', 0.2)])]
+  config = bench_train.load_config('tiny')
+  bench_train.apply_overrides(config, [('model.stem_space_to_depth', True), ('dropout_rng_impl', 'rbg')])
+  assert config.model.stem_space_to_depth and config.dropout_rng_impl == 'rbg'
+  with pytest.raises(ValueError, match="cannot take 'yes'"):
+    bench_train.apply_overrides(config, [('model.fold_frozen_bn', 'yes')])
+  with pytest.raises(SystemExit, match="unknown config key 'model.no_such_field'"):
+    bench_train.main(['--config=tiny', '--set', 'model.no_such_field=1'])
+  with pytest.raises(SystemExit, match="unknown config key 'nope.x'"):
+    bench_train.main(['--config=tiny', '--variants=base;nope.x=1'])
+  with pytest.raises(SystemExit, match='is not KEY=VALUE'):
+    bench_train.main(['--config=tiny', '--set', 'model.dropout'])
