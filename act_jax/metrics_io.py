@@ -63,27 +63,36 @@ def read_jsonl(path: str) -> list[dict]:
   return rows
 
 
-def plot_curves(jsonl_path: str, png_path: str) -> str:
-  """Train and validation loss (and L1) against step; log-scale y."""
+def split_curves_figure(rows: list[dict], panels, val_label: str = 'val'):
+  """A matplotlib figure with one panel per (key, y label, title or None) in ``panels``, each showing
+  rows' ``train/<key>`` (line) and ``val/<key>`` (dots, labelled ``val_label``) against ``step``; log-scale
+  y where the train values are positive. The caller saves and closes it."""
   import matplotlib  # pylint: disable=import-outside-toplevel
   matplotlib.use('Agg')
   import matplotlib.pyplot as plt  # pylint: disable=import-outside-toplevel
-  rows = read_jsonl(jsonl_path) if os.path.exists(jsonl_path) else []
-  fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
-  for ax, key in zip(axes, ('loss', 'l1')):
+  fig, axes = plt.subplots(1, len(panels), figsize=(5 * len(panels), 3.6), squeeze=False)
+  for ax, (key, ylabel, title) in zip(axes[0], panels):
     for split, style in (('train', '-'), ('val', 'o-')):
       pts = [(r['step'], r[f'{split}/{key}']) for r in rows if f'{split}/{key}' in r]
       if pts:
-        xs, ys = zip(*pts)
-        ax.plot(xs, ys, style, label=split, markersize=3)
+        ax.plot(*zip(*pts), style, label=val_label if split == 'val' else split, markersize=3)
     ax.set_xlabel('step')
-    ax.set_ylabel(key)
-    ax.set_title(f'{key} (train vs validation)')
+    ax.set_ylabel(ylabel)
+    if title:
+      ax.set_title(title)
     if any(f'train/{key}' in r and r[f'train/{key}'] > 0 for r in rows):
       ax.set_yscale('log')
     ax.grid(alpha=0.3)
     ax.legend()
   fig.tight_layout()
+  return fig
+
+
+def plot_curves(jsonl_path: str, png_path: str) -> str:
+  """Train and validation loss (and L1) against step; log-scale y."""
+  import matplotlib.pyplot as plt  # pylint: disable=import-outside-toplevel
+  rows = read_jsonl(jsonl_path) if os.path.exists(jsonl_path) else []
+  fig = split_curves_figure(rows, [(k, k, f'{k} (train vs validation)') for k in ('loss', 'l1')])
   fig.savefig(png_path, dpi=100)
   plt.close(fig)
   return png_path

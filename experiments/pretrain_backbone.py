@@ -52,22 +52,12 @@ def _format(row: dict) -> str:
 
 def plot_history(history: list[dict], png_path: str) -> None:
   """Loss and object position error (train and held-out) against step."""
-  import matplotlib  # pylint: disable=import-outside-toplevel
-  matplotlib.use('Agg')
   import matplotlib.pyplot as plt  # pylint: disable=import-outside-toplevel
+  from act_jax import metrics_io  # pylint: disable=import-outside-toplevel
   from experiments import atomic_io  # pylint: disable=import-outside-toplevel
-  fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
-  for ax, key, label in ((axes[0], 'loss', 'loss (MSE, normalised)'), (axes[1], 'object_err_cm', 'object error (cm)')):
-    for split, style in (('train', '-'), ('val', 'o-')):
-      pts = [(r['step'], r[f'{split}/{key}']) for r in history if f'{split}/{key}' in r]
-      if pts:
-        ax.plot(*zip(*pts), style, label='held-out' if split == 'val' else split, markersize=3)
-    ax.set_xlabel('step')
-    ax.set_ylabel(label)
-    ax.set_yscale('log')
-    ax.grid(alpha=0.3)
-    ax.legend()
-  fig.tight_layout()
+  fig = metrics_io.split_curves_figure(
+      history, [('loss', 'loss (MSE, normalised)', None), ('object_err_cm', 'object error (cm)', None)],
+      val_label='held-out')
   atomic_io.save_figure_atomic(fig, png_path, dpi=100)
   plt.close(fig)
 
