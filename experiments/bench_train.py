@@ -165,6 +165,25 @@ def _eqn_flops(eqn) -> float:
   return 0.0
 
 
+# Switches that compute the same function with extra arithmetic: the space-to-depth stem convolves
+# 8x8 taps of which 15 are zeros where the model has a 7x7 kernel. MFU counts the model's FLOPs, so
+# they are counted with these set as here (see model_flops).
+SAME_FUNCTION_FLOP_SETTINGS = {'stem_space_to_depth': False}
+
+
+def model_flops(config, state, batch, key, mesh) -> float:
+  """FLOPs of one train step of the model as defined (jaxpr count), whatever implementation switches
+  of SAME_FUNCTION_FLOP_SETTINGS the row uses."""
+  import jax  # pylint: disable=import-outside-toplevel
+  from act_jax import train as train_lib  # pylint: disable=import-outside-toplevel
+  flop_config = config.copy_and_resolve_references()
+  with flop_config.unlocked():
+    for k, v in SAME_FUNCTION_FLOP_SETTINGS.items():
+      flop_config.model[k] = v
+  state = state.replace(apply_fn=train_lib.default_model(flop_config).apply)
+  return jaxpr_flops(jax.make_jaxpr(train_lib.make_train_step(flop_config, mesh=mesh))(state, batch, key))
+
+
 def jaxpr_flops(jaxpr) -> float:
   """Matmul + convolution FLOPs of a (closed) jaxpr, recursing into sub-jaxprs (scan bodies times
   their length)."""
@@ -228,7 +247,7 @@ def bench_one(config, batch: int, dtype: str, steps: int, mx_render, nq: int, qp
   model_c = model.lower(state, batch_in, key).compile()
   full_c = full.lower(state, data, key).compile() if parts == 'full' else None
   compile_s = time.perf_counter() - t0
-  flops = jaxpr_flops(jax.make_jaxpr(train_lib.make_train_step(config, mesh=mesh))(state, batch_in, key))
+  flops = model_flops(config, state, batch_in, key, mesh)
   from experiments.bench import time_back_to_back  # pylint: disable=import-outside-toplevel
   t_model = time_back_to_back(model_c, (state, batch_in, key), steps)
   if parts == 'full':

@@ -90,3 +90,27 @@ def test_config_overrides_parse_and_refuse_unknown_keys():
     bench_train.main(['--config=tiny', '--variants=base;nope.x=1'])
   with pytest.raises(SystemExit, match='is not KEY=VALUE'):
     bench_train.main(['--config=tiny', '--set', 'model.dropout'])
+
+
+def test_model_flops_do_not_count_the_space_to_depth_stems_zero_taps():
+  import jax
+  import jax.numpy as jnp
+  from act_jax import train as train_lib
+  config = bench_train.load_config('tiny')
+  qpos, images, actions, is_pad = train_lib.dummy_inputs(config, batch_size=2)
+  batch = dict(qpos=qpos, actions=actions, is_pad=is_pad, images=images.astype(jnp.uint8))
+  key = jax.random.PRNGKey(0)
+
+  def counts(**model_overrides):
+    c = config.copy_and_resolve_references()
+    with c.unlocked():
+      c.model.update(model_overrides)
+    state = train_lib.create_train_state(c, key)
+    naive = bench_train.jaxpr_flops(jax.make_jaxpr(train_lib.make_train_step(c))(state, batch, key))
+    return naive, bench_train.model_flops(c, state, batch, key, None)
+
+  base_naive, base = counts()
+  s2d_naive, s2d = counts(stem_space_to_depth=True)
+  assert base == base_naive
+  assert s2d_naive > base_naive  # 8x8 taps of which 15 are zeros, counted as done
+  assert s2d == base
