@@ -1,5 +1,7 @@
 """The backbone benchmark: its FLOP count against a hand count of ResNet-18, and its CLI."""
 
+import jax
+import numpy as np
 import pytest
 
 from experiments import bench_backbone
@@ -31,13 +33,20 @@ def test_flops_are_three_passes_of_every_conv_but_the_stems_input_grad():
   assert flops == pytest.approx(want, rel=1e-6)
   _, _, folded = bench_backbone.jax_backbone_pass(n, h, w, 'float32', fold_bn=True)
   assert folded == pytest.approx(want, rel=1e-6)  # folding moves no convolution FLOPs
+  fn, args, fast = bench_backbone.jax_backbone_pass(n, h, w, 'float32', fast_stem=True)
+  assert fast == pytest.approx(want, rel=1e-6)  # the model's FLOPs, not the space-to-depth zero taps
+  plain_fn, plain_args, _ = bench_backbone.jax_backbone_pass(n, h, w, 'float32')
+  g_fast, g_plain = fn(*args), plain_fn(*plain_args)  # the same kernel gradients, so the same function
+  for k in ('conv1', 'layer1_0', 'layer4_1'):
+    a, b = jax.tree.leaves(g_fast[k]), jax.tree.leaves(g_plain[k])
+    assert all(np.allclose(x, y, rtol=1e-4, atol=1e-4 * float(np.abs(y).max())) for x, y in zip(a, b))
 
 
 def test_cli_rows_and_bad_flags(capsys):
   rows = bench_backbone.main(['--batches=1', '--dtypes=bfloat16', '--height=32', '--width=32',
-                              '--steps=1', '--torch=off', '--peak_tflops=1', '--fold_bn'])
+                              '--steps=1', '--torch=off', '--peak_tflops=1', '--fold_bn', '--fast_stem'])
   out = capsys.readouterr().out
-  assert 'frozen BN folded' in out
+  assert 'frozen BN folded' in out and 'stem space-to-depth + strided max' in out
   assert 'torchvision reference skipped: switched off' in out
   assert [(r['impl'], r['dtype'], r['batch']) for r in rows] == [('act_jax', 'bfloat16', 1)]
   assert rows[0]['step_s'] > 0 and rows[0]['flops'] > 0
