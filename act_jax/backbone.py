@@ -92,11 +92,11 @@ def _conv_bn(x: jnp.ndarray, features: int, kernel: int, stride: int, conv_name:
     the same function in exact arithmetic, but one convolution + bias for XLA/cuDNN instead of a
     convolution and a separate multiply-add pass over the activations, forward and backward.
     Calibration passes (which need the convolution's raw statistics) never fold.
-    space_to_depth=True (stride 2 only) computes the same convolution as :func:`_s2d_conv`; the
-    kernel variable is the same either way.
+    space_to_depth=True (stride 2 only) computes the same convolution as :func:`_s2d_conv`. The kernel
+    variable is the same on every path (the path and shape an ``nn.Conv`` would give), and the plain
+    path is the convolution ``nn.Conv(use_bias=False, dtype=dtype)`` computes, so checkpoints and
+    torchvision state dicts load the same way whichever switches are on.
     """
-    if not space_to_depth and (not fold or calibrating):
-        return FrozenBatchNorm(dtype, name=bn_name)(_conv(features, kernel, stride, conv_name, dtype)(x))
     w = _ConvKernel((kernel, kernel, x.shape[-1], features), name=conv_name)()  # (k, k, C_in, C_out) float32
     bn = FrozenBatchNorm(dtype, name=bn_name)
     pad = kernel // 2
@@ -168,12 +168,6 @@ def max_pool_3x3_s2(x: jnp.ndarray, impl: str = 'reduce_window') -> jnp.ndarray:
                                (1, 2, 2, 1))
             out = sl if out is None else jnp.maximum(out, sl)
     return out
-
-
-def _conv(features: int, kernel: int, stride: int, name: str, dtype: Any) -> nn.Conv:
-    pad = kernel // 2
-    return nn.Conv(features, (kernel, kernel), strides=(stride, stride), padding=((pad, pad), (pad, pad)),
-                   use_bias=False, kernel_init=_conv_init, dtype=dtype, param_dtype=jnp.float32, name=name)
 
 
 class BasicBlock(nn.Module):
