@@ -1,0 +1,142 @@
+"""How much action error do the tasks tolerate, and is MJX more fragile than MuJoCo's C engine?
+(a diagnostic for issue 6)
+
+  python -m experiments.perturbed_replay --dataset=DIR [--sigmas=0,0.01,0.02,0.03,0.04]
+      [--num_episodes=48] [--seed=0] [--out=FILE.json]
+
+Each demo's recorded joint actions are replayed from its own start state with one constant offset on
+the twelve arm joints (drawn per demo from N(0, sigma) rad; the grippers untouched), the same offsets
+in both engines: MJX (float32, ``AlohaEnv.step``, vmapped) and the C engine (float64, ``mj_step``
+through :mod:`envs_mjx.native`). Per sigma the table gives each engine's success (paper metric: reward
+4 reached) and strict success, and the episodes only one engine succeeds on, with McNemar's exact p.
+A clearly higher C rate would mean that MJX's contacts let grasps fail that the reference physics
+keeps, i.e. part of a policy's failures would be the simulator's.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+from typing import Sequence
+
+import numpy as np
+
+from experiments import cli
+from experiments.atomic_io import write_json_atomic
+from experiments.compare_evals import paired_table
+
+ARM_JOINTS = np.r_[0:6, 7:13]  # the 14-dim joint action without the two grippers
+MJX_CHUNK = 8  # envs per call: the CPU backend's safe batch (envs_mjx.collect.CPU_MAX_BATCH)
+
+
+def arm_offsets(num_episodes: int, sigma: float, rng: np.random.Generator) -> np.ndarray:
+  """(E, 14) constant action offsets: N(0, sigma) on the arm joints, 0 on the grippers."""
+  if sigma < 0:
+    raise ValueError(f'--sigmas must be >= 0 rad, got {sigma}.')
+  off = np.zeros((num_episodes, 14))
+  off[:, ARM_JOINTS] = rng.normal(0.0, sigma, (num_episodes, len(ARM_JOINTS)))
+  return off
+
+
+def _mjx_replay_fn(task: str):
+  import jax  # pylint: disable=import-outside-toplevel
+  import jax.numpy as jp  # pylint: disable=import-outside-toplevel
+  from envs_mjx import registry, tasks  # pylint: disable=import-outside-toplevel
+  env = registry.make(task, 'joint')
+
+  def replay(poses, actions):  # (n_obj, 7), (T, 14) -> highest stage, strict success
+    def body(s, a):
+      s2 = env.step(s, a)
+      return s2, (s2.reward, s2.info['strict'])
+    _, (reward, strict) = jax.lax.scan(body, env.reset_to(poses), actions)
+    return jp.max(reward), tasks.strict_success(task, strict)
+  return jax.jit(jax.vmap(replay))
+
+
+def replay_both(task: str, poses: np.ndarray, actions: np.ndarray, mjx_fn=None) -> dict[str, np.ndarray]:
+  """Highest stage and strict success of each episode in MJX and in C: poses (E, n_obj, 7), actions (E, T, 14)."""
+  import jax.numpy as jp  # pylint: disable=import-outside-toplevel
+  from envs_mjx import native, scene, tasks  # pylint: disable=import-outside-toplevel
+  mjx_fn = mjx_fn or _mjx_replay_fn(task)
+  e = len(poses)
+  pad = (-e) % MJX_CHUNK  # repeat the last episode so every call has the compiled batch size
+  p = np.concatenate([poses, np.repeat(poses[-1:], pad, 0)]).astype(np.float32)
+  a = np.concatenate([actions, np.repeat(actions[-1:], pad, 0)]).astype(np.float32)
+  stage, strict = [], []
+  for i in range(0, len(p), MJX_CHUNK):
+    r, s = mjx_fn(jp.asarray(p[i:i + MJX_CHUNK]), jp.asarray(a[i:i + MJX_CHUNK]))
+    stage.append(np.asarray(r)), strict.append(np.asarray(s))
+  model = scene.make_model(task, 'joint')
+  c_stage, c_strict = [], []
+  for i in range(e):
+    rec = native.rollout(task, 'joint', poses[i], actions[i].astype(np.float32), model=model)
+    c_stage.append(int(rec['reward'].max())), c_strict.append(bool(tasks.strict_success(task, rec['strict'])))
+  return {'mjx_stage': np.concatenate(stage)[:e].astype(int), 'mjx_strict': np.concatenate(strict)[:e].astype(bool),
+          'c_stage': np.array(c_stage), 'c_strict': np.array(c_strict)}
+
+
+def run(task: str, poses: np.ndarray, actions: np.ndarray, sigmas: Sequence[float], seed: int = 0,
+        log=print) -> list[dict]:
+  """One row per sigma (see the module doc); poses (E, n_obj, 7), actions (E, T, 14)."""
+  if len(poses) != len(actions) or not len(poses):
+    raise ValueError(f'need one start pose per action sequence and at least one, got {len(poses)} and '
+                     f'{len(actions)}.')
+  rng = np.random.default_rng(seed)
+  mjx_fn = _mjx_replay_fn(task)
+  rows = []
+  for sigma in sigmas:
+    t0 = time.time()
+    out = replay_both(task, poses, actions + arm_offsets(len(poses), sigma, rng)[:, None, :], mjx_fn)
+    paired = paired_table(out['mjx_stage'] == 4, out['c_stage'] == 4)
+    row = {'sigma_rad': float(sigma), 'episodes': len(poses),
+           'mjx_success': paired['a_rate'], 'c_success': paired['b_rate'],
+           'mjx_strict': float(out['mjx_strict'].mean()), 'c_strict': float(out['c_strict'].mean()),
+           'only_mjx': paired['a_only'], 'only_c': paired['b_only'], 'mcnemar_exact_p': paired['mcnemar_exact_p'],
+           'mjx_stages': np.bincount(out['mjx_stage'], minlength=5).tolist(),
+           'c_stages': np.bincount(out['c_stage'], minlength=5).tolist(), 'wall_s': time.time() - t0}
+    log(f"sigma {sigma:.3f} rad: MJX {100 * row['mjx_success']:5.1f} % (strict {100 * row['mjx_strict']:5.1f} %), "
+        f"C {100 * row['c_success']:5.1f} % (strict {100 * row['c_strict']:5.1f} %), only MJX {row['only_mjx']}, "
+        f"only C {row['only_c']}, p {row['mcnemar_exact_p']:.3f}  [{row['wall_s']:.0f} s]")
+    rows.append(row)
+  return rows
+
+
+def main(argv: Sequence[str] | None = None) -> dict:
+  p = argparse.ArgumentParser(prog='python -m experiments.perturbed_replay', description=__doc__.split('\n\n')[0])
+  p.add_argument('--dataset', required=True, help='a dataset written by experiments.collect')
+  p.add_argument('--sigmas', default='0,0.01,0.02,0.03,0.04', help='comma-separated offset std devs, rad')
+  p.add_argument('--num_episodes', type=int, default=48, help='the first N demos of the dataset')
+  p.add_argument('--seed', type=int, default=0, help='offset seed')
+  p.add_argument('--out', default=None, help='write the table as JSON here')
+  args = p.parse_args(argv)
+  if not os.path.exists(args.dataset):
+    raise ValueError(f'dataset directory {args.dataset!r} does not exist; pass --dataset=DIR written by '
+                     'python -m experiments.collect.')
+  try:
+    sigmas = [float(s) for s in args.sigmas.split(',') if s.strip()]
+  except ValueError as e:
+    raise ValueError(f'--sigmas must be comma-separated numbers, got {args.sigmas!r}.') from e
+  if not sigmas or min(sigmas) < 0:
+    raise ValueError(f'--sigmas needs at least one value, each >= 0 rad, got {args.sigmas!r}.')
+  if args.num_episodes < 1:
+    raise ValueError(f'--num_episodes must be >= 1, got {args.num_episodes}.')
+  from envs_mjx import constants as c  # pylint: disable=import-outside-toplevel
+  from envs_mjx import dataset as dataset_lib  # pylint: disable=import-outside-toplevel
+  from envs_mjx import scene  # pylint: disable=import-outside-toplevel
+  ds = dataset_lib.read_dataset(args.dataset)
+  episodes = list(ds.episodes)[:args.num_episodes]
+  n_obj = len(c.OBJECT_START_RANGES[ds.task])
+  adr = scene.object_qpos_adr(scene.make_model(ds.task, 'joint'))
+  poses = np.stack([ep['physics_qpos'][0, adr:adr + 7 * n_obj].reshape(n_obj, 7) for ep in episodes])
+  actions = np.stack([ep['action'] for ep in episodes])
+  print(f'{ds.task}: {len(episodes)} demos replayed with constant arm-joint offsets, MJX against the C engine')
+  rows = run(ds.task, poses, actions, sigmas, args.seed)
+  table = {'task': ds.task, 'dataset': args.dataset, 'seed': args.seed, 'rows': rows}
+  if args.out:
+    write_json_atomic(args.out, table)
+  return table
+
+
+if __name__ == '__main__':
+  cli.run_main(main)
