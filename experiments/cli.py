@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import sys
 from typing import Any, Callable, Sequence
 
@@ -15,3 +16,10 @@ def run_main(main: Callable[[Sequence[str]], Any], argv: Sequence[str] | None = 
   except ValueError as e:
     print(f'error: {e}', file=sys.stderr)
     sys.exit(2)
+
+
+def require_dataset(path: str) -> None:
+  """Bad-input check shared by the diagnostics that read a collected dataset (--dataset=DIR)."""
+  if not os.path.exists(path):
+    raise ValueError(f'dataset directory {path!r} does not exist; pass --dataset=DIR written by '
+                     'python -m experiments.collect.')

@@ -16,7 +16,6 @@ keeps, i.e. part of a policy's failures would be the simulator's.
 from __future__ import annotations
 
 import argparse
-import os
 import time
 from typing import Sequence
 
@@ -110,9 +109,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
   p.add_argument('--seed', type=int, default=0, help='offset seed')
   p.add_argument('--out', default=None, help='write the table as JSON here')
   args = p.parse_args(argv)
-  if not os.path.exists(args.dataset):
-    raise ValueError(f'dataset directory {args.dataset!r} does not exist; pass --dataset=DIR written by '
-                     'python -m experiments.collect.')
+  cli.require_dataset(args.dataset)
   try:
     sigmas = [float(s) for s in args.sigmas.split(',') if s.strip()]
   except ValueError as e:

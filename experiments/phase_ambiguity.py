@@ -13,7 +13,6 @@ median phase error and the share above 10 steps per window of the episode.
 from __future__ import annotations
 
 import argparse
-import os
 from typing import Sequence
 
 import numpy as np
@@ -63,9 +62,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
   p.add_argument('--window', type=int, default=50, help='steps per row of the table')
   p.add_argument('--out', default=None, help='write the table as JSON here')
   args = p.parse_args(argv)
-  if not os.path.exists(args.dataset):
-    raise ValueError(f'dataset directory {args.dataset!r} does not exist; pass --dataset=DIR written by '
-                     'python -m experiments.collect.')
+  cli.require_dataset(args.dataset)
   from act_jax import data as data_lib  # pylint: disable=import-outside-toplevel
   from envs_mjx import dataset as dataset_lib  # pylint: disable=import-outside-toplevel
   ds = dataset_lib.read_dataset(args.dataset)
