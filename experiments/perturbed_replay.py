@@ -38,6 +38,27 @@ def arm_offsets(num_episodes: int, sigma: float, rng: np.random.Generator) -> np
   return off
 
 
+def tool_shift_mm(task: str, physics_qpos: np.ndarray, sigma: float, rng: np.random.Generator) -> float:
+  """Median distance (mm) each tool centre point moves when N(0, sigma) offsets are added to the arm
+  joints of the given physics states (S, nq), by forward kinematics: what an offset means at the tool."""
+  import mujoco  # pylint: disable=import-outside-toplevel
+  from envs_mjx import constants as c  # pylint: disable=import-outside-toplevel
+  from envs_mjx import scene  # pylint: disable=import-outside-toplevel
+  m = scene.make_model(task, 'joint')
+  d = mujoco.MjData(m)
+  tcp = [m.site(f'{a}_tcp').id for a in c.ARMS]
+  arm_qpos = np.r_[0:6, 8:14]  # the arm joints' qpos addresses (each arm: 6 joints, then 2 fingers)
+  shifts = []
+  for q in np.asarray(physics_qpos, np.float64):
+    d.qpos[:] = q
+    mujoco.mj_kinematics(m, d)
+    before = d.site_xpos[tcp].copy()
+    d.qpos[arm_qpos] = q[arm_qpos] + rng.normal(0.0, sigma, len(arm_qpos))
+    mujoco.mj_kinematics(m, d)
+    shifts += list(np.linalg.norm(d.site_xpos[tcp] - before, axis=1))
+  return 1000.0 * float(np.median(shifts))
+
+
 def _mjx_replay_fn(task: str):
   import jax  # pylint: disable=import-outside-toplevel
   import jax.numpy as jp  # pylint: disable=import-outside-toplevel
@@ -129,6 +150,11 @@ def main(argv: Sequence[str] | None = None) -> dict:
   actions = np.stack([ep['action'] for ep in episodes])
   print(f'{ds.task}: {len(episodes)} demos replayed with constant arm-joint offsets, MJX against the C engine')
   rows = run(ds.task, poses, actions, sigmas, args.seed)
+  states = np.concatenate([ep['physics_qpos'][[100, 200, 300]] for ep in episodes])  # (3 E, nq)
+  for row in rows:  # what each sigma means at the tool (a separate stream: the replays stay as they are)
+    row['tool_shift_mm_median'] = tool_shift_mm(ds.task, states, row['sigma_rad'], np.random.default_rng(args.seed))
+    print(f"sigma {row['sigma_rad']:.3f} rad: median tool shift {row['tool_shift_mm_median']:.1f} mm "
+          '(forward kinematics at t = 100, 200, 300)')
   table = {'task': ds.task, 'dataset': args.dataset, 'seed': args.seed, 'rows': rows}
   if args.out:
     write_json_atomic(args.out, table)
