@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import functools
 import time
-from typing import Callable
+from typing import Any, Callable
 
 import jax
 import jax.numpy as jp
@@ -98,14 +98,27 @@ def collect_batch(task: str, keys: jax.Array, *, noise_scale: float = 0.0,
     mesh = jax.sharding.Mesh(np.array(avail[:devices]), ("data",))
     keys = jax.device_put(keys, jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("data")))
   fn = _batched(task, float(noise_scale), int(episode_len))
-  n = keys.shape[0]
-  if devices == 1 and jax.default_backend() == "cpu" and n > CPU_MAX_BATCH:
-    pad = (-n) % CPU_MAX_BATCH
-    padded = jp.concatenate([keys, jp.repeat(keys[-1:], pad, axis=0)]) if pad else keys
-    chunks = [jax.tree_util.tree_map(np.asarray, fn(padded[i:i + CPU_MAX_BATCH]))
-              for i in range(0, n + pad, CPU_MAX_BATCH)]
-    return jax.tree_util.tree_map(lambda *xs: np.concatenate(xs)[:n], *chunks)
+  if devices == 1:
+    return map_in_cpu_chunks(fn, keys)
   return jax.tree_util.tree_map(np.asarray, fn(keys))
+
+
+def map_in_cpu_chunks(fn: Callable, *args) -> Any:
+  """``fn(*args)`` for a jitted, env-vmapped ``fn`` (every arg batched on axis 0), as numpy arrays.
+
+  On the CPU backend a batch of more than CPU_MAX_BATCH envs runs as consecutive CPU_MAX_BATCH-env calls
+  of one compiled program (the last chunk padded by repeating the final env; see CPU_MAX_BATCH);
+  elsewhere it is one call.
+  """
+  n = jax.tree_util.tree_leaves(args)[0].shape[0]
+  if jax.default_backend() != "cpu" or n <= CPU_MAX_BATCH:
+    return jax.tree_util.tree_map(np.asarray, fn(*args))
+  pad = (-n) % CPU_MAX_BATCH
+  padded = jax.tree_util.tree_map(lambda x: jp.concatenate([x, jp.repeat(x[-1:], pad, axis=0)]) if pad else x,
+                                  args)
+  chunks = [jax.tree_util.tree_map(np.asarray, fn(*jax.tree_util.tree_map(lambda x: x[i:i + CPU_MAX_BATCH], padded)))
+            for i in range(0, n + pad, CPU_MAX_BATCH)]
+  return jax.tree_util.tree_map(lambda *xs: np.concatenate(xs)[:n], *chunks)
 
 
 def collect(task: str, rng_seed: int, num_envs: int, *, noise_scale: float = 0.0,

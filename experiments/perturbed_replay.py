@@ -26,7 +26,6 @@ from experiments.atomic_io import write_json_atomic
 from experiments.compare_evals import paired_table
 
 ARM_JOINTS = np.r_[0:6, 7:13]  # the 14-dim joint action without the two grippers
-MJX_CHUNK = 8  # envs per call: the CPU backend's safe batch (envs_mjx.collect.CPU_MAX_BATCH)
 
 
 def arm_offsets(num_episodes: int, sigma: float, rng: np.random.Generator) -> np.ndarray:
@@ -47,7 +46,7 @@ def tool_shift_mm(task: str, physics_qpos: np.ndarray, sigma: float, rng: np.ran
   m = scene.make_model(task, 'joint')
   d = mujoco.MjData(m)
   tcp = [m.site(f'{a}_tcp').id for a in c.ARMS]
-  arm_qpos = np.r_[0:6, 8:14]  # the arm joints' qpos addresses (each arm: 6 joints, then 2 fingers)
+  arm_qpos = np.asarray(c.STATE_QPOS_INDEX)[ARM_JOINTS]  # the arm joints' physics-qpos addresses
   shifts = []
   for q in np.asarray(physics_qpos, np.float64):
     d.qpos[:] = q
@@ -76,23 +75,15 @@ def _mjx_replay_fn(task: str):
 
 def replay_both(task: str, poses: np.ndarray, actions: np.ndarray, mjx_fn=None) -> dict[str, np.ndarray]:
   """Highest stage and strict success of each episode in MJX and in C: poses (E, n_obj, 7), actions (E, T, 14)."""
-  import jax.numpy as jp  # pylint: disable=import-outside-toplevel
-  from envs_mjx import native, scene, tasks  # pylint: disable=import-outside-toplevel
+  from envs_mjx import collect, native, scene, tasks  # pylint: disable=import-outside-toplevel
   mjx_fn = mjx_fn or _mjx_replay_fn(task)
-  e = len(poses)
-  pad = (-e) % MJX_CHUNK  # repeat the last episode so every call has the compiled batch size
-  p = np.concatenate([poses, np.repeat(poses[-1:], pad, 0)]).astype(np.float32)
-  a = np.concatenate([actions, np.repeat(actions[-1:], pad, 0)]).astype(np.float32)
-  stage, strict = [], []
-  for i in range(0, len(p), MJX_CHUNK):
-    r, s = mjx_fn(jp.asarray(p[i:i + MJX_CHUNK]), jp.asarray(a[i:i + MJX_CHUNK]))
-    stage.append(np.asarray(r)), strict.append(np.asarray(s))
+  stage, strict = collect.map_in_cpu_chunks(mjx_fn, np.asarray(poses, np.float32), np.asarray(actions, np.float32))
   model = scene.make_model(task, 'joint')
   c_stage, c_strict = [], []
-  for i in range(e):
+  for i in range(len(poses)):
     rec = native.rollout(task, 'joint', poses[i], actions[i].astype(np.float32), model=model)
     c_stage.append(int(rec['reward'].max())), c_strict.append(bool(tasks.strict_success(task, rec['strict'])))
-  return {'mjx_stage': np.concatenate(stage)[:e].astype(int), 'mjx_strict': np.concatenate(strict)[:e].astype(bool),
+  return {'mjx_stage': stage.astype(int), 'mjx_strict': strict.astype(bool),
           'c_stage': np.array(c_stage), 'c_strict': np.array(c_strict)}
 
 
