@@ -27,6 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 
 STATE_DIM = 14
+ARM_DOFS = 16  # physics qpos[:16]: both arms' 6 joints + 2 fingers; each object's free joint follows (7 each)
 MIN_STD = 0.01
 MAX_STD = 10.0  # the original clips std to [0.01, 10]
 
@@ -106,6 +107,40 @@ def compute_norm_stats(episodes: Sequence[Mapping[str, Any]],
                    action_mean=act.mean(0).astype(np.float32), action_std=_std(act).astype(np.float32))
 
 
+# --------------------------------------------------------------------------- object state
+
+
+def object_state(physics_qpos: Any) -> Any:
+  """(..., nq) physics qpos -> (..., 3 n_obj): every object's free-joint position (x, y, z).
+
+  The objects are whatever follows the 16 arm dofs, 7 numbers each (xyz + quaternion), so the count
+  comes from nq (23: the cube; 30: peg and socket). Works on numpy and jax arrays.
+  """
+  nq = physics_qpos.shape[-1]
+  if nq <= ARM_DOFS or (nq - ARM_DOFS) % 7:
+    raise ValueError(f'physics qpos of size {nq} is not 16 arm dofs + 7 per free object.')
+  n_obj = (nq - ARM_DOFS) // 7
+  obj = physics_qpos[..., ARM_DOFS:].reshape(physics_qpos.shape[:-1] + (n_obj, 7))
+  return obj[..., :3].reshape(physics_qpos.shape[:-1] + (3 * n_obj,))
+
+
+def with_object_state(episodes: Sequence[Mapping[str, Any]]) -> list[dict]:
+  """Episodes whose 'qpos' observation is [joint qpos (14), object xyz (3 per object)] (copies).
+
+  The privileged-state diagnostic (``config.data.object_state``): a policy told exactly where the
+  objects are, to measure how much of the camera policy's failure is localisation.
+  """
+  out = []
+  for i, ep in enumerate(episodes):
+    if 'physics_qpos' not in ep:
+      raise ValueError(f'episode {i} has no physics_qpos, so config.data.object_state cannot read the '
+                       'object positions; re-collect the dataset with envs_mjx.collect.')
+    q = np.asarray(ep['qpos'], np.float32)
+    obj = object_state(np.asarray(ep['physics_qpos'], np.float32))
+    out.append(dict(ep, qpos=np.concatenate([q, obj], axis=-1)))
+  return out
+
+
 # --------------------------------------------------------------------------- arrays
 
 
@@ -116,7 +151,7 @@ class EpisodeData:
   qpos and action are already normalised; `action_pad` is the normalised value of a zero
   action (the original pads raw zeros and normalises afterwards).
   """
-  qpos: jax.Array  # (E, T, 14) float32, normalised
+  qpos: jax.Array  # (E, T, 14) float32, normalised (+3 per object with object_state)
   action: jax.Array  # (E, T, 14) float32, normalised
   lengths: jax.Array  # (E,) int32
   action_pad: jax.Array  # (14,) float32 = (0 - mean) / std
@@ -178,7 +213,7 @@ def stack_episodes(episodes: Sequence[Mapping[str, Any]], stats: NormStats, *,
   """Pads the episodes to the longest one and stacks them as numpy (host) arrays."""
   lengths = np.array([len(e['qpos']) for e in episodes], np.int32)
   e_n, t_max = len(episodes), int(lengths.max())
-  qpos = np.zeros((e_n, t_max, STATE_DIM), np.float32)
+  qpos = np.zeros((e_n, t_max, np.asarray(episodes[0]['qpos']).shape[1]), np.float32)  # 14, +3/object with object_state
   action = np.zeros((e_n, t_max, STATE_DIM), np.float32)
   for i, ep in enumerate(episodes):
     qpos[i, :lengths[i]] = stats.normalize_qpos(np.asarray(ep['qpos'], np.float32))
@@ -350,8 +385,12 @@ class LoadedData:
 
 def load_training_data(path: str, *, cameras: Sequence[str], image_size: tuple[int, int],
                        chunk_size: int, seed: int = 0, train_ratio: float = 0.8,
-                       need_images: bool = True, dataset: Any = None) -> LoadedData:
-  """Reads the dataset at `path`, checks it against the config, splits, normalises, stacks."""
+                       need_images: bool = True, dataset: Any = None,
+                       object_state: bool = False) -> LoadedData:
+  """Reads the dataset at `path`, checks it against the config, splits, normalises, stacks.
+
+  object_state=True appends each object's position to the qpos observation (:func:`with_object_state`).
+  """
   if dataset is None:
     import os  # pylint: disable=import-outside-toplevel
     if not path or not os.path.exists(path):
@@ -367,6 +406,8 @@ def load_training_data(path: str, *, cameras: Sequence[str], image_size: tuple[i
                        'directory written by envs_mjx.dataset.write_dataset.') from e
   episodes = list(dataset.episodes)
   source = validate_episodes(episodes, cameras, image_size, need_images)
+  if object_state:
+    episodes = with_object_state(episodes)
   max_len = max(len(e['qpos']) for e in episodes)
   if chunk_size > max_len:
     raise ValueError(f'chunk_size {chunk_size} exceeds the longest episode ({max_len} steps); lower '

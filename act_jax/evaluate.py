@@ -8,7 +8,7 @@ steps the physics in joint space. The policy is any pure function
 ``policy_fn(params, obs) -> chunk (B, K, 14)`` of un-normalised joint targets, with
 
     obs = {'qpos': (B, 14) float32, 'images': (B, N_cam, H, W, 3) uint8 (only when cameras are given),
-           'step': (B,) int32 control step, 'env_id': (B,) int32 global env index}
+           'physics_qpos': (B, nq) float32, 'step': (B,) int32 control step, 'env_id': (B,) int32 global env index}
 
 so a scripted oracle goes through exactly the same path as a trained ACT policy.
 
@@ -99,6 +99,7 @@ def render_physics(mx, data, camera: str, height: int, width: int,
 def _policy_obs(env, state, t, env_ids, cameras, image_size, render_fn):
   b = env_ids.shape[0]
   obs = {'qpos': state.obs['qpos'].astype(jnp.float32),  # (B, 14)
+         'physics_qpos': state.data.qpos,  # (B, nq), read only by object-state policies
          'step': jnp.full((b,), t, jnp.int32),
          'env_id': env_ids}
   if cameras:

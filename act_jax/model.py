@@ -102,8 +102,6 @@ def validate_config(config: ml_collections.ConfigDict) -> None:
                          f'got {config.hidden_dim}.')
     if not 0.0 <= float(config.dropout) < 1.0:
         raise ValueError(f'config.dropout must be in [0, 1), got {config.dropout}.')
-    if len(tuple(config.camera_names)) < 1:
-        raise ValueError('config.camera_names is empty: ACT needs at least one camera.')
     if config.get('matmul_precision', 'default') not in MATMUL_PRECISIONS:
         raise ValueError(f'config.matmul_precision must be one of {MATMUL_PRECISIONS}, '
                          f'got {config.matmul_precision!r}.')
@@ -179,7 +177,31 @@ class ACT(nn.Module):
         latent_token = torch_dense(d, cfg.latent_dim, name='latent_out_proj', dtype=dtype)(z)  # (B, D)
         proprio_token = torch_dense(d, cfg.state_dim, name='qpos_proj', dtype=dtype)(qpos)  # (B, D)
 
-        # ---- image tokens: shared backbone, cameras side by side along width ----
+        # ---- transformer input: [latent, proprio] + image tokens ----
+        extra_pos = self.param('additional_pos_embed', normal_embedding, (2, d), jnp.float32)  # latent, proprio
+        src = jnp.concatenate([latent_token[:, None], proprio_token[:, None]], axis=1)  # (B, 2, D)
+        pos = extra_pos  # (2, D)
+        if n_cam:
+            img_tokens, img_pos = self._image_tokens(images, bsz, n_cam, d, dtype)  # (B, h*N*w, D), (h*N*w, D)
+            src = jnp.concatenate([src, img_tokens.astype(dtype)], axis=1)
+            pos = jnp.concatenate([pos, jnp.asarray(img_pos)], axis=0)
+        # With no camera (camera_names=()) the memory is the two state tokens alone: a state-only ACT, as
+        # LeRobot's ACT allows, used by the object-state diagnostic (config.data.object_state).
+        pos = pos.astype(dtype)[None]  # (1, 2+hNw, D)
+        memory = TransformerEncoder(cfg.enc_layers, d, cfg.nheads, cfg.dim_feedforward, cfg.dropout,
+                                    xavier=True, dtype=dtype, name='encoder')(src, pos, None, train=train)
+        query_embed = self.param('query_embed', normal_embedding, (k_len, d), jnp.float32)  # (K, D)
+        query_pos = query_embed.astype(dtype)[None]  # (1, K, D)
+        tgt = jnp.zeros((bsz, k_len, d), dtype)  # (B, K, D)
+        hs = TransformerDecoder(cfg.dec_layers, d, cfg.nheads, cfg.dim_feedforward, cfg.dropout, dtype=dtype,
+                                name='decoder')(tgt, memory, pos, query_pos, train=train)  # (B, K, D)
+        a_hat = torch_dense(cfg.action_dim, d, name='action_head', dtype=dtype)(hs)  # (B, K, action_dim)
+        return a_hat.astype(jnp.float32), (mu, logvar)
+
+    def _image_tokens(self, images: jnp.ndarray, bsz: int, n_cam: int, d: int, dtype: Any
+                      ) -> tuple[jnp.ndarray, np.ndarray]:
+        """Shared backbone over every camera, cameras side by side along width, with 2D sine positions."""
+        cfg = self.config
         _, _, height, width, _ = images.shape
         x = images.astype(jnp.float32)
         if images.dtype == jnp.uint8:
@@ -196,20 +218,7 @@ class ACT(nn.Module):
         img_tokens = feat.reshape((bsz, fh * n_cam * fw, d))  # (B, h*N*w, D), row-major over (h, N*w)
         img_pos = sine_position_embedding_2d(fh, fw, d // 2)  # (h, w, D), per camera as in the original
         img_pos = np.tile(img_pos, (1, n_cam, 1)).reshape((fh * n_cam * fw, d))  # (h*N*w, D)
-
-        # ---- transformer ----
-        extra_pos = self.param('additional_pos_embed', normal_embedding, (2, d), jnp.float32)  # latent, proprio
-        src = jnp.concatenate([latent_token[:, None], proprio_token[:, None], img_tokens.astype(dtype)], axis=1)
-        pos = jnp.concatenate([extra_pos, jnp.asarray(img_pos)], axis=0).astype(dtype)[None]  # (1, 2+hNw, D)
-        memory = TransformerEncoder(cfg.enc_layers, d, cfg.nheads, cfg.dim_feedforward, cfg.dropout,
-                                    xavier=True, dtype=dtype, name='encoder')(src, pos, None, train=train)
-        query_embed = self.param('query_embed', normal_embedding, (k_len, d), jnp.float32)  # (K, D)
-        query_pos = query_embed.astype(dtype)[None]  # (1, K, D)
-        tgt = jnp.zeros((bsz, k_len, d), dtype)  # (B, K, D)
-        hs = TransformerDecoder(cfg.dec_layers, d, cfg.nheads, cfg.dim_feedforward, cfg.dropout, dtype=dtype,
-                                name='decoder')(tgt, memory, pos, query_pos, train=train)  # (B, K, D)
-        a_hat = torch_dense(cfg.action_dim, d, name='action_head', dtype=dtype)(hs)  # (B, K, action_dim)
-        return a_hat.astype(jnp.float32), (mu, logvar)
+        return img_tokens, img_pos
 
     def _check_inputs(self, qpos: Any, images: Any, actions: Any, is_pad: Any) -> None:
         cfg = self.config
@@ -220,7 +229,7 @@ class ACT(nn.Module):
         if images.ndim != 5 or images.shape[0] != bsz or images.shape[1] != n_cam or images.shape[-1] != 3:
             raise ValueError(f'ACT: images must be (B={bsz}, N_cam={n_cam}, H, W, 3) NHWC for cameras '
                              f'{tuple(cfg.camera_names)}, got {images.shape}.')
-        if images.shape[2] < BACKBONE_STRIDE or images.shape[3] < BACKBONE_STRIDE:
+        if n_cam and (images.shape[2] < BACKBONE_STRIDE or images.shape[3] < BACKBONE_STRIDE):
             raise ValueError(f'ACT: images must be at least {BACKBONE_STRIDE}x{BACKBONE_STRIDE}, got '
                              f'{images.shape[2]}x{images.shape[3]}.')
         if actions is not None and actions.shape != (bsz, cfg.chunk_size, cfg.action_dim):

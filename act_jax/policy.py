@@ -53,7 +53,7 @@ def policy_params(variables: Any, stats) -> dict[str, Any]:
 
 
 @functools.lru_cache(maxsize=16)
-def _cached_act_fn(model_config_json: str, bf16: bool) -> ActFn:
+def _cached_act_fn(model_config_json: str, bf16: bool, object_state: bool = False) -> ActFn:
   from act_jax import model as model_lib  # pylint: disable=import-outside-toplevel
   cfg = ml_collections.ConfigDict(json.loads(model_config_json))
   if 'camera_names' in cfg:
@@ -65,7 +65,16 @@ def _cached_act_fn(model_config_json: str, bf16: bool) -> ActFn:
 
   def act(params, obs):
     norm = params['norm']
-    qpos = (jnp.asarray(obs['qpos'], jnp.float32) - norm['qpos_mean']) / norm['qpos_std']  # (B, 14)
+    qpos = jnp.asarray(obs['qpos'], jnp.float32)  # (B, 14)
+    if object_state:  # the privileged-state diagnostic: the objects' true positions join the observation
+      if 'physics_qpos' not in obs:
+        raise ValueError('this policy was trained with config.data.object_state: it needs '
+                         'obs["physics_qpos"] (B, nq) to read the object positions from.')
+      from act_jax import data as data_lib  # pylint: disable=import-outside-toplevel
+      qpos = jnp.concatenate([qpos, data_lib.object_state(jnp.asarray(obs['physics_qpos'], jnp.float32))], -1)
+    qpos = (qpos - norm['qpos_mean']) / norm['qpos_std']  # (B, state_dim)
+    if not cams:  # a state-only policy: no camera, an empty image stack
+      obs = dict(obs, images=jnp.zeros((qpos.shape[0], 0, 1, 1, 3), jnp.float32))
     if 'images' not in obs:
       raise ValueError(f'the policy needs camera images obs["images"] (B, {len(cams)}, H, W, 3) for '
                        f'cameras {cams}; render them (evaluate(..., cameras=policy.cameras)).')
@@ -80,15 +89,19 @@ def _cached_act_fn(model_config_json: str, bf16: bool) -> ActFn:
   return jax.jit(act)
 
 
-def make_act_fn(model_config: ml_collections.ConfigDict, *, bf16: bool = False) -> ActFn:
+def make_act_fn(model_config: ml_collections.ConfigDict, *, bf16: bool = False,
+                object_state: bool = False) -> ActFn:
   """Pure, jitted ``act(params, obs) -> chunk (B, K, action_dim)`` of un-normalised joint targets.
 
   params = ``policy_params(variables, stats)``; obs = {'qpos': (B, 14), 'images': (B, N_cam, H, W, 3)
   uint8 (or float in [0, 1])}; other obs keys are ignored. bf16: run the model's matmuls and
-  convolutions in bfloat16 (parameters stay float32). Cached per model config, so every policy of
-  one architecture shares the compiled function.
+  convolutions in bfloat16 (parameters stay float32). object_state: the policy was trained with
+  ``config.data.object_state``, so obs also needs 'physics_qpos' (B, nq), whose object positions are
+  appended to qpos. Cached per model config, so every policy of one architecture shares the compiled
+  function.
   """
-  return _cached_act_fn(json.dumps(model_config.to_dict(), sort_keys=True, default=list), bool(bf16))
+  return _cached_act_fn(json.dumps(model_config.to_dict(), sort_keys=True, default=list), bool(bf16),
+                        bool(object_state))
 
 
 def _checkpoint_task(meta: Mapping[str, Any], config: ml_collections.ConfigDict) -> str | None:
@@ -132,7 +145,8 @@ def load_policy(workdir: str, *, which: str = 'best', step: int | None = None,
     raise ValueError(f'the checkpoint config in {workdir!r} does not record the training image size '
                      '(config.data.image_height/width).')
   stats = ck['norm_stats']
-  return Policy(act=make_act_fn(model_cfg, bf16=bf16), params=policy_params(variables, stats),
+  act = make_act_fn(model_cfg, bf16=bf16, object_state=bool(data_cfg.get('object_state', False)))
+  return Policy(act=act, params=policy_params(variables, stats),
                 config=config, stats=stats, cameras=tuple(model_cfg.camera_names),
                 image_size=(int(data_cfg.image_height), int(data_cfg.image_width)),
                 chunk_size=int(model_cfg.chunk_size), task=_checkpoint_task(ck['meta'], config),

@@ -156,6 +156,17 @@ def make_optimizer(config: ml_collections.ConfigDict, params: Any) -> optax.Grad
   return tx
 
 
+def check_state_dim(config, width: int) -> None:
+  """The model's state_dim must be the width of the observation the data gives (14 joints, +3 per
+  object with config.data.object_state)."""
+  state_dim = int(config.model.get('state_dim', data_lib.STATE_DIM))
+  if state_dim != width:
+    hint = (' (14 joints + 3 per object, since config.data.object_state is on)'
+            if config.data.get('object_state', False) else '')
+    raise ValueError(f'config.model.state_dim is {state_dim} but the observation has {width} '
+                     f'dims{hint}; pass --config.model.state_dim={width}.')
+
+
 def num_cameras(config) -> int:
   return len(tuple(config.model.camera_names))
 
@@ -163,9 +174,11 @@ def num_cameras(config) -> int:
 def dummy_inputs(config, batch_size: int = 1) -> tuple[jax.Array, ...]:
   k, n = config.model.chunk_size, num_cameras(config)
   h, w = config.data.image_height, config.data.image_width
-  return (jnp.zeros((batch_size, data_lib.STATE_DIM), jnp.float32),
+  state_dim = config.model.get('state_dim', data_lib.STATE_DIM)
+  action_dim = config.model.get('action_dim', data_lib.STATE_DIM)
+  return (jnp.zeros((batch_size, state_dim), jnp.float32),
           jnp.zeros((batch_size, n, h, w, 3), jnp.float32),
-          jnp.zeros((batch_size, k, data_lib.STATE_DIM), jnp.float32),
+          jnp.zeros((batch_size, k, action_dim), jnp.float32),
           jnp.zeros((batch_size, k), bool))
 
 
@@ -479,7 +492,9 @@ def train_and_evaluate(config: ml_collections.ConfigDict, dataset_dir: str, work
   loaded = data_lib.load_training_data(
       dataset_dir, cameras=cams, image_size=(config.data.image_height, config.data.image_width),
       chunk_size=config.model.chunk_size, seed=config.data.split_seed,
-      train_ratio=config.data.train_ratio, need_images=bool(cams), dataset=dataset)
+      train_ratio=config.data.train_ratio, need_images=bool(cams), dataset=dataset,
+      object_state=bool(config.data.get('object_state', False)))
+  check_state_dim(config, loaded.train.qpos.shape[-1])
   if loaded.image_source == 'render' and render_fn is None:
     render_fn = make_scene_render_fn(config, loaded.task)
 

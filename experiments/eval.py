@@ -304,7 +304,7 @@ def _run_one(args: argparse.Namespace, ctx: dict, setting: dict, out_dir: str) -
 
   # Media: a few successes and failures, and the joint targets of one rollout.
   t_media = time.perf_counter()
-  vcam = args.video_camera or cameras[0]
+  vcam = args.video_camera or (cameras[0] if cameras else constants.CAMERA_NAMES[0])  # state-only: top
   vh, vw = ctx['video_size'] or pol.image_size
   ok = np.flatnonzero(res.success)[:args.num_videos]
   bad = np.flatnonzero(~res.success)[:args.num_videos]

@@ -181,6 +181,49 @@ def test_bad_datasets_raise_clear_errors():
     data_lib.load_training_data('/nonexistent/dir', cameras=(), image_size=(8, 8), chunk_size=5)
 
 
+@pytest.mark.parametrize('task', ['transfer_cube', 'insertion'])
+def test_object_state_is_each_objects_position_in_mujoco(task):
+  """object_state reads each object's position as MuJoCo's own kinematics places the free bodies."""
+  import mujoco
+  from envs_mjx import scene
+  m = scene.make_model(task, 'joint')
+  d = mujoco.MjData(m)
+  rng = np.random.default_rng(1)
+  free = [j for j in range(m.njnt) if m.jnt_type[j] == mujoco.mjtJoint.mjJNT_FREE]
+  for j in free:
+    a = m.jnt_qposadr[j]
+    d.qpos[a:a + 3] = rng.uniform(-0.3, 0.3, 3) + [0, 0.5, 0.05]
+    quat = rng.normal(size=4)
+    d.qpos[a + 3:a + 7] = quat / np.linalg.norm(quat)
+  mujoco.mj_kinematics(m, d)
+  expected = np.concatenate([d.xpos[m.jnt_bodyid[j]] for j in free])  # (3 n_obj,)
+  got = data_lib.object_state(d.qpos[None].astype(np.float32))[0]
+  assert got.shape == (3 * len(free),)
+  np.testing.assert_allclose(got, expected, atol=1e-6)
+  np.testing.assert_allclose(np.asarray(data_lib.object_state(jnp.asarray(d.qpos[None], jnp.float32)))[0],
+                             expected, atol=1e-6)
+
+
+def test_load_with_object_state_appends_positions_and_normalises_them():
+  eps = make_episodes(5, nq=23)  # 16 arm dofs + one free object
+  loaded = data_lib.load_training_data('', cameras=(), image_size=(8, 10), chunk_size=5,
+                                       dataset=_FakeDataset(eps), need_images=False, object_state=True)
+  assert loaded.train.qpos.shape[-1] == 17 and loaded.stats.qpos_mean.shape == (17,)
+  i = int(loaded.train_ids[0])
+  raw = np.concatenate([eps[i]['qpos'], eps[i]['physics_qpos'][:, 16:19]], axis=-1)
+  np.testing.assert_allclose(loaded.train.qpos[0, :30], loaded.stats.normalize_qpos(raw), rtol=1e-5, atol=1e-5)
+  assert eps[i]['qpos'].shape[-1] == 14  # the caller's episodes are not changed
+  with pytest.raises(ValueError, match='16 arm dofs'):
+    data_lib.load_training_data('', cameras=(), image_size=(8, 10), chunk_size=5,
+                                dataset=_FakeDataset(make_episodes(3, nq=20)), need_images=False,
+                                object_state=True)
+  nophys = make_episodes(3, nq=23)
+  del nophys[2]['physics_qpos']
+  with pytest.raises(ValueError, match='object_state cannot read'):
+    data_lib.load_training_data('', cameras=(), image_size=(8, 10), chunk_size=5,
+                                dataset=_FakeDataset(nophys), need_images=False, object_state=True)
+
+
 def test_empty_dataset_dir_clear_error(tmp_path):
   with pytest.raises(ValueError, match='could not read a dataset'):
     data_lib.load_training_data(str(tmp_path), cameras=('top',), image_size=(8, 8), chunk_size=5)

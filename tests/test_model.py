@@ -126,6 +126,25 @@ def test_output_shapes_one_and_two_cameras(tiny):
         assert np.all(np.isfinite(a_hat)) and np.all(np.isfinite(a_inf))
 
 
+def test_state_only_model_without_cameras():
+    """camera_names=() builds no backbone: the encoder reads the [latent, proprio] tokens alone, and the
+    whole state vector (here 14 joints + 3 object coordinates) reaches the prediction."""
+    c = tiny_config(camera_names=(), state_dim=17)
+    variables = jax.jit(lambda r: init_params(c, r, (H, W)))(KEY(0))
+    assert 'backbone' not in variables['params'] and 'input_proj' not in variables['params']
+    assert 'frozen_bn' not in variables
+    rng = np.random.default_rng(0)
+    qpos = jnp.asarray(rng.normal(size=(3, 17)), jnp.float32)
+    no_images = jnp.zeros((3, 0, 1, 1, 3), jnp.float32)
+    model = ACT(c)
+    a_hat, _ = model.apply(variables, qpos, no_images, train=False)
+    assert a_hat.shape == (3, 8, 14) and np.all(np.isfinite(a_hat))
+    moved = model.apply(variables, qpos.at[:, 14:].add(0.5), no_images, train=False)[0]
+    assert np.abs(np.asarray(moved) - np.asarray(a_hat)).max() > 1e-4
+    with pytest.raises(ValueError, match=r'qpos must be \(B, 17\)'):
+        model.apply(variables, qpos[:, :14], no_images, train=False)
+
+
 def test_second_camera_changes_the_prediction(tiny):
     cfg, variables = tiny
     model = ACT(tiny_config(camera_names=('a', 'b')))

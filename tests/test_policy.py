@@ -150,6 +150,28 @@ def test_load_policy_bad_step_and_obs(saved):
     pol.act(pol.params, {'qpos': _obs(B)['qpos']})
 
 
+def test_object_state_policy_reads_the_physics_qpos():
+  """A state-only, object-state policy (the diagnostic preset's shape) appends the objects' positions
+  from obs['physics_qpos'] before normalising, and says so when they are missing."""
+  c = _tiny_model_config()
+  c.camera_names, c.state_dim = (), 17
+  variables = model_lib.init_params(c, jax.random.PRNGKey(0), (H, W))
+  rng = np.random.default_rng(3)
+  stats = data_lib.NormStats(qpos_mean=rng.normal(size=17).astype(np.float32),
+                             qpos_std=rng.uniform(0.5, 2.0, 17).astype(np.float32),
+                             action_mean=np.zeros(14, np.float32), action_std=np.ones(14, np.float32))
+  act = policy_lib.make_act_fn(c, object_state=True)
+  params = policy_lib.policy_params(variables, stats)
+  qpos = rng.normal(size=(2, 14)).astype(np.float32)
+  physics = rng.normal(size=(2, 23)).astype(np.float32)
+  got = act(params, {'qpos': qpos, 'physics_qpos': physics})
+  full = (np.concatenate([qpos, physics[:, 16:19]], -1) - stats.qpos_mean) / stats.qpos_std
+  want, _ = model_lib.ACT(c).apply(variables, jnp.asarray(full), jnp.zeros((2, 0, 1, 1, 3)), train=False)
+  np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-5, atol=1e-5)
+  with pytest.raises(ValueError, match='physics_qpos'):
+    act(params, {'qpos': qpos})
+
+
 def test_matmul_precision_reaches_every_conv_and_matmul(saved):
   """config.model.matmul_precision is applied to the traced policy and train step (TF32 on GPUs)."""
   from act_jax import train as train_lib

@@ -321,6 +321,18 @@ def test_train_and_evaluate_outputs_and_resume(tmp_path):
     train_lib.train_and_evaluate(bad, '', wd, **dict(kw, model=TinyACT(bad.model)))
 
 
+def test_object_state_needs_a_matching_state_dim(tmp_path):
+  """With config.data.object_state the observation grows by 3 per object; a model config that was not
+  widened to match is refused before anything is written, with the value to pass."""
+  eps = make_episodes(nq=23)
+  config = tiny_config(num_steps=2)
+  config.data.object_state = True
+  with pytest.raises(ValueError, match='state_dim=17'):
+    train_lib.train_and_evaluate(config, '', str(tmp_path / 'wd'), model=TinyACT(config.model),
+                                 loss_fn=tiny_loss, dataset=FakeDataset(eps), progress=False)
+  assert not os.path.exists(tmp_path / 'wd')
+
+
 def test_max_steps_pauses_and_resumes_bit_identical(tmp_path):
   """A call capped by max_steps saves where it stops; reruns continue to the same parameters."""
   ds = FakeDataset(make_episodes())

@@ -21,6 +21,10 @@ def training_config(model: ml_collections.ConfigDict) -> ml_collections.ConfigDi
   c.data.episode_sampling = 'epoch'  # 'epoch' (every episode once per epoch) | 'uniform'
   c.data.action_offset = 0  # 0: sim data (actions from t); 1: the original's real-robot hack
   c.data.augmentation = 'none'  # 'none' | 'crop_resize' | 'brightness'
+  # Diagnostic, not the paper: append every object's true position (x, y, z from the physics state)
+  # to the qpos observation, to measure what perfect localisation would give (set model.state_dim to
+  # 14 + 3 per object; with model.camera_names=() the policy is state-only). See BUILD_NOTES issue 6.
+  c.data.object_state = False
   c.data.geom_loop = 'vectorized'  # renderer loop order over geoms for in-graph rendering: 'vectorized' | 'unrolled' (same images)
   c.seed = 0
   # PRNG implementation of the dropout masks: 'threefry' (JAX's default, the stream of earlier runs) |
