@@ -39,7 +39,7 @@ from act_jax import backbone as backbone_lib
 from act_jax import data as data_lib
 from act_jax import model as model_lib
 
-ARM_DOFS = 16  # both arms' 6 joints + 2 fingers: physics qpos[:16]; the objects' free joints follow
+ARM_DOFS = data_lib.ARM_DOFS  # both arms' 6 joints + 2 fingers: physics qpos[:16]; the objects' free joints follow
 _FRAMES, _MOVE, _HEAD_INIT, _CALIB, _EVAL = 0, 1, 2, 3, 4  # rng stream tags
 
 
@@ -76,8 +76,7 @@ def object_ranges(task: str) -> tuple[np.ndarray, np.ndarray]:
 
 def object_positions(physics_qpos: jax.Array, n_obj: int) -> jax.Array:
   """(B, nq) -> (B, n_obj, 3): each free joint's position (7 numbers per object: xyz + quaternion)."""
-  obj = physics_qpos[:, ARM_DOFS:ARM_DOFS + 7 * n_obj].reshape(physics_qpos.shape[0], n_obj, 7)
-  return obj[..., :3]
+  return data_lib.object_state(physics_qpos[:, :ARM_DOFS + 7 * n_obj]).reshape(physics_qpos.shape[0], n_obj, 3)
 
 
 def move_objects(physics_qpos: jax.Array, rng: jax.Array, move_prob: float, lo: np.ndarray,
