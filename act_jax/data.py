@@ -26,8 +26,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-STATE_DIM = 14
-ARM_DOFS = 16  # physics qpos[:16]: both arms' 6 joints + 2 fingers; each object's free joint follows (7 each)
+from envs_mjx import constants
+
+STATE_DIM = constants.STATE_DIM  # the 14-dim ALOHA qpos/action
+# physics qpos[:16]: both arms' 6 joints + 2 fingers; each object's free joint follows (7 each)
+ARM_DOFS, FREE_JOINT_QPOS = constants.OBJECT_QPOS_ADR, constants.FREE_JOINT_QPOS
 MIN_STD = 0.01
 MAX_STD = 10.0  # the original clips std to [0.01, 10]
 
@@ -117,10 +120,10 @@ def object_state(physics_qpos: Any) -> Any:
   comes from nq (23: the cube; 30: peg and socket). Works on numpy and jax arrays.
   """
   nq = physics_qpos.shape[-1]
-  if nq <= ARM_DOFS or (nq - ARM_DOFS) % 7:
-    raise ValueError(f'physics qpos of size {nq} is not 16 arm dofs + 7 per free object.')
-  n_obj = (nq - ARM_DOFS) // 7
-  obj = physics_qpos[..., ARM_DOFS:].reshape(physics_qpos.shape[:-1] + (n_obj, 7))
+  if nq <= ARM_DOFS or (nq - ARM_DOFS) % FREE_JOINT_QPOS:
+    raise ValueError(f'physics qpos of size {nq} is not {ARM_DOFS} arm dofs + {FREE_JOINT_QPOS} per free object.')
+  n_obj = (nq - ARM_DOFS) // FREE_JOINT_QPOS
+  obj = physics_qpos[..., ARM_DOFS:].reshape(physics_qpos.shape[:-1] + (n_obj, FREE_JOINT_QPOS))
   return obj[..., :3].reshape(physics_qpos.shape[:-1] + (3 * n_obj,))
 
 

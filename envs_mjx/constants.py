@@ -24,6 +24,10 @@ STATE_DIM = 14
 # Physics qpos/qvel entries behind the 14-dim state: per arm 6 joints and the +x finger slide (the -x
 # slide mirrors it), left arm first.
 STATE_QPOS_INDEX = (0, 1, 2, 3, 4, 5, 6, 8, 9, 10, 11, 12, 13, 14)
+# Physics qpos layout after the arms: both arms' 6 joints + 2 finger slides fill qpos[:16], then each
+# task object's free joint (xyz + quaternion wxyz, 7 numbers), in the order of OBJECT_START_RANGES.
+OBJECT_QPOS_ADR = 16
+FREE_JOINT_QPOS = 7
 
 # Start pose of one arm: 6 joints and the two finger slides (+x / -x finger).
 START_ARM_POSE = np.array([0.0, -0.96, 1.16, 0.0, -0.3, 0.0, 0.02239, -0.02239], np.float32)

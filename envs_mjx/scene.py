@@ -271,7 +271,7 @@ def make_model(task: str, control: str = "joint") -> mujoco.MjModel:
 
 def object_qpos_adr(model: mujoco.MjModel) -> int:
   """Index in qpos where the task objects' free joints start (after the 16 arm/finger dofs)."""
-  return 16
+  return c.OBJECT_QPOS_ADR
 
 
 def start_qpos(model: mujoco.MjModel, object_poses: np.ndarray) -> np.ndarray:
