@@ -28,6 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from act_jax import ensemble
+from envs_mjx import constants
 
 PolicyFn = Callable[[Any, dict], jax.Array]
 MAX_STAGE = 4  # both ALOHA tasks have 4 reward stages
@@ -192,6 +193,17 @@ def _compile(rollout, params, keys, ids):
   return _COMPILED[key]
 
 
+def group_size_for(group_size: int | None, num_envs: int, backend: str | None = None) -> int:
+  """Envs per compiled scan: ``group_size`` (default all ``num_envs``), and on the CPU backend at most
+  ``constants.CPU_MAX_BATCH`` (larger XLA:CPU programs can deadlock)."""
+  g = num_envs if group_size is None else int(group_size)
+  if g < 1:
+    raise ValueError(f'group_size must be >= 1, got {group_size}.')
+  if (backend or jax.default_backend()) == 'cpu':
+    g = min(g, constants.CPU_MAX_BATCH)
+  return g
+
+
 def evaluate(env, policy_fn: PolicyFn, params, *, chunk_size: int, num_envs: int | None = None,
              seed: int = 0, reset_keys: jax.Array | None = None, env_ids: Sequence[int] | None = None,
              episode_len: int = 400, group_size: int | None = None, cameras: Sequence[str] = (),
@@ -206,8 +218,9 @@ def evaluate(env, policy_fn: PolicyFn, params, *, chunk_size: int, num_envs: int
   ``envs_mjx.tasks.strict_success`` for ``env.task``.
   Reset keys default to ``env_keys(seed, num_envs)``; ``env_ids`` (default 0..N-1) are only passed
   to the policy in ``obs['env_id']`` (a replay oracle uses them to look its demo up). The last group
-  is padded to ``group_size`` (with copies of its last env, dropped afterwards) so every group runs
-  the same compiled scan; ``group_size`` defaults to N. ``render_fn(mx, data, camera, H, W)``
+  is padded to the group size (with copies of its last env, dropped afterwards) so every group runs
+  the same compiled scan; the group size is :func:`group_size_for` (``group_size``, default N, on the
+  CPU at most ``constants.CPU_MAX_BATCH``). ``render_fn(mx, data, camera, H, W)``
   defaults to :func:`render_physics` with a block size for the group (`envs_mjx.render.block_size_for`).
   """
   if reset_keys is None:
@@ -221,9 +234,7 @@ def evaluate(env, policy_fn: PolicyFn, params, *, chunk_size: int, num_envs: int
   ids = np.arange(n, dtype=np.int32) if env_ids is None else np.asarray(env_ids, np.int32)
   if ids.shape != (n,):
     raise ValueError(f'env_ids must have one entry per env ({n}), got shape {ids.shape}.')
-  g = n if group_size is None else int(group_size)
-  if g < 1:
-    raise ValueError(f'group_size must be >= 1, got {group_size}.')
+  g = group_size_for(group_size, n)
 
   rollout = make_rollout(env, policy_fn, chunk_size=int(chunk_size), episode_len=int(episode_len),
                          cameras=tuple(cameras), image_size=None if image_size is None else tuple(image_size), temporal_agg=temporal_agg, m=m,

@@ -62,11 +62,7 @@ def _episode(task: str, rng: jax.Array, noise_scale: float, episode_len: int) ->
       ee_tool=ee_tool, replay_tool=rec["tool"])
 
 
-# On the CPU backend (jaxlib 0.10.2) the 64-env insertion program deadlocks inside XLA:CPU's runtime after
-# compiling (no thread makes progress; reproduced 4 times, with and without XNNPACK or multi-threaded
-# Eigen), while 8-env programs run. Large CPU batches are therefore run as consecutive 8-env chunks of
-# one compiled program; results are identical per env (vmap is independent across envs).
-CPU_MAX_BATCH = 8
+CPU_MAX_BATCH = c.CPU_MAX_BATCH  # the XLA:CPU deadlock workaround; see constants.CPU_MAX_BATCH
 
 
 @functools.lru_cache(maxsize=None)

@@ -89,3 +89,11 @@ def parse_image_size(text: str) -> tuple[int, int]:
   if h <= 0 or w <= 0:
     raise ValueError(f"bad image size {text!r}: height and width must be positive")
   return h, w
+
+
+# On the CPU backend (jaxlib 0.10.2) the 64-env insertion collection program, and a 250-env evaluation
+# scan, deadlock inside XLA:CPU's runtime after compiling (no thread makes progress; reproduced 4 times,
+# with and without XNNPACK or multi-threaded Eigen), while 8-env programs run. Large CPU batches are
+# therefore run as consecutive 8-env calls of one compiled program (`collect.map_in_cpu_chunks`,
+# `act_jax.evaluate.group_size_for`); per-env results are identical (vmap is independent across envs).
+CPU_MAX_BATCH = 8

@@ -191,7 +191,7 @@ def main(argv: Sequence[str]) -> None:
       res.compile_s = first.compile_s
       sps = res.env_steps_per_s
       base = sps if base is None else base
-      rows.append({'num_envs': n, 'env_steps_per_s': sps, 'compile_s': res.compile_s,
+      rows.append({'num_envs': n, 'group_size': res.group_size, 'env_steps_per_s': sps, 'compile_s': res.compile_s,
                    'rollout_s': res.run_s, 'speedup_vs_first': sps / base})
       print(f'eval      {n:5d} envs x {args.eval_episode_len} steps (temporal ensemble, render + query '
             f'every step): {sps:9.1f} env-steps/s ({sps / base:.1f}x the {_ints(args.eval_envs)[0]}-env '

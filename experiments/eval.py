@@ -292,7 +292,7 @@ def _run_one(args: argparse.Namespace, ctx: dict, setting: dict, out_dir: str) -
   if not args.quiet:
     print(f'act-jax eval: {task}, checkpoint {pol.which} step {pol.step}, '
           f'{eval_sweep.describe(setting, pol.chunk_size)}, {args.num_envs} envs '
-          f'(groups of {min(args.group_size, args.num_envs)}), cameras {cameras} at '
+          f'(groups of {evaluate.group_size_for(min(args.group_size, args.num_envs), args.num_envs)}), cameras {cameras} at '
           f'{pol.image_size[0]}x{pol.image_size[1]}, device {ctx["device"]}', flush=True)
 
   res = evaluate.evaluate(

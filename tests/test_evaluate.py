@@ -10,6 +10,7 @@ import pytest
 from flax import struct
 
 from act_jax import evaluate
+from envs_mjx import constants
 
 
 # ---------------------------------------------------------------------------------------------
@@ -93,6 +94,26 @@ def test_vmapped_equals_separate_evaluations_toy():
   assert len(set(full.max_reward.tolist())) > 1
   np.testing.assert_array_equal(full.success, full.max_reward == 4)
   np.testing.assert_array_equal(full.episode_return, full.rewards.sum(1))
+
+
+def test_cpu_groups_are_capped_with_unchanged_outcomes(monkeypatch):
+  # On the CPU backend a group larger than constants.CPU_MAX_BATCH runs as groups of that size (the
+  # XLA:CPU deadlock workaround); other backends keep the requested size.
+  assert evaluate.group_size_for(250, 500, backend='cpu') == constants.CPU_MAX_BATCH
+  assert evaluate.group_size_for(250, 500, backend='gpu') == 250
+  assert evaluate.group_size_for(None, 6, backend='gpu') == 6
+  with pytest.raises(ValueError, match='group_size'):
+    evaluate.group_size_for(0, 6, backend='gpu')
+  env, k, n, t_len = _ToyEnv(), 5, 6, 30
+  pol = lambda p, o: _toy_policy({'k': k, 'w': p}, o)
+  whole = evaluate.evaluate(env, pol, jnp.float32(0.2), chunk_size=k, num_envs=n, seed=3, episode_len=t_len)
+  assert whole.group_size == n  # 6 <= CPU_MAX_BATCH: one group
+  monkeypatch.setattr(constants, 'CPU_MAX_BATCH', 4)
+  capped = evaluate.evaluate(env, pol, jnp.float32(0.2), chunk_size=k, num_envs=n, seed=3,
+                             episode_len=t_len, group_size=6)
+  assert capped.group_size == (4 if jax.default_backend() == 'cpu' else 6)
+  np.testing.assert_array_equal(capped.rewards, whole.rewards)
+  np.testing.assert_allclose(capped.qpos, whole.qpos, rtol=1e-5, atol=1e-6)
 
 
 def test_env_keys_do_not_depend_on_count():
