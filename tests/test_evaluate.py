@@ -251,36 +251,10 @@ def test_mjx_vmapped_equals_separate_evaluations(oracle_run):
 
 # ---------------------------------------------------------------------------------------------
 # The CLI end to end on a checkpoint written through the training engineer's public API.
-def _write_tiny_checkpoint(workdir, task='transfer_cube'):
-  from act_jax import checkpoint as ckpt_lib
-  from act_jax import data as data_lib
-  from act_jax import model as model_lib
-  from act_jax import train as train_lib
-  from experiments.configs import paper
-  m = model_lib.default_config()
-  m.hidden_dim, m.nheads, m.dim_feedforward = 32, 2, 64
-  m.enc_layers, m.dec_layers, m.cvae_enc_layers = 1, 1, 1
-  m.chunk_size, m.latent_dim, m.camera_names = 5, 4, ('top',)
-  config = paper.training_config(m)
-  config.data.image_height, config.data.image_width = 32, 64
-  state = train_lib.create_train_state(config, jax.random.PRNGKey(0)).replace(step=jnp.int32(3))
-  # Stats of the start pose, so that the untrained chunk stays near it.
-  from envs_mjx import constants
-  start = np.concatenate([constants.START_ARM_POSE[:6], [1.0], constants.START_ARM_POSE[:6], [1.0]])
-  stats = data_lib.NormStats(qpos_mean=start.astype(np.float32), qpos_std=np.full(14, 0.1, np.float32),
-                             action_mean=start.astype(np.float32), action_std=np.full(14, 0.01, np.float32))
-  meta = {'norm_stats': stats.to_dict(), 'config': train_lib.config_to_json(config), 'task': task,
-          'step': 3, 'val_loss': 1.0, 'best_val_loss': 1.0}
-  ck = ckpt_lib.Checkpointer(str(workdir), async_save=False)
-  ck.save_best(3, state, meta)
-  ck.wait()
-  ck.close()
-
-
 @pytest.fixture(scope='module')
-def tiny_workdir(tmp_path_factory):
+def tiny_workdir(tmp_path_factory, write_tiny_checkpoint):
   d = tmp_path_factory.mktemp('tiny_run')
-  _write_tiny_checkpoint(d)
+  write_tiny_checkpoint(d)
   return str(d)
 
 
