@@ -144,6 +144,8 @@ def _parser() -> argparse.ArgumentParser:
   p = argparse.ArgumentParser(prog='python -m experiments.grasp_probe', description=__doc__.split('\n\n')[0])
   p.add_argument('--workdir', required=True, help='training workdir (holds checkpoints/, config.json)')
   p.add_argument('--dataset', required=True, help='the demos the policy was trained on')
+  p.add_argument('--which', default='best', choices=('best', 'latest'), help='checkpoint kind')
+  p.add_argument('--step', type=int, default=None, help='a specific saved step (default: newest)')
   p.add_argument('--num_envs', type=int, default=160, help='evaluation rollouts to probe')
   p.add_argument('--seed', type=int, default=1000, help='evaluation reset seed (as experiments.eval)')
   p.add_argument('--temporal_agg', action='store_true', help='temporal ensemble (default: open loop)')
@@ -163,7 +165,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
   from envs_mjx import dataset as dataset_lib, registry  # pylint: disable=import-outside-toplevel
   dataset = dataset_lib.read_dataset(args.dataset)
   t0 = time.perf_counter()
-  pol = policy_lib.load_policy(args.workdir)
+  pol = policy_lib.load_policy(args.workdir, which=args.which, step=args.step)
   task = pol.task or dataset.task
   if task != dataset.task:
     raise ValueError(f'the checkpoint was trained on {task} but --dataset holds {dataset.task} demos.')
