@@ -7,6 +7,7 @@ import os
 import numpy as np
 import pytest
 
+from envs_mjx import constants
 from experiments import grasp_probe
 
 
@@ -17,7 +18,7 @@ def test_scripted_demos_close_on_the_cube_and_a_moved_cube_shows_up(demos):
   pq, qpos = np.asarray(batch['physics_qpos'])[ok], np.asarray(batch['qpos'])[ok]
   # Rollouts: the demos themselves, the last four with the cube moved 3 cm along +x at every step.
   moved = pq.copy()
-  moved[-4:, :, 16] += 0.03  # the cube's free-joint x (16 arm dofs come first)
+  moved[-4:, :, constants.OBJECT_QPOS_ADR] += 0.03  # the cube's free-joint x
   success = np.ones(len(ok), bool)
   success[-4:] = False
   res = grasp_probe.analyse('transfer_cube', moved, qpos, success, pq, qpos)
