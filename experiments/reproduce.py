@@ -84,11 +84,17 @@ class StageLog:
   def __init__(self, workdir: str):
     self.path = os.path.join(workdir, 'stages.json')
     self.data: dict[str, Any] = {}
+    self._load()
+
+  def _load(self) -> None:
     if os.path.exists(self.path):
       with open(self.path) as f:
         self.data = json.load(f)
 
   def record(self, stage: str, status: str, wall_s: float, **extra) -> None:
+    # Read the file again first: another invocation on the same workdir (e.g. the other evaluation
+    # mode, run side by side) may have recorded its stage since this one started.
+    self._load()
     entry = self.data.setdefault(stage, {'wall_s': 0.0, 'invocations': 0})
     entry['wall_s'] += wall_s
     entry['invocations'] += 1

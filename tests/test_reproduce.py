@@ -158,3 +158,18 @@ def test_pretrain_stage_feeds_the_training_backbone(tmp_path):
   run()  # a rerun keeps the pretrained file and the finished training
   assert os.path.getmtime(npz) == before
   assert json.load(open(os.path.join(wd, 'stages.json')))['pretrain']['invocations'] == 1
+
+
+def test_stage_logs_of_side_by_side_invocations_keep_each_others_stages(tmp_path):
+  """Two invocations on one workdir (the two evaluation modes run at once) each open stages.json
+  before the other writes; neither record may drop the other's stage."""
+  first = reproduce.StageLog(str(tmp_path))
+  second = reproduce.StageLog(str(tmp_path))
+  first.record('eval_open_loop', 'done', 70.0)
+  second.record('eval_temporal_agg', 'done', 300.0)
+  second.record('eval_temporal_agg', 'done', 5.0)
+  with open(tmp_path / 'stages.json') as f:
+    data = json.load(f)
+  assert data['eval_open_loop'] == {'wall_s': 70.0, 'invocations': 1, 'status': 'done'}
+  assert data['eval_temporal_agg'] == {'wall_s': 305.0, 'invocations': 2, 'status': 'done'}
+  assert reproduce.StageLog(str(tmp_path)).status('eval_open_loop') == 'done'
