@@ -289,8 +289,9 @@ def main(argv: list[str]) -> None:
                  help='comma-separated renderer rays per step over the batch, one row each (default: the '
                       "backend's, see envs_mjx.render.block_size_for; 0: fixed 8192-ray blocks per image, "
                       'the earlier behaviour)')
-  p.add_argument('--geom_loop', default='vectorized',
-                 help='comma-separated renderer loop orders over geoms (vectorized, unrolled), one row each')
+  p.add_argument('--geom_loop', default='',
+                 help='comma-separated renderer loop orders over geoms (vectorized, unrolled), one row each '
+                      "(default: the config's data.geom_loop, what training uses)")
   p.add_argument('--fold_bn', action='store_true',
                  help='fold the frozen batch norms into their convolutions (config.model.fold_frozen_bn)')
   p.add_argument('--set', dest='overrides', action='append', default=[], metavar='KEY=VALUE',
@@ -341,7 +342,7 @@ def main(argv: list[str]) -> None:
   dtypes = [d for d in a.dtypes.split(',') if d]
   m = scene.make_model('transfer_cube')
   rays = [int(r) for r in a.rays_per_step.split(',') if r] or [None]
-  loops = [g for g in a.geom_loop.split(',') if g]
+  loops = [g for g in a.geom_loop.split(',') if g] or [config.data.get('geom_loop', 'vectorized')]
   if not loops or any(g not in render_lib.GEOM_LOOPS for g in loops):
     raise SystemExit(f'error: --geom_loop takes {" and/or ".join(render_lib.GEOM_LOOPS)}, got {a.geom_loop!r}')
   variants = [(r, g) for r in rays for g in loops]

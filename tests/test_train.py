@@ -507,6 +507,11 @@ def test_config_geom_loop_reaches_the_renderer_and_bad_values_are_refused(monkey
     config.data.geom_loop = 'sideways'
     with pytest.raises(ValueError, match='geom_loop'):
       train_lib.make_scene_render_fn(config, 'transfer_cube')
+  # the paper config trains with the unrolled loop (faster on an H100), the CPU presets with the vectorized
+  assert train_lib.make_scene_render_fn(paper.get_config(), 'transfer_cube') == 'render_fn'
+  assert seen['geom_loop'] == 'unrolled'
+  assert train_lib.make_scene_render_fn(tiny_config(), 'transfer_cube') == 'render_fn'
+  assert seen['geom_loop'] == 'vectorized'
 
 
 class _BackboneAndHead(nn.Module):
