@@ -343,7 +343,7 @@ def main(argv: list[str]) -> None:
   m = scene.make_model('transfer_cube')
   rays = [int(r) for r in a.rays_per_step.split(',') if r] or [None]
   loops = [g for g in a.geom_loop.split(',') if g] or [config.data.get('geom_loop', 'vectorized')]
-  if not loops or any(g not in render_lib.GEOM_LOOPS for g in loops):
+  if any(g not in render_lib.GEOM_LOOPS for g in loops):
     raise SystemExit(f'error: --geom_loop takes {" and/or ".join(render_lib.GEOM_LOOPS)}, got {a.geom_loop!r}')
   variants = [(r, g) for r in rays for g in loops]
   mx = mjx.put_model(m)
