@@ -30,7 +30,7 @@ CALIBRATE_COLLECTION = 'calibrate_frozen_bn'
 RESNET18_STAGES = ((64, 1), (128, 2), (256, 2), (512, 2))
 BLOCKS_PER_STAGE = 2
 # ResNet18.maxpool_impl choices (see max_pool_3x3_s2)
-MAXPOOL_IMPLS = ('reduce_window', 'strided_max')
+MAXPOOL_IMPLS = ('reduce_window', 'strided_max', 'separable')
 
 # torchvision's init for ResNet convolutions: kaiming_normal_(mode='fan_out', nonlinearity='relu').
 _conv_init = nn.initializers.variance_scaling(2.0, 'fan_out', 'normal')
@@ -145,22 +145,33 @@ def _s2d_conv(x: jnp.ndarray, w: jnp.ndarray, stride: int, pad: int) -> jnp.ndar
 
 def max_pool_3x3_s2(x: jnp.ndarray, impl: str = 'reduce_window') -> jnp.ndarray:
     """The stem's 3x3, stride-2, pad-1 max pool (NHWC), as ``nn.max_pool`` ('reduce_window') or as
-    ``jnp.maximum`` over the 9 strided slices of the -inf padded input ('strided_max').
+    ``jnp.maximum`` over the 9 strided slices of the -inf padded input ('strided_max'), or as a 3-tap
+    stride-2 max over rows followed by one over columns ('separable': a max over a box is a max of
+    maxes, so 3 + 3 slices instead of 9, the second three on an input of half the rows).
 
     Both give exactly the same values. Their gradients differ only where a window's maximum is tied:
     reduce_window's select-and-scatter sends the whole gradient to one of the tied entries, jnp.maximum
     splits it between them (both are valid subgradients, with the same sum). In the stem the pool follows
     a ReLU, so ties at 0 get zero gradient through the ReLU either way; ties between equal positive
     values (more likely in bfloat16) are split. 'strided_max' differentiates to elementwise selects,
-    which XLA fuses, instead of a select-and-scatter kernel.
+    which XLA fuses, instead of a select-and-scatter kernel; 'separable' likewise, with 6 selects on
+    smaller arrays (ties split the same way, per stage).
     """
     if impl == 'reduce_window':
         return nn.max_pool(x, (3, 3), strides=(2, 2), padding=((1, 1), (1, 1)))
-    if impl != 'strided_max':
+    if impl not in MAXPOOL_IMPLS:
         raise ValueError(f"maxpool_impl must be one of {MAXPOOL_IMPLS}, got {impl!r}.")
     n, h, w, c = x.shape
     ho, wo = (h - 1) // 2 + 1, (w - 1) // 2 + 1
     xp = jnp.pad(x, ((0, 0), (1, 1), (1, 1), (0, 0)), constant_values=-jnp.inf)
+    if impl == 'separable':
+        def taps(a, axis, size_out):  # max over 3 taps at stride 2 along one axis
+            out = None
+            for d in range(3):
+                sl = jax.lax.slice_in_dim(a, d, d + 2 * (size_out - 1) + 1, stride=2, axis=axis)
+                out = sl if out is None else jnp.maximum(out, sl)
+            return out
+        return taps(taps(xp, 1, ho), 2, wo)  # (N, H+2, W+2, C) -> (N, Ho, W+2, C) -> (N, Ho, Wo, C)
     out = None
     for dy in range(3):
         for dx in range(3):

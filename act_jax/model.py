@@ -78,7 +78,7 @@ def default_config() -> ml_collections.ConfigDict:
     # activations on GPU, see BUILD_NOTES issue 4). Changes no parameter, so checkpoints move freely.
     c.fold_frozen_bn = False
     # The stem's 7x7 stride-2 conv as a space-to-depth 2x2 and a 4x4 conv on 12 channels, and its max
-    # pool's implementation ('reduce_window' | 'strided_max'): see act_jax.backbone.ResNet18. The same
+    # pool's implementation ('reduce_window' | 'strided_max' | 'separable'): see act_jax.backbone.ResNet18. The same
     # function and the same parameters either way (off / 'reduce_window' by default).
     c.stem_space_to_depth = False
     c.maxpool_impl = 'reduce_window'

@@ -137,7 +137,7 @@ def test_resnet_stem_options_same_variables_outputs_and_gradients():
 
     y_ref, g_ref = run(plain)
     scale = float(jnp.max(jnp.abs(y_ref)))
-    for kw in ({'stem_space_to_depth': True}, {'maxpool_impl': 'strided_max'},
+    for kw in ({'stem_space_to_depth': True}, {'maxpool_impl': 'strided_max'}, {'maxpool_impl': 'separable'},
                {'stem_space_to_depth': True, 'maxpool_impl': 'strided_max', 'fold_bn': True}):
         net = ResNet18(stages=2, **kw)
         v_net = net.init(jax.random.PRNGKey(1), x)
@@ -155,17 +155,25 @@ def test_resnet_stem_options_same_variables_outputs_and_gradients():
             np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-4, atol=1e-5, err_msg=str(kw))
 
 
-def test_strided_max_pool_values_and_gradients():
-    """'strided_max': exactly nn.max_pool's values; the same gradient without ties (random floats) and
-    through a ReLU whose zeros tie in many windows."""
-    x = jax.random.normal(jax.random.PRNGKey(0), (2, 15, 22, 4))
+@pytest.mark.parametrize('impl', ['strided_max', 'separable'])
+@pytest.mark.parametrize('shape', [(2, 15, 22, 4), (1, 16, 9, 3)])
+def test_max_pool_impls_values_and_gradients(impl, shape):
+    """Each pool implementation: exactly nn.max_pool's values (odd and even sizes); the same gradient
+    without ties (random floats) and through a ReLU whose zeros tie in many windows."""
+    x = jax.random.normal(jax.random.PRNGKey(0), shape)  # (N, H, W, C)
     pool = backbone.max_pool_3x3_s2
     for inp in (x, jax.nn.relu(x)):
-        np.testing.assert_array_equal(np.asarray(pool(inp, 'strided_max')), np.asarray(pool(inp)))
+        np.testing.assert_array_equal(np.asarray(pool(inp, impl)), np.asarray(pool(inp)))
     ct = jax.random.normal(jax.random.PRNGKey(1), pool(x).shape)
-    for f in (lambda v, impl: pool(v, impl), lambda v, impl: pool(jax.nn.relu(v), impl)):
+    for f in (lambda v, i: pool(v, i), lambda v, i: pool(jax.nn.relu(v), i)):
         g_ref = jax.grad(lambda v: jnp.sum(f(v, 'reduce_window') * ct))(x)
-        g = jax.grad(lambda v: jnp.sum(f(v, 'strided_max') * ct))(x)
-        np.testing.assert_array_equal(np.asarray(g), np.asarray(g_ref))
+        g = jax.grad(lambda v: jnp.sum(f(v, impl) * ct))(x)
+        # 'separable' adds an entry's gradients from its (overlapping) windows in another order
+        np.testing.assert_allclose(np.asarray(g), np.asarray(g_ref), rtol=0, atol=0 if impl == 'strided_max' else 1e-6)
+
+
+def test_max_pool_rejects_unknown_impl():
+    x = jnp.zeros((1, 4, 4, 1))
+    pool = backbone.max_pool_3x3_s2
     with pytest.raises(ValueError, match='strided_max'):
         pool(x, 'avg')
