@@ -7,7 +7,8 @@ Recomputes every evaluated env's initial object poses from the evaluation seed (
 fold_in(PRNGKey(seed), i)), reads the demos' initial poses from the dataset's episode metadata, and
 writes `failure_map.png` (object positions on the table coloured by the highest reward stage reached,
 demo positions overlaid) and `failure_map.json` (success rate by distance to the nearest demo, in
-quartiles, and by thirds of each axis of every object's start range). A policy that mostly replays the nearest
+quartiles, by thirds of each axis of every object's start range, and by the 3 x 3 cells of those
+thirds with the number of demos starting in each). A policy that mostly replays the nearest
 demo instead of locating the object succeeds near demos and fails between them.
 """
 
@@ -55,14 +56,23 @@ def analyse(eval_xy: np.ndarray, max_reward: np.ndarray, demo_xy: np.ndarray, ma
   if start_range is not None:
     # one (lo, hi) range for object 0, or one per object (insertion: peg, socket)
     ranges = [start_range] if np.ndim(start_range[0]) == 1 else list(start_range)
-    out['by_object'] = [dict(object=j, **_thirds(eval_xy[:, j], success, r)) for j, r in enumerate(ranges)]
+    out['by_object'] = [dict(object=j, **_thirds(eval_xy[:, j], success, r, demo_xy[:, j]))
+                        for j, r in enumerate(ranges)]
     out.update(out['by_object'][0])  # by_x_third / by_y_third of object 0 at the top level too
     del out['object']
   return out
 
 
-def _thirds(xy: np.ndarray, success: np.ndarray, start_range) -> dict:
-  """Success by thirds of each axis of one object's start range; xy (N, 2)."""
+def _third_index(v: np.ndarray, lo: float, hi: float) -> np.ndarray:
+  """0, 1 or 2: which third of [lo, hi] each value lies in (a value on a cut goes to the lower third)."""
+  cuts = np.linspace(lo, hi, 4)
+  return np.clip(np.searchsorted(cuts, v, side='left') - 1, 0, 2)
+
+
+def _thirds(xy: np.ndarray, success: np.ndarray, start_range, demo_xy: np.ndarray | None = None) -> dict:
+  """Success by thirds of each axis of one object's start range, and by the 3 x 3 cells they make
+  (with the number of demos that start in each cell: a policy that interpolates poorly fails where
+  demos are sparse); xy (N, 2), demo_xy (D, 2)."""
   lo, hi = (np.asarray(v) for v in start_range)
   out = {}
   for ax, name in ((0, 'x'), (1, 'y')):
@@ -73,6 +83,17 @@ def _thirds(xy: np.ndarray, success: np.ndarray, start_range) -> dict:
       rows.append({'from': float(a), 'to': float(b), 'envs': int(m.sum()),
                    'success': float(success[m].mean()) if m.any() else None})
     out[f'by_{name}_third'] = rows
+  if demo_xy is not None:
+    ex, ey = (_third_index(xy[:, ax], lo[ax], hi[ax]) for ax in (0, 1))
+    dx, dy = (_third_index(demo_xy[:, ax], lo[ax], hi[ax]) for ax in (0, 1))
+    cells = []
+    for i in range(3):
+      for j in range(3):
+        m = (ex == i) & (ey == j)
+        cells.append({'x_third': i, 'y_third': j, 'envs': int(m.sum()),
+                      'success': float(success[m].mean()) if m.any() else None,
+                      'demos': int(((dx == i) & (dy == j)).sum())})
+    out['by_cell'] = cells
   return out
 
 

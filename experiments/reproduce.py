@@ -181,6 +181,24 @@ def _rate_cell(s: dict) -> str:
   return f"{100 * s['rate']:.1f} % [{100 * lo:.1f}, {100 * hi:.1f}] ({s['successes']}/{s['trials']})"
 
 
+def _cell_tables(maps: dict[str, dict]) -> list[str]:
+  """Report lines: per mode and object, success in each 3 x 3 cell of the start range, beside the
+  number of training demos that start there."""
+  lines = []
+  for mode, mp in maps.items():
+    for obj in mp.get('by_object', []):
+      cells = {(c['x_third'], c['y_third']): c for c in obj.get('by_cell', [])}
+      if not cells:
+        continue
+      lines += ['', f"Success by start cell, {mode}, object {obj['object']} (thirds of its start range; "
+                '"success % (training demos starting in the cell)"):', '',
+                '| x third \\ y third | 1 | 2 | 3 |', '|---|---|---|---|']
+      for i in range(3):
+        lines.append(f'| {i + 1} | ' + ' | '.join(
+            f"{_pct(cells[(i, j)]['success'])} ({cells[(i, j)]['demos']})" for j in range(3)) + ' |')
+  return lines
+
+
 def write_report(workdir: str, task: str, stages: StageLog, train_dir: str,
                  evals: dict[str, dict], maps: dict[str, dict] | None = None,
                  paired: dict | None = None) -> dict:
@@ -233,6 +251,7 @@ def write_report(workdir: str, task: str, stages: StageLog, train_dir: str,
     for i, row in enumerate(first):
       lines.append(f"| {row['from_cm']:.1f}-{row['to_cm']:.1f} | " + ' | '.join(
           _pct(mp['by_nearest_demo_distance'][i]['success']) for mp in maps.values()) + ' |')
+    lines += _cell_tables(maps)
   ts = report['train']
   lines += ['', f"Training: step {ts['final_step']}, best validation loss {ts['best_val_loss']}"]
   pre = stages.data.get('pretrain')

@@ -21,6 +21,23 @@ def test_analyse_bins_by_nearest_demo_distance():
   assert [r['envs'] for r in out['by_x_third']] == [6, 2, 0]  # x in [0, .067], [.067, .133], [.133, .2]
 
 
+def test_cells_count_envs_success_and_demos():
+  """The 3 x 3 cells of the start range: every env and demo lands in exactly one, by its thirds (the
+  range's upper end in the last), with the cell's own success rate."""
+  rng = (np.array([0.0, 0.4, 0.05]), np.array([0.3, 0.7, 0.05]))  # thirds of 0.1 in x and in y
+  ev = np.array([[[0.05, 0.45]], [[0.05, 0.46]], [[0.15, 0.65]], [[0.08, 0.48]], [[0.3, 0.7]]])  # (5, 1, 2)
+  stages = np.array([4, 1, 4, 4, 0])
+  demo = np.array([[[0.01, 0.41]], [[0.25, 0.65]], [[0.26, 0.69]]])  # cells (0, 0), (2, 2), (2, 2)
+  cells = failure_map.analyse(ev, stages, demo, start_range=rng)['by_object'][0]['by_cell']
+  got = {(c['x_third'], c['y_third']): (c['envs'], c['success'], c['demos']) for c in cells}
+  assert len(got) == 9
+  assert got[(0, 0)] == (3, 2 / 3, 1)
+  assert got[(1, 2)] == (1, 1.0, 0)
+  assert got[(2, 2)] == (1, 0.0, 2)  # the far corner itself
+  assert got[(1, 1)] == (0, None, 0)
+  assert sum(v[0] for v in got.values()) == 5 and sum(v[2] for v in got.values()) == 3
+
+
 def test_eval_positions_are_the_evaluation_reset():
   from act_jax import evaluate
   from envs_mjx import registry

@@ -69,7 +69,10 @@ def test_pipeline_end_to_end_and_rerun_skips(tmp_path):
     fm = report['failure_map'][mode]
     assert fm['envs'] == 3 and fm['demos'] == 3 and fm['demos_are'] == 'training split'
     assert sum(row['envs'] for row in fm['by_nearest_demo_distance']) == 3
+    cells = fm['by_object'][0]['by_cell']  # the 3 x 3 cells partition the envs and the training demos
+    assert sum(c['envs'] for c in cells) == 3 and sum(c['demos'] for c in cells) == 3
     assert os.path.exists(os.path.join(wd, 'eval', mode, 'failure_map.png'))
+    assert f'Success by start cell, {mode}, object 0' in md
   assert 'nearest training demo' in md
   # Both modes ran the same 3 starts: the env-by-env comparison agrees with each mode's own count.
   pm = report['paired']['paper_metric']
