@@ -13,6 +13,36 @@ os.environ['ACT_JAX_COMPILATION_CACHE'] = 'none'
 
 N_DEMOS = 64  # the issue's demo count for the scripted success check
 
+# Every XLA:CPU program compiled in this process stays mapped while JAX's caches hold it. Over the whole
+# suite (an hour on 2 cores) that ran one CI-like run out of memory mappings or memory: LLVM's "Cannot
+# allocate memory" in a late test. Past these marks the caches are dropped after a test (later tests
+# recompile what they need; results do not change).
+_MAX_MAPPINGS = 30000  # the kernel's default limit (vm.max_map_count) is 65530
+_MAX_RSS_BYTES = 10 * 2**30
+
+
+def _mappings_and_rss() -> tuple[int, int]:
+  """(memory mappings, resident bytes) of this process; (0, 0) where /proc is not there."""
+  try:
+    with open('/proc/self/maps', 'rb') as f:
+      maps = sum(1 for _ in f)
+    with open('/proc/self/statm') as f:
+      rss = int(f.read().split()[1]) * os.sysconf('SC_PAGE_SIZE')
+  except OSError:
+    return 0, 0
+  return maps, rss
+
+
+@pytest.fixture(autouse=True)
+def _drop_compiled_programs_when_large():
+  yield
+  maps, rss = _mappings_and_rss()
+  if maps > _MAX_MAPPINGS or rss > _MAX_RSS_BYTES:
+    import gc  # pylint: disable=import-outside-toplevel
+    import jax  # pylint: disable=import-outside-toplevel
+    jax.clear_caches()
+    gc.collect()
+
 
 @pytest.fixture(scope="session")
 def demos():
