@@ -69,7 +69,7 @@ def _third_index(v: np.ndarray, lo: float, hi: float) -> np.ndarray:
   return np.clip(np.searchsorted(cuts, v, side='left') - 1, 0, 2)
 
 
-def _thirds(xy: np.ndarray, success: np.ndarray, start_range, demo_xy: np.ndarray | None = None) -> dict:
+def _thirds(xy: np.ndarray, success: np.ndarray, start_range, demo_xy: np.ndarray) -> dict:
   """Success by thirds of each axis of one object's start range, and by the 3 x 3 cells they make
   (with the number of demos that start in each cell: a policy that interpolates poorly fails where
   demos are sparse); xy (N, 2), demo_xy (D, 2)."""
@@ -83,17 +83,16 @@ def _thirds(xy: np.ndarray, success: np.ndarray, start_range, demo_xy: np.ndarra
       rows.append({'from': float(a), 'to': float(b), 'envs': int(m.sum()),
                    'success': float(success[m].mean()) if m.any() else None})
     out[f'by_{name}_third'] = rows
-  if demo_xy is not None:
-    ex, ey = (_third_index(xy[:, ax], lo[ax], hi[ax]) for ax in (0, 1))
-    dx, dy = (_third_index(demo_xy[:, ax], lo[ax], hi[ax]) for ax in (0, 1))
-    cells = []
-    for i in range(3):
-      for j in range(3):
-        m = (ex == i) & (ey == j)
-        cells.append({'x_third': i, 'y_third': j, 'envs': int(m.sum()),
-                      'success': float(success[m].mean()) if m.any() else None,
-                      'demos': int(((dx == i) & (dy == j)).sum())})
-    out['by_cell'] = cells
+  ex, ey = (_third_index(xy[:, ax], lo[ax], hi[ax]) for ax in (0, 1))
+  dx, dy = (_third_index(demo_xy[:, ax], lo[ax], hi[ax]) for ax in (0, 1))
+  cells = []
+  for i in range(3):
+    for j in range(3):
+      m = (ex == i) & (ey == j)
+      cells.append({'x_third': i, 'y_third': j, 'envs': int(m.sum()),
+                    'success': float(success[m].mean()) if m.any() else None,
+                    'demos': int(((dx == i) & (dy == j)).sum())})
+  out['by_cell'] = cells
   return out
 
 
@@ -191,6 +190,10 @@ def main(argv: Sequence[str] | None = None) -> dict:
                         + (f"{100 * r['success']:.1f} %" if r['success'] is not None else '-') + f" ({r['envs']})"
                         for r in obj[f'by_{name}_third'])
       print(f"object {obj['object']} {name} thirds: {cells}")
+    for c in obj['by_cell']:
+      rate = f"{100 * c['success']:.1f} %" if c['success'] is not None else '-'
+      print(f"object {obj['object']} cell x{c['x_third'] + 1} y{c['y_third'] + 1}: {rate} ({c['envs']} envs, "
+            f"{c['demos']} demos)")
   return s
 
 
