@@ -181,19 +181,20 @@ def main(argv: Sequence[str] | None = None) -> dict:
                       'checkpoint is not on this machine (default: all episodes of the dataset)')
   a = p.parse_args(argv)
   s = run(a.results, a.dataset, a.out, a.train_config)
+  def rate(x):  # a bin without envs has no rate
+    return f'{100 * x:.1f} %' if x is not None else '-'
+
   for row in s['by_nearest_demo_distance']:
-    print(f"nearest demo {row['from_cm']:.1f}-{row['to_cm']:.1f} cm: success {100 * row['success']:.1f} % "
+    print(f"nearest demo {row['from_cm']:.1f}-{row['to_cm']:.1f} cm: success {rate(row['success'])} "
           f"({row['envs']} envs)")
   for obj in s.get('by_object', []):
     for name in ('x', 'y'):
-      cells = ', '.join(f"{r['from']:.3f}-{r['to']:.3f}: "
-                        + (f"{100 * r['success']:.1f} %" if r['success'] is not None else '-') + f" ({r['envs']})"
+      cells = ', '.join(f"{r['from']:.3f}-{r['to']:.3f}: {rate(r['success'])} ({r['envs']})"
                         for r in obj[f'by_{name}_third'])
       print(f"object {obj['object']} {name} thirds: {cells}")
     for c in obj['by_cell']:
-      rate = f"{100 * c['success']:.1f} %" if c['success'] is not None else '-'
-      print(f"object {obj['object']} cell x{c['x_third'] + 1} y{c['y_third'] + 1}: {rate} ({c['envs']} envs, "
-            f"{c['demos']} demos)")
+      print(f"object {obj['object']} cell x{c['x_third'] + 1} y{c['y_third'] + 1}: {rate(c['success'])} "
+            f"({c['envs']} envs, {c['demos']} demos)")
   return s
 
 

@@ -83,3 +83,18 @@ def test_training_split_from_a_config_json(tmp_path):
     failure_map._split_from_config(str(tmp_path / 'bad.json'), 50)  # pylint: disable=protected-access
   with pytest.raises(ValueError, match='does not exist'):
     failure_map._split_from_config(str(tmp_path / 'none.json'), 50)  # pylint: disable=protected-access
+
+
+def test_cli_prints_the_cells_it_writes(monkeypatch, capsys):
+  """The command line's summary lists every 3 x 3 cell with its rate, env count and demo count, and
+  prints '-' for a bin without envs (3 envs leave one distance quartile empty)."""
+  rng = (np.array([0.0, 0.4, 0.05]), np.array([0.3, 0.7, 0.05]))
+  ev = np.array([[[0.05, 0.45]], [[0.05, 0.46]], [[0.25, 0.65]]])  # (3, 1, 2)
+  summary = failure_map.analyse(ev, np.array([4, 1, 0]), np.array([[[0.01, 0.41]]]), start_range=rng)
+  monkeypatch.setattr(failure_map, 'run', lambda *a, **k: summary)
+  failure_map.main(['--results=r.json', '--dataset=d'])
+  out = capsys.readouterr().out
+  assert 'object 0 cell x1 y1: 50.0 % (2 envs, 1 demos)' in out
+  assert 'object 0 cell x3 y3: 0.0 % (1 envs, 0 demos)' in out
+  assert 'object 0 cell x2 y2: - (0 envs, 0 demos)' in out
+  assert 'cm: success - (0 envs)' in out
