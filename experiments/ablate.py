@@ -4,6 +4,7 @@ shared set of demos, and the study ends with one table and one plot.
   python -m experiments.ablate --task=transfer_cube --study=chunk_size [--values=1,10,50,100]
   python -m experiments.ablate --task=transfer_cube --study=cvae          # CVAE on, CVAE off (z = 0)
       [--workdir=runs/ablate/<task>] [--dataset=DIR] [--eval_envs=500] [--time_limit_s=540]
+      [--pretrain_steps=4000 [--pretrain.move_prob=...]]   # one sim-pretrained backbone for all variants
       [--config=experiments/configs/paper.py --config.num_steps=... ...]
 
 Every variant is evaluated with temporal ensembling and open loop on the same start states, so the
@@ -167,18 +168,21 @@ def _plot(path: str, task: str, study: str, rows: list[dict], modes: list[str]) 
 
 def ablate(config, task: str, study: str, workdir: str, *, values: Sequence | None = None,
            dataset: str | None = None, time_limit_s: float | None = None,
-           **pipeline_kw) -> dict:
+           pretrain_steps: int = 0, pretrain_config=None, **pipeline_kw) -> dict:
   """Runs (or resumes) every variant of `study`, then writes the summary.
 
   Returns {'status': 'done'|'paused', 'summary': ...}; 'paused' when a variant's training stopped at
   the time limit or there was no time left to start one. `pipeline_kw` goes to `reproduce.reproduce`
-  (num_episodes, eval_envs, eval_group_size, ...), the same for every variant.
+  (num_episodes, eval_envs, eval_group_size, ...), the same for every variant. With
+  `pretrain_steps` > 0 the backbone is pretrained once into WORKDIR/backbone.npz (the studied fields
+  are not the backbone's) and every variant starts from it, so they differ in the studied field only.
   """
   if study not in STUDIES:
     raise ValueError(f'unknown study {study!r}; choose from {", ".join(STUDIES)}.')
   values = STUDIES[study]['values'] if values is None else tuple(values)
   if not values:
     raise ValueError(f'no variants given for study {study!r}.')
+  pretrain_config = reproduce.pretrain_settings(config, pretrain_steps, pretrain_config)
   t_call = time.time()
   os.makedirs(workdir, exist_ok=True)
   if dataset is None:  # one set of demos for every variant
@@ -188,6 +192,10 @@ def ablate(config, task: str, study: str, workdir: str, *, values: Sequence | No
   elif not os.path.isdir(dataset):
     raise FileNotFoundError(f'--dataset={dataset!r} is not a folder; collect demos first '
                             '(python -m experiments.collect) or leave --dataset out.')
+  if pretrain_config is not None:  # one pretrained backbone for every variant
+    backbone_file = os.path.join(workdir, 'backbone.npz')
+    reproduce.run_pretrain(config, dataset, backbone_file, pretrain_config)
+    config = reproduce.with_backbone(config, backbone_file)
   rows, status = [], 'done'
   for v in values:
     name = variant_name(study, v)
@@ -231,6 +239,7 @@ def define_flags() -> None:
   flags.DEFINE_integer('eval_episode_len', None, 'control steps per rollout (default: 400)')
   flags.DEFINE_integer('num_videos', 2, 'mp4s of this many successes and failures per evaluation')
   flags.DEFINE_bool('progress', True, 'tqdm progress bar while training')
+  reproduce.define_pretrain_flags()
   config_flags.DEFINE_config_file('config', os.path.join(_CONFIG_DIR, 'paper.py'),
                                   'training config file (the study field is set per variant)',
                                   lock_config=True)
@@ -248,7 +257,7 @@ def main(argv) -> None:
       num_episodes=f.num_episodes, collect_envs=f.collect_envs, seed=f.seed,
       eval_envs=f.eval_envs, eval_group_size=f.eval_group_size,
       eval_episode_len=f.eval_episode_len, num_videos=f.num_videos, progress=f.progress,
-      ensemble_m=f.ensemble_m),
+      ensemble_m=f.ensemble_m, pretrain_steps=f.pretrain_steps, pretrain_config=f.pretrain),
       compilation_cache=f.compilation_cache)
 
 

@@ -43,6 +43,43 @@ EVAL_MODES = ('temporal_agg', 'open_loop')
 PUBLISHED_SUCCESS = {'transfer_cube': 0.90, 'insertion': 0.50}
 EXIT_PAUSED = 3
 
+def define_pretrain_flags() -> None:
+  """--pretrain_steps and --pretrain.* (reproduce and ablate)."""
+  flags.DEFINE_integer('pretrain_steps', 0, 'steps of sim-supervised backbone pretraining before '
+                       'training (0: off, the paper\'s random init here; see experiments.pretrain_backbone)')
+  from act_jax import pretrain  # pylint: disable=import-outside-toplevel
+  config_flags.DEFINE_config_dict('pretrain', pretrain.default_config(), 'pretraining settings '
+                                  '(act_jax/pretrain.py) for --pretrain_steps; its steps field is ignored')
+
+
+def pretrain_settings(config, pretrain_steps: int, pretrain_config=None):
+  """The checked pretraining config for `pretrain_steps` > 0 steps, None for 0 (pretraining off).
+
+  Raises ValueError for a negative step count, for bad settings, and when `config` already names
+  backbone weights (both would choose the starting backbone)."""
+  if pretrain_steps < 0:
+    raise ValueError(f'--pretrain_steps must be >= 0, got {pretrain_steps}.')
+  if not pretrain_steps:
+    return None
+  if config.get('backbone_weights', ''):
+    raise ValueError('--pretrain_steps and --config.backbone_weights both choose the starting backbone; '
+                     'pass one of them.')
+  from act_jax import pretrain  # pylint: disable=import-outside-toplevel
+  pretrain_config = (pretrain_config or pretrain.default_config()).copy_and_resolve_references()
+  with pretrain_config.unlocked():
+    pretrain_config.steps = pretrain_steps
+  pretrain.check_config(pretrain_config)
+  return pretrain_config
+
+
+def with_backbone(config, backbone_file: str):
+  """A copy of `config` that starts training from `backbone_file`."""
+  config = config.copy_and_resolve_references()
+  with config.unlocked():
+    config.backbone_weights = backbone_file
+  return config
+
+
 def define_flags() -> None:
   """The command line's flags (defined only when run as a program: importing this module defines none,
   so tests and other command lines can import it)."""
@@ -54,11 +91,7 @@ def define_flags() -> None:
   flags.DEFINE_integer('num_episodes', 50, 'scripted demos to collect (the paper: 50)')
   flags.DEFINE_integer('collect_envs', 64, 'demos simulated at once')
   flags.DEFINE_integer('seed', 0, 'demo seed (episode i: fold_in(PRNGKey(seed), i))')
-  flags.DEFINE_integer('pretrain_steps', 0, 'steps of sim-supervised backbone pretraining before '
-                       'training (0: off, the paper\'s random init here; see experiments.pretrain_backbone)')
-  from act_jax import pretrain  # pylint: disable=import-outside-toplevel
-  config_flags.DEFINE_config_dict('pretrain', pretrain.default_config(), 'pretraining settings '
-                                  '(act_jax/pretrain.py) for --pretrain_steps; its steps field is ignored')
+  define_pretrain_flags()
   flags.DEFINE_integer('max_train_steps', None, 'train at most this many steps per call')
   flags.DEFINE_float('time_limit_s', None, 'stop training after about this many seconds of '
                      'this call (counted from its start), saving a checkpoint')
@@ -199,6 +232,37 @@ def _cell_tables(maps: dict[str, dict]) -> list[str]:
   return lines
 
 
+def backbone_line(pretrain_stage: dict | None, train_dir: str) -> str | None:
+  """The report's line on where the trained backbone started: this pipeline's pretraining stage,
+  a pretrained file named by the training config (with its OUT.json summary, as ablate shares one),
+  another weights file, or random init; None for a policy without cameras."""
+  pre = pretrain_stage
+  weights = ''
+  config_path = os.path.join(train_dir, 'config.json')
+  if os.path.exists(config_path):
+    with open(config_path) as f:
+      train_config = json.load(f)
+    if not (train_config.get('model') or {}).get('camera_names', True):
+      return None  # a state-only policy has no image backbone
+    weights = train_config.get('backbone_weights', '') or ''
+  if pre is None:
+    summary = os.path.splitext(weights)[0] + '.json'
+    if weights and os.path.exists(summary):
+      with open(summary) as f:
+        s = json.load(f)
+      if 'val_at_end' in s:
+        pre = {'steps': s.get('steps'), 'object_err_cm': s['val_at_end'].get('object_err_cm')}
+  if pre:
+    err = pre.get('object_err_cm')
+    where = f' shared from {weights}' if pretrain_stage is None and weights else ''
+    return (f"Backbone: sim-supervised pretraining{where} ({pre.get('steps')} steps, held-out object error "
+            f"{float('nan') if err is None else err:.2f} cm; experiments.pretrain_backbone), not the "
+            "paper's ImageNet weights or random init.")
+  if weights:
+    return f'Backbone: loaded from {weights} (config.backbone_weights).'
+  return "Backbone: random init (the paper fine-tunes ImageNet weights, which these machines cannot fetch)."
+
+
 def write_report(workdir: str, task: str, stages: StageLog, train_dir: str,
                  evals: dict[str, dict], maps: dict[str, dict] | None = None,
                  paired: dict | None = None) -> dict:
@@ -254,11 +318,9 @@ def write_report(workdir: str, task: str, stages: StageLog, train_dir: str,
     lines += _cell_tables(maps)
   ts = report['train']
   lines += ['', f"Training: step {ts['final_step']}, best validation loss {ts['best_val_loss']}"]
-  pre = stages.data.get('pretrain')
-  if pre:
-    lines += ['', f"Backbone: sim-supervised pretraining ({pre.get('steps')} steps, held-out object error "
-              f"{pre.get('object_err_cm', float('nan')):.2f} cm; experiments.pretrain_backbone), not the "
-              "paper's ImageNet weights or random init."]
+  line = backbone_line(stages.data.get('pretrain'), train_dir)
+  if line:
+    lines += ['', line]
   bands = [(b, (ts.get('last_val') or {}).get(f'prior_l1_{b}')) for b in ('near', 'mid', 'far')]
   if any(v is not None for _, v in bands):
     lines += ['', 'Last validation, L1 of the chunk predicted as at inference (z = 0) by horizon '
@@ -292,17 +354,7 @@ def reproduce(config, task: str, workdir: str, *, stages=STAGES, dataset: str | 
     raise ValueError(f'unknown eval mode(s) {bad_modes}; choose from {", ".join(EVAL_MODES)}.')
   if eval_envs < 1:
     raise ValueError(f'--eval_envs must be >= 1, got {eval_envs}.')
-  if pretrain_steps < 0:
-    raise ValueError(f'--pretrain_steps must be >= 0, got {pretrain_steps}.')
-  if pretrain_steps and config.get('backbone_weights', ''):
-    raise ValueError('--pretrain_steps and --config.backbone_weights both choose the starting backbone; '
-                     'pass one of them.')
-  if pretrain_steps:
-    from act_jax import pretrain  # pylint: disable=import-outside-toplevel
-    pretrain_config = (pretrain_config or pretrain.default_config()).copy_and_resolve_references()
-    with pretrain_config.unlocked():
-      pretrain_config.steps = pretrain_steps
-    pretrain.check_config(pretrain_config)
+  pretrain_config = pretrain_settings(config, pretrain_steps, pretrain_config)
   t_call = time.time()
   os.makedirs(workdir, exist_ok=True)
   log = StageLog(workdir)
@@ -329,9 +381,7 @@ def reproduce(config, task: str, workdir: str, *, stages=STAGES, dataset: str | 
     if 'train' in stages and not os.path.exists(backbone_file):
       raise ValueError(f'{backbone_file} does not exist: run the pretrain stage first '
                        '(--stages=pretrain,train or the default stages).')
-    config = config.copy_and_resolve_references()
-    with config.unlocked():
-      config.backbone_weights = backbone_file
+    config = with_backbone(config, backbone_file)
 
   if 'train' in stages:
     t0 = time.time()

@@ -31,6 +31,7 @@ class FakePipeline:
   def reproduce(self, config, task, workdir, *, dataset=None, time_limit_s=None, **kw):
     chunk = int(config.model.chunk_size)
     self.calls.append({'chunk': chunk, 'cvae': bool(config.model.use_cvae), 'workdir': workdir,
+                       'config_backbone': config.get('backbone_weights', ''),
                        'dataset': dataset, 'time_limit_s': time_limit_s, 'kw': kw})
     name = os.path.basename(workdir)
     if name in self.pause:
@@ -145,3 +146,36 @@ def test_command_line_refuses_bad_values_before_any_work(tmp_path):
   assert p.returncode == 2, p.stderr
   assert 'error: chunk sizes must be >= 1, got 0.' in p.stderr
   assert not wd.exists()  # nothing was collected or written
+
+
+def test_pretraining_runs_once_and_every_variant_starts_from_its_backbone(tmp_path, fake, monkeypatch):
+  pretrains = []
+
+  def run_pretrain(config, dataset_dir, out, pretrain_config):
+    pretrains.append((dataset_dir, out, int(pretrain_config.steps)))
+    return None
+
+  monkeypatch.setattr(reproduce, 'run_pretrain', run_pretrain)
+  wd = str(tmp_path / 'ab')
+  cfg = tiny.get_config()
+  ablate.ablate(cfg, 'transfer_cube', 'cvae', wd, pretrain_steps=7, num_episodes=4)
+  backbone = os.path.join(wd, 'backbone.npz')
+  assert pretrains == [(os.path.join(wd, 'data'), backbone, 7)]
+  assert [c['cvae'] for c in fake.calls] == [True, False]
+  assert all(c['config_backbone'] == backbone for c in fake.calls)
+  assert all('pretrain_steps' not in c['kw'] for c in fake.calls)  # the variants do not pretrain again
+  assert cfg.backbone_weights == ''  # the caller's config is not modified
+  # without pretraining the variants keep the config's backbone
+  ablate.ablate(cfg, 'transfer_cube', 'cvae', str(tmp_path / 'ab2'), num_episodes=4)
+  assert [c['config_backbone'] for c in fake.calls[2:]] == ['', '']
+
+
+def test_pretraining_settings_are_checked_before_any_work(tmp_path, fake):
+  cfg = tiny.get_config()
+  with pytest.raises(ValueError, match='>= 0'):
+    ablate.ablate(cfg, 'transfer_cube', 'cvae', str(tmp_path / 'a'), pretrain_steps=-1)
+  cfg.backbone_weights = str(tmp_path / 'resnet18.pth')
+  with pytest.raises(ValueError, match='both choose the starting backbone'):
+    ablate.ablate(cfg, 'transfer_cube', 'cvae', str(tmp_path / 'b'), pretrain_steps=10)
+  assert fake.collects == [] and fake.calls == []
+  assert not (tmp_path / 'a').exists() and not (tmp_path / 'b').exists()

@@ -176,3 +176,33 @@ def test_stage_logs_of_side_by_side_invocations_keep_each_others_stages(tmp_path
   assert data['eval_open_loop'] == {'wall_s': 70.0, 'invocations': 1, 'status': 'done'}
   assert data['eval_temporal_agg'] == {'wall_s': 305.0, 'invocations': 2, 'status': 'done'}
   assert reproduce.StageLog(str(tmp_path)).status('eval_open_loop') == 'done'
+
+
+def test_backbone_line_names_where_the_backbone_started(tmp_path):
+  """The report says which backbone training started from: the pipeline's own pretraining, a
+  pretrained file shared by an ablation (read from its OUT.json), another file, or random init."""
+  train_dir = tmp_path / 'train'
+  train_dir.mkdir()
+
+  def write_config(weights, cameras=('top',)):
+    (train_dir / 'config.json').write_text(json.dumps(
+        {'backbone_weights': weights, 'model': {'camera_names': list(cameras)}}))
+
+  write_config('')
+  assert reproduce.backbone_line(None, str(train_dir)).startswith('Backbone: random init')
+  stage = {'steps': 2, 'object_err_cm': 1.234}
+  write_config(str(tmp_path / 'w' / 'backbone.npz'))
+  assert reproduce.backbone_line(stage, str(train_dir)).startswith(
+      'Backbone: sim-supervised pretraining (2 steps, held-out object error 1.23 cm')
+  shared = tmp_path / 'ab' / 'backbone.npz'
+  shared.parent.mkdir()
+  write_config(str(shared))
+  assert reproduce.backbone_line(None, str(train_dir)) == (
+      f'Backbone: loaded from {shared} (config.backbone_weights).')  # no summary beside it
+  (tmp_path / 'ab' / 'backbone.json').write_text(json.dumps(
+      {'steps': 4000, 'val_at_end': {'object_err_cm': 0.9379, 'arm_err': 0.01}}))
+  assert reproduce.backbone_line(None, str(train_dir)).startswith(
+      f'Backbone: sim-supervised pretraining shared from {shared} (4000 steps, held-out object error '
+      '0.94 cm')
+  write_config('', cameras=())
+  assert reproduce.backbone_line(None, str(train_dir)) is None  # a state-only policy
