@@ -103,14 +103,18 @@ def run(config, cfg, dataset_dir: str, out: str, *, overwrite: bool = False, log
             'train_episodes': loaded.train_ids.tolist(), 'val_episodes': loaded.val_ids.tolist(),
             'pretrain_config': cfg.to_dict(), 'camera_names': list(config.model.camera_names),
             'image_size': [config.data.image_height, config.data.image_width], 'history': history}
-  stem = os.path.splitext(out)[0]
-  atomic_io.write_json_atomic(stem + '.json', result)
-  plot_history(history, stem + '.png')
+  atomic_io.write_json_atomic(summary_path(out), result)
+  plot_history(history, os.path.splitext(out)[0] + '.png')
   s, e = result['val_at_start'], result['val_at_end']
   log(f'held-out object error {s["object_err_cm"]:.2f} -> {e["object_err_cm"]:.2f} cm, arm error '
       f'{s["arm_err"]:.4f} -> {e["arm_err"]:.4f}; wrote {out} ({result["wall_s"]:.0f} s). Train ACT with '
       f'--config.backbone_weights={out}')
   return result
+
+
+def summary_path(out: str) -> str:
+  """Where `run` writes the pretraining summary (held-out errors, settings) of weights file OUT."""
+  return os.path.splitext(out)[0] + '.json'
 
 
 def main(argv):

@@ -245,9 +245,10 @@ def backbone_line(pretrain_stage: dict | None, train_dir: str) -> str | None:
     if not (train_config.get('model') or {}).get('camera_names', True):
       return None  # a state-only policy has no image backbone
     weights = train_config.get('backbone_weights', '') or ''
-  if pre is None:
-    summary = os.path.splitext(weights)[0] + '.json'
-    if weights and os.path.exists(summary):
+  if pre is None and weights:
+    from experiments import pretrain_backbone  # pylint: disable=import-outside-toplevel
+    summary = pretrain_backbone.summary_path(weights)
+    if os.path.exists(summary):
       with open(summary) as f:
         s = json.load(f)
       if 'val_at_end' in s:
