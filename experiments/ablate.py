@@ -110,11 +110,11 @@ def write_summary(workdir: str, task: str, study: str, rows: list[dict]) -> dict
   lines = [f'# act-jax ablation on {task}: {study} (`config.{info["field"]}`)', '',
            f"The paper: {info['paper']}.", '',
            '| variant | ' + ' | '.join(f'{m}, paper metric [95 % CI] | {m}, strict' for m in modes)
-           + ' | best val loss | step |',
-           '|---|' + '---|---|' * len(modes) + '---|---|']
+           + ' | best val loss | val L1 at z = 0 | step |',
+           '|---|' + '---|---|' * len(modes) + '---|---|---|']
   for r in rows:
     if 'eval' not in r:
-      lines.append(f"| {r['variant']} | " + ' | '.join(['not done'] * (2 * len(modes))) + ' | | |')
+      lines.append(f"| {r['variant']} | " + ' | '.join(['not done'] * (2 * len(modes))) + ' | | | |')
       continue
     cells = []
     for m in modes:
@@ -126,7 +126,14 @@ def write_summary(workdir: str, task: str, study: str, rows: list[dict]) -> dict
     t = r['train']
     loss = t.get('best_val_loss')
     loss = f'{loss:.4g}' if isinstance(loss, (int, float)) else 'n/a'
-    lines.append(f"| {r['variant']} | " + ' | '.join(cells) + f" | {loss} | {t.get('final_step')} |")
+    prior = (t.get('last_val') or {}).get('prior_l1')
+    prior = f'{prior:.4g}' if isinstance(prior, (int, float)) else 'n/a'
+    lines.append(f"| {r['variant']} | " + ' | '.join(cells)
+                 + f" | {loss} | {prior} | {t.get('final_step')} |")
+  lines += ['', 'best val loss is the training objective on the validation episodes (L1 + kl_weight x KL, '
+            'the CVAE encoder run on the true chunk), so it is not comparable between CVAE on and off. '
+            '"val L1 at z = 0" is the last validation\'s L1 of the chunk predicted as at inference '
+            '(prior latent, padded steps left out): comparable between variants of one chunk size.']
   write_text_atomic(os.path.join(workdir, f'{study}.md'), '\n'.join(lines) + '\n')
   if any('eval' in r for r in rows):
     _plot(os.path.join(workdir, f'{study}.png'), task, study, rows, modes)

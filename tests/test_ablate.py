@@ -39,7 +39,8 @@ class FakePipeline:
       return {'status': 'paused', 'report': None}
     # success grows with chunk size so the table's order can be checked
     report = {'task': task,
-              'train': {'final_step': 20, 'best_val_loss': 0.5 / chunk, 'complete': True},
+              'train': {'final_step': 20, 'best_val_loss': 0.5 / chunk, 'complete': True,
+                        'last_val': {'loss': 0.5 / chunk, 'prior_l1': 0.25 / chunk}},
               'eval': {'temporal_agg': {'num_envs': 10, 'success': _rate(min(chunk, 10), 10),
                                         'strict_success': _rate(min(chunk, 10) // 2, 10)},
                        'open_loop': {'num_envs': 10, 'success': _rate(min(chunk, 10) - 1, 10),
@@ -89,7 +90,8 @@ def test_chunk_size_study_shares_demos_resumes_and_tabulates(tmp_path, fake):
   assert s['variants'][1]['eval']['temporal_agg']['success']['successes'] == 10
   assert s['variants'][1]['paired_mcnemar_p'] == 0.5
   md = open(os.path.join(wd, 'chunk_size.md')).read()
-  assert '| chunk_1 | 10.0 % [0.0, 20.0] (1/10) | 0.0 % [0.0, 10.0] (0/10) | 0.0 % [0.0, 10.0] (0/10) | n/a | 0.5 | 20 |' in md
+  assert '| chunk_1 | 10.0 % [0.0, 20.0] (1/10) | 0.0 % [0.0, 10.0] (0/10) | 0.0 % [0.0, 10.0] (0/10) | n/a | 0.5 | 0.25 | 20 |' in md
+  assert 'not comparable between CVAE on and off' in md
   assert '| chunk_10 | 100.0 % [90.0, 100.0] (10/10)' in md
   assert os.path.getsize(os.path.join(wd, 'chunk_size.png')) > 1000
 
