@@ -552,10 +552,12 @@ def train_and_evaluate(config: ml_collections.ConfigDict, dataset_dir: str, work
     import tqdm  # pylint: disable=import-outside-toplevel
     bar = tqdm.tqdm(total=config.num_steps, initial=start_step, dynamic_ncols=True, unit='step')
 
-  last_val: dict[str, float] = {}
+  # The last validation and training-window metrics travel in the checkpoint meta, so a call that
+  # resumes (or reruns a finished training) reports the latest ones even if it validates nothing.
+  last_val: dict[str, float] = dict(meta.get('last_val') or {}) if restored is not None else {}
+  acc: dict[str, float] = dict(meta.get('last_train') or {}) if restored is not None else {}
   meta = {'norm_stats': loaded.stats.to_dict(), 'config': config_json, 'task': loaded.task,
           'train_episodes': loaded.train_ids.tolist(), 'val_episodes': loaded.val_ids.tolist()}
-  acc: dict[str, float] = {}
   acc_dev, n_acc = None, 0  # on-device running sums over the logging window (no host sync)
   t_last = time.time()
   early_stopped = stale >= patience > 0
@@ -565,7 +567,8 @@ def train_and_evaluate(config: ml_collections.ConfigDict, dataset_dir: str, work
   saved_at = start_step
 
   def progress_meta(done: int, **extra) -> dict:  # meta of a save at step `done`
-    return dict(meta, step=done, best_val_loss=best_val, stale_validations=stale, **extra)
+    return dict(meta, step=done, best_val_loss=best_val, stale_validations=stale, last_val=last_val,
+                last_train=acc, **extra)
 
   for step in range(start_step, end_step):
     state, metrics = train_step(state, train_data, rng)

@@ -301,6 +301,12 @@ def test_train_and_evaluate_outputs_and_resume(tmp_path):
   best_step = int(os.listdir(os.path.join(wd, 'checkpoints', 'best'))[0])
   best_val = min((r['val/loss'], r['step']) for r in rows if 'val/loss' in r)
   assert best_step == best_val[1] and s12['best_val_loss'] == pytest.approx(best_val[0])
+  # rerunning the finished training trains nothing and still reports the last validation and window
+  again = train_lib.train_and_evaluate(tiny_config(), '', wd, **kw)
+  assert again['steps_this_call'] == 0 and again['final_step'] == 12
+  assert again['last_val'] == s12['last_val'] and again['last_val']['loss'] == pytest.approx(rows[-1]['val/loss'])
+  assert again['last_train'] == s12['last_train'] and again['last_train']
+  assert json.load(open(os.path.join(wd, 'summary.json')))['last_val'] == s12['last_val']
   # reference: the same 12 steps without interruption (same init key and rng stream as the loop)
   config = tiny_config()
   loaded = data_lib.load_training_data('', cameras=('top',), image_size=HW, chunk_size=5, dataset=ds)
