@@ -214,6 +214,10 @@ class ResNet18(nn.Module):
         on 12 channels (:func:`_s2d_conv`; same kernel variable, same function, any H and W). Off by
         default. Composes with fold_bn and with calibration passes.
       maxpool_impl: the stem max pool's implementation, see :func:`max_pool_3x3_s2` (same values).
+      stem_relu_after_pool: apply the stem's ReLU after its max pool instead of before. ReLU and max
+        commute exactly (both are monotone selections, no rounding), so values and gradients are
+        bit-identical; the ReLU and its backward select then run on a quarter of the elements. Off by
+        default.
     """
 
     stages: int = 4
@@ -221,6 +225,7 @@ class ResNet18(nn.Module):
     fold_bn: bool = False
     stem_space_to_depth: bool = False
     maxpool_impl: str = 'reduce_window'
+    stem_relu_after_pool: bool = False
 
     @nn.compact
     def __call__(self, x: jnp.ndarray, *, return_stages: bool = False) -> Any:
@@ -232,9 +237,12 @@ class ResNet18(nn.Module):
             raise ValueError(f'ResNet18 expects NHWC images with 3 channels, got shape {x.shape}.')
         outs = {}
         x = x.astype(self.dtype)
-        x = nn.relu(_conv_bn(x, 64, 7, 2, 'conv1', 'bn1', self.dtype, self.fold_bn,
-                             self.is_mutable_collection(CALIBRATE_COLLECTION), self.stem_space_to_depth))
-        x = max_pool_3x3_s2(x, self.maxpool_impl)  # (N, H/4, W/4, 64)
+        x = _conv_bn(x, 64, 7, 2, 'conv1', 'bn1', self.dtype, self.fold_bn,
+                     self.is_mutable_collection(CALIBRATE_COLLECTION), self.stem_space_to_depth)  # (N, H/2, W/2, 64)
+        if self.stem_relu_after_pool:
+            x = nn.relu(max_pool_3x3_s2(x, self.maxpool_impl))  # (N, H/4, W/4, 64)
+        else:
+            x = max_pool_3x3_s2(nn.relu(x), self.maxpool_impl)
         outs['stem'] = x
         for s, (width, stride) in enumerate(RESNET18_STAGES[:self.stages], start=1):
             for b in range(BLOCKS_PER_STAGE):

@@ -82,6 +82,8 @@ def default_config() -> ml_collections.ConfigDict:
     # function and the same parameters either way (off / 'reduce_window' by default).
     c.stem_space_to_depth = False
     c.maxpool_impl = 'reduce_window'
+    # The stem's ReLU after its max pool (bit-identical values and gradients, a quarter of the elements).
+    c.stem_relu_after_pool = False
     c.kl_weight = 10.0
     return c
 
@@ -210,7 +212,9 @@ class ACT(nn.Module):
         x = x.reshape((bsz * n_cam, height, width, 3))  # (B*N, H, W, 3)
         feat = ResNet18(dtype=dtype, fold_bn=bool(cfg.get('fold_frozen_bn', False)),
                         stem_space_to_depth=bool(cfg.get('stem_space_to_depth', False)),
-                        maxpool_impl=cfg.get('maxpool_impl', 'reduce_window'), name='backbone')(x)  # (B*N, h, w, 512)
+                        maxpool_impl=cfg.get('maxpool_impl', 'reduce_window'),
+                        stem_relu_after_pool=bool(cfg.get('stem_relu_after_pool', False)),
+                        name='backbone')(x)  # (B*N, h, w, 512)
         feat = nn.Conv(d, (1, 1), kernel_init=torch_linear_kernel, bias_init=torch_linear_bias(BACKBONE_CHANNELS),
                        dtype=dtype, param_dtype=jnp.float32, name='input_proj')(feat)  # (B*N, h, w, D)
         fh, fw = feat.shape[1], feat.shape[2]

@@ -27,15 +27,15 @@ TORCH_MODES = ('auto', 'off', 'only')
 def jax_backbone_pass(batch: int, height: int, width: int, dtype: str, fold_bn: bool = False,
                       fast_stem: bool = False):
   """(jitted fn, args, FLOPs) of ResNet18's forward + backward w.r.t. its kernels; ``fast_stem`` computes
-  the stem with the space-to-depth conv and the strided-max pool (the same function; FLOPs are still
-  the 7x7 stem's)."""
+  the stem with the space-to-depth conv and the separable pool, the fastest pool on an H100 (the same
+  function; FLOPs are still the 7x7 stem's)."""
   import jax  # pylint: disable=import-outside-toplevel
   import jax.numpy as jnp  # pylint: disable=import-outside-toplevel
   from act_jax.backbone import ResNet18  # pylint: disable=import-outside-toplevel
   from experiments.bench_train import FP32_PRECISION, jaxpr_flops  # pylint: disable=import-outside-toplevel
   compute = jnp.bfloat16 if dtype == 'bfloat16' else jnp.float32
   plain = ResNet18(dtype=compute, fold_bn=fold_bn)
-  net = (ResNet18(dtype=compute, fold_bn=fold_bn, stem_space_to_depth=True, maxpool_impl='strided_max')
+  net = (ResNet18(dtype=compute, fold_bn=fold_bn, stem_space_to_depth=True, maxpool_impl='separable')
          if fast_stem else plain)
   x = jax.random.normal(jax.random.PRNGKey(0), (batch, height, width, 3), jnp.float32)
   variables = net.init(jax.random.PRNGKey(1), x[:1])
@@ -108,8 +108,8 @@ def main(argv: list[str]) -> list[dict]:
   p.add_argument('--steps', type=int, default=10, help='timed passes per row')
   p.add_argument('--fold_bn', action='store_true', help='fold the frozen BNs into their convolutions')
   p.add_argument('--fast_stem', action='store_true',
-                 help='space-to-depth stem conv and strided-max stem pool (model.stem_space_to_depth, '
-                      'model.maxpool_impl=strided_max)')
+                 help='space-to-depth stem conv and separable stem pool (model.stem_space_to_depth, '
+                      'model.maxpool_impl=separable)')
   p.add_argument('--torch', default='auto', choices=TORCH_MODES,
                  help='auto: torchvision rows where PyTorch with CUDA is importable; off; only')
   p.add_argument('--peak_tflops', type=float, default=0.0, help='peak FLOP/s for MFU on unknown devices')
@@ -131,7 +131,7 @@ def main(argv: list[str]) -> list[dict]:
   kind = jax.devices()[0].device_kind
   print(f'bench_backbone: ResNet-18 trunk forward+backward, {a.height}x{a.width}, {kind} '
         f'({jax.default_backend()}), jax {jax.__version__}, frozen BN {"folded" if a.fold_bn else "separate"}, '
-        f'stem {"space-to-depth + strided max" if a.fast_stem else "7x7 conv + reduce_window"}',
+        f'stem {"space-to-depth + separable max" if a.fast_stem else "7x7 conv + reduce_window"}',
         flush=True)
   if why_not:
     print(f'torchvision reference skipped: {why_not}', flush=True)

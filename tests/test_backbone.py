@@ -172,6 +172,38 @@ def test_max_pool_impls_values_and_gradients(impl, shape):
         np.testing.assert_allclose(np.asarray(g), np.asarray(g_ref), rtol=0, atol=0 if impl == 'strided_max' else 1e-6)
 
 
+@pytest.mark.parametrize('dtype', [jnp.float32, jnp.bfloat16])
+def test_stem_relu_after_pool_is_bit_identical(dtype):
+    """ReLU and the max pool commute exactly: for every pool implementation, the network with the
+    stem's ReLU after the pool gives the same outputs and parameter gradients, bit for bit."""
+    x = jax.random.normal(jax.random.PRNGKey(0), (2, 30, 44, 3))
+    for impl in backbone.MAXPOOL_IMPLS:
+        nets = [ResNet18(stages=1, dtype=dtype, maxpool_impl=impl, stem_relu_after_pool=after)
+                for after in (False, True)]
+        v = nets[0].init(jax.random.PRNGKey(1), x)
+        outs = []
+        for net in nets:
+            loss = lambda p, net=net: jnp.sum(net.apply({**v, 'params': p}, x).astype(jnp.float32) ** 2)
+            outs.append((net.apply(v, x), jax.grad(loss)(v['params'])))
+        for a, b in zip(jax.tree.leaves(outs[0]), jax.tree.leaves(outs[1])):
+            assert a.dtype == b.dtype
+            np.testing.assert_array_equal(np.asarray(a, np.float32), np.asarray(b, np.float32), err_msg=impl)
+
+
+
+def test_stem_relu_after_pool_moves_the_relu_to_the_pooled_tensor(monkeypatch):
+    """The switch does what it says: the stem's (first) ReLU sees the conv output, or the pooled one."""
+    x = jnp.zeros((1, 30, 44, 3))
+    seen = []
+    relu = backbone.nn.relu
+    monkeypatch.setattr(backbone.nn, 'relu', lambda a: seen.append(a.shape) or relu(a))
+    for after, shape in ((False, (1, 15, 22, 64)), (True, (1, 8, 11, 64))):
+        seen.clear()
+        net = ResNet18(stages=1, stem_relu_after_pool=after)
+        net.apply(net.init(jax.random.PRNGKey(0), x), x)
+        assert seen[0] == shape, (after, seen[:2])
+
+
 def test_max_pool_rejects_unknown_impl():
     x = jnp.zeros((1, 4, 4, 1))
     pool = backbone.max_pool_3x3_s2

@@ -46,7 +46,7 @@ def test_cli_rows_and_bad_flags(capsys):
   rows = bench_backbone.main(['--batches=1', '--dtypes=bfloat16', '--height=32', '--width=32',
                               '--steps=1', '--torch=off', '--peak_tflops=1', '--fold_bn', '--fast_stem'])
   out = capsys.readouterr().out
-  assert 'frozen BN folded' in out and 'stem space-to-depth + strided max' in out
+  assert 'frozen BN folded' in out and 'stem space-to-depth + separable max' in out
   assert 'torchvision reference skipped: switched off' in out
   assert [(r['impl'], r['dtype'], r['batch']) for r in rows] == [('act_jax', 'bfloat16', 1)]
   assert rows[0]['step_s'] > 0 and rows[0]['flops'] > 0

@@ -367,10 +367,11 @@ def test_gradients_reach_every_parameter(tiny):
 @pytest.mark.parametrize('options', [
     {'fold_frozen_bn': True},
     {'fold_frozen_bn': True, 'stem_space_to_depth': True, 'maxpool_impl': 'strided_max'},
+    {'fold_frozen_bn': True, 'stem_space_to_depth': True, 'maxpool_impl': 'separable', 'stem_relu_after_pool': True},
 ])
 def test_folded_frozen_bn_gives_the_same_predictions(tiny, options):
     """config.fold_frozen_bn (alone, and with the stem options stem_space_to_depth and
-    maxpool_impl='strided_max') computes the same function with the same variables (float32 arithmetic)."""
+    maxpool_impl='strided_max', and every stem option together) computes the same function with the same variables (float32 arithmetic)."""
     cfg, variables = tiny
     rng = np.random.default_rng(5)
     # non-trivial frozen statistics, as ImageNet weights or calibration would give
