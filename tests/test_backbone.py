@@ -190,7 +190,6 @@ def test_stem_relu_after_pool_is_bit_identical(dtype):
             np.testing.assert_array_equal(np.asarray(a, np.float32), np.asarray(b, np.float32), err_msg=impl)
 
 
-
 def test_stem_relu_after_pool_moves_the_relu_to_the_pooled_tensor(monkeypatch):
     """The switch does what it says: the stem's (first) ReLU sees the conv output, or the pooled one."""
     x = jnp.zeros((1, 30, 44, 3))
