@@ -2,14 +2,28 @@
 
 from __future__ import annotations
 
+import atexit
 import os
+import shutil
+import tempfile
 
 import pytest
 
-# The command lines keep JAX's compilation cache under ~/.cache by default; the tests (and the command
-# lines they start as subprocesses, which inherit this) never write there. tests/test_compile_cache.py
-# turns it on explicitly.
-os.environ['ACT_JAX_COMPILATION_CACHE'] = 'none'
+# The command lines keep JAX's compilation cache under ~/.cache by default; the tests never write there.
+# The suite instead shares one cache of its own, a fresh temporary folder removed at exit: the test
+# process and every command line it starts as a subprocess (they inherit the variable) load the MJX
+# and training programs that an earlier test compiled, even where a new closure or a subprocess would
+# otherwise compile the same program again (minutes each on 2 cores). Results do not change: JAX keys an
+# entry by the whole program, the JAX/XLA version and the device. ACT_JAX_TEST_COMPILATION_CACHE=none
+# turns it off (every program compiled afresh, as before session 20). tests/test_compile_cache.py sets
+# its own folders.
+if os.environ.get('ACT_JAX_TEST_COMPILATION_CACHE', '').strip().lower() == 'none':
+  SESSION_CACHE = None
+  os.environ['ACT_JAX_COMPILATION_CACHE'] = 'none'
+else:
+  SESSION_CACHE = tempfile.mkdtemp(prefix='act_jax_tests_xla_')
+  atexit.register(shutil.rmtree, SESSION_CACHE, True)
+  os.environ['ACT_JAX_COMPILATION_CACHE'] = SESSION_CACHE
 
 N_DEMOS = 64  # the issue's demo count for the scripted success check
 
@@ -31,6 +45,12 @@ def _mappings_and_rss() -> tuple[int, int]:
   except OSError:
     return 0, 0
   return maps, rss
+
+
+def pytest_configure(config):  # pylint: disable=unused-argument
+  """The test process uses the session's compilation cache too (before anything compiles)."""
+  from experiments import compile_cache  # pylint: disable=import-outside-toplevel
+  compile_cache.enable(SESSION_CACHE or 'none')
 
 
 @pytest.fixture(autouse=True)
