@@ -16,13 +16,19 @@ import pytest
 # otherwise compile the same program again (minutes each on 2 cores). Results do not change: JAX keys an
 # entry by the whole program, the JAX/XLA version and the device. ACT_JAX_TEST_COMPILATION_CACHE=none
 # turns it off (every program compiled afresh, as before session 20). tests/test_compile_cache.py sets
-# its own folders.
+# its own folders. The folder is made once per session: this file is executed twice, as pytest's
+# `conftest` and as `tests.conftest` (tests/test_collect.py imports N_DEMOS), and the second execution
+# finds the first one's folder in _SESSION_VAR.
+_SESSION_VAR = '_ACT_JAX_TESTS_SESSION_CACHE'
 if os.environ.get('ACT_JAX_TEST_COMPILATION_CACHE', '').strip().lower() == 'none':
   SESSION_CACHE = None
   os.environ['ACT_JAX_COMPILATION_CACHE'] = 'none'
 else:
-  SESSION_CACHE = tempfile.mkdtemp(prefix='act_jax_tests_xla_')
-  atexit.register(shutil.rmtree, SESSION_CACHE, True)
+  SESSION_CACHE = os.environ.get(_SESSION_VAR)
+  if not SESSION_CACHE or not os.path.isdir(SESSION_CACHE):
+    SESSION_CACHE = tempfile.mkdtemp(prefix='act_jax_tests_xla_')
+    atexit.register(shutil.rmtree, SESSION_CACHE, True)
+    os.environ[_SESSION_VAR] = SESSION_CACHE
   os.environ['ACT_JAX_COMPILATION_CACHE'] = SESSION_CACHE
 
 N_DEMOS = 64  # the issue's demo count for the scripted success check
@@ -30,7 +36,7 @@ N_DEMOS = 64  # the issue's demo count for the scripted success check
 # Every XLA:CPU program compiled in this process stays mapped while JAX's caches hold it. Over the whole
 # suite (an hour on 2 cores) that ran one CI-like run out of memory mappings or memory: LLVM's "Cannot
 # allocate memory" in a late test. Past these marks the caches are dropped after a test (later tests
-# recompile what they need; results do not change).
+# load what they need from the session's compilation cache, or compile it again; results do not change).
 _MAX_MAPPINGS = 30000  # the kernel's default limit (vm.max_map_count) is 65530
 _MAX_RSS_BYTES = 10 * 2**30
 

@@ -90,3 +90,17 @@ def test_command_lines_take_the_flag(tmp_path, cli, args, code):
   assert r.returncode == code, (r.returncode, r.stderr[-2000:])
   assert 'not a writable directory' in r.stderr and '--compilation_cache=none' in r.stderr
   assert not os.path.exists(tmp_path / 'unused'), 'the command started working before checking the flag'
+
+
+def test_the_suite_shares_one_session_cache():
+  """The test process and the command lines it starts use one cache folder, also after this conftest
+  is executed a second time as tests.conftest (tests/test_collect.py imports it)."""
+  import jax  # pylint: disable=import-outside-toplevel
+  import tests.conftest as second  # pylint: disable=import-outside-toplevel
+  if os.environ.get('ACT_JAX_TEST_COMPILATION_CACHE', '').strip().lower() == 'none':
+    assert os.environ[compile_cache.ENV_VAR] == 'none' and second.SESSION_CACHE is None
+    return
+  folder = os.environ[compile_cache.ENV_VAR]
+  assert os.path.isdir(folder) and second.SESSION_CACHE == folder
+  assert jax.config.jax_enable_compilation_cache
+  assert os.path.abspath(jax.config.jax_compilation_cache_dir) == os.path.abspath(folder)
