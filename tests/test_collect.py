@@ -59,8 +59,9 @@ def test_batched_step_equals_unbatched():
       np.r_[c.START_ARM_POSE[:6], 0.5, c.START_ARM_POSE[:6], 0.5])
   step_b = jax.jit(jax.vmap(env.step))
   step_1 = jax.jit(env.step)
-  sb = jax.vmap(env.reset)(keys)
-  s1 = [env.reset(k) for k in keys]
+  sb = jax.jit(jax.vmap(env.reset))(keys)  # jitted: op-by-op MJX dispatch of the resets is slow
+  reset_1 = jax.jit(env.reset)
+  s1 = [reset_1(k) for k in keys]
   for _ in range(3):
     sb = step_b(sb, actions)
     s1 = [step_1(s, a) for s, a in zip(s1, actions)]
