@@ -97,8 +97,8 @@ def test_the_suite_shares_one_session_cache():
   is executed a second time as tests.conftest (tests/test_collect.py imports it)."""
   import jax  # pylint: disable=import-outside-toplevel
   import tests.conftest as second  # pylint: disable=import-outside-toplevel
-  if os.environ.get('ACT_JAX_TEST_COMPILATION_CACHE', '').strip().lower() == 'none':
-    assert os.environ[compile_cache.ENV_VAR] == 'none' and second.SESSION_CACHE is None
+  if second.SESSION_CACHE is None:  # ACT_JAX_TEST_COMPILATION_CACHE=none
+    assert os.environ[compile_cache.ENV_VAR] == 'none' and not jax.config.jax_enable_compilation_cache
     return
   folder = os.environ[compile_cache.ENV_VAR]
   assert os.path.isdir(folder) and second.SESSION_CACHE == folder
