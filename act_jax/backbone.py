@@ -31,6 +31,11 @@ RESNET18_STAGES = ((64, 1), (128, 2), (256, 2), (512, 2))
 BLOCKS_PER_STAGE = 2
 # ResNet18.maxpool_impl choices (see max_pool_3x3_s2)
 MAXPOOL_IMPLS = ('reduce_window', 'strided_max', 'separable')
+# ResNet18.conv_impl choices (see conv2d): XLA's convolution, im2col patches and one matmul, or 'auto'
+# (patches on the CPU backend for output maps of at most PATCHES_MAX_POSITIONS positions, where XLA's
+# CPU convolution is slow; XLA's convolution everywhere else).
+CONV_IMPLS = ('auto', 'xla', 'patches')
+PATCHES_MAX_POSITIONS = 320  # 16x20: layer2 onwards at 64x80, layer4 at 480x640
 
 # torchvision's init for ResNet convolutions: kaiming_normal_(mode='fan_out', nonlinearity='relu').
 _conv_init = nn.initializers.variance_scaling(2.0, 'fan_out', 'normal')
@@ -84,8 +89,47 @@ class _ConvKernel(nn.Module):
         return self.param('kernel', _conv_init, self.shape, jnp.float32)
 
 
+def resolve_conv_impl(impl: str, out_positions: int) -> str:
+    """'xla' or 'patches' for a convolution whose output map has ``out_positions`` = Ho * Wo positions.
+
+    'auto' is 'patches' on the CPU backend for maps of at most :data:`PATCHES_MAX_POSITIONS` positions
+    (ResNet-18's late stages, where XLA's CPU convolution is slowest) and 'xla' otherwise.
+    """
+    if impl not in CONV_IMPLS:
+        raise ValueError(f'conv_impl must be one of {CONV_IMPLS}, got {impl!r}.')
+    if impl == 'auto':
+        small = out_positions <= PATCHES_MAX_POSITIONS
+        return 'patches' if small and jax.default_backend() == 'cpu' else 'xla'
+    return impl
+
+
+def conv2d(x: jnp.ndarray, w: jnp.ndarray, stride: int, pad: int, impl: str = 'xla') -> jnp.ndarray:
+    """NHWC x HWIO convolution with symmetric zero padding ``pad``: (N, H, W, C) -> (N, Ho, Wo, O).
+
+    impl='xla' is ``lax.conv_general_dilated``. impl='patches' computes the same sum as an im2col: the
+    k*k strided shifts of the padded input side by side in the channels, (N, Ho, Wo, k*k*C), times the
+    kernel reshaped to (k*k*C, O), one matmul. XLA's CPU convolution runs ResNet-18's small late-stage
+    maps far below the machine's matmul speed (a 3x3 512->512 conv on 2x3 maps: ~1 GFLOP/s, forward
+    and backward); the matmul does not. On large maps XLA's forward is faster, hence 'auto' (see
+    :func:`resolve_conv_impl`; ``python -m experiments.bench conv``, BUILD_NOTES "CPU convolutions").
+    """
+    n, h, wd, c = x.shape
+    k, o = w.shape[0], w.shape[-1]
+    ho, wo = (h + 2 * pad - k) // stride + 1, (wd + 2 * pad - k) // stride + 1
+    if resolve_conv_impl(impl, ho * wo) == 'xla':
+        return jax.lax.conv_general_dilated(x, w, (stride, stride), ((pad, pad), (pad, pad)),
+                                            dimension_numbers=('NHWC', 'HWIO', 'NHWC'))
+    xp = jnp.pad(x, ((0, 0), (pad, pad), (pad, pad), (0, 0))) if pad else x
+    # tap (i, j) reads xp[stride*r + i, stride*s + j] for output (r, s); taps in the kernel's (i, j, C) order
+    cols = [xp[:, i:i + stride * (ho - 1) + 1:stride, j:j + stride * (wo - 1) + 1:stride, :]
+            for i in range(k) for j in range(k)]
+    cols = cols[0] if len(cols) == 1 else jnp.concatenate(cols, axis=-1)  # (N, Ho, Wo, k*k*C)
+    return jnp.einsum('nhwq,qo->nhwo', cols, w.reshape(k * k * c, o))
+
+
 def _conv_bn(x: jnp.ndarray, features: int, kernel: int, stride: int, conv_name: str, bn_name: str,
-             dtype: Any, fold: bool, calibrating: bool, space_to_depth: bool = False) -> jnp.ndarray:
+             dtype: Any, fold: bool, calibrating: bool, space_to_depth: bool = False,
+             conv_impl: str = 'xla') -> jnp.ndarray:
     """Convolution then frozen batch norm, inside a compact ``__call__`` (variables named as in torchvision).
 
     fold=True scales the kernel's output channels by the BN multiplier and adds the BN shift as a bias:
@@ -95,7 +139,8 @@ def _conv_bn(x: jnp.ndarray, features: int, kernel: int, stride: int, conv_name:
     space_to_depth=True (stride 2 only) computes the same convolution as :func:`_s2d_conv`. The kernel
     variable is the same on every path (the path and shape an ``nn.Conv`` would give), and the plain
     path is the convolution ``nn.Conv(use_bias=False, dtype=dtype)`` computes, so checkpoints and
-    torchvision state dicts load the same way whichever switches are on.
+    torchvision state dicts load the same way whichever switches are on. conv_impl picks how each
+    convolution is computed (:func:`conv2d`), again the same function and variables.
     """
     w = _ConvKernel((kernel, kernel, x.shape[-1], features), name=conv_name)()  # (k, k, C_in, C_out) float32
     bn = FrozenBatchNorm(dtype, name=bn_name)
@@ -103,9 +148,8 @@ def _conv_bn(x: jnp.ndarray, features: int, kernel: int, stride: int, conv_name:
 
     def conv(w_eff: jnp.ndarray) -> jnp.ndarray:
         if space_to_depth:
-            return _s2d_conv(x.astype(dtype), w_eff.astype(dtype), stride, pad)
-        return jax.lax.conv_general_dilated(x.astype(dtype), w_eff.astype(dtype), (stride, stride),
-                                            ((pad, pad), (pad, pad)), dimension_numbers=('NHWC', 'HWIO', 'NHWC'))
+            return _s2d_conv(x.astype(dtype), w_eff.astype(dtype), stride, pad, conv_impl)
+        return conv2d(x.astype(dtype), w_eff.astype(dtype), stride, pad, conv_impl)
 
     if not fold or calibrating:
         return bn(conv(w))
@@ -113,7 +157,7 @@ def _conv_bn(x: jnp.ndarray, features: int, kernel: int, stride: int, conv_name:
     return conv(w * mult) + add.astype(dtype)
 
 
-def _s2d_conv(x: jnp.ndarray, w: jnp.ndarray, stride: int, pad: int) -> jnp.ndarray:
+def _s2d_conv(x: jnp.ndarray, w: jnp.ndarray, stride: int, pad: int, conv_impl: str = 'xla') -> jnp.ndarray:
     """A stride-2 convolution with symmetric zero padding ``pad``, computed as a space-to-depth 2x2 of
     the padded input followed by a stride-1 VALID convolution (the same function).
 
@@ -140,7 +184,7 @@ def _s2d_conv(x: jnp.ndarray, w: jnp.ndarray, stride: int, pad: int) -> jnp.ndar
     o = w.shape[-1]
     # (2a+b_h, 2a'+b_w, C, O) -> (a, a', (b_h, b_w, C), O): the same channel order as s above
     w2 = w2.reshape(t, 2, t, 2, c, o).transpose(0, 2, 1, 3, 4, 5).reshape(t, t, 4 * c, o)
-    return jax.lax.conv_general_dilated(s, w2, (1, 1), 'VALID', dimension_numbers=('NHWC', 'HWIO', 'NHWC'))
+    return conv2d(s, w2, 1, 0, conv_impl)  # stride-1 VALID
 
 
 def max_pool_3x3_s2(x: jnp.ndarray, impl: str = 'reduce_window') -> jnp.ndarray:
@@ -188,11 +232,13 @@ class BasicBlock(nn.Module):
     stride: int = 1
     dtype: Any = jnp.float32
     fold_bn: bool = False
+    conv_impl: str = 'auto'
 
     @nn.compact
     def __call__(self, x: jnp.ndarray) -> jnp.ndarray:
         cb = lambda v, k, s, conv, bn: _conv_bn(v, self.features, k, s, conv, bn, self.dtype, self.fold_bn,
-                                                self.is_mutable_collection(CALIBRATE_COLLECTION))
+                                                self.is_mutable_collection(CALIBRATE_COLLECTION),
+                                                conv_impl=self.conv_impl)
         shortcut = x
         y = nn.relu(cb(x, 3, self.stride, 'conv1', 'bn1'))
         y = cb(y, 3, 1, 'conv2', 'bn2')
@@ -218,6 +264,9 @@ class ResNet18(nn.Module):
         commute exactly (both are monotone selections, no rounding), so values and gradients are
         bit-identical; the ReLU and its backward select then run on a quarter of the elements. Off by
         default.
+      conv_impl: how every convolution is computed, one of :data:`CONV_IMPLS` (see :func:`conv2d`); the
+        same function and parameters whichever. 'auto' (the default) is im2col patches and a matmul for
+        the small maps on the CPU backend and XLA's convolution for everything else.
     """
 
     stages: int = 4
@@ -226,6 +275,7 @@ class ResNet18(nn.Module):
     stem_space_to_depth: bool = False
     maxpool_impl: str = 'reduce_window'
     stem_relu_after_pool: bool = False
+    conv_impl: str = 'auto'
 
     @nn.compact
     def __call__(self, x: jnp.ndarray, *, return_stages: bool = False) -> Any:
@@ -235,10 +285,13 @@ class ResNet18(nn.Module):
             raise ValueError(f'ResNet18.stages must be in 1..4, got {self.stages}.')
         if x.ndim != 4 or x.shape[-1] != 3:
             raise ValueError(f'ResNet18 expects NHWC images with 3 channels, got shape {x.shape}.')
+        if self.conv_impl not in CONV_IMPLS:
+            raise ValueError(f'ResNet18.conv_impl must be one of {CONV_IMPLS}, got {self.conv_impl!r}.')
         outs = {}
         x = x.astype(self.dtype)
         x = _conv_bn(x, 64, 7, 2, 'conv1', 'bn1', self.dtype, self.fold_bn,
-                     self.is_mutable_collection(CALIBRATE_COLLECTION), self.stem_space_to_depth)  # (N, H/2, W/2, 64)
+                     self.is_mutable_collection(CALIBRATE_COLLECTION), self.stem_space_to_depth,
+                     self.conv_impl)  # (N, H/2, W/2, 64)
         if self.stem_relu_after_pool:
             x = nn.relu(max_pool_3x3_s2(x, self.maxpool_impl))  # (N, H/4, W/4, 64)
         else:
@@ -246,7 +299,8 @@ class ResNet18(nn.Module):
         outs['stem'] = x
         for s, (width, stride) in enumerate(RESNET18_STAGES[:self.stages], start=1):
             for b in range(BLOCKS_PER_STAGE):
-                x = BasicBlock(width, stride if b == 0 else 1, self.dtype, self.fold_bn, name=f'layer{s}_{b}')(x)
+                x = BasicBlock(width, stride if b == 0 else 1, self.dtype, self.fold_bn, self.conv_impl,
+                               name=f'layer{s}_{b}')(x)
             outs[f'layer{s}'] = x
         return outs if return_stages else x
 

@@ -29,7 +29,7 @@ _COMPAT_KEYS = ('model', 'data.image_height', 'data.image_width')
 # (The top-level dropout_rng_impl is not under _COMPAT_KEYS, so it never blocks a resume: it changes
 # the dropout masks' stream from then on, not what the parameters mean.)
 _COMPAT_IGNORED = ('model.fold_frozen_bn', 'model.stem_space_to_depth', 'model.maxpool_impl',
-                   'model.stem_relu_after_pool')
+                   'model.stem_relu_after_pool', 'model.conv_impl')
 
 
 def _flatten(d: Mapping[str, Any], prefix: str = '') -> dict[str, Any]:

@@ -32,7 +32,7 @@ import jax.numpy as jnp
 import ml_collections
 import numpy as np
 
-from act_jax.backbone import FROZEN_BN_COLLECTION, MAXPOOL_IMPLS, ResNet18
+from act_jax.backbone import CONV_IMPLS, FROZEN_BN_COLLECTION, MAXPOOL_IMPLS, ResNet18
 from act_jax.transformer import (TransformerDecoder, TransformerEncoder, normal_embedding,
                                  sine_position_embedding_2d, sinusoid_table, torch_dense, torch_linear_bias,
                                  torch_linear_kernel)
@@ -84,6 +84,11 @@ def default_config() -> ml_collections.ConfigDict:
     c.maxpool_impl = 'reduce_window'
     # The stem's ReLU after its max pool (bit-identical values and gradients, a quarter of the elements).
     c.stem_relu_after_pool = False
+    # How the backbone's convolutions are computed ('auto' | 'xla' | 'patches', act_jax.backbone.conv2d):
+    # 'auto' is im2col patches + one matmul for the small late-stage maps on the CPU backend, where XLA's
+    # convolution is slow on them, and XLA's convolution for everything else. The same function and
+    # parameters whichever.
+    c.conv_impl = 'auto'
     c.kl_weight = 10.0
     return c
 
@@ -111,6 +116,8 @@ def validate_config(config: ml_collections.ConfigDict) -> None:
         raise ValueError(f'config.dtype must be one of {sorted(_DTYPES)}, got {config.dtype!r}.')
     if config.get('maxpool_impl', 'reduce_window') not in MAXPOOL_IMPLS:
         raise ValueError(f'config.maxpool_impl must be one of {MAXPOOL_IMPLS}, got {config.maxpool_impl!r}.')
+    if config.get('conv_impl', 'auto') not in CONV_IMPLS:
+        raise ValueError(f'config.conv_impl must be one of {CONV_IMPLS}, got {config.conv_impl!r}.')
 
 
 class ACT(nn.Module):
@@ -214,6 +221,7 @@ class ACT(nn.Module):
                         stem_space_to_depth=bool(cfg.get('stem_space_to_depth', False)),
                         maxpool_impl=cfg.get('maxpool_impl', 'reduce_window'),
                         stem_relu_after_pool=bool(cfg.get('stem_relu_after_pool', False)),
+                        conv_impl=cfg.get('conv_impl', 'auto'),
                         name='backbone')(x)  # (B*N, h, w, 512)
         feat = nn.Conv(d, (1, 1), kernel_init=torch_linear_kernel, bias_init=torch_linear_bias(BACKBONE_CHANNELS),
                        dtype=dtype, param_dtype=jnp.float32, name='input_proj')(feat)  # (B*N, h, w, D)

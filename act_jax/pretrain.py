@@ -153,12 +153,13 @@ class SceneStateNet(nn.Module):
   num_keypoints: int = 32
   head_hidden: int = 256
   dtype: Any = jnp.float32
+  conv_impl: str = 'auto'  # the backbone's convolutions, see act_jax.backbone.conv2d
 
   @nn.compact
   def __call__(self, images: jax.Array) -> jax.Array:
     """images (B, H, W, 3) float in [0, 1] -> (B, out_dim)."""
     x = (images.astype(jnp.float32) - jnp.asarray(model_lib.IMAGENET_MEAN)) / jnp.asarray(model_lib.IMAGENET_STD)
-    feat = backbone_lib.ResNet18(dtype=self.dtype, name='backbone')(x)  # (B, h, w, 512)
+    feat = backbone_lib.ResNet18(dtype=self.dtype, conv_impl=self.conv_impl, name='backbone')(x)  # (B, h, w, 512)
     keypoints = SpatialSoftArgmax(self.num_keypoints, name='keypoints')(feat)  # (B, 2K)
     pooled = feat.astype(jnp.float32).mean(axis=(1, 2))  # (B, 512)
     h = nn.relu(nn.Dense(self.head_hidden, name='hidden')(jnp.concatenate([keypoints, pooled], -1)))
@@ -269,7 +270,8 @@ def pretrain_backbone(act_config: ml_collections.ConfigDict, cfg: ml_collections
   frames = np.concatenate([np.asarray(loaded.train.physics_qpos[e, :n]) for e, n in enumerate(lengths)])
   scale = target_scale(task, frames)
   net = SceneStateNet(out_dim=scale.dim, num_keypoints=cfg.num_keypoints, head_hidden=cfg.head_hidden,
-                      dtype=jnp.dtype(act_config.model.dtype))
+                      dtype=jnp.dtype(act_config.model.dtype),
+                      conv_impl=act_config.model.get('conv_impl', 'auto'))
   precision = model_lib.precision_scope(act_config.model)
   rng = jax.random.PRNGKey(cfg.seed)
   h, w = act_config.data.image_height, act_config.data.image_width

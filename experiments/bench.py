@@ -1,5 +1,5 @@
 """Benchmarks: `python -m experiments.bench NAME [flags]`, NAME in collect, render, train, infer, precision,
-cache, backbone.
+cache, backbone, conv.
 
 Each benchmark lives in experiments/bench_NAME.py and prints ratios against a baseline measured in the
 same run (the C engine, MuJoCo's OpenGL renderer, the original's formulas, ...).
@@ -10,7 +10,7 @@ from __future__ import annotations
 import importlib
 import sys
 
-NAMES = ("collect", "render", "train", "infer", "precision", "cache", "backbone")
+NAMES = ("collect", "render", "train", "infer", "precision", "cache", "backbone", "conv")
 
 
 def time_back_to_back(fn, args, calls: int) -> float:

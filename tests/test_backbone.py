@@ -124,7 +124,7 @@ def test_resnet_stem_options_same_variables_outputs_and_gradients():
     """stem_space_to_depth and maxpool_impl='strided_max' (alone, with fold_bn, in calibration): the
     same variables, outputs and kernel gradients as the default network."""
     x = jax.random.normal(jax.random.PRNGKey(0), (2, 32, 48, 3))
-    plain = ResNet18(stages=2)
+    plain = ResNet18(stages=2, conv_impl='xla')
     v = plain.init(jax.random.PRNGKey(1), x)
     rng = np.random.default_rng(0)
     frozen = jax.tree.map(lambda a: jnp.asarray(rng.uniform(0.5, 1.5, a.shape), jnp.float32), v['frozen_bn'])
@@ -208,3 +208,90 @@ def test_max_pool_rejects_unknown_impl():
     pool = backbone.max_pool_3x3_s2
     with pytest.raises(ValueError, match='strided_max'):
         pool(x, 'avg')
+
+
+def _lax_conv(x, w, stride, pad):
+    return jax.lax.conv_general_dilated(x, w, (stride, stride), ((pad, pad), (pad, pad)),
+                                        dimension_numbers=('NHWC', 'HWIO', 'NHWC'))
+
+
+@pytest.mark.parametrize('x_shape, kernel, stride, c_out', [
+    ((2, 32, 40, 3), 7, 2, 8),     # the stem
+    ((1, 15, 22, 3), 7, 2, 4),     # odd sizes
+    ((2, 4, 5, 16), 3, 1, 8),      # a late-stage map
+    ((2, 2, 3, 8), 3, 1, 8),       # layer4 at 64x80: fewer positions than taps
+    ((2, 4, 5, 8), 3, 2, 16),      # strided 3x3 onto 2x3
+    ((1, 9, 7, 8), 1, 2, 16),      # the 1x1 stride-2 shortcut, no padding
+])
+def test_patches_conv_matches_xla_conv_values_and_gradients(x_shape, kernel, stride, c_out):
+    """conv2d(impl='patches') is lax.conv_general_dilated: values and both gradients."""
+    rng = np.random.default_rng(0)
+    x = jnp.asarray(rng.normal(size=x_shape), jnp.float32)
+    w = jnp.asarray(rng.normal(size=(kernel, kernel, x_shape[-1], c_out)), jnp.float32)
+    pad = kernel // 2
+    patches = lambda x, w: backbone.conv2d(x, w, stride, pad, 'patches')
+    ref = lambda x, w: _lax_conv(x, w, stride, pad)
+    with jax.default_matmul_precision('float32'):
+        y_ref, y = ref(x, w), patches(x, w)
+        g_ref = jax.grad(lambda x, w: jnp.sum(jnp.sin(ref(x, w))), argnums=(0, 1))(x, w)
+        g = jax.grad(lambda x, w: jnp.sum(jnp.sin(patches(x, w))), argnums=(0, 1))(x, w)
+    assert y.shape == y_ref.shape
+    np.testing.assert_allclose(np.asarray(y), np.asarray(y_ref), atol=1e-5 * float(jnp.max(jnp.abs(y_ref))))
+    for a, b in zip(g_ref, g):
+        np.testing.assert_allclose(np.asarray(b), np.asarray(a), atol=1e-5 * float(jnp.max(jnp.abs(a))))
+
+
+def _count_convs(net, x):
+    v = jax.eval_shape(net.init, jax.random.PRNGKey(0), x)
+    jaxpr = jax.make_jaxpr(net.apply)(v, x)
+    names = [e.primitive.name for e in jaxpr.jaxpr.eqns]
+    return names.count('conv_general_dilated'), names.count('dot_general')
+
+
+def test_auto_conv_impl_uses_patches_for_small_maps_on_cpu_only(monkeypatch):
+    """'auto': im2col for maps of <= PATCHES_MAX_POSITIONS positions on the CPU backend, XLA else."""
+    assert backbone.resolve_conv_impl('auto', backbone.PATCHES_MAX_POSITIONS) == (
+        'patches' if jax.default_backend() == 'cpu' else 'xla')
+    assert backbone.resolve_conv_impl('auto', backbone.PATCHES_MAX_POSITIONS + 1) == 'xla'
+    assert backbone.resolve_conv_impl('xla', 1) == 'xla'
+    assert backbone.resolve_conv_impl('patches', 10 ** 6) == 'patches'
+    x = jnp.zeros((1, 64, 80, 3))  # stem output 32x40 = 1280 positions, layer1 16x20 = 320, then smaller
+    assert _count_convs(ResNet18(conv_impl='xla'), x) == (20, 0)
+    assert _count_convs(ResNet18(conv_impl='patches'), x) == (0, 20)
+    monkeypatch.setattr(jax, 'default_backend', lambda: 'cpu')
+    assert _count_convs(ResNet18(), x) == (1, 19)  # the default is 'auto'
+    monkeypatch.setattr(jax, 'default_backend', lambda: 'gpu')
+    assert _count_convs(ResNet18(), x) == (20, 0)
+
+
+def test_resnet_conv_impls_same_variables_outputs_and_gradients():
+    """The whole network through im2col: the same variables, features and kernel gradients as XLA's."""
+    x = jax.random.normal(jax.random.PRNGKey(0), (2, 48, 64, 3))  # layer4: 2x2 maps
+    ref_net = ResNet18(conv_impl='xla')
+    v = jax.jit(ref_net.init)(jax.random.PRNGKey(1), x)
+
+    def run(model):
+        loss = lambda p: jnp.mean(jnp.square(model.apply({'params': p, 'frozen_bn': v['frozen_bn']}, x)))
+        with jax.default_matmul_precision('float32'):
+            return jax.jit(model.apply)(v, x), jax.jit(jax.grad(loss))(v['params'])
+
+    y_ref, g_ref = run(ref_net)
+    for conv_impl in ('patches', 'auto'):
+        net = ResNet18(conv_impl=conv_impl)
+        v_net = jax.jit(net.init)(jax.random.PRNGKey(1), x)
+        for a, b in zip(jax.tree.leaves(v), jax.tree.leaves(v_net)):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+        y, g = run(net)
+        np.testing.assert_allclose(np.asarray(y), np.asarray(y_ref), atol=1e-5 * float(jnp.max(jnp.abs(y_ref))),
+                                   err_msg=conv_impl)
+        for a, b in zip(jax.tree.leaves(g_ref), jax.tree.leaves(g)):
+            np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-3,
+                                       atol=1e-4 * float(jnp.max(jnp.abs(a))), err_msg=conv_impl)
+
+
+def test_unknown_conv_impl_is_refused():
+    x = jnp.zeros((1, 32, 32, 3))
+    with pytest.raises(ValueError, match='patches'):
+        ResNet18(conv_impl='cudnn').init(jax.random.PRNGKey(0), x)
+    with pytest.raises(ValueError, match='patches'):
+        backbone.conv2d(x, jnp.zeros((3, 3, 3, 4)), 1, 1, 'im2col')

@@ -108,7 +108,8 @@ def test_fold_frozen_bn_does_not_block_a_resume():
   checkpoints resume across them, and older ones lack them."""
   saved = {'model': {'hidden_dim': 32}, 'data': {'image_height': 8}}
   assert ckpt_lib.config_differences(saved, {'model': {'hidden_dim': 32, 'fold_frozen_bn': True,
-                                                       'stem_space_to_depth': True, 'maxpool_impl': 'strided_max'},
+                                                       'stem_space_to_depth': True, 'maxpool_impl': 'strided_max',
+                                                       'conv_impl': 'patches'},
                                              'data': {'image_height': 8}, 'dropout_rng_impl': 'rbg'}) == []
   assert ckpt_lib.config_differences(saved, {'model': {'hidden_dim': 16, 'fold_frozen_bn': False},
                                              'data': {'image_height': 8}}) == ['model.hidden_dim: 32 -> 16']

@@ -265,6 +265,8 @@ def test_bad_inputs_raise(tiny):
         init_params(tiny_config(dtype='float16'), KEY(0), (H, W))
     with pytest.raises(ValueError, match='maxpool_impl must be one of'):
         init_params(tiny_config(maxpool_impl='avg'), KEY(0), (H, W))
+    with pytest.raises(ValueError, match='conv_impl must be one of'):
+        init_params(tiny_config(conv_impl='im2col'), KEY(0), (H, W))
 
 
 def test_position_encodings_match_their_formulas():
@@ -368,6 +370,8 @@ def test_gradients_reach_every_parameter(tiny):
     {'fold_frozen_bn': True},
     {'fold_frozen_bn': True, 'stem_space_to_depth': True, 'maxpool_impl': 'strided_max'},
     {'fold_frozen_bn': True, 'stem_space_to_depth': True, 'maxpool_impl': 'separable', 'stem_relu_after_pool': True},
+    {'conv_impl': 'xla'},
+    {'conv_impl': 'patches', 'stem_space_to_depth': True},
 ])
 def test_folded_frozen_bn_gives_the_same_predictions(tiny, options):
     """config.fold_frozen_bn (alone, and with the stem options stem_space_to_depth and
