@@ -33,9 +33,11 @@ BLOCKS_PER_STAGE = 2
 MAXPOOL_IMPLS = ('reduce_window', 'strided_max', 'separable')
 # ResNet18.conv_impl choices (see conv2d): XLA's convolution, im2col patches and one matmul, or 'auto'
 # (patches on the CPU backend for output maps of at most PATCHES_MAX_POSITIONS positions, where XLA's
-# CPU convolution is slow; XLA's convolution everywhere else).
+# CPU convolution is slowest; XLA's convolution everywhere else).
 CONV_IMPLS = ('auto', 'xla', 'patches')
-PATCHES_MAX_POSITIONS = 320  # 16x20: layer2 onwards at 64x80, layer4 at 480x640
+# XLA's CPU convolution is slowest on the tiniest maps (3x3 512->512, fwd+bwd: 2x2 45x, 2x3 55x, 3x4 2.6x
+# slower than patches); larger maps gain less, and each im2col adds compile time. At 64x80 this is layer4.
+PATCHES_MAX_POSITIONS = 12
 
 # torchvision's init for ResNet convolutions: kaiming_normal_(mode='fan_out', nonlinearity='relu').
 _conv_init = nn.initializers.variance_scaling(2.0, 'fan_out', 'normal')
@@ -93,7 +95,8 @@ def resolve_conv_impl(impl: str, out_positions: int) -> str:
     """'xla' or 'patches' for a convolution whose output map has ``out_positions`` = Ho * Wo positions.
 
     'auto' is 'patches' on the CPU backend for maps of at most :data:`PATCHES_MAX_POSITIONS` positions
-    (ResNet-18's late stages, where XLA's CPU convolution is slowest) and 'xla' otherwise.
+    (ResNet-18's last stage at small image sizes, where XLA's CPU convolution is slowest) and 'xla'
+    otherwise.
     """
     if impl not in CONV_IMPLS:
         raise ValueError(f'conv_impl must be one of {CONV_IMPLS}, got {impl!r}.')
@@ -110,7 +113,8 @@ def conv2d(x: jnp.ndarray, w: jnp.ndarray, stride: int, pad: int, impl: str = 'x
     k*k strided shifts of the padded input side by side in the channels, (N, Ho, Wo, k*k*C), times the
     kernel reshaped to (k*k*C, O), one matmul. XLA's CPU convolution runs ResNet-18's small late-stage
     maps far below the machine's matmul speed (a 3x3 512->512 conv on 2x3 maps: ~1 GFLOP/s, forward
-    and backward); the matmul does not. On large maps XLA's forward is faster, hence 'auto' (see
+    and backward); the matmul does not. On larger maps the gain shrinks or turns into a loss (XLA's
+    forward is faster from about 8x10) and every im2col costs compile time, hence 'auto' (see
     :func:`resolve_conv_impl`; ``python -m experiments.bench conv``, BUILD_NOTES "CPU convolutions").
     """
     n, h, wd, c = x.shape

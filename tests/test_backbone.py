@@ -255,11 +255,11 @@ def test_auto_conv_impl_uses_patches_for_small_maps_on_cpu_only(monkeypatch):
     assert backbone.resolve_conv_impl('auto', backbone.PATCHES_MAX_POSITIONS + 1) == 'xla'
     assert backbone.resolve_conv_impl('xla', 1) == 'xla'
     assert backbone.resolve_conv_impl('patches', 10 ** 6) == 'patches'
-    x = jnp.zeros((1, 64, 80, 3))  # stem output 32x40 = 1280 positions, layer1 16x20 = 320, then smaller
+    x = jnp.zeros((1, 64, 80, 3))  # layer3 4x5 = 20 positions, layer4 2x3 = 6
     assert _count_convs(ResNet18(conv_impl='xla'), x) == (20, 0)
     assert _count_convs(ResNet18(conv_impl='patches'), x) == (0, 20)
     monkeypatch.setattr(jax, 'default_backend', lambda: 'cpu')
-    assert _count_convs(ResNet18(), x) == (1, 19)  # the default is 'auto'
+    assert _count_convs(ResNet18(), x) == (15, 5)  # the default is 'auto': layer4's five convolutions
     monkeypatch.setattr(jax, 'default_backend', lambda: 'gpu')
     assert _count_convs(ResNet18(), x) == (20, 0)
 
