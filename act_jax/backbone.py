@@ -114,7 +114,7 @@ def conv2d(x: jnp.ndarray, w: jnp.ndarray, stride: int, pad: int, impl: str = 'x
     kernel reshaped to (k*k*C, O), one matmul. XLA's CPU convolution runs ResNet-18's small late-stage
     maps far below the machine's matmul speed (a 3x3 512->512 conv on 2x3 maps: ~1 GFLOP/s, forward
     and backward); the matmul does not. On larger maps the gain shrinks or turns into a loss (XLA's
-    forward is faster from about 8x10) and every im2col costs compile time, hence 'auto' (see
+    forward alone is faster on 4x4 and 8x10 maps) and every im2col costs compile time, hence 'auto' (see
     :func:`resolve_conv_impl`; ``python -m experiments.bench conv``, BUILD_NOTES "CPU convolutions").
     """
     n, h, wd, c = x.shape
