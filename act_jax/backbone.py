@@ -289,8 +289,6 @@ class ResNet18(nn.Module):
             raise ValueError(f'ResNet18.stages must be in 1..4, got {self.stages}.')
         if x.ndim != 4 or x.shape[-1] != 3:
             raise ValueError(f'ResNet18 expects NHWC images with 3 channels, got shape {x.shape}.')
-        if self.conv_impl not in CONV_IMPLS:
-            raise ValueError(f'ResNet18.conv_impl must be one of {CONV_IMPLS}, got {self.conv_impl!r}.')
         outs = {}
         x = x.astype(self.dtype)
         x = _conv_bn(x, 64, 7, 2, 'conv1', 'bn1', self.dtype, self.fold_bn,

@@ -105,8 +105,7 @@ def test_space_to_depth_conv_matches_strided_conv_values_and_gradients():
     w = jnp.asarray(rng.normal(size=(7, 7, 3, 8)), jnp.float32)
 
     def plain(x, w):
-        return jax.lax.conv_general_dilated(x, w, (2, 2), ((3, 3), (3, 3)),
-                                            dimension_numbers=('NHWC', 'HWIO', 'NHWC'))
+        return _lax_conv(x, w, 2, 3)
 
     for shape in ((2, 32, 48, 3), (1, 15, 22, 3)):
         x = jnp.asarray(rng.normal(size=shape), jnp.float32)
