@@ -24,6 +24,15 @@ import time
 TORCH_MODES = ('auto', 'off', 'only')
 
 
+def init_backbone(net, batch: int, height: int, width: int):
+  """(params, frozen collections, input) of a ResNet18 module on a fixed random float32 batch."""
+  import jax  # pylint: disable=import-outside-toplevel
+  import jax.numpy as jnp  # pylint: disable=import-outside-toplevel
+  x = jax.random.normal(jax.random.PRNGKey(0), (batch, height, width, 3), jnp.float32)  # (B, H, W, 3)
+  variables = net.init(jax.random.PRNGKey(1), x[:1])
+  return variables['params'], {k: v for k, v in variables.items() if k != 'params'}, x
+
+
 def jax_backbone_pass(batch: int, height: int, width: int, dtype: str, fold_bn: bool = False,
                       fast_stem: bool = False):
   """(jitted fn, args, FLOPs) of ResNet18's forward + backward w.r.t. its kernels; ``fast_stem`` computes
@@ -37,9 +46,7 @@ def jax_backbone_pass(batch: int, height: int, width: int, dtype: str, fold_bn: 
   plain = ResNet18(dtype=compute, fold_bn=fold_bn)
   net = (ResNet18(dtype=compute, fold_bn=fold_bn, stem_space_to_depth=True, maxpool_impl='separable')
          if fast_stem else plain)
-  x = jax.random.normal(jax.random.PRNGKey(0), (batch, height, width, 3), jnp.float32)
-  variables = net.init(jax.random.PRNGKey(1), x[:1])
-  params, frozen = variables['params'], {k: v for k, v in variables.items() if k != 'params'}
+  params, frozen, x = init_backbone(net, batch, height, width)
 
   def loss_of(model):
     return lambda p, x: jnp.sum(model.apply({'params': p, **frozen}, x).astype(jnp.float32))

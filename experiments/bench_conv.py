@@ -57,10 +57,9 @@ def time_backbone(batch: int, height: int, width: int, impl: str, steps: int) ->
   import jax  # pylint: disable=import-outside-toplevel
   import jax.numpy as jnp  # pylint: disable=import-outside-toplevel
   from act_jax.backbone import ResNet18  # pylint: disable=import-outside-toplevel
+  from experiments.bench_backbone import init_backbone  # pylint: disable=import-outside-toplevel
   net = ResNet18(conv_impl=impl)
-  x = jax.random.normal(jax.random.PRNGKey(0), (batch, height, width, 3), jnp.float32)
-  variables = net.init(jax.random.PRNGKey(1), x[:1])
-  params, frozen = variables['params'], {k: v for k, v in variables.items() if k != 'params'}
+  params, frozen, x = init_backbone(net, batch, height, width)
   loss = lambda p, x: jnp.sum(net.apply({'params': p, **frozen}, x))
   fwd = jax.jit(lambda p, x: net.apply({'params': p, **frozen}, x))
   grad = jax.jit(jax.grad(loss))
