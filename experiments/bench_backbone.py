@@ -24,7 +24,8 @@ import time
 TORCH_MODES = ('auto', 'off', 'only')
 
 
-def init_backbone(net, batch: int, height: int, width: int):
+def init_backbone(net: "flax.linen.Module", batch: int, height: int,
+                  width: int) -> tuple[dict, dict, "jax.Array"]:
   """(params, frozen collections, input) of a ResNet18 module on a fixed random float32 batch."""
   import jax  # pylint: disable=import-outside-toplevel
   import jax.numpy as jnp  # pylint: disable=import-outside-toplevel
