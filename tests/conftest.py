@@ -37,8 +37,10 @@ N_DEMOS = 64  # the issue's demo count for the scripted success check
 # suite (an hour on 2 cores) that ran one CI-like run out of memory mappings or memory: LLVM's "Cannot
 # allocate memory" in a late test. Past these marks the caches are dropped after a test (later tests
 # load what they need from the session's compilation cache, or compile it again; results do not change).
+# Under pytest-xdist (README runs the suite as two workers) two such processes share the machine's
+# memory, so each drops its caches at a lower mark.
 _MAX_MAPPINGS = 30000  # the kernel's default limit (vm.max_map_count) is 65530
-_MAX_RSS_BYTES = 10 * 2**30
+_MAX_RSS_BYTES = (6 if os.environ.get('PYTEST_XDIST_WORKER') else 10) * 2**30
 
 
 def _mappings_and_rss() -> tuple[int, int]:
