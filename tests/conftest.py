@@ -9,26 +9,34 @@ import tempfile
 
 import pytest
 
-# The command lines keep JAX's compilation cache under ~/.cache by default; the tests never write there.
-# The suite instead shares one cache of its own, a fresh temporary folder removed at exit: the test
-# process and every command line it starts as a subprocess (they inherit the variable) load the MJX
-# and training programs that an earlier test compiled, even where a new closure or a subprocess would
-# otherwise compile the same program again (minutes each on 2 cores). Results do not change: JAX keys an
-# entry by the whole program, the JAX/XLA version and the device. ACT_JAX_TEST_COMPILATION_CACHE=none
-# turns it off (every program compiled afresh, as before session 20). tests/test_compile_cache.py sets
-# its own folders. The folder is made once per session: this file is executed twice, as pytest's
-# `conftest` and as `tests.conftest` (tests/test_collect.py imports N_DEMOS), and the second execution
-# finds the first one's folder in _SESSION_VAR.
-_SESSION_VAR = '_ACT_JAX_TESTS_SESSION_CACHE'
+# One temporary folder per test session, removed at exit, shared by every process of the session: the
+# pytest-xdist workers README runs and every command line a test starts as a subprocess (they all
+# inherit _SESSION_VAR). It holds two things:
+# - xla/: JAX's compilation cache. The command lines keep it under ~/.cache by default; the tests never
+#   write there. With it, a process loads the MJX and training programs that another process or an
+#   earlier test compiled, even where a new closure or a subprocess would otherwise compile the same
+#   program again (minutes each on 2 cores). Results do not change: JAX keys an entry by the whole
+#   program, the JAX/XLA version and the device. ACT_JAX_TEST_COMPILATION_CACHE=none turns it off (every
+#   program compiled afresh, as before session 20). tests/test_compile_cache.py sets its own folders.
+# - demos/: the `demos` fixture's collections, so that the 64 demos of a task are collected once per
+#   session, not once per worker that needs them.
+# The folder is made once per session: this file is executed twice per process, as pytest's `conftest`
+# and as `tests.conftest` (tests/test_collect.py imports N_DEMOS), and once in every worker; all but
+# the first execution find the folder in _SESSION_VAR.
+_SESSION_VAR = '_ACT_JAX_TESTS_SESSION_DIR'
+SESSION_DIR = os.environ.get(_SESSION_VAR)
+MADE_SESSION_DIR = not SESSION_DIR or not os.path.isdir(SESSION_DIR)  # by this execution
+if MADE_SESSION_DIR:
+  SESSION_DIR = tempfile.mkdtemp(prefix='act_jax_tests_')
+  atexit.register(shutil.rmtree, SESSION_DIR, True)
+  os.environ[_SESSION_VAR] = SESSION_DIR
+DEMOS_DIR = os.path.join(SESSION_DIR, 'demos')
 if os.environ.get('ACT_JAX_TEST_COMPILATION_CACHE', '').strip().lower() == 'none':
   SESSION_CACHE = None
   os.environ['ACT_JAX_COMPILATION_CACHE'] = 'none'
 else:
-  SESSION_CACHE = os.environ.get(_SESSION_VAR)
-  if not SESSION_CACHE or not os.path.isdir(SESSION_CACHE):
-    SESSION_CACHE = tempfile.mkdtemp(prefix='act_jax_tests_xla_')
-    atexit.register(shutil.rmtree, SESSION_CACHE, True)
-    os.environ[_SESSION_VAR] = SESSION_CACHE
+  SESSION_CACHE = os.path.join(SESSION_DIR, 'xla')
+  os.makedirs(SESSION_CACHE, exist_ok=True)
   os.environ['ACT_JAX_COMPILATION_CACHE'] = SESSION_CACHE
 
 N_DEMOS = 64  # the issue's demo count for the scripted success check
@@ -72,16 +80,35 @@ def _drop_compiled_programs_when_large():
     gc.collect()
 
 
+def _session_demos(task: str) -> dict:
+  """collect.collect(task, 0, N_DEMOS), run once per test session: the first process to ask collects and
+  saves it under DEMOS_DIR (written to a temporary name, then renamed), while the others wait on the
+  task's lock and load the file. The loaded arrays are bit-identical to the collected ones."""
+  import fcntl  # pylint: disable=import-outside-toplevel
+  import numpy as np  # pylint: disable=import-outside-toplevel
+  from envs_mjx import collect  # pylint: disable=import-outside-toplevel
+  os.makedirs(DEMOS_DIR, exist_ok=True)
+  path = os.path.join(DEMOS_DIR, f'{task}_seed0_{N_DEMOS}.npz')
+  with open(path + '.lock', 'w') as lock:
+    fcntl.flock(lock, fcntl.LOCK_EX)  # released when the file is closed
+    if not os.path.exists(path):
+      batch = collect.collect(task, 0, N_DEMOS)
+      tmp = path + '.partial.npz'
+      np.savez(tmp, **batch)
+      os.replace(tmp, path)
+    with np.load(path) as f:
+      return {k: f[k] for k in f.files}
+
+
 @pytest.fixture(scope="session")
 def demos():
-  """64 verified-or-not scripted demos per task from the batched MJX pipeline (seed 0)."""
-  from envs_mjx import collect
-
+  """64 verified-or-not scripted demos per task from the batched MJX pipeline (seed 0), collected once
+  per test session (see _session_demos)."""
   cache = {}
 
   def get(task: str):
     if task not in cache:
-      cache[task] = collect.collect(task, 0, N_DEMOS)
+      cache[task] = _session_demos(task)
     return cache[task]
 
   return get

@@ -104,3 +104,36 @@ def test_the_suite_shares_one_session_cache():
   assert os.path.isdir(folder) and second.SESSION_CACHE == folder
   assert jax.config.jax_enable_compilation_cache
   assert os.path.abspath(jax.config.jax_compilation_cache_dir) == os.path.abspath(folder)
+  # Under pytest-xdist the workers inherit the folder that the controlling process made.
+  if os.environ.get('PYTEST_XDIST_WORKER'):
+    assert not second.MADE_SESSION_DIR and folder.startswith(second.SESSION_DIR + os.sep)
+
+
+def test_session_demos_are_collected_once_and_loaded_bit_identical(tmp_path, monkeypatch):
+  """conftest's `demos` store: the first call collects and saves, later calls (other workers) load
+  the same arrays from the file without collecting again."""
+  import numpy as np  # pylint: disable=import-outside-toplevel
+  import tests.conftest as conf  # pylint: disable=import-outside-toplevel
+  from envs_mjx import collect  # pylint: disable=import-outside-toplevel
+  calls, made = [], []
+
+  def fake_collect(task, seed, n):
+    calls.append((task, seed, n))
+    rng = np.random.default_rng(len(calls))
+    made.append({'action': rng.normal(size=(n, 3, 14)).astype(np.float32),
+                 'strict_success': rng.random(n) > 0.5})
+    return made[-1]
+
+  monkeypatch.setattr(collect, 'collect', fake_collect)
+  monkeypatch.setattr(conf, 'DEMOS_DIR', str(tmp_path / 'demos'))
+  first = conf._session_demos('transfer_cube')  # pylint: disable=protected-access
+  again = conf._session_demos('transfer_cube')  # pylint: disable=protected-access
+  assert calls == [('transfer_cube', 0, conf.N_DEMOS)]
+  assert set(again) == {'action', 'strict_success'}
+  for k, want in made[0].items():
+    for got in (first, again):
+      assert got[k].dtype == want.dtype
+      np.testing.assert_array_equal(got[k], want)
+  assert not [p for p in os.listdir(tmp_path / 'demos') if 'partial' in p]
+  conf._session_demos('insertion')  # pylint: disable=protected-access
+  assert calls[-1] == ('insertion', 0, conf.N_DEMOS)
