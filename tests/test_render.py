@@ -546,15 +546,14 @@ def test_batch_render_fn_images_do_not_depend_on_the_block_size():
   np.testing.assert_array_equal(np.asarray(fixed), np.asarray(spread))
 
 
-def test_batch_render_fn_passes_the_geom_loop_through():
+def test_batch_render_fn_passes_the_geom_loop_through(own):
   """make_render_fn(geom_loop='unrolled') (the paper config's loop order) gives the same images.
 
   On the small scene with every primitive type, an invisible and a hidden-group geom: the unrolled
   program has one copy of the per-geom code per geom, and the ALOHA scene's took minutes to compile
   on 2 cores (the loop order does not depend on the scene)."""
   from act_jax import data as data_lib
-  m = mujoco.MjModel.from_xml_string(SCENE_XML)
-  mx = mjx.put_model(m)
+  m, mx, _ = own
   q = np.tile(m.qpos0[None].astype(np.float32), (2, 1))
   q[:, -2:] += 0.3 * np.random.default_rng(1).normal(size=(2, 2))  # the two arm hinges
   vec = jax.jit(data_lib.make_render_fn(mx, ("top",), 48, 64))(q)
