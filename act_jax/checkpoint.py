@@ -28,8 +28,13 @@ _COMPAT_KEYS = ('model', 'data.image_height', 'data.image_width')
 # a checkpoint resumes across them (and older checkpoints, written before the field, lack it).
 # (The top-level dropout_rng_impl is not under _COMPAT_KEYS, so it never blocks a resume: it changes
 # the dropout masks' stream from then on, not what the parameters mean.)
-_COMPAT_IGNORED = ('model.fold_frozen_bn', 'model.stem_space_to_depth', 'model.maxpool_impl',
-                   'model.stem_relu_after_pool', 'model.conv_impl')
+_COMPAT_IGNORED = (
+  'model.fold_frozen_bn',
+  'model.stem_space_to_depth',
+  'model.maxpool_impl',
+  'model.stem_relu_after_pool',
+  'model.conv_impl',
+)
 
 
 def _flatten(d: Mapping[str, Any], prefix: str = '') -> dict[str, Any]:
@@ -46,10 +51,16 @@ def _flatten(d: Mapping[str, Any], prefix: str = '') -> dict[str, Any]:
 def config_differences(saved: Mapping[str, Any], current: Mapping[str, Any]) -> list[str]:
   """'key: saved -> current' for every resume-relevant field that differs."""
   fs, fc = _flatten(saved), _flatten(current)
-  keys = sorted(k for k in set(fs) | set(fc)
-                if any(k == c or k.startswith(c + '.') for c in _COMPAT_KEYS) and k not in _COMPAT_IGNORED)
-  return [f'{k}: {fs.get(k, "<missing>")!r} -> {fc.get(k, "<missing>")!r}' for k in keys
-          if fs.get(k, '<missing>') != fc.get(k, '<missing>')]
+  keys = sorted(
+    k
+    for k in set(fs) | set(fc)
+    if any(k == c or k.startswith(c + '.') for c in _COMPAT_KEYS) and k not in _COMPAT_IGNORED
+  )
+  return [
+    f'{k}: {fs.get(k, "<missing>")!r} -> {fc.get(k, "<missing>")!r}'
+    for k in keys
+    if fs.get(k, '<missing>') != fc.get(k, '<missing>')
+  ]
 
 
 class Checkpointer:
@@ -60,10 +71,10 @@ class Checkpointer:
     root = os.path.join(self.workdir, 'checkpoints')
 
     def mgr(name, keep):
-      opts = ocp.CheckpointManagerOptions(max_to_keep=keep, create=True,
-                                          enable_async_checkpointing=async_save)
-      return ocp.CheckpointManager(os.path.join(root, name), options=opts,
-                                   item_names=('state', 'meta'))
+      opts = ocp.CheckpointManagerOptions(
+        max_to_keep=keep, create=True, enable_async_checkpointing=async_save
+      )
+      return ocp.CheckpointManager(os.path.join(root, name), options=opts, item_names=('state', 'meta'))
 
     self.latest = mgr('latest', keep_latest)
     self.best = mgr('best', 1)
@@ -71,9 +82,12 @@ class Checkpointer:
   # ------------------------------------------------------------------ save
   @staticmethod
   def _save(mgr, step: int, state, meta: Mapping[str, Any]) -> None:
-    mgr.save(int(step), args=ocp.args.Composite(
-        state=ocp.args.StandardSave(state.checkpoint_tree()),
-        meta=ocp.args.JsonSave(dict(meta))))
+    mgr.save(
+      int(step),
+      args=ocp.args.Composite(
+        state=ocp.args.StandardSave(state.checkpoint_tree()), meta=ocp.args.JsonSave(dict(meta))
+      ),
+    )
 
   def save_latest(self, step: int, state, meta: Mapping[str, Any]) -> None:
     self._save(self.latest, step, state, meta)
@@ -114,9 +128,10 @@ class Checkpointer:
     diffs = config_differences(meta.get('config', {}), config_json)
     if diffs:
       raise ValueError(
-          f'workdir {self.workdir!r} holds checkpoints of a different config, so it cannot be '
-          f'resumed with this one ({"; ".join(diffs[:8])}{" ..." if len(diffs) > 8 else ""}). '
-          'Use a new --workdir, or pass the config it was trained with (see its config.json).')
+        f'workdir {self.workdir!r} holds checkpoints of a different config, so it cannot be '
+        f'resumed with this one ({"; ".join(diffs[:8])}{" ..." if len(diffs) > 8 else ""}). '
+        'Use a new --workdir, or pass the config it was trained with (see its config.json).'
+      )
 
   def restore_latest(self, target_state) -> tuple[Any, dict] | None:
     """(state, meta) of the latest checkpoint, or None when there is none."""
@@ -133,8 +148,9 @@ class Checkpointer:
       raise ValueError(f'no {which!r} checkpoint in {self.workdir!r}; train first.')
     abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, target_state.checkpoint_tree())
     try:
-      out = mgr.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract),
-                                                      meta=ocp.args.JsonRestore()))
+      out = mgr.restore(
+        step, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract), meta=ocp.args.JsonRestore())
+      )
     except Exception as e:  # pylint: disable=broad-except
       raise ValueError(self._corrupt_msg(which, step, e)) from e
     return target_state.replace_from_tree(out['state']), dict(out['meta'])
@@ -146,9 +162,11 @@ class Checkpointer:
 
   def _corrupt_msg(self, which, step, e) -> str:
     path = os.path.join(self.workdir, 'checkpoints', which, str(step))
-    return (f'checkpoint {path!r} is corrupt or incompatible with this config '
-            f'({type(e).__name__}: {str(e)[:300]}). Delete that step directory to fall back to an '
-            'earlier checkpoint, or start a new --workdir.')
+    return (
+      f'checkpoint {path!r} is corrupt or incompatible with this config '
+      f'({type(e).__name__}: {str(e)[:300]}). Delete that step directory to fall back to an '
+      'earlier checkpoint, or start a new --workdir.'
+    )
 
 
 def load_checkpoint(workdir: str, which: str = 'best', step: int | None = None) -> dict:
@@ -158,24 +176,33 @@ def load_checkpoint(workdir: str, which: str = 'best', step: int | None = None) 
   'meta'}. Arrays come back as orbax restores them without a target.
   """
   if not os.path.isdir(os.path.join(workdir, 'checkpoints')):
-    raise ValueError(f'{workdir!r} holds no checkpoints/ directory; train with '
-                     '`python -m experiments.train --workdir=...` first.')
+    raise ValueError(
+      f'{workdir!r} holds no checkpoints/ directory; train with '
+      '`python -m experiments.train --workdir=...` first.'
+    )
   ckpt = Checkpointer(workdir, async_save=False)
   try:
     mgr = ckpt._mgr(which)  # pylint: disable=protected-access
     step = mgr.latest_step() if step is None else step
     if step is None:
-      raise ValueError(f'no {which!r} checkpoint in {workdir!r}; train with '
-                       '`python -m experiments.train` first.')
+      raise ValueError(
+        f'no {which!r} checkpoint in {workdir!r}; train with `python -m experiments.train` first.'
+      )
     try:
-      out = mgr.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(),
-                                                      meta=ocp.args.JsonRestore()))
+      out = mgr.restore(
+        step, args=ocp.args.Composite(state=ocp.args.StandardRestore(), meta=ocp.args.JsonRestore())
+      )
     except Exception as e:  # pylint: disable=broad-except
       raise ValueError(ckpt._corrupt_msg(which, step, e)) from e  # pylint: disable=protected-access
   finally:
     ckpt.close()
   meta = dict(out['meta'])
   tree = out['state']
-  return {'params': tree['params'], 'model_state': tree.get('model_state') or {},
-          'step': int(tree['step']), 'config': ml_collections.ConfigDict(meta['config']),
-          'norm_stats': data_lib.NormStats.from_dict(meta['norm_stats']), 'meta': meta}
+  return {
+    'params': tree['params'],
+    'model_state': tree.get('model_state') or {},
+    'step': int(tree['step']),
+    'config': ml_collections.ConfigDict(meta['config']),
+    'norm_stats': data_lib.NormStats.from_dict(meta['norm_stats']),
+    'meta': meta,
+  }

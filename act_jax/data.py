@@ -37,13 +37,15 @@ MAX_STD = 10.0  # the original clips std to [0.01, 10]
 # --------------------------------------------------------------------------- split
 
 
-def split_episodes(num_episodes: int, seed: int = 0,
-                   train_ratio: float = 0.8) -> tuple[np.ndarray, np.ndarray]:
+def split_episodes(
+  num_episodes: int, seed: int = 0, train_ratio: float = 0.8
+) -> tuple[np.ndarray, np.ndarray]:
   """Deterministic seeded split by episode: first int(ratio*E) of a permutation train."""
   if num_episodes < 2:
     raise ValueError(
-        f'need at least 2 episodes to split into train and validation, got {num_episodes}; '
-        'collect more episodes (e.g. 50 as in the paper).')
+      f'need at least 2 episodes to split into train and validation, got {num_episodes}; '
+      'collect more episodes (e.g. 50 as in the paper).'
+    )
   if not 0.0 < train_ratio < 1.0:
     raise ValueError(f'train_ratio must lie in (0, 1), got {train_ratio}.')
   perm = np.random.default_rng(seed).permutation(num_episodes)
@@ -58,6 +60,7 @@ def split_episodes(num_episodes: int, seed: int = 0,
 @dataclasses.dataclass(frozen=True)
 class NormStats:
   """Per-dimension mean/std of qpos and actions (std clipped to [0.01, 10])."""
+
   qpos_mean: np.ndarray  # (14,)
   qpos_std: np.ndarray  # (14,)
   action_mean: np.ndarray  # (14,)
@@ -70,10 +73,13 @@ class NormStats:
   def from_dict(cls, d: Mapping[str, Sequence[float]]) -> 'NormStats':
     missing = {'qpos_mean', 'qpos_std', 'action_mean', 'action_std'} - set(d)
     if missing:
-      raise ValueError(f'normalisation stats lack {sorted(missing)}; the stats file is not one '
-                       'written by act_jax.data.NormStats.save.')
-    return cls(**{k: np.asarray(d[k], np.float32) for k in
-                  ('qpos_mean', 'qpos_std', 'action_mean', 'action_std')})
+      raise ValueError(
+        f'normalisation stats lack {sorted(missing)}; the stats file is not one '
+        'written by act_jax.data.NormStats.save.'
+      )
+    return cls(
+      **{k: np.asarray(d[k], np.float32) for k in ('qpos_mean', 'qpos_std', 'action_mean', 'action_std')}
+    )
 
   def save(self, path: str) -> None:
     with open(path, 'w') as f:
@@ -94,8 +100,7 @@ class NormStats:
     return a * self.action_std + self.action_mean
 
 
-def compute_norm_stats(episodes: Sequence[Mapping[str, Any]],
-                       min_std: float = MIN_STD) -> NormStats:
+def compute_norm_stats(episodes: Sequence[Mapping[str, Any]], min_std: float = MIN_STD) -> NormStats:
   """Mean and (unbiased, like torch.std) std over every step of the given episodes."""
   if not episodes:
     raise ValueError('cannot compute normalisation stats from zero episodes.')
@@ -106,8 +111,12 @@ def compute_norm_stats(episodes: Sequence[Mapping[str, Any]],
     s = x.std(0, ddof=1) if len(x) > 1 else np.zeros(x.shape[1])
     return np.clip(s, min_std, MAX_STD)
 
-  return NormStats(qpos_mean=qpos.mean(0).astype(np.float32), qpos_std=_std(qpos).astype(np.float32),
-                   action_mean=act.mean(0).astype(np.float32), action_std=_std(act).astype(np.float32))
+  return NormStats(
+    qpos_mean=qpos.mean(0).astype(np.float32),
+    qpos_std=_std(qpos).astype(np.float32),
+    action_mean=act.mean(0).astype(np.float32),
+    action_std=_std(act).astype(np.float32),
+  )
 
 
 # --------------------------------------------------------------------------- object state
@@ -121,7 +130,9 @@ def object_state(physics_qpos: Any) -> Any:
   """
   nq = physics_qpos.shape[-1]
   if nq <= ARM_DOFS or (nq - ARM_DOFS) % FREE_JOINT_QPOS:
-    raise ValueError(f'physics qpos of size {nq} is not {ARM_DOFS} arm dofs + {FREE_JOINT_QPOS} per free object.')
+    raise ValueError(
+      f'physics qpos of size {nq} is not {ARM_DOFS} arm dofs + {FREE_JOINT_QPOS} per free object.'
+    )
   n_obj = (nq - ARM_DOFS) // FREE_JOINT_QPOS
   obj = physics_qpos[..., ARM_DOFS:].reshape(physics_qpos.shape[:-1] + (n_obj, FREE_JOINT_QPOS))
   return obj[..., :3].reshape(physics_qpos.shape[:-1] + (3 * n_obj,))
@@ -136,8 +147,10 @@ def with_object_state(episodes: Sequence[Mapping[str, Any]]) -> list[dict]:
   out = []
   for i, ep in enumerate(episodes):
     if 'physics_qpos' not in ep:
-      raise ValueError(f'episode {i} has no physics_qpos, so config.data.object_state cannot read the '
-                       'object positions; re-collect the dataset with envs_mjx.collect.')
+      raise ValueError(
+        f'episode {i} has no physics_qpos, so config.data.object_state cannot read the '
+        'object positions; re-collect the dataset with envs_mjx.collect.'
+      )
     q = np.asarray(ep['qpos'], np.float32)
     obj = object_state(np.asarray(ep['physics_qpos'], np.float32))
     out.append(dict(ep, qpos=np.concatenate([q, obj], axis=-1)))
@@ -154,6 +167,7 @@ class EpisodeData:
   qpos and action are already normalised; `action_pad` is the normalised value of a zero
   action (the original pads raw zeros and normalises afterwards).
   """
+
   qpos: jax.Array  # (E, T, 14) float32, normalised (+3 per object with object_state)
   action: jax.Array  # (E, T, 14) float32, normalised
   lengths: jax.Array  # (E,) int32
@@ -166,24 +180,34 @@ class EpisodeData:
     return self.qpos.shape[0]
 
 
-def validate_episodes(episodes: Sequence[Mapping[str, Any]], cameras: Sequence[str],
-                      image_size: tuple[int, int] | None, need_images: bool) -> str:
+def validate_episodes(
+  episodes: Sequence[Mapping[str, Any]],
+  cameras: Sequence[str],
+  image_size: tuple[int, int] | None,
+  need_images: bool,
+) -> str:
   """Checks dims and cameras; returns 'images' or 'render' (how images are obtained)."""
   if not episodes:
-    raise ValueError('the dataset holds no episodes; collect some with envs_mjx.collect and '
-                     'write them with envs_mjx.dataset.write_dataset.')
+    raise ValueError(
+      'the dataset holds no episodes; collect some with envs_mjx.collect and '
+      'write them with envs_mjx.dataset.write_dataset.'
+    )
   for i, ep in enumerate(episodes):
     for key in ('qpos', 'action'):
       if key not in ep:
         raise ValueError(f'episode {i} has no {key!r} array; the dataset is not an ACT dataset.')
       a = np.asarray(ep[key])
       if a.ndim != 2 or a.shape[1] != STATE_DIM:
-        raise ValueError(f'episode {i}: {key!r} has shape {a.shape}, expected (T, {STATE_DIM}); '
-                         'this dataset does not match the 14-dim ALOHA state/action of the config.')
+        raise ValueError(
+          f'episode {i}: {key!r} has shape {a.shape}, expected (T, {STATE_DIM}); '
+          'this dataset does not match the 14-dim ALOHA state/action of the config.'
+        )
     t = len(ep['qpos'])
     if len(ep['action']) != t or t == 0:
-      raise ValueError(f'episode {i}: qpos has {t} steps but action has {len(ep["action"])}; '
-                       'every episode needs equally long, non-empty qpos and action arrays.')
+      raise ValueError(
+        f'episode {i}: qpos has {t} steps but action has {len(ep["action"])}; '
+        'every episode needs equally long, non-empty qpos and action arrays.'
+      )
   if not need_images or not cameras:
     return 'none'
   stored = [set((ep.get('images') or {}).keys()) for ep in episodes]
@@ -194,48 +218,61 @@ def validate_episodes(episodes: Sequence[Mapping[str, Any]], cameras: Sequence[s
         im = np.asarray(ep['images'][cam])
         if im.shape != (len(ep['qpos']), h, w, 3) or im.dtype != np.uint8:
           raise ValueError(
-              f'episode {i} camera {cam!r}: stored images have shape {im.shape} {im.dtype}, the config '
-              f'asks for ({len(ep["qpos"])}, {h}, {w}, 3) uint8; set --config.data.image_height/'
-              'image_width to the stored size or re-write the dataset without images (state only) '
-              'so that they are rendered at the configured size.')
+            f'episode {i} camera {cam!r}: stored images have shape {im.shape} {im.dtype}, the config '
+            f'asks for ({len(ep["qpos"])}, {h}, {w}, 3) uint8; set --config.data.image_height/'
+            'image_width to the stored size or re-write the dataset without images (state only) '
+            'so that they are rendered at the configured size.'
+          )
     return 'images'
   if any(s for s in stored):
     have = sorted(set.intersection(*stored)) if stored else []
-    raise ValueError(f'the config asks for cameras {list(cameras)} but the dataset stores images of '
-                     f'{have} only; set --config.model.camera_names to stored cameras or use a '
-                     'state-only dataset (images are then rendered from physics_qpos).')
+    raise ValueError(
+      f'the config asks for cameras {list(cameras)} but the dataset stores images of '
+      f'{have} only; set --config.model.camera_names to stored cameras or use a '
+      'state-only dataset (images are then rendered from physics_qpos).'
+    )
   for i, ep in enumerate(episodes):
     if 'physics_qpos' not in ep:
-      raise ValueError(f'episode {i} has neither stored images nor physics_qpos; cannot render the '
-                       'camera images. Re-collect with envs_mjx.collect.')
+      raise ValueError(
+        f'episode {i} has neither stored images nor physics_qpos; cannot render the '
+        'camera images. Re-collect with envs_mjx.collect.'
+      )
   return 'render'
 
 
-def stack_episodes(episodes: Sequence[Mapping[str, Any]], stats: NormStats, *,
-                   image_source: str = 'none', cameras: Sequence[str] = ()) -> EpisodeData:
+def stack_episodes(
+  episodes: Sequence[Mapping[str, Any]],
+  stats: NormStats,
+  *,
+  image_source: str = 'none',
+  cameras: Sequence[str] = (),
+) -> EpisodeData:
   """Pads the episodes to the longest one and stacks them as numpy (host) arrays."""
   lengths = np.array([len(e['qpos']) for e in episodes], np.int32)
   e_n, t_max = len(episodes), int(lengths.max())
-  qpos = np.zeros((e_n, t_max, np.asarray(episodes[0]['qpos']).shape[1]), np.float32)  # 14, +3/object with object_state
+  qpos = np.zeros(
+    (e_n, t_max, np.asarray(episodes[0]['qpos']).shape[1]), np.float32
+  )  # 14, +3/object with object_state
   action = np.zeros((e_n, t_max, STATE_DIM), np.float32)
   for i, ep in enumerate(episodes):
-    qpos[i, :lengths[i]] = stats.normalize_qpos(np.asarray(ep['qpos'], np.float32))
-    action[i, :lengths[i]] = stats.normalize_action(np.asarray(ep['action'], np.float32))
+    qpos[i, : lengths[i]] = stats.normalize_qpos(np.asarray(ep['qpos'], np.float32))
+    action[i, : lengths[i]] = stats.normalize_action(np.asarray(ep['action'], np.float32))
   physics_qpos = images = None
   if image_source == 'render':
     nq = np.asarray(episodes[0]['physics_qpos']).shape[1]
     physics_qpos = np.zeros((e_n, t_max, nq), np.float32)
     for i, ep in enumerate(episodes):
-      physics_qpos[i, :lengths[i]] = np.asarray(ep['physics_qpos'], np.float32)
+      physics_qpos[i, : lengths[i]] = np.asarray(ep['physics_qpos'], np.float32)
   elif image_source == 'images':
     h, w = np.asarray(episodes[0]['images'][cameras[0]]).shape[1:3]
     images = np.zeros((e_n, t_max, len(cameras), h, w, 3), np.uint8)
     for i, ep in enumerate(episodes):
       for c, cam in enumerate(cameras):
-        images[i, :lengths[i], c] = np.asarray(ep['images'][cam])
+        images[i, : lengths[i], c] = np.asarray(ep['images'][cam])
   pad = stats.normalize_action(np.zeros(STATE_DIM, np.float32)).astype(np.float32)
-  return EpisodeData(qpos=qpos, action=action, lengths=lengths, action_pad=pad,
-                     physics_qpos=physics_qpos, images=images)
+  return EpisodeData(
+    qpos=qpos, action=action, lengths=lengths, action_pad=pad, physics_qpos=physics_qpos, images=images
+  )
 
 
 def put_replicated(data: EpisodeData, sharding: jax.sharding.Sharding | None = None) -> EpisodeData:
@@ -253,8 +290,9 @@ def put_replicated(data: EpisodeData, sharding: jax.sharding.Sharding | None = N
 # --------------------------------------------------------------------------- sampling
 
 
-def sample_episode_ids(rng: jax.Array, step: jax.Array, batch_size: int, num_episodes: int,
-                       mode: str = 'epoch') -> jax.Array:
+def sample_episode_ids(
+  rng: jax.Array, step: jax.Array, batch_size: int, num_episodes: int, mode: str = 'epoch'
+) -> jax.Array:
   """Episode index per batch slot.
 
   'epoch': sample slot i of step s is element (s*B+i) of an endless sequence of
@@ -275,9 +313,16 @@ def sample_episode_ids(rng: jax.Array, step: jax.Array, batch_size: int, num_epi
   return jax.vmap(one)(epoch, pos)
 
 
-def sample_batch(data: EpisodeData, rng: jax.Array, step: jax.Array | int, batch_size: int,
-                 chunk_size: int, *, episode_sampling: str = 'epoch',
-                 action_offset: int = 0) -> dict[str, jax.Array]:
+def sample_batch(
+  data: EpisodeData,
+  rng: jax.Array,
+  step: jax.Array | int,
+  batch_size: int,
+  chunk_size: int,
+  *,
+  episode_sampling: str = 'epoch',
+  action_offset: int = 0,
+) -> dict[str, jax.Array]:
   """One training batch, a pure function of (data, rng, step).
 
   Returns 'qpos' (B,14), 'actions' (B,K,14), 'is_pad' (B,K) bool, 'episode' (B,),
@@ -296,8 +341,7 @@ def sample_batch(data: EpisodeData, rng: jax.Array, step: jax.Array | int, batch
   t_max = data.action.shape[1]
   acts = data.action[ep[:, None], jnp.minimum(k, t_max - 1)]  # (B, K, 14)
   acts = jnp.where(valid[..., None], acts, data.action_pad)
-  batch = {'qpos': data.qpos[ep, t], 'actions': acts, 'is_pad': ~valid,
-           'episode': ep, 'timestep': t}
+  batch = {'qpos': data.qpos[ep, t], 'actions': acts, 'is_pad': ~valid, 'episode': ep, 'timestep': t}
   if data.images is not None:
     batch['images'] = data.images[ep, t]  # (B, N, H, W, 3) uint8
   elif data.physics_qpos is not None:
@@ -308,9 +352,14 @@ def sample_batch(data: EpisodeData, rng: jax.Array, step: jax.Array | int, batch
 # --------------------------------------------------------------------------- images
 
 
-def make_render_fn(mx: Any, cameras: Sequence[str], height: int, width: int,
-                   rays_per_step: int | None = None,
-                   geom_loop: str = 'vectorized') -> Callable[[jax.Array], jax.Array]:
+def make_render_fn(
+  mx: Any,
+  cameras: Sequence[str],
+  height: int,
+  width: int,
+  rays_per_step: int | None = None,
+  geom_loop: str = 'vectorized',
+) -> Callable[[jax.Array], jax.Array]:
   """(B, nq) physics qpos -> (B, N_cam, H, W, 3) uint8 via envs_mjx.render.render_qpos.
 
   rays_per_step: rays the renderer casts per step over the whole batch (None: the backend's default
@@ -319,14 +368,19 @@ def make_render_fn(mx: Any, cameras: Sequence[str], height: int, width: int,
   the images are the same either way, only speed and compile time differ.
   """
   from envs_mjx import render as render_lib  # pylint: disable=import-outside-toplevel
+
   cameras = tuple(cameras)
   multi = getattr(render_lib, 'render_qpos_cameras', None)  # one kinematics pass for all cameras
 
   def one(q, block_size):  # (nq,) -> (N_cam, H, W, 3)
     if multi is not None and len(cameras) > 1:
       return multi(mx, q, cameras, height, width, block_size=block_size, geom_loop=geom_loop)
-    return jnp.stack([render_lib.render_qpos(mx, q, c, height, width, block_size=block_size,
-                                             geom_loop=geom_loop) for c in cameras])
+    return jnp.stack(
+      [
+        render_lib.render_qpos(mx, q, c, height, width, block_size=block_size, geom_loop=geom_loop)
+        for c in cameras
+      ]
+    )
 
   def render_batch(qpos: jax.Array) -> jax.Array:  # (B, nq) -> (B, N_cam, H, W, 3)
     # rays per renderer step spread over the whole batch (a batch of 8 at 480x640: one block)
@@ -342,8 +396,9 @@ def make_render_fn(mx: Any, cameras: Sequence[str], height: int, width: int,
 AUGMENTATIONS = ('none', 'crop_resize', 'brightness')
 
 
-def augment_images(images: jax.Array, rng: jax.Array, name: str = 'none',
-                   crop_ratio: float = 0.95, brightness: float = 0.2) -> jax.Array:
+def augment_images(
+  images: jax.Array, rng: jax.Array, name: str = 'none', crop_ratio: float = 0.95, brightness: float = 0.2
+) -> jax.Array:
   """In-graph augmentation of float images (B, N, H, W, 3) in [0, 1]; 'none' is identity.
 
   'crop_resize': random crop of crop_ratio of each side, resized back (per image).
@@ -376,6 +431,7 @@ def augment_images(images: jax.Array, rng: jax.Array, name: str = 'none',
 @dataclasses.dataclass
 class LoadedData:
   """Host-side result of `load_training_data`."""
+
   train: EpisodeData
   val: EpisodeData
   stats: NormStats
@@ -386,39 +442,62 @@ class LoadedData:
   nq: int | None
 
 
-def load_training_data(path: str, *, cameras: Sequence[str], image_size: tuple[int, int],
-                       chunk_size: int, seed: int = 0, train_ratio: float = 0.8,
-                       need_images: bool = True, dataset: Any = None,
-                       object_state: bool = False) -> LoadedData:
+def load_training_data(
+  path: str,
+  *,
+  cameras: Sequence[str],
+  image_size: tuple[int, int],
+  chunk_size: int,
+  seed: int = 0,
+  train_ratio: float = 0.8,
+  need_images: bool = True,
+  dataset: Any = None,
+  object_state: bool = False,
+) -> LoadedData:
   """Reads the dataset at `path`, checks it against the config, splits, normalises, stacks.
 
   object_state=True appends each object's position to the qpos observation (:func:`with_object_state`).
   """
   if dataset is None:
     import os  # pylint: disable=import-outside-toplevel
+
     if not path or not os.path.exists(path):
-      raise ValueError(f'dataset directory {path!r} does not exist; pass --dataset=DIR pointing at a '
-                       'dataset written by envs_mjx.dataset.write_dataset.')
+      raise ValueError(
+        f'dataset directory {path!r} does not exist; pass --dataset=DIR pointing at a '
+        'dataset written by envs_mjx.dataset.write_dataset.'
+      )
     from envs_mjx import dataset as dataset_lib  # pylint: disable=import-outside-toplevel
+
     try:
       dataset = dataset_lib.read_dataset(path)
     except ValueError:
       raise
     except Exception as e:  # a broken or empty directory
-      raise ValueError(f'could not read a dataset from {path!r} ({type(e).__name__}: {e}); pass a '
-                       'directory written by envs_mjx.dataset.write_dataset.') from e
+      raise ValueError(
+        f'could not read a dataset from {path!r} ({type(e).__name__}: {e}); pass a '
+        'directory written by envs_mjx.dataset.write_dataset.'
+      ) from e
   episodes = list(dataset.episodes)
   source = validate_episodes(episodes, cameras, image_size, need_images)
   if object_state:
     episodes = with_object_state(episodes)
   max_len = max(len(e['qpos']) for e in episodes)
   if chunk_size > max_len:
-    raise ValueError(f'chunk_size {chunk_size} exceeds the longest episode ({max_len} steps); lower '
-                     '--config.model.chunk_size.')
+    raise ValueError(
+      f'chunk_size {chunk_size} exceeds the longest episode ({max_len} steps); lower '
+      '--config.model.chunk_size.'
+    )
   train_ids, val_ids = split_episodes(len(episodes), seed, train_ratio)
   stats = compute_norm_stats([episodes[i] for i in train_ids])
-  mk = lambda ids: stack_episodes([episodes[i] for i in ids], stats, image_source=source,
-                                  cameras=cameras)
+  mk = lambda ids: stack_episodes([episodes[i] for i in ids], stats, image_source=source, cameras=cameras)
   nq = np.asarray(episodes[0]['physics_qpos']).shape[1] if 'physics_qpos' in episodes[0] else None
-  return LoadedData(train=mk(train_ids), val=mk(val_ids), stats=stats, train_ids=train_ids,
-                    val_ids=val_ids, task=getattr(dataset, 'task', ''), image_source=source, nq=nq)
+  return LoadedData(
+    train=mk(train_ids),
+    val=mk(val_ids),
+    stats=stats,
+    train_ids=train_ids,
+    val_ids=val_ids,
+    task=getattr(dataset, 'task', ''),
+    image_source=source,
+    nq=nq,
+  )

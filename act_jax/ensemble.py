@@ -16,6 +16,7 @@ Both buffers share one interface so the evaluation loop can switch between them:
 ``update(buffer, chunk, t) -> (buffer, action)``; ``needs_query(buffer, t)`` says whether the chunk
 passed at step t is used at all (so the caller may skip the policy query).
 """
+
 from __future__ import annotations
 
 import math
@@ -31,6 +32,7 @@ DEFAULT_M = 0.01  # exp-weight decay of the original code (imitate_episodes.py, 
 @struct.dataclass
 class EnsembleBuffer:
   """Ring buffer of the last K chunks; slot t % K holds the chunk queried at step t."""
+
   chunks: jax.Array  # (*B, K, K, A) slot, offset within the chunk, action dim
   made_at: jax.Array  # (*B, K) int32 step at which the slot's chunk was queried, -1 = empty
   m: float = struct.field(pytree_node=False, default=DEFAULT_M)
@@ -47,6 +49,7 @@ class EnsembleBuffer:
 @struct.dataclass
 class OpenLoopBuffer:
   """The chunk being executed and the step it was queried at; re-queried every ``period`` steps."""
+
   chunk: jax.Array  # (*B, K, A)
   made_at: jax.Array  # (*B,) int32, -1 = nothing queried yet
   period: int = struct.field(pytree_node=False, default=1)
@@ -72,36 +75,48 @@ def _check_sizes(chunk_size: int, action_dim: int) -> None:
 
 def _check_m(m) -> None:
   if not math.isfinite(float(m)):
-    raise ValueError(f'ensemble decay m must be a finite number (0 = plain mean, > 0 favours the oldest '
-                     f'predictions as in the original, < 0 the newest), got {m}.')
+    raise ValueError(
+      f'ensemble decay m must be a finite number (0 = plain mean, > 0 favours the oldest '
+      f'predictions as in the original, < 0 the newest), got {m}.'
+    )
 
 
-def init(chunk_size: int, action_dim: int, batch_shape: tuple[int, ...] = (), m: float = DEFAULT_M,
-         dtype=jnp.float32) -> EnsembleBuffer:
+def init(
+  chunk_size: int, action_dim: int, batch_shape: tuple[int, ...] = (), m: float = DEFAULT_M, dtype=jnp.float32
+) -> EnsembleBuffer:
   """Empty temporal-ensemble buffer for ``batch_shape`` independent rollouts."""
   _check_sizes(chunk_size, action_dim)
   _check_m(m)
   batch_shape = tuple(batch_shape)
   k = int(chunk_size)
   return EnsembleBuffer(
-      chunks=jnp.zeros(batch_shape + (k, k, int(action_dim)), dtype),
-      made_at=jnp.full(batch_shape + (k,), -1, jnp.int32),
-      m=float(m))
+    chunks=jnp.zeros(batch_shape + (k, k, int(action_dim)), dtype),
+    made_at=jnp.full(batch_shape + (k,), -1, jnp.int32),
+    m=float(m),
+  )
 
 
-def open_loop_init(chunk_size: int, action_dim: int, batch_shape: tuple[int, ...] = (),
-                   period: int | None = None, dtype=jnp.float32) -> OpenLoopBuffer:
+def open_loop_init(
+  chunk_size: int,
+  action_dim: int,
+  batch_shape: tuple[int, ...] = (),
+  period: int | None = None,
+  dtype=jnp.float32,
+) -> OpenLoopBuffer:
   """Empty open-loop buffer; ``period`` defaults to the chunk size (the original without ensembling)."""
   _check_sizes(chunk_size, action_dim)
   period = int(chunk_size) if period is None else int(period)
   if not 1 <= period <= int(chunk_size):
-    raise ValueError(f'open-loop period must be in [1, chunk_size={chunk_size}], got {period}: '
-                     'a chunk cannot be executed beyond its last prediction.')
+    raise ValueError(
+      f'open-loop period must be in [1, chunk_size={chunk_size}], got {period}: '
+      'a chunk cannot be executed beyond its last prediction.'
+    )
   batch_shape = tuple(batch_shape)
   return OpenLoopBuffer(
-      chunk=jnp.zeros(batch_shape + (int(chunk_size), int(action_dim)), dtype),
-      made_at=jnp.full(batch_shape, -1, jnp.int32),
-      period=period)
+    chunk=jnp.zeros(batch_shape + (int(chunk_size), int(action_dim)), dtype),
+    made_at=jnp.full(batch_shape, -1, jnp.int32),
+    period=period,
+  )
 
 
 def _ensemble_single(chunks: jax.Array, made_at: jax.Array, chunk: jax.Array, t: jax.Array, m):
@@ -144,21 +159,29 @@ def _open_loop_single(buffer: OpenLoopBuffer, chunk: jax.Array, t: jax.Array):
 def _update(buffer: Buffer, chunk: jax.Array, t) -> tuple[Buffer, jax.Array, jax.Array | None]:
   """`update`, plus the ensemble spread (*B, A) (None for an OpenLoopBuffer)."""
   if isinstance(buffer, EnsembleBuffer):
+
     def single(buf, c, tt):
       chunks, made_at, action, spread = _ensemble_single(buf.chunks, buf.made_at, c, tt, buf.m)
       return buf.replace(chunks=chunks, made_at=made_at), action, spread
+
     expected = buffer.batch_shape + (buffer.chunks.shape[-2], buffer.chunks.shape[-1])
   elif isinstance(buffer, OpenLoopBuffer):
+
     def single(buf, c, tt):
       return (*_open_loop_single(buf, c, tt), None)  # no spread: one chunk, nothing averaged
+
     expected = buffer.chunk.shape
   else:
-    raise ValueError(f'update() needs an EnsembleBuffer or OpenLoopBuffer, got {type(buffer).__name__}; '
-                     'create one with ensemble.init or ensemble.open_loop_init.')
+    raise ValueError(
+      f'update() needs an EnsembleBuffer or OpenLoopBuffer, got {type(buffer).__name__}; '
+      'create one with ensemble.init or ensemble.open_loop_init.'
+    )
   chunk = jnp.asarray(chunk)
   if chunk.shape != expected:
-    raise ValueError(f'chunk has shape {chunk.shape}, the buffer expects {expected} '
-                     '(batch_shape + (chunk_size, action_dim)).')
+    raise ValueError(
+      f'chunk has shape {chunk.shape}, the buffer expects {expected} '
+      '(batch_shape + (chunk_size, action_dim)).'
+    )
   t = jnp.asarray(t, jnp.int32)
   nb = len(buffer.batch_shape)
   if t.ndim not in (0, nb) or (t.ndim == nb and t.shape != buffer.batch_shape):
@@ -183,7 +206,9 @@ def update(buffer: Buffer, chunk: jax.Array, t) -> tuple[Buffer, jax.Array]:
   return buffer, action
 
 
-def update_with_spread(buffer: EnsembleBuffer, chunk: jax.Array, t) -> tuple[EnsembleBuffer, jax.Array, jax.Array]:
+def update_with_spread(
+  buffer: EnsembleBuffer, chunk: jax.Array, t
+) -> tuple[EnsembleBuffer, jax.Array, jax.Array]:
   """`update` for the temporal ensemble, also returning the spread (*B, A) of step ``t``.
 
   The spread is the weighted standard deviation of the predictions averaged into the action, with the

@@ -16,6 +16,7 @@ Outcomes follow the original eval_bc: the reward after each step is recorded, su
 metric) is reaching the task's max stage at any step, the return is the sum of the per-step stages.
 A strict end-of-episode check (``strict_fn``) gives the second, honest metric.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -37,6 +38,7 @@ MAX_STAGE = 4  # both ALOHA tasks have 4 reward stages
 @dataclasses.dataclass
 class EvalResult:
   """Per-env outcomes (numpy, first axis = env) and timing of one evaluation."""
+
   env_ids: np.ndarray  # (N,) int32 global env index (fold-in index of the reset key)
   rewards: np.ndarray  # (N, T) int32 stage after each step
   max_reward: np.ndarray  # (N,) int32 highest stage reached
@@ -84,8 +86,9 @@ def env_keys(seed: int, num_envs: int, first_env: int = 0) -> jax.Array:
   return jax.vmap(lambda i: jax.random.fold_in(base, i))(ids)
 
 
-def render_physics(mx, data, camera: str, height: int, width: int,
-                   block_size: int | None = None) -> jax.Array:
+def render_physics(
+  mx, data, camera: str, height: int, width: int, block_size: int | None = None
+) -> jax.Array:
   """Camera image (H, W, 3) uint8 of the current physics qpos.
 
   Renders through ``render_qpos`` (kinematics on ``data.qpos``) rather than the kinematics cached in
@@ -93,21 +96,25 @@ def render_physics(mx, data, camera: str, height: int, width: int,
   training images are rendered from the stored physics qpos.
   """
   from envs_mjx import render as render_lib  # imported lazily: state-only policies need no renderer
+
   kw = {} if block_size is None else {'block_size': block_size}
   return render_lib.render_qpos(mx, data.qpos, camera, height, width, **kw)
 
 
 def _policy_obs(env, state, t, env_ids, cameras, image_size, render_fn):
   b = env_ids.shape[0]
-  obs = {'qpos': state.obs['qpos'].astype(jnp.float32),  # (B, 14)
-         'physics_qpos': state.data.qpos,  # (B, nq), read only by object-state policies
-         'step': jnp.full((b,), t, jnp.int32),
-         'env_id': env_ids}
+  obs = {
+    'qpos': state.obs['qpos'].astype(jnp.float32),  # (B, 14)
+    'physics_qpos': state.data.qpos,  # (B, nq), read only by object-state policies
+    'step': jnp.full((b,), t, jnp.int32),
+    'env_id': env_ids,
+  }
   if cameras:
     h, w = image_size
     mx = env.mjx_model
     if render_fn is None:  # render_physics, the renderer's rays per step spread over the group
       from envs_mjx import render as render_lib  # pylint: disable=import-outside-toplevel
+
       render_fn = functools.partial(render_physics, block_size=render_lib.block_size_for(b, h * w))
     imgs = [jax.vmap(lambda d, c=cam: render_fn(mx, d, c, h, w))(state.data) for cam in cameras]
     obs['images'] = jnp.stack(imgs, axis=1)  # (B, N_cam, H, W, 3) uint8
@@ -115,12 +122,21 @@ def _policy_obs(env, state, t, env_ids, cameras, image_size, render_fn):
 
 
 @functools.lru_cache(maxsize=32)
-def make_rollout(env, policy_fn: PolicyFn, *, chunk_size: int, episode_len: int,
-                 cameras: tuple[str, ...] = (), image_size: tuple[int, int] | None = None,
-                 temporal_agg: bool = True, m: float = ensemble.DEFAULT_M,
-                 query_period: int | None = None,
-                 render_fn: Callable | None = None, record: bool = True,
-                 action_dim: int = 14) -> Callable:
+def make_rollout(
+  env,
+  policy_fn: PolicyFn,
+  *,
+  chunk_size: int,
+  episode_len: int,
+  cameras: tuple[str, ...] = (),
+  image_size: tuple[int, int] | None = None,
+  temporal_agg: bool = True,
+  m: float = ensemble.DEFAULT_M,
+  query_period: int | None = None,
+  render_fn: Callable | None = None,
+  record: bool = True,
+  action_dim: int = 14,
+) -> Callable:
   """Jitted ``rollout(params, keys (B, 2), env_ids (B,)) -> dict of (B, ...) arrays`` for one group.
 
   Cached on its (hashable) arguments, so repeated evaluations of the same policy function reuse the
@@ -146,8 +162,10 @@ def make_rollout(env, policy_fn: PolicyFn, *, chunk_size: int, episode_len: int,
       obs = _policy_obs(env, state, t, env_ids, cameras, image_size, render_fn)
       chunk = policy_fn(params, obs)
       if chunk.shape != (b, chunk_size, action_dim):
-        raise ValueError(f'policy returned chunks of shape {chunk.shape}, expected '
-                         f'{(b, chunk_size, action_dim)} (batch, chunk_size, action_dim).')
+        raise ValueError(
+          f'policy returned chunks of shape {chunk.shape}, expected '
+          f'{(b, chunk_size, action_dim)} (batch, chunk_size, action_dim).'
+        )
       return chunk.astype(jnp.float32)
 
     def step(carry, t):
@@ -155,8 +173,12 @@ def make_rollout(env, policy_fn: PolicyFn, *, chunk_size: int, episode_len: int,
       if period == 1:
         chunk = query(state, t)
       else:  # skip rendering and the policy between queries (t is not batched, so cond really skips)
-        chunk = jax.lax.cond(t % period == 0, lambda s: query(s, t),
-                             lambda s: jnp.zeros((b, chunk_size, action_dim), jnp.float32), state)
+        chunk = jax.lax.cond(
+          t % period == 0,
+          lambda s: query(s, t),
+          lambda s: jnp.zeros((b, chunk_size, action_dim), jnp.float32),
+          state,
+        )
       out = {}
       if record and temporal_agg:  # also how much the averaged chunks disagree about this step
         buf, action, out['ensemble_spread'] = ensemble.update_with_spread(buf, chunk, t)  # (B, 14) x 2
@@ -204,13 +226,29 @@ def group_size_for(group_size: int | None, num_envs: int, backend: str | None = 
   return g
 
 
-def evaluate(env, policy_fn: PolicyFn, params, *, chunk_size: int, num_envs: int | None = None,
-             seed: int = 0, reset_keys: jax.Array | None = None, env_ids: Sequence[int] | None = None,
-             episode_len: int = 400, group_size: int | None = None, cameras: Sequence[str] = (),
-             image_size: tuple[int, int] | None = None, temporal_agg: bool = True,
-             m: float = ensemble.DEFAULT_M, query_period: int | None = None,
-             strict_fn: Callable | None = None, render_fn: Callable | None = None,
-             record: bool = True, max_stage: int = MAX_STAGE, verbose: bool = False) -> EvalResult:
+def evaluate(
+  env,
+  policy_fn: PolicyFn,
+  params,
+  *,
+  chunk_size: int,
+  num_envs: int | None = None,
+  seed: int = 0,
+  reset_keys: jax.Array | None = None,
+  env_ids: Sequence[int] | None = None,
+  episode_len: int = 400,
+  group_size: int | None = None,
+  cameras: Sequence[str] = (),
+  image_size: tuple[int, int] | None = None,
+  temporal_agg: bool = True,
+  m: float = ensemble.DEFAULT_M,
+  query_period: int | None = None,
+  strict_fn: Callable | None = None,
+  render_fn: Callable | None = None,
+  record: bool = True,
+  max_stage: int = MAX_STAGE,
+  verbose: bool = False,
+) -> EvalResult:
   """Evaluate ``policy_fn`` on ``num_envs`` envs (or the given ``reset_keys``), ``group_size`` at a time.
 
   Strict success: when the env reports a per-step ``info['strict']`` flag, ``strict_fn(flags (N, T))
@@ -236,10 +274,19 @@ def evaluate(env, policy_fn: PolicyFn, params, *, chunk_size: int, num_envs: int
     raise ValueError(f'env_ids must have one entry per env ({n}), got shape {ids.shape}.')
   g = group_size_for(group_size, n)
 
-  rollout = make_rollout(env, policy_fn, chunk_size=int(chunk_size), episode_len=int(episode_len),
-                         cameras=tuple(cameras), image_size=None if image_size is None else tuple(image_size), temporal_agg=temporal_agg, m=m,
-                         query_period=query_period, render_fn=render_fn,
-                         record=record)
+  rollout = make_rollout(
+    env,
+    policy_fn,
+    chunk_size=int(chunk_size),
+    episode_len=int(episode_len),
+    cameras=tuple(cameras),
+    image_size=None if image_size is None else tuple(image_size),
+    temporal_agg=temporal_agg,
+    m=m,
+    query_period=query_period,
+    render_fn=render_fn,
+    record=record,
+  )
   groups = []
   for start in range(0, n, g):
     stop = min(start + g, n)
@@ -262,8 +309,11 @@ def evaluate(env, policy_fn: PolicyFn, params, *, chunk_size: int, num_envs: int
     done += count
     if verbose:
       eta = run_s / done * (n - done)  # the remaining groups at this group's pace (compile excluded)
-      print(f'  envs {done}/{n}  ({run_s:.1f} s, {done * episode_len / run_s:.0f} env-steps/s, '
-            f'{done / run_s:.1f} episodes/s, ETA {eta:.0f} s)', flush=True)
+      print(
+        f'  envs {done}/{n}  ({run_s:.1f} s, {done * episode_len / run_s:.0f} env-steps/s, '
+        f'{done / run_s:.1f} episodes/s, ETA {eta:.0f} s)',
+        flush=True,
+      )
 
   cat = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
   rewards = cat['rewards']
@@ -271,18 +321,28 @@ def evaluate(env, policy_fn: PolicyFn, params, *, chunk_size: int, num_envs: int
   if 'strict' in cat:
     if strict_fn is None and hasattr(env, 'task'):
       from envs_mjx import tasks  # pylint: disable=import-outside-toplevel
+
       strict_fn = functools.partial(tasks.strict_success, env.task)
     if strict_fn is not None:
       strict = np.asarray(strict_fn(cat['strict'])).astype(bool).reshape(n)
   max_reward = rewards.max(axis=1)
   return EvalResult(
-      env_ids=ids, rewards=rewards, max_reward=max_reward,
-      episode_return=rewards.sum(axis=1).astype(np.int64),
-      success=max_reward >= max_stage,
-      strict_success=strict, strict_flags=cat.get('strict'),
-      targets=cat.get('targets'), qpos=cat.get('qpos'), physics_qpos=cat.get('physics_qpos'),
-      max_stage=max_stage, compile_s=compile_s, run_s=run_s, group_size=g,
-      ensemble_spread=cat.get('ensemble_spread'))
+    env_ids=ids,
+    rewards=rewards,
+    max_reward=max_reward,
+    episode_return=rewards.sum(axis=1).astype(np.int64),
+    success=max_reward >= max_stage,
+    strict_success=strict,
+    strict_flags=cat.get('strict'),
+    targets=cat.get('targets'),
+    qpos=cat.get('qpos'),
+    physics_qpos=cat.get('physics_qpos'),
+    max_stage=max_stage,
+    compile_s=compile_s,
+    run_s=run_s,
+    group_size=g,
+    ensemble_spread=cat.get('ensemble_spread'),
+  )
 
 
 def replay_policy(actions: np.ndarray, chunk_size: int) -> tuple[PolicyFn, jax.Array]:

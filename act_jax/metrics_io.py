@@ -30,6 +30,7 @@ class MetricsWriter:
     self._f = open(self.path, 'a')
     if tensorboard:
       from tensorboardX import SummaryWriter  # pylint: disable=import-outside-toplevel
+
       self._tb = SummaryWriter(os.path.join(workdir, 'tb'), purge_step=resume_step + 1 or None)
 
   def write(self, step: int, metrics: Mapping[str, float]) -> None:
@@ -68,8 +69,10 @@ def split_curves_figure(rows: list[dict], panels, val_label: str = 'val'):
   rows' ``train/<key>`` (line) and ``val/<key>`` (dots, labelled ``val_label``) against ``step``; log-scale
   y where the train values are positive. The caller saves and closes it."""
   import matplotlib  # pylint: disable=import-outside-toplevel
+
   matplotlib.use('Agg')
   import matplotlib.pyplot as plt  # pylint: disable=import-outside-toplevel
+
   fig, axes = plt.subplots(1, len(panels), figsize=(5 * len(panels), 3.6), squeeze=False)
   for ax, (key, ylabel, title) in zip(axes[0], panels):
     for split, style in (('train', '-'), ('val', 'o-')):
@@ -91,6 +94,7 @@ def split_curves_figure(rows: list[dict], panels, val_label: str = 'val'):
 def plot_curves(jsonl_path: str, png_path: str) -> str:
   """Train and validation loss (and L1) against step; log-scale y."""
   import matplotlib.pyplot as plt  # pylint: disable=import-outside-toplevel
+
   rows = read_jsonl(jsonl_path) if os.path.exists(jsonl_path) else []
   fig = split_curves_figure(rows, [(k, k, f'{k} (train vs validation)') for k in ('loss', 'l1')])
   fig.savefig(png_path, dpi=100)

@@ -25,7 +25,7 @@ unless asked for: ``python -m experiments.pretrain_backbone``.
 from __future__ import annotations
 
 import time
-from typing import Any, Callable, Mapping
+from typing import Any, Callable
 
 import flax.linen as nn
 import flax.struct
@@ -39,7 +39,9 @@ from act_jax import backbone as backbone_lib
 from act_jax import data as data_lib
 from act_jax import model as model_lib
 
-ARM_DOFS = data_lib.ARM_DOFS  # both arms' 6 joints + 2 fingers: physics qpos[:16]; the objects' free joints follow
+ARM_DOFS = (
+  data_lib.ARM_DOFS
+)  # both arms' 6 joints + 2 fingers: physics qpos[:16]; the objects' free joints follow
 _FRAMES, _MOVE, _HEAD_INIT, _CALIB, _EVAL = 0, 1, 2, 3, 4  # rng stream tags
 
 
@@ -68,6 +70,7 @@ def default_config() -> ml_collections.ConfigDict:
 def object_ranges(task: str) -> tuple[np.ndarray, np.ndarray]:
   """(lo, hi), each (n_obj, 3): the task's start ranges, in the order of the objects' free joints."""
   from envs_mjx import constants as c  # pylint: disable=import-outside-toplevel
+
   ranges = c.OBJECT_START_RANGES[c.check_task(task)]
   lo = np.stack([np.asarray(r[0], np.float32) for r in ranges])
   hi = np.stack([np.asarray(r[1], np.float32) for r in ranges])
@@ -76,11 +79,14 @@ def object_ranges(task: str) -> tuple[np.ndarray, np.ndarray]:
 
 def object_positions(physics_qpos: jax.Array, n_obj: int) -> jax.Array:
   """(B, nq) -> (B, n_obj, 3): each free joint's position (7 numbers per object: xyz + quaternion)."""
-  return data_lib.object_state(physics_qpos[:, :ARM_DOFS + 7 * n_obj]).reshape(physics_qpos.shape[0], n_obj, 3)
+  return data_lib.object_state(physics_qpos[:, : ARM_DOFS + 7 * n_obj]).reshape(
+    physics_qpos.shape[0], n_obj, 3
+  )
 
 
-def move_objects(physics_qpos: jax.Array, rng: jax.Array, move_prob: float, lo: np.ndarray,
-                 hi: np.ndarray) -> jax.Array:
+def move_objects(
+  physics_qpos: jax.Array, rng: jax.Array, move_prob: float, lo: np.ndarray, hi: np.ndarray
+) -> jax.Array:
   """Each object of each frame, with probability ``move_prob``, gets a uniform x-y from [lo, hi].
 
   Height and orientation stay (a cube held up in the air stays up, at its new x-y).
@@ -89,8 +95,9 @@ def move_objects(physics_qpos: jax.Array, rng: jax.Array, move_prob: float, lo: 
   b, n_obj = physics_qpos.shape[0], lo.shape[0]
   k_move, k_xy = jax.random.split(rng)
   move = jax.random.bernoulli(k_move, move_prob, (b, n_obj))  # (B, n_obj)
-  xy = jax.random.uniform(k_xy, (b, n_obj, 2), minval=jnp.asarray(lo[:, :2]),
-                          maxval=jnp.asarray(hi[:, :2]))  # (B, n_obj, 2)
+  xy = jax.random.uniform(
+    k_xy, (b, n_obj, 2), minval=jnp.asarray(lo[:, :2]), maxval=jnp.asarray(hi[:, :2])
+  )  # (B, n_obj, 2)
   cols = ARM_DOFS + 7 * jnp.arange(n_obj)[:, None] + jnp.arange(2)[None, :]  # (n_obj, 2) qpos columns
   old = physics_qpos[:, cols]  # (B, n_obj, 2)
   new = jnp.where(move[..., None], xy, old)
@@ -100,6 +107,7 @@ def move_objects(physics_qpos: jax.Array, rng: jax.Array, move_prob: float, lo: 
 @flax.struct.dataclass
 class TargetScale:
   """Affine maps from scene state to regression targets (all float32 arrays)."""
+
   center: jax.Array  # (n_obj, 3) middle of the start range
   half: jax.Array  # (n_obj, 3) half its width (heights: a fixed 0.05 m)
   arm_mean: jax.Array  # (16,)
@@ -119,8 +127,12 @@ def target_scale(task: str, physics_qpos: np.ndarray) -> TargetScale:
   lo, hi = object_ranges(task)
   half = np.maximum((hi - lo) / 2, 0.05).astype(np.float32)  # start heights are fixed: 5 cm scale
   arm = np.asarray(physics_qpos, np.float32).reshape(-1, physics_qpos.shape[-1])[:, :ARM_DOFS]
-  return TargetScale(center=jnp.asarray((hi + lo) / 2), half=jnp.asarray(half),
-                     arm_mean=jnp.asarray(arm.mean(0)), arm_std=jnp.asarray(np.maximum(arm.std(0), 0.01)))
+  return TargetScale(
+    center=jnp.asarray((hi + lo) / 2),
+    half=jnp.asarray(half),
+    arm_mean=jnp.asarray(arm.mean(0)),
+    arm_std=jnp.asarray(np.maximum(arm.std(0), 0.01)),
+  )
 
 
 def scene_targets(physics_qpos: jax.Array, scale: TargetScale) -> jax.Array:
@@ -135,6 +147,7 @@ def scene_targets(physics_qpos: jax.Array, scale: TargetScale) -> jax.Array:
 
 class SpatialSoftArgmax(nn.Module):
   """(B, h, w, C) -> (B, 2K): expected (x, y) in [-1, 1] of each of K learned feature maps."""
+
   num_keypoints: int
 
   @nn.compact
@@ -149,6 +162,7 @@ class SpatialSoftArgmax(nn.Module):
 
 class SceneStateNet(nn.Module):
   """ResNet-18 (ACT's, named 'backbone') + soft-argmax keypoints and pooled features -> scene state."""
+
   out_dim: int
   num_keypoints: int = 32
   head_hidden: int = 256
@@ -158,8 +172,12 @@ class SceneStateNet(nn.Module):
   @nn.compact
   def __call__(self, images: jax.Array) -> jax.Array:
     """images (B, H, W, 3) float in [0, 1] -> (B, out_dim)."""
-    x = (images.astype(jnp.float32) - jnp.asarray(model_lib.IMAGENET_MEAN)) / jnp.asarray(model_lib.IMAGENET_STD)
-    feat = backbone_lib.ResNet18(dtype=self.dtype, conv_impl=self.conv_impl, name='backbone')(x)  # (B, h, w, 512)
+    x = (images.astype(jnp.float32) - jnp.asarray(model_lib.IMAGENET_MEAN)) / jnp.asarray(
+      model_lib.IMAGENET_STD
+    )
+    feat = backbone_lib.ResNet18(dtype=self.dtype, conv_impl=self.conv_impl, name='backbone')(
+      x
+    )  # (B, h, w, 512)
     keypoints = SpatialSoftArgmax(self.num_keypoints, name='keypoints')(feat)  # (B, 2K)
     pooled = feat.astype(jnp.float32).mean(axis=(1, 2))  # (B, 512)
     h = nn.relu(nn.Dense(self.head_hidden, name='hidden')(jnp.concatenate([keypoints, pooled], -1)))
@@ -177,8 +195,10 @@ class PretrainState:
   opt_state: Any
 
   def variables(self, params=None) -> dict:
-    return {'params': self.params if params is None else params,
-            backbone_lib.FROZEN_BN_COLLECTION: self.frozen_bn}
+    return {
+      'params': self.params if params is None else params,
+      backbone_lib.FROZEN_BN_COLLECTION: self.frozen_bn,
+    }
 
 
 def _flatten_cameras(images_u8: jax.Array) -> jax.Array:
@@ -191,15 +211,19 @@ def make_frame_sampler(data: data_lib.EpisodeData, task: str, move_prob: float) 
   """(rng, step, batch_size) -> (B, nq) physics states: demo frames with objects moved."""
   lo, hi = object_ranges(task)
   if data.physics_qpos is None:
-    raise ValueError('pretraining renders frames from stored physics states; this dataset has none '
-                     '(it stores images only).')
+    raise ValueError(
+      'pretraining renders frames from stored physics states; this dataset has none (it stores images only).'
+    )
   data = data_lib.put_replicated(data)  # device arrays: the sampler indexes them with traced ids
 
   def sample(rng, step, batch_size):
-    batch = data_lib.sample_batch(data, jax.random.fold_in(rng, _FRAMES), step, batch_size, 1,
-                                  episode_sampling='uniform')
-    return move_objects(batch['physics_qpos'], jax.random.fold_in(jax.random.fold_in(rng, _MOVE), step),
-                        move_prob, lo, hi)
+    batch = data_lib.sample_batch(
+      data, jax.random.fold_in(rng, _FRAMES), step, batch_size, 1, episode_sampling='uniform'
+    )
+    return move_objects(
+      batch['physics_qpos'], jax.random.fold_in(jax.random.fold_in(rng, _MOVE), step), move_prob, lo, hi
+    )
+
   return sample
 
 
@@ -207,13 +231,23 @@ def _metrics(pred: jax.Array, target: jax.Array, scale: TargetScale) -> dict[str
   n3 = 3 * scale.num_objects
   err = (pred[:, :n3] - target[:, :n3]).reshape(-1, scale.num_objects, 3) * scale.half  # metres
   arm_err = (pred[:, n3:] - target[:, n3:]) * scale.arm_std  # radians / metres
-  return {'loss': jnp.mean(jnp.square(pred - target)),
-          'object_err_cm': 100.0 * jnp.mean(jnp.linalg.norm(err, axis=-1)),
-          'arm_err': jnp.mean(jnp.abs(arm_err))}
+  return {
+    'loss': jnp.mean(jnp.square(pred - target)),
+    'object_err_cm': 100.0 * jnp.mean(jnp.linalg.norm(err, axis=-1)),
+    'arm_err': jnp.mean(jnp.abs(arm_err)),
+  }
 
 
-def make_steps(net: SceneStateNet, tx: optax.GradientTransformation, render_fn: Callable,
-               train_sampler: Callable, val_sampler: Callable, scale: TargetScale, cfg, precision) -> tuple:
+def make_steps(
+  net: SceneStateNet,
+  tx: optax.GradientTransformation,
+  render_fn: Callable,
+  train_sampler: Callable,
+  val_sampler: Callable,
+  scale: TargetScale,
+  cfg,
+  precision,
+) -> tuple:
   """Jitted (train_step(state, rng) -> (state, metrics), eval_step(state, rng, i) -> metrics)."""
   n_cam_targets = lambda t, images: jnp.repeat(t, images.shape[0] // t.shape[0], axis=0)
 
@@ -232,8 +266,9 @@ def make_steps(net: SceneStateNet, tx: optax.GradientTransformation, render_fn: 
     images, targets = batch(train_sampler, rng, state.step)
     grads, m = jax.grad(loss_fn, has_aux=True)(state.params, state, images, targets)
     updates, opt_state = tx.update(grads, state.opt_state, state.params)
-    return state.replace(step=state.step + 1, params=optax.apply_updates(state.params, updates),
-                         opt_state=opt_state), m
+    return state.replace(
+      step=state.step + 1, params=optax.apply_updates(state.params, updates), opt_state=opt_state
+    ), m
 
   def eval_step(state: PretrainState, rng, i):
     images, targets = batch(val_sampler, rng, i)
@@ -253,9 +288,14 @@ def check_config(cfg: ml_collections.ConfigDict) -> None:
       raise ValueError(f'pretrain {key} must be positive, got {cfg[key]}.')
 
 
-def pretrain_backbone(act_config: ml_collections.ConfigDict, cfg: ml_collections.ConfigDict,
-                      loaded: data_lib.LoadedData, render_fn: Callable, *,
-                      log: Callable[[dict], None] | None = None) -> tuple[dict, list[dict]]:
+def pretrain_backbone(
+  act_config: ml_collections.ConfigDict,
+  cfg: ml_collections.ConfigDict,
+  loaded: data_lib.LoadedData,
+  render_fn: Callable,
+  *,
+  log: Callable[[dict], None] | None = None,
+) -> tuple[dict, list[dict]]:
   """Trains ResNet-18 on scene-state regression; returns (backbone variables, history rows).
 
   ``loaded`` is :func:`act_jax.data.load_training_data`'s result (frames come from its training split,
@@ -269,9 +309,13 @@ def pretrain_backbone(act_config: ml_collections.ConfigDict, cfg: ml_collections
   lengths = np.asarray(loaded.train.lengths)
   frames = np.concatenate([np.asarray(loaded.train.physics_qpos[e, :n]) for e, n in enumerate(lengths)])
   scale = target_scale(task, frames)
-  net = SceneStateNet(out_dim=scale.dim, num_keypoints=cfg.num_keypoints, head_hidden=cfg.head_hidden,
-                      dtype=jnp.dtype(act_config.model.dtype),
-                      conv_impl=act_config.model.get('conv_impl', 'auto'))
+  net = SceneStateNet(
+    out_dim=scale.dim,
+    num_keypoints=cfg.num_keypoints,
+    head_hidden=cfg.head_hidden,
+    dtype=jnp.dtype(act_config.model.dtype),
+    conv_impl=act_config.model.get('conv_impl', 'auto'),
+  )
   precision = model_lib.precision_scope(act_config.model)
   rng = jax.random.PRNGKey(cfg.seed)
   h, w = act_config.data.image_height, act_config.data.image_width
@@ -283,13 +327,18 @@ def pretrain_backbone(act_config: ml_collections.ConfigDict, cfg: ml_collections
     def calibrate(v, x):
       with precision:
         return backbone_lib.calibrate_frozen_bn(net.apply, v, x)
+
     variables = jax.jit(calibrate)(variables, images)
-  schedule = optax.warmup_cosine_decay_schedule(0.0, cfg.lr, max(1, min(cfg.warmup_steps, cfg.steps - 1)),
-                                                cfg.steps, end_value=0.1 * cfg.lr)
+  schedule = optax.warmup_cosine_decay_schedule(
+    0.0, cfg.lr, max(1, min(cfg.warmup_steps, cfg.steps - 1)), cfg.steps, end_value=0.1 * cfg.lr
+  )
   tx = optax.adamw(schedule, weight_decay=cfg.weight_decay)
-  state = PretrainState(step=jnp.zeros((), jnp.int32), params=variables['params'],
-                        frozen_bn=variables[backbone_lib.FROZEN_BN_COLLECTION],
-                        opt_state=tx.init(variables['params']))
+  state = PretrainState(
+    step=jnp.zeros((), jnp.int32),
+    params=variables['params'],
+    frozen_bn=variables[backbone_lib.FROZEN_BN_COLLECTION],
+    opt_state=tx.init(variables['params']),
+  )
   train_step, eval_step = make_steps(net, tx, render_fn, train_sampler, val_sampler, scale, cfg, precision)
   eval_rng = jax.random.fold_in(rng, _EVAL)
 
@@ -319,8 +368,10 @@ def pretrain_backbone(act_config: ml_collections.ConfigDict, cfg: ml_collections
       history.append(row)
       if log:
         log(row)
-  backbone = {'params': jax.device_get(state.params['backbone']),
-              backbone_lib.FROZEN_BN_COLLECTION: jax.device_get(state.frozen_bn['backbone'])}
+  backbone = {
+    'params': jax.device_get(state.params['backbone']),
+    backbone_lib.FROZEN_BN_COLLECTION: jax.device_get(state.frozen_bn['backbone']),
+  }
   return backbone, history
 
 
@@ -329,4 +380,3 @@ def summary(history: list[dict]) -> dict[str, Any]:
   val = [r for r in history if 'val/loss' in r]
   pick = lambda r: {k[4:]: r[k] for k in r if k.startswith('val/')}
   return {'steps': history[-1]['step'], 'val_at_start': pick(val[0]), 'val_at_end': pick(val[-1])}
-

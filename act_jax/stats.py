@@ -1,4 +1,5 @@
 """Binomial confidence intervals for success rates (Wilson score interval)."""
+
 from __future__ import annotations
 
 import math

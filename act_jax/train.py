@@ -13,7 +13,6 @@ JSONL + TensorBoard metrics, a PNG of the loss curves.
 
 from __future__ import annotations
 
-import functools
 import json
 import math
 import os
@@ -41,6 +40,7 @@ DROPOUT_RNG_IMPLS = ('threefry', 'rbg', 'unsafe_rbg')
 @flax.struct.dataclass
 class TrainState:
   """Everything that changes during training (and is checkpointed)."""
+
   step: jax.Array  # () int32
   params: Any
   opt_state: Any
@@ -52,12 +52,17 @@ class TrainState:
     return {'params': self.params if params is None else params, **self.model_state}
 
   def checkpoint_tree(self) -> dict:
-    return {'step': self.step, 'params': self.params, 'opt_state': self.opt_state,
-            'model_state': self.model_state}
+    return {
+      'step': self.step,
+      'params': self.params,
+      'opt_state': self.opt_state,
+      'model_state': self.model_state,
+    }
 
   def replace_from_tree(self, tree: Mapping[str, Any]) -> 'TrainState':
-    return self.replace(step=tree['step'], params=tree['params'], opt_state=tree['opt_state'],
-                        model_state=tree['model_state'])
+    return self.replace(
+      step=tree['step'], params=tree['params'], opt_state=tree['opt_state'], model_state=tree['model_state']
+    )
 
 
 # --------------------------------------------------------------------------- model / optimiser
@@ -69,6 +74,7 @@ def default_model(config: ml_collections.ConfigDict):
 
 def default_loss():
   from act_jax import losses  # pylint: disable=import-outside-toplevel
+
   return losses.act_loss
 
 
@@ -84,8 +90,10 @@ def backbone_train_from(config: ml_collections.ConfigDict) -> str:
   """The first trained backbone stage ('stem' .. 'layer4', or 'none' = backbone frozen)."""
   value = str(config.get('backbone_train_from', 'stem'))
   if value not in BACKBONE_TRAIN_FROM:
-    raise ValueError(f'config.backbone_train_from={value!r} is not one of {", ".join(BACKBONE_TRAIN_FROM)} '
-                     "('stem' trains the whole backbone, as ACT does; 'layer2' is DETR's choice).")
+    raise ValueError(
+      f'config.backbone_train_from={value!r} is not one of {", ".join(BACKBONE_TRAIN_FROM)} '
+      "('stem' trains the whole backbone, as ACT does; 'layer2' is DETR's choice)."
+    )
   return value
 
 
@@ -139,6 +147,7 @@ def param_labels(params: Any, train_from: str = 'stem') -> Any:
 def make_optimizer(config: ml_collections.ConfigDict, params: Any) -> optax.GradientTransformation:
   """AdamW (lr, weight decay as in the original) with its own backbone learning rate; the backbone
   stages before ``config.backbone_train_from`` get no update at all (no weight decay either)."""
+
   def adamw(lr):
     return optax.adamw(lr, b1=0.9, b2=0.999, eps=1e-8, weight_decay=config.weight_decay)
 
@@ -161,10 +170,15 @@ def check_state_dim(config, width: int) -> None:
   object with config.data.object_state)."""
   state_dim = int(config.model.get('state_dim', data_lib.STATE_DIM))
   if state_dim != width:
-    hint = (' (14 joints + 3 per object, since config.data.object_state is on)'
-            if config.data.get('object_state', False) else '')
-    raise ValueError(f'config.model.state_dim is {state_dim} but the observation has {width} '
-                     f'dims{hint}; pass --config.model.state_dim={width}.')
+    hint = (
+      ' (14 joints + 3 per object, since config.data.object_state is on)'
+      if config.data.get('object_state', False)
+      else ''
+    )
+    raise ValueError(
+      f'config.model.state_dim is {state_dim} but the observation has {width} '
+      f'dims{hint}; pass --config.model.state_dim={width}.'
+    )
 
 
 def num_cameras(config) -> int:
@@ -176,10 +190,12 @@ def dummy_inputs(config, batch_size: int = 1) -> tuple[jax.Array, ...]:
   h, w = config.data.image_height, config.data.image_width
   state_dim = config.model.get('state_dim', data_lib.STATE_DIM)
   action_dim = config.model.get('action_dim', data_lib.STATE_DIM)
-  return (jnp.zeros((batch_size, state_dim), jnp.float32),
-          jnp.zeros((batch_size, n, h, w, 3), jnp.float32),
-          jnp.zeros((batch_size, k, action_dim), jnp.float32),
-          jnp.zeros((batch_size, k), bool))
+  return (
+    jnp.zeros((batch_size, state_dim), jnp.float32),
+    jnp.zeros((batch_size, n, h, w, 3), jnp.float32),
+    jnp.zeros((batch_size, k, action_dim), jnp.float32),
+    jnp.zeros((batch_size, k), bool),
+  )
 
 
 def init_variables(config: ml_collections.ConfigDict, rng: jax.Array, model=None) -> dict:
@@ -189,8 +205,9 @@ def init_variables(config: ml_collections.ConfigDict, rng: jax.Array, model=None
   k_p, k_d, k_l = jax.random.split(rng, 3)
 
   def init():
-    return model.init({'params': k_p, 'dropout': k_d, 'latent': k_l}, qpos, images, actions,
-                      is_pad, train=True)
+    return model.init(
+      {'params': k_p, 'dropout': k_d, 'latent': k_l}, qpos, images, actions, is_pad, train=True
+    )
 
   # On CPU, XLA's optimising backend spends ~40 s compiling ResNet-18's random initialisers;
   # without its LLVM optimisations the init compiles ~4x faster (values agree to ~1e-7 relative).
@@ -198,15 +215,22 @@ def init_variables(config: ml_collections.ConfigDict, rng: jax.Array, model=None
   return dict(jax.jit(init).lower().compile(compiler_options=opts)())
 
 
-def state_from_variables(config: ml_collections.ConfigDict, variables: Mapping[str, Any],
-                         model=None) -> TrainState:
+def state_from_variables(
+  config: ml_collections.ConfigDict, variables: Mapping[str, Any], model=None
+) -> TrainState:
   """TrainState at step 0 around given variables ('params' + frozen collections)."""
   model = default_model(config) if model is None else model
   variables = dict(variables)
   params = variables.pop('params')
   tx = make_optimizer(config, params)
-  return TrainState(step=jnp.zeros((), jnp.int32), params=params, opt_state=jax.jit(tx.init)(params),
-                    model_state=variables, apply_fn=model.apply, tx=tx)
+  return TrainState(
+    step=jnp.zeros((), jnp.int32),
+    params=params,
+    opt_state=jax.jit(tx.init)(params),
+    model_state=variables,
+    apply_fn=model.apply,
+    tx=tx,
+  )
 
 
 def create_train_state(config: ml_collections.ConfigDict, rng: jax.Array, model=None) -> TrainState:
@@ -216,15 +240,23 @@ def create_train_state(config: ml_collections.ConfigDict, rng: jax.Array, model=
   weights = config.get('backbone_weights', '')
   if weights:  # e.g. torchvision's ImageNet resnet18-f37072fd.pth, as the original starts from
     from act_jax import convert  # pylint: disable=import-outside-toplevel
+
     if not os.path.exists(weights):
-      raise ValueError(f'config.backbone_weights={weights!r} does not exist; pass the path of a '
-                       "torchvision ResNet-18 state dict (.pth/.npz) or '' for random init.")
+      raise ValueError(
+        f'config.backbone_weights={weights!r} does not exist; pass the path of a '
+        "torchvision ResNet-18 state dict (.pth/.npz) or '' for random init."
+      )
     variables = convert.load_backbone_weights(variables, weights)
   return state_from_variables(config, variables, model)
 
 
-def calibrate_backbone(config: ml_collections.ConfigDict, state: TrainState, data: 'data_lib.EpisodeData',
-                       render_fn: Callable | None, rng: jax.Array) -> TrainState:
+def calibrate_backbone(
+  config: ml_collections.ConfigDict,
+  state: TrainState,
+  data: 'data_lib.EpisodeData',
+  render_fn: Callable | None,
+  rng: jax.Array,
+) -> TrainState:
   """Sets the frozen batch-norm statistics from ``config.backbone_bn_calibration`` training frames.
 
   For a randomly initialised backbone (no ``backbone_weights``): one inference pass over frames drawn
@@ -233,6 +265,7 @@ def calibrate_backbone(config: ml_collections.ConfigDict, state: TrainState, dat
   ImageNet weights and statistics; see BUILD_NOTES.md.
   """
   from act_jax import backbone as backbone_lib  # pylint: disable=import-outside-toplevel
+
   n = int(config.backbone_bn_calibration)
   if not config.model.camera_names:
     return state
@@ -241,8 +274,9 @@ def calibrate_backbone(config: ml_collections.ConfigDict, state: TrainState, dat
 
   def calibrate(variables, qpos, images_u8):
     with model_lib.precision_scope(config.model):
-      return backbone_lib.calibrate_frozen_bn(state.apply_fn, variables, qpos, unit_images(images_u8),
-                                              train=False)
+      return backbone_lib.calibrate_frozen_bn(
+        state.apply_fn, variables, qpos, unit_images(images_u8), train=False
+      )
 
   variables = jax.jit(calibrate)(state.variables(), batch['qpos'], images)
   model_state = {k: v for k, v in variables.items() if k != 'params'}
@@ -276,8 +310,9 @@ def _model_images(config, batch, images_u8) -> jax.Array:
   """(B, N, H, W, 3) float images in [0, 1] for the model; zeros for a state-only setup."""
   if images_u8 is None:
     b = batch['qpos'].shape[0]
-    return jnp.zeros((b, num_cameras(config), config.data.image_height, config.data.image_width, 3),
-                     jnp.float32)
+    return jnp.zeros(
+      (b, num_cameras(config), config.data.image_height, config.data.image_width, 3), jnp.float32
+    )
   return unit_images(images_u8)
 
 
@@ -289,8 +324,9 @@ def _forward_loss(config, apply_fn, loss_fn, variables, batch, images_u8, rngs, 
   if train and images_u8 is not None and config.data.augmentation != 'none':
     images = data_lib.augment_images(images, aug_rng, config.data.augmentation)
   with model_lib.precision_scope(config.model):
-    a_hat, (mu, logvar) = apply_fn(variables, batch['qpos'], images, batch['actions'], batch['is_pad'],
-                                   train=train, rngs=rngs)
+    a_hat, (mu, logvar) = apply_fn(
+      variables, batch['qpos'], images, batch['actions'], batch['is_pad'], train=train, rngs=rngs
+    )
   a_hat = a_hat.astype(jnp.float32)
   if mu is not None:
     mu, logvar = mu.astype(jnp.float32), logvar.astype(jnp.float32)
@@ -300,14 +336,25 @@ def _forward_loss(config, apply_fn, loss_fn, variables, batch, images_u8, rngs, 
 
 def _get_batch(config, data_or_batch, rng, step):
   if isinstance(data_or_batch, data_lib.EpisodeData):
-    return data_lib.sample_batch(data_or_batch, rng, step, config.batch_size, config.model.chunk_size,
-                                 episode_sampling=config.data.episode_sampling,
-                                 action_offset=config.data.action_offset)
+    return data_lib.sample_batch(
+      data_or_batch,
+      rng,
+      step,
+      config.batch_size,
+      config.model.chunk_size,
+      episode_sampling=config.data.episode_sampling,
+      action_offset=config.data.action_offset,
+    )
   return dict(data_or_batch)
 
 
-def make_train_step(config: ml_collections.ConfigDict, *, loss_fn: Callable | None = None,
-                    render_fn: Callable | None = None, mesh: Mesh | None = None) -> Callable:
+def make_train_step(
+  config: ml_collections.ConfigDict,
+  *,
+  loss_fn: Callable | None = None,
+  render_fn: Callable | None = None,
+  mesh: Mesh | None = None,
+) -> Callable:
   """Returns the pure `train_step(state, data_or_batch, rng) -> (state, metrics)`.
 
   `data_or_batch` is an EpisodeData (sampled in-graph) or a ready batch dict. `rng` is the
@@ -325,11 +372,14 @@ def make_train_step(config: ml_collections.ConfigDict, *, loss_fn: Callable | No
     images = prepare_images(batch, render_fn)  # (B, N, H, W, 3) uint8
 
     def loss_of(params):
-      rngs = {'dropout': dropout_key(dropout_impl, jax.random.fold_in(step_rng, _DROPOUT)),
-              'latent': jax.random.fold_in(step_rng, _LATENT),
-              'augment': jax.random.fold_in(step_rng, _AUGMENT)}
-      return _forward_loss(config, state.apply_fn, loss_fn, state.variables(params), batch, images,
-                           rngs, train=True)
+      rngs = {
+        'dropout': dropout_key(dropout_impl, jax.random.fold_in(step_rng, _DROPOUT)),
+        'latent': jax.random.fold_in(step_rng, _LATENT),
+        'augment': jax.random.fold_in(step_rng, _AUGMENT),
+      }
+      return _forward_loss(
+        config, state.apply_fn, loss_fn, state.variables(params), batch, images, rngs, train=True
+      )
 
     (loss, metrics), grads = jax.value_and_grad(loss_of, has_aux=True)(state.params)
     updates, opt_state = state.tx.update(grads, state.opt_state, state.params)
@@ -340,8 +390,13 @@ def make_train_step(config: ml_collections.ConfigDict, *, loss_fn: Callable | No
   return train_step
 
 
-def make_eval_step(config: ml_collections.ConfigDict, *, loss_fn: Callable | None = None,
-                   render_fn: Callable | None = None, mesh: Mesh | None = None) -> Callable:
+def make_eval_step(
+  config: ml_collections.ConfigDict,
+  *,
+  loss_fn: Callable | None = None,
+  render_fn: Callable | None = None,
+  mesh: Mesh | None = None,
+) -> Callable:
   """Returns `eval_step(state, data_or_batch, rng, index) -> metrics`: validation loss.
 
   Like the original's validation: no dropout (train=False) but the CVAE encoder runs on
@@ -356,8 +411,9 @@ def make_eval_step(config: ml_collections.ConfigDict, *, loss_fn: Callable | Non
       batch = jax.lax.with_sharding_constraint(batch, NamedSharding(mesh, P('data')))
     images = prepare_images(batch, render_fn)
     rngs = {'latent': jax.random.fold_in(jax.random.fold_in(rng, index), _LATENT)}
-    loss, metrics = _forward_loss(config, state.apply_fn, loss_fn, state.variables(), batch, images,
-                                  rngs, train=False)
+    loss, metrics = _forward_loss(
+      config, state.apply_fn, loss_fn, state.variables(), batch, images, rngs, train=False
+    )
     return dict(metrics, loss=loss, **_prior_l1_by_horizon(config, state, batch, images))
 
   return eval_step
@@ -399,13 +455,18 @@ def make_mesh(devices=None) -> Mesh:
   return Mesh(np.asarray(devices), ('data',))
 
 
-def jit_train_step(train_step: Callable, mesh: Mesh, *, donate: bool = True,
-                   batch_input: bool = False) -> Callable:
+def jit_train_step(
+  train_step: Callable, mesh: Mesh, *, donate: bool = True, batch_input: bool = False
+) -> Callable:
   """jit with explicit shardings: state/data/rng replicated (a given batch: sharded on 'data')."""
   rep = NamedSharding(mesh, P())
   data_sh = NamedSharding(mesh, P('data')) if batch_input else rep
-  return jax.jit(train_step, in_shardings=(rep, data_sh, rep), out_shardings=(rep, rep),
-                 donate_argnums=(0,) if donate else ())
+  return jax.jit(
+    train_step,
+    in_shardings=(rep, data_sh, rep),
+    out_shardings=(rep, rep),
+    donate_argnums=(0,) if donate else (),
+  )
 
 
 def jit_eval_step(eval_step: Callable, mesh: Mesh) -> Callable:
@@ -431,8 +492,10 @@ def check_batch_divisible(config, mesh: Mesh) -> None:
   for key in ('batch_size', 'val_batch_size'):
     b = config.get(key, config.batch_size)
     if b % n:
-      raise ValueError(f'{key} {b} is not divisible by the {n} devices of the data-parallel mesh; '
-                       f'set --config.{key} to a multiple of {n}.')
+      raise ValueError(
+        f'{key} {b} is not divisible by the {n} devices of the data-parallel mesh; '
+        f'set --config.{key} to a multiple of {n}.'
+      )
 
 
 # --------------------------------------------------------------------------- loop
@@ -446,15 +509,24 @@ def make_scene_render_fn(config, task: str) -> Callable:
   """Render function for state-only datasets: MJX model of the dataset's task scene."""
   from mujoco import mjx  # pylint: disable=import-outside-toplevel
   from envs_mjx import scene  # pylint: disable=import-outside-toplevel
+
   if not task:
     raise ValueError('the dataset names no task, so the scene to render cannot be built.')
   from envs_mjx import render as render_lib  # pylint: disable=import-outside-toplevel
+
   geom_loop = config.data.get('geom_loop', 'vectorized')
   if geom_loop not in render_lib.GEOM_LOOPS:
-    raise ValueError(f'config.data.geom_loop={geom_loop!r}: choose one of {", ".join(render_lib.GEOM_LOOPS)}.')
+    raise ValueError(
+      f'config.data.geom_loop={geom_loop!r}: choose one of {", ".join(render_lib.GEOM_LOOPS)}.'
+    )
   mx = mjx.put_model(scene.make_model(task))
-  return data_lib.make_render_fn(mx, tuple(config.model.camera_names), config.data.image_height,
-                                 config.data.image_width, geom_loop=geom_loop)
+  return data_lib.make_render_fn(
+    mx,
+    tuple(config.model.camera_names),
+    config.data.image_height,
+    config.data.image_width,
+    geom_loop=geom_loop,
+  )
 
 
 def evaluate(eval_step, state, val_data, config, rng) -> dict[str, float]:
@@ -468,10 +540,19 @@ def evaluate(eval_step, state, val_data, config, rng) -> dict[str, float]:
   return sums
 
 
-def train_and_evaluate(config: ml_collections.ConfigDict, dataset_dir: str, workdir: str, *,
-                       model=None, loss_fn: Callable | None = None, dataset: Any = None,
-                       render_fn: Callable | None = None, progress: bool = True,
-                       max_steps: int | None = None, time_limit_s: float | None = None) -> dict:
+def train_and_evaluate(
+  config: ml_collections.ConfigDict,
+  dataset_dir: str,
+  workdir: str,
+  *,
+  model=None,
+  loss_fn: Callable | None = None,
+  dataset: Any = None,
+  render_fn: Callable | None = None,
+  progress: bool = True,
+  max_steps: int | None = None,
+  time_limit_s: float | None = None,
+) -> dict:
   """Trains (or resumes) in `workdir`; returns the final metrics summary.
 
   `max_steps` / `time_limit_s` end this call early (for wall-clock-limited jobs): the latest checkpoint
@@ -490,10 +571,16 @@ def train_and_evaluate(config: ml_collections.ConfigDict, dataset_dir: str, work
   patience = int(config.get('early_stop_patience', 0))
   cams = tuple(config.model.camera_names)
   loaded = data_lib.load_training_data(
-      dataset_dir, cameras=cams, image_size=(config.data.image_height, config.data.image_width),
-      chunk_size=config.model.chunk_size, seed=config.data.split_seed,
-      train_ratio=config.data.train_ratio, need_images=bool(cams), dataset=dataset,
-      object_state=bool(config.data.get('object_state', False)))
+    dataset_dir,
+    cameras=cams,
+    image_size=(config.data.image_height, config.data.image_width),
+    chunk_size=config.model.chunk_size,
+    seed=config.data.split_seed,
+    train_ratio=config.data.train_ratio,
+    need_images=bool(cams),
+    dataset=dataset,
+    object_state=bool(config.data.get('object_state', False)),
+  )
   check_state_dim(config, loaded.train.qpos.shape[-1])
   if loaded.image_source == 'render' and render_fn is None:
     render_fn = make_scene_render_fn(config, loaded.task)
@@ -515,13 +602,16 @@ def train_and_evaluate(config: ml_collections.ConfigDict, dataset_dir: str, work
     best_val = float(meta.get('best_val_loss', math.inf))
     stale = int(meta.get('stale_validations', 0))
     saved_stats = data_lib.NormStats.from_dict(meta['norm_stats'])
-    if not all(np.allclose(getattr(saved_stats, f), getattr(loaded.stats, f), atol=1e-6)
-               for f in ('qpos_mean', 'qpos_std', 'action_mean', 'action_std')):
-      raise ValueError(f'workdir {workdir!r} was trained on a dataset with other normalisation stats '
-                       'than --dataset; use the same dataset to resume or a new --workdir.')
+    if not all(
+      np.allclose(getattr(saved_stats, f), getattr(loaded.stats, f), atol=1e-6)
+      for f in ('qpos_mean', 'qpos_std', 'action_mean', 'action_std')
+    ):
+      raise ValueError(
+        f'workdir {workdir!r} was trained on a dataset with other normalisation stats '
+        'than --dataset; use the same dataset to resume or a new --workdir.'
+      )
   elif int(config.get('backbone_bn_calibration', 0)) > 0 and not config.get('backbone_weights', ''):
-    state = calibrate_backbone(config, state, loaded.train, render_fn,
-                               jax.random.fold_in(rng, _CALIBRATE))
+    state = calibrate_backbone(config, state, loaded.train, render_fn, jax.random.fold_in(rng, _CALIBRATE))
   start_step = int(state.step)
   loaded.stats.save(os.path.join(workdir, 'norm_stats.json'))
   with open(os.path.join(workdir, 'config.json'), 'w') as f:
@@ -530,34 +620,41 @@ def train_and_evaluate(config: ml_collections.ConfigDict, dataset_dir: str, work
   state = replicate(state, mesh)
   train_data = data_lib.put_replicated(loaded.train, NamedSharding(mesh, P()))
   val_data = data_lib.put_replicated(loaded.val, NamedSharding(mesh, P()))
-  train_step = jit_train_step(make_train_step(config, loss_fn=loss_fn, render_fn=render_fn,
-                                              mesh=mesh), mesh)
+  train_step = jit_train_step(make_train_step(config, loss_fn=loss_fn, render_fn=render_fn, mesh=mesh), mesh)
   eval_cfg = config.copy_and_resolve_references()
   with eval_cfg.unlocked():
     eval_cfg.data.episode_sampling = 'epoch'
     eval_cfg.batch_size = config.get('val_batch_size', config.batch_size)
-  eval_step = jit_eval_step(make_eval_step(eval_cfg, loss_fn=loss_fn, render_fn=render_fn,
-                                           mesh=mesh), mesh)
+  eval_step = jit_eval_step(make_eval_step(eval_cfg, loss_fn=loss_fn, render_fn=render_fn, mesh=mesh), mesh)
   val_rng = jax.random.fold_in(rng, _VAL)
 
-  writer = metrics_io.MetricsWriter(workdir, resume_step=start_step,
-                                    tensorboard=config.get('tensorboard', True))
+  writer = metrics_io.MetricsWriter(
+    workdir, resume_step=start_step, tensorboard=config.get('tensorboard', True)
+  )
   if jax.process_index() == 0:
-    print(f'act-jax train: {count_params(state.params):,} params, {len(loaded.train_ids)} train / '
-          f'{len(loaded.val_ids)} val episodes, images: {loaded.image_source}, '
-          f'devices: {mesh.devices.size} x {jax.devices()[0].device_kind}, start step {start_step}',
-          flush=True)
+    print(
+      f'act-jax train: {count_params(state.params):,} params, {len(loaded.train_ids)} train / '
+      f'{len(loaded.val_ids)} val episodes, images: {loaded.image_source}, '
+      f'devices: {mesh.devices.size} x {jax.devices()[0].device_kind}, start step {start_step}',
+      flush=True,
+    )
   bar = None
   if progress and jax.process_index() == 0:
     import tqdm  # pylint: disable=import-outside-toplevel
+
     bar = tqdm.tqdm(total=config.num_steps, initial=start_step, dynamic_ncols=True, unit='step')
 
   # The last validation and training-window metrics travel in the checkpoint meta, so a call that
   # resumes (or reruns a finished training) reports the latest ones even if it validates nothing.
   last_val: dict[str, float] = dict(meta.get('last_val') or {}) if restored is not None else {}
   acc: dict[str, float] = dict(meta.get('last_train') or {}) if restored is not None else {}
-  meta = {'norm_stats': loaded.stats.to_dict(), 'config': config_json, 'task': loaded.task,
-          'train_episodes': loaded.train_ids.tolist(), 'val_episodes': loaded.val_ids.tolist()}
+  meta = {
+    'norm_stats': loaded.stats.to_dict(),
+    'config': config_json,
+    'task': loaded.task,
+    'train_episodes': loaded.train_ids.tolist(),
+    'val_episodes': loaded.val_ids.tolist(),
+  }
   acc_dev, n_acc = None, 0  # on-device running sums over the logging window (no host sync)
   t_last = time.time()
   early_stopped = stale >= patience > 0
@@ -567,8 +664,15 @@ def train_and_evaluate(config: ml_collections.ConfigDict, dataset_dir: str, work
   saved_at = start_step
 
   def progress_meta(done: int, **extra) -> dict:  # meta of a save at step `done`
-    return dict(meta, step=done, best_val_loss=best_val, stale_validations=stale, last_val=last_val,
-                last_train=acc, **extra)
+    return dict(
+      meta,
+      step=done,
+      best_val_loss=best_val,
+      stale_validations=stale,
+      last_val=last_val,
+      last_train=acc,
+      **extra,
+    )
 
   for step in range(start_step, end_step):
     state, metrics = train_step(state, train_data, rng)
@@ -582,12 +686,15 @@ def train_and_evaluate(config: ml_collections.ConfigDict, dataset_dir: str, work
       row['train/steps_per_s'] = n_acc / max(now - t_last, 1e-9)
       acc_dev, n_acc, t_last = None, 0, now
       if not np.isfinite(acc['loss']):
-        raise FloatingPointError(f'training loss became {acc["loss"]} at step {done}; lower '
-                                 '--config.lr or enable --config.grad_clip_norm.')
+        raise FloatingPointError(
+          f'training loss became {acc["loss"]} at step {done}; lower '
+          '--config.lr or enable --config.grad_clip_norm.'
+        )
       writer.write(done, row)
       if bar is not None:
-        bar.set_postfix(loss=f'{acc["loss"]:.4f}', val=f'{last_val.get("loss", float("nan")):.4f}',
-                        refresh=False)
+        bar.set_postfix(
+          loss=f'{acc["loss"]:.4f}', val=f'{last_val.get("loss", float("nan")):.4f}', refresh=False
+        )
     if done % config.eval_every == 0 or done == config.num_steps:
       last_val = evaluate(eval_step, state, val_data, eval_cfg, val_rng)
       writer.write(done, {f'val/{k}': v for k, v in last_val.items()})
@@ -609,8 +716,11 @@ def train_and_evaluate(config: ml_collections.ConfigDict, dataset_dir: str, work
       bar.update(1)
     if early_stopped:
       if jax.process_index() == 0:
-        print(f'early stop at step {done}: {stale} validations without improvement '
-              f'(best validation loss {best_val:.5f})', flush=True)
+        print(
+          f'early stop at step {done}: {stale} validations without improvement '
+          f'(best validation loss {best_val:.5f})',
+          flush=True,
+        )
       break
     if time_limit_s is not None and time.time() - t_call > time_limit_s:
       break
@@ -622,12 +732,18 @@ def train_and_evaluate(config: ml_collections.ConfigDict, dataset_dir: str, work
     bar.close()
   ckpt.wait()
   writer.close()
-  summary = {'final_step': done, 'best_val_loss': best_val, 'last_val': last_val, 'last_train': acc,
-             'complete': done >= config.num_steps or early_stopped, 'early_stopped': early_stopped,
-             'steps_this_call': done - start_step, 'call_s': time.time() - t_call}
+  summary = {
+    'final_step': done,
+    'best_val_loss': best_val,
+    'last_val': last_val,
+    'last_train': acc,
+    'complete': done >= config.num_steps or early_stopped,
+    'early_stopped': early_stopped,
+    'steps_this_call': done - start_step,
+    'call_s': time.time() - t_call,
+  }
   if jax.process_index() == 0:
-    metrics_io.plot_curves(os.path.join(workdir, 'metrics.jsonl'),
-                           os.path.join(workdir, 'loss_curves.png'))
+    metrics_io.plot_curves(os.path.join(workdir, 'metrics.jsonl'), os.path.join(workdir, 'loss_curves.png'))
     with open(os.path.join(workdir, 'summary.json'), 'w') as f:
       json.dump(summary, f, indent=1)
   ckpt.close()

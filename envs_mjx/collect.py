@@ -10,7 +10,6 @@ strict check (tasks.strict_success); the paper's metric (stage 4 at any step) is
 from __future__ import annotations
 
 import functools
-import time
 from typing import Any, Callable
 
 import jax
@@ -48,18 +47,33 @@ def _episode(task: str, rng: jax.Array, noise_scale: float, episode_len: int) ->
 
   def joint_body(s, a):
     s2 = env_j.step(s, a)
-    out = dict(qpos=s.obs["qpos"], qvel=s.obs["qvel"], physics_qpos=s.data.qpos, reward=s2.reward,
-               strict=s2.info["strict"], tool=env_j.tool_positions(s.data))
+    out = dict(
+      qpos=s.obs["qpos"],
+      qvel=s.obs["qvel"],
+      physics_qpos=s.data.qpos,
+      reward=s2.reward,
+      strict=s2.info["strict"],
+      tool=env_j.tool_positions(s.data),
+    )
     return s2, out
 
   j0 = env_j.reset_to(object_poses)
   _, rec = jax.lax.scan(joint_body, j0, actions)
   return dict(
-      action=actions, qpos=rec["qpos"], qvel=rec["qvel"], physics_qpos=rec["physics_qpos"],
-      reward=rec["reward"], strict_flags=rec["strict"], init_object_poses=object_poses,
-      success=jp.max(rec["reward"]) == 4, strict_success=tasks.strict_success(task, rec["strict"]),
-      max_reward=jp.max(rec["reward"]), ee_success=jp.max(ee_reward) == 4,
-      ee_tool=ee_tool, replay_tool=rec["tool"])
+    action=actions,
+    qpos=rec["qpos"],
+    qvel=rec["qvel"],
+    physics_qpos=rec["physics_qpos"],
+    reward=rec["reward"],
+    strict_flags=rec["strict"],
+    init_object_poses=object_poses,
+    success=jp.max(rec["reward"]) == 4,
+    strict_success=tasks.strict_success(task, rec["strict"]),
+    max_reward=jp.max(rec["reward"]),
+    ee_success=jp.max(ee_reward) == 4,
+    ee_tool=ee_tool,
+    replay_tool=rec["tool"],
+  )
 
 
 CPU_MAX_BATCH = c.CPU_MAX_BATCH  # the XLA:CPU deadlock workaround; see constants.CPU_MAX_BATCH
@@ -77,8 +91,9 @@ def episode_keys(seed: int, start: int, count: int) -> jax.Array:
   return jax.vmap(lambda i: jax.random.fold_in(base, i))(jp.arange(start, start + count))
 
 
-def collect_batch(task: str, keys: jax.Array, *, noise_scale: float = 0.0,
-                  episode_len: int = c.EPISODE_LEN, devices: int = 1) -> dict[str, np.ndarray]:
+def collect_batch(
+  task: str, keys: jax.Array, *, noise_scale: float = 0.0, episode_len: int = c.EPISODE_LEN, devices: int = 1
+) -> dict[str, np.ndarray]:
   """Runs len(keys) demos at once; returns numpy arrays with a leading episode axis.
 
   With devices > 1 the batch is split evenly over the first `devices` local devices (data parallel:
@@ -110,35 +125,61 @@ def map_in_cpu_chunks(fn: Callable, *args) -> Any:
   if jax.default_backend() != "cpu" or n <= CPU_MAX_BATCH:
     return jax.tree_util.tree_map(np.asarray, fn(*args))
   pad = (-n) % CPU_MAX_BATCH
-  padded = jax.tree_util.tree_map(lambda x: jp.concatenate([x, jp.repeat(x[-1:], pad, axis=0)]) if pad else x,
-                                  args)
-  chunks = [jax.tree_util.tree_map(np.asarray, fn(*jax.tree_util.tree_map(lambda x: x[i:i + CPU_MAX_BATCH], padded)))
-            for i in range(0, n + pad, CPU_MAX_BATCH)]
+  padded = jax.tree_util.tree_map(
+    lambda x: jp.concatenate([x, jp.repeat(x[-1:], pad, axis=0)]) if pad else x, args
+  )
+  chunks = [
+    jax.tree_util.tree_map(
+      np.asarray, fn(*jax.tree_util.tree_map(lambda x: x[i : i + CPU_MAX_BATCH], padded))
+    )
+    for i in range(0, n + pad, CPU_MAX_BATCH)
+  ]
   return jax.tree_util.tree_map(lambda *xs: np.concatenate(xs)[:n], *chunks)
 
 
-def collect(task: str, rng_seed: int, num_envs: int, *, noise_scale: float = 0.0,
-            episode_len: int = c.EPISODE_LEN, start: int = 0) -> dict[str, np.ndarray]:
+def collect(
+  task: str,
+  rng_seed: int,
+  num_envs: int,
+  *,
+  noise_scale: float = 0.0,
+  episode_len: int = c.EPISODE_LEN,
+  start: int = 0,
+) -> dict[str, np.ndarray]:
   """`num_envs` demos with episode indices start..start+num_envs-1 of the run seeded `rng_seed`."""
   if num_envs <= 0:
     raise ValueError(f"num_envs must be positive, got {num_envs}")
-  return collect_batch(task, episode_keys(rng_seed, start, num_envs), noise_scale=noise_scale,
-                       episode_len=episode_len)
+  return collect_batch(
+    task, episode_keys(rng_seed, start, num_envs), noise_scale=noise_scale, episode_len=episode_len
+  )
 
 
-def split_episodes(batch: dict[str, np.ndarray], task: str, seed: int, start: int,
-                   keep: np.ndarray | None = None) -> list[dict]:
+def split_episodes(
+  batch: dict[str, np.ndarray], task: str, seed: int, start: int, keep: np.ndarray | None = None
+) -> list[dict]:
   """Turns a batch into the per-episode dicts that `dataset.write_dataset` takes."""
   n = batch["action"].shape[0]
   eps = []
   for i in range(n):
     if keep is not None and not keep[i]:
       continue
-    eps.append({
-        "qpos": batch["qpos"][i], "qvel": batch["qvel"][i], "physics_qpos": batch["physics_qpos"][i].astype(np.float32),
-        "action": batch["action"][i], "reward": batch["reward"][i], "images": {},
-        "metadata": {"task": task, "seed": seed, "episode_index": start + i,
-                     "init_object_poses": batch["init_object_poses"][i], "success": bool(batch["success"][i]),
-                     "strict_success": bool(batch["strict_success"][i]), "max_reward": int(batch["max_reward"][i])},
-    })
+    eps.append(
+      {
+        "qpos": batch["qpos"][i],
+        "qvel": batch["qvel"][i],
+        "physics_qpos": batch["physics_qpos"][i].astype(np.float32),
+        "action": batch["action"][i],
+        "reward": batch["reward"][i],
+        "images": {},
+        "metadata": {
+          "task": task,
+          "seed": seed,
+          "episode_index": start + i,
+          "init_object_poses": batch["init_object_poses"][i],
+          "success": bool(batch["success"][i]),
+          "strict_success": bool(batch["strict_success"][i]),
+          "max_reward": int(batch["max_reward"][i]),
+        },
+      }
+    )
   return eps

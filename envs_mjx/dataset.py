@@ -28,16 +28,20 @@ VERSION = "1.0.0"
 
 def _features(nq: int, n_objects: int, cameras: Sequence[str], image_size) -> tfds.features.FeaturesDict:
   obs = {
-      "qpos": tfds.features.Tensor(shape=(c.STATE_DIM,), dtype=np.float32),
-      "qvel": tfds.features.Tensor(shape=(c.STATE_DIM,), dtype=np.float32),
-      "physics_qpos": tfds.features.Tensor(shape=(nq,), dtype=np.float32),
+    "qpos": tfds.features.Tensor(shape=(c.STATE_DIM,), dtype=np.float32),
+    "qvel": tfds.features.Tensor(shape=(c.STATE_DIM,), dtype=np.float32),
+    "physics_qpos": tfds.features.Tensor(shape=(nq,), dtype=np.float32),
   }
   if cameras:
     h, w = image_size
-    obs["images"] = {cam: tfds.features.Tensor(shape=(h, w, 3), dtype=np.uint8, encoding=tfds.features.Encoding.ZLIB)
-                     for cam in cameras}
-  return tfds.features.FeaturesDict({
-      "steps": tfds.features.Dataset({
+    obs["images"] = {
+      cam: tfds.features.Tensor(shape=(h, w, 3), dtype=np.uint8, encoding=tfds.features.Encoding.ZLIB)
+      for cam in cameras
+    }
+  return tfds.features.FeaturesDict(
+    {
+      "steps": tfds.features.Dataset(
+        {
           "observation": obs,
           "action": tfds.features.Tensor(shape=(c.STATE_DIM,), dtype=np.float32),
           "reward": np.float32,
@@ -46,17 +50,19 @@ def _features(nq: int, n_objects: int, cameras: Sequence[str], image_size) -> tf
           "is_first": np.bool_,
           "is_last": np.bool_,
           "is_terminal": np.bool_,
-      }),
+        }
+      ),
       "episode_metadata": {
-          "task": tfds.features.Text(),
-          "seed": np.int64,
-          "episode_index": np.int64,
-          "init_object_poses": tfds.features.Tensor(shape=(n_objects, 7), dtype=np.float32),
-          "success": np.bool_,
-          "strict_success": np.bool_,
-          "max_reward": np.int32,
+        "task": tfds.features.Text(),
+        "seed": np.int64,
+        "episode_index": np.int64,
+        "init_object_poses": tfds.features.Tensor(shape=(n_objects, 7), dtype=np.float32),
+        "success": np.bool_,
+        "strict_success": np.bool_,
+        "max_reward": np.int32,
       },
-  })
+    }
+  )
 
 
 class _Builder(tfds.core.GeneratorBasedBuilder):
@@ -72,8 +78,12 @@ class _Builder(tfds.core.GeneratorBasedBuilder):
     super().__init__(**kw)
 
   def _info(self) -> tfds.core.DatasetInfo:
-    return tfds.core.DatasetInfo(builder=self, description="Scripted ALOHA demonstrations (act-jax).",
-                                 features=_features(**self._spec), homepage=None)
+    return tfds.core.DatasetInfo(
+      builder=self,
+      description="Scripted ALOHA demonstrations (act-jax).",
+      features=_features(**self._spec),
+      homepage=None,
+    )
 
   def _split_generators(self, dl_manager):
     return {"train": self._generate_examples()}
@@ -90,25 +100,40 @@ def _to_example(ep: dict) -> dict:
     obs = {"qpos": ep["qpos"][t], "qvel": ep["qvel"][t], "physics_qpos": ep["physics_qpos"][t]}
     if ep.get("images"):
       obs["images"] = {cam: img[t] for cam, img in ep["images"].items()}
-    steps.append({
-        "observation": obs, "action": ep["action"][t], "reward": np.float32(ep["reward"][t]),
-        "reward_stage": np.int32(ep["reward"][t]), "discount": np.float32(1.0), "is_first": t == 0,
-        "is_last": t == t_len - 1, "is_terminal": False,
-    })
+    steps.append(
+      {
+        "observation": obs,
+        "action": ep["action"][t],
+        "reward": np.float32(ep["reward"][t]),
+        "reward_stage": np.int32(ep["reward"][t]),
+        "discount": np.float32(1.0),
+        "is_first": t == 0,
+        "is_last": t == t_len - 1,
+        "is_terminal": False,
+      }
+    )
   m = ep["metadata"]
-  return {"steps": steps, "episode_metadata": {
-      "task": m["task"], "seed": int(m["seed"]), "episode_index": int(m["episode_index"]),
+  return {
+    "steps": steps,
+    "episode_metadata": {
+      "task": m["task"],
+      "seed": int(m["seed"]),
+      "episode_index": int(m["episode_index"]),
       "init_object_poses": np.asarray(m["init_object_poses"], np.float32),
-      "success": bool(m["success"]), "strict_success": bool(m["strict_success"]),
-      "max_reward": int(m["max_reward"])}}
+      "success": bool(m["success"]),
+      "strict_success": bool(m["strict_success"]),
+      "max_reward": int(m["max_reward"]),
+    },
+  }
 
 
 def dataset_dir(out_dir: str, task: str) -> str:
   return os.path.join(out_dir, BUILDER_NAME, task, VERSION)
 
 
-def write_dataset(out_dir: str, task: str, episodes: list[dict], *, cameras: Sequence[str] = (),
-                  overwrite: bool = False) -> str:
+def write_dataset(
+  out_dir: str, task: str, episodes: list[dict], *, cameras: Sequence[str] = (), overwrite: bool = False
+) -> str:
   """Writes `episodes` (dicts of per-step arrays + 'metadata') as a TFDS dataset; returns its folder.
 
   Refuses to replace an existing dataset unless `overwrite`; the folder appears only once complete.
@@ -120,7 +145,9 @@ def write_dataset(out_dir: str, task: str, episodes: list[dict], *, cameras: Seq
   final = dataset_dir(out_dir, task)
   if os.path.exists(final):
     if not overwrite:
-      raise FileExistsError(f"a dataset already exists at {final}: pass overwrite=True (--overwrite) to replace it")
+      raise FileExistsError(
+        f"a dataset already exists at {final}: pass overwrite=True (--overwrite) to replace it"
+      )
     shutil.rmtree(final)
   for stale in glob.glob(os.path.join(out_dir, BUILDER_NAME, task, "incomplete.*")):
     shutil.rmtree(stale, ignore_errors=True)  # left by an interrupted earlier write
@@ -130,12 +157,18 @@ def write_dataset(out_dir: str, task: str, episodes: list[dict], *, cameras: Seq
     if missing:
       raise ValueError(f"episodes carry no images for camera(s) {missing}")
     image_size = tuple(episodes[0]["images"][cameras[0]].shape[1:3])
-  spec = dict(nq=int(episodes[0]["physics_qpos"].shape[-1]),
-              n_objects=int(np.asarray(episodes[0]["metadata"]["init_object_poses"]).shape[0]),
-              cameras=tuple(cameras), image_size=image_size)
+  spec = dict(
+    nq=int(episodes[0]["physics_qpos"].shape[-1]),
+    n_objects=int(np.asarray(episodes[0]["metadata"]["init_object_poses"]).shape[0]),
+    cameras=tuple(cameras),
+    image_size=image_size,
+  )
   builder = _Builder(episodes=episodes, spec=spec, config=task, data_dir=out_dir, file_format="array_record")
-  builder.download_and_prepare(download_config=tfds.download.DownloadConfig(
-      download_mode=tfds.download.GenerateMode.REUSE_DATASET_IF_EXISTS))
+  builder.download_and_prepare(
+    download_config=tfds.download.DownloadConfig(
+      download_mode=tfds.download.GenerateMode.REUSE_DATASET_IF_EXISTS
+    )
+  )
   shutil.rmtree(os.path.join(out_dir, "downloads"), ignore_errors=True)
   return final
 
@@ -162,9 +195,14 @@ def find_dataset(path: str) -> str:
     return path
   found = sorted(glob.glob(os.path.join(path, BUILDER_NAME, "*", VERSION, "dataset_info.json")))
   if not found:
-    partial = glob.glob(os.path.join(path, "_progress")) + glob.glob(os.path.join(path, BUILDER_NAME, "*", "incomplete.*"))
-    hint = (" (an interrupted collection is there: rerun the same collect command to resume it)" if partial else
-            ": run `python -m experiments.collect` to make one")
+    partial = glob.glob(os.path.join(path, "_progress")) + glob.glob(
+      os.path.join(path, BUILDER_NAME, "*", "incomplete.*")
+    )
+    hint = (
+      " (an interrupted collection is there: rerun the same collect command to resume it)"
+      if partial
+      else ": run `python -m experiments.collect` to make one"
+    )
     raise FileNotFoundError(f"no complete dataset in {path}{hint}")
   if len(found) > 1:
     raise ValueError(f"several datasets in {path}: pass one of {[os.path.dirname(f) for f in found]}")
@@ -175,8 +213,11 @@ def _stack_steps(steps: Iterable[dict]) -> dict:
   steps = list(steps)
   obs = steps[0]["observation"]
   ep = {k: np.stack([s["observation"][k] for s in steps]) for k in ("qpos", "qvel", "physics_qpos")}
-  ep["images"] = ({cam: np.stack([s["observation"]["images"][cam] for s in steps]) for cam in obs["images"]}
-                  if "images" in obs else {})
+  ep["images"] = (
+    {cam: np.stack([s["observation"]["images"][cam] for s in steps]) for cam in obs["images"]}
+    if "images" in obs
+    else {}
+  )
   ep["action"] = np.stack([s["action"] for s in steps])
   ep["reward"] = np.array([s["reward_stage"] for s in steps], np.int32)
   for k in ("is_first", "is_last", "is_terminal"):

@@ -13,7 +13,6 @@ from typing import Any
 import jax
 import jax.numpy as jp
 import ml_collections
-import mujoco
 from flax import struct
 from mujoco import mjx
 import numpy as np
@@ -59,7 +58,7 @@ def joint_action_to_ctrl(action: jax.Array) -> jax.Array:
   """14-dim joint action -> 16 actuator targets (both finger slides of a gripper move symmetrically)."""
   out = []
   for arm in range(2):
-    a = action[7 * arm: 7 * arm + 7]
+    a = action[7 * arm : 7 * arm + 7]
     slide = c.unnormalize_gripper(a[6])
     out += [a[:6], jp.stack([slide, -slide])]
   return jp.concatenate(out)
@@ -92,15 +91,19 @@ class AlohaEnv:
   def initial_data(self, object_poses: jax.Array) -> mjx.Data:
     """Physics state at the start pose with the objects at `object_poses` (n_obj, 7)."""
     d = mjx.make_data(self.mjx_model)
-    qpos = jp.concatenate([jp.asarray(c.START_ARM_POSE), jp.asarray(c.START_ARM_POSE), object_poses.reshape(-1)])
+    qpos = jp.concatenate(
+      [jp.asarray(c.START_ARM_POSE), jp.asarray(c.START_ARM_POSE), object_poses.reshape(-1)]
+    )
     d = d.replace(qpos=qpos)
     if self.control == "joint":
       d = d.replace(ctrl=jp.concatenate([jp.asarray(c.START_ARM_POSE)] * 2))
     else:
       left0, right0 = scripted.init_tool_positions()
-      d = d.replace(mocap_pos=jp.asarray(np.stack([left0, right0]), jp.float32),
-                    mocap_quat=jp.tile(jp.array([1.0, 0, 0, 0]), (2, 1)),
-                    ctrl=jp.concatenate([jp.asarray(c.START_ARM_POSE[6:8])] * 2))
+      d = d.replace(
+        mocap_pos=jp.asarray(np.stack([left0, right0]), jp.float32),
+        mocap_quat=jp.tile(jp.array([1.0, 0, 0, 0]), (2, 1)),
+        ctrl=jp.concatenate([jp.asarray(c.START_ARM_POSE[6:8])] * 2),
+      )
     return mjx.forward(self.mjx_model, d)
 
   # -- the env API -------------------------------------------------------------------------------------
@@ -108,8 +111,14 @@ class AlohaEnv:
     """Reset with given initial object poses (n_obj, 7)."""
     d = self.initial_data(object_poses)
     reward, strict = self._evaluate(d)
-    return State(data=d, obs=observe(d), reward=reward, max_reward=reward, step=jp.zeros((), jp.int32),
-                 info={"strict": strict, "object_poses": object_poses})
+    return State(
+      data=d,
+      obs=observe(d),
+      reward=reward,
+      max_reward=reward,
+      step=jp.zeros((), jp.int32),
+      info={"strict": strict, "object_poses": object_poses},
+    )
 
   def reset(self, rng: jax.Array) -> State:
     """Reset with object poses drawn from the original's start distribution."""
@@ -128,8 +137,14 @@ class AlohaEnv:
       d = d.replace(mocap_pos=mocap_pos, mocap_quat=mocap_quat, ctrl=ctrl)
     d = self._physics_step(d)
     reward, strict = self._evaluate(d)
-    return state.replace(data=d, obs=observe(d), reward=reward, max_reward=jp.maximum(state.max_reward, reward),
-                         step=state.step + 1, info={**state.info, "strict": strict})
+    return state.replace(
+      data=d,
+      obs=observe(d),
+      reward=reward,
+      max_reward=jp.maximum(state.max_reward, reward),
+      step=state.step + 1,
+      info={**state.info, "strict": strict},
+    )
 
   def tool_positions(self, d: mjx.Data) -> jax.Array:
     """World positions (2, 3) of the left and right tool centre points."""

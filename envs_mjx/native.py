@@ -43,8 +43,9 @@ def _stage_and_strict(task, m, d, object_ids):
   return int(tasks.reward_stage(task, t)), bool(tasks.strict_step(task, t, d.xpos[object_ids]))
 
 
-def rollout(task: str, control: str, object_poses: np.ndarray, actions: np.ndarray,
-            model: mujoco.MjModel | None = None) -> dict[str, np.ndarray]:
+def rollout(
+  task: str, control: str, object_poses: np.ndarray, actions: np.ndarray, model: mujoco.MjModel | None = None
+) -> dict[str, np.ndarray]:
   """Runs `actions` (T, 14 joint or 16 EE) from the start state; returns per-step records."""
   m = model if model is not None else scene.make_model(task, control)
   d = mujoco.MjData(m)
@@ -60,7 +61,7 @@ def rollout(task: str, control: str, object_poses: np.ndarray, actions: np.ndarr
       ctrl = []
       for arm in range(2):
         s = c.unnormalize_gripper(a[7 * arm + 6])
-        ctrl += list(a[7 * arm: 7 * arm + 6]) + [s, -s]
+        ctrl += list(a[7 * arm : 7 * arm + 6]) + [s, -s]
       d.ctrl[:] = ctrl
     else:
       d.mocap_pos[:] = np.stack([a[0:3], a[8:11]])

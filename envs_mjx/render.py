@@ -85,13 +85,13 @@ class RenderOptions:
     """Reads headlight, clipping planes and light bodies of a MuJoCo model; `overrides` win."""
     hl = m.vis.headlight
     kw = dict(
-        headlight_active=bool(hl.active),
-        headlight_ambient=tuple(float(x) for x in hl.ambient),
-        headlight_diffuse=tuple(float(x) for x in hl.diffuse),
-        headlight_specular=tuple(float(x) for x in hl.specular),
-        znear=float(m.vis.map.znear),
-        zfar=float(m.vis.map.zfar),
-        light_bodyid=tuple(int(b) for b in m.light_bodyid),
+      headlight_active=bool(hl.active),
+      headlight_ambient=tuple(float(x) for x in hl.ambient),
+      headlight_diffuse=tuple(float(x) for x in hl.diffuse),
+      headlight_specular=tuple(float(x) for x in hl.specular),
+      znear=float(m.vis.map.znear),
+      zfar=float(m.vis.map.zfar),
+      light_bodyid=tuple(int(b) for b in m.light_bodyid),
     )
     kw.update(overrides)
     return cls(**kw)
@@ -121,8 +121,14 @@ _REGISTRY: dict[tuple, RenderOptions] = {}
 
 def _fingerprint(m: mujoco.MjModel | mjx.Model) -> tuple:
   """Key that identifies a model across mujoco.MjModel and its mjx.put_model copy."""
-  return (bytes(m.names), int(m.ngeom), int(m.nbody), int(m.ncam), int(m.nlight),
-          np.asarray(m.geom_type).tobytes())
+  return (
+    bytes(m.names),
+    int(m.ngeom),
+    int(m.nbody),
+    int(m.ncam),
+    int(m.nlight),
+    np.asarray(m.geom_type).tobytes(),
+  )
 
 
 def register_model(m: mujoco.MjModel, **overrides: Any) -> RenderOptions:
@@ -165,16 +171,26 @@ def options_for(mx: mjx.Model) -> RenderOptions:
   if key not in _REGISTRY:
     if key not in _WARNED:
       _WARNED.add(key)
-      warnings.warn("render: this model was not registered; using MuJoCo's default headlight and "
-                    "clipping planes. Call envs_mjx.render.register_model(mj_model) once, or pass "
-                    "options=RenderOptions.from_model(mj_model).", stacklevel=3)
+      warnings.warn(
+        "render: this model was not registered; using MuJoCo's default headlight and "
+        "clipping planes. Call envs_mjx.render.register_model(mj_model) once, or pass "
+        "options=RenderOptions.from_model(mj_model).",
+        stacklevel=3,
+      )
     return RenderOptions()
   return _REGISTRY[key]
 
 
 DEFAULT_DR = DomainRandomization(
-    light_dir_deg=10.0, light_intensity=0.2, ambient=0.05, table_rgb=0.08, object_rgb=0.1,
-    robot_rgb=0.05, camera_pos=0.005, camera_rot_deg=1.0)
+  light_dir_deg=10.0,
+  light_intensity=0.2,
+  ambient=0.05,
+  table_rgb=0.08,
+  object_rgb=0.1,
+  robot_rgb=0.05,
+  camera_pos=0.005,
+  camera_rot_deg=1.0,
+)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -218,12 +234,14 @@ def _static_info(mx: mjx.Model, opts: RenderOptions) -> _Static:
   if unsupported.any():
     if not opts.skip_unsupported:
       bad = np.nonzero(unsupported)[0]
-      names = ", ".join(f"{_name(mx, mujoco.mjtObj.mjOBJ_GEOM, g) or g} ({_TYPE_NAMES[int(gtype[g])]})"
-                        for g in bad[:5])
+      names = ", ".join(
+        f"{_name(mx, mujoco.mjtObj.mjOBJ_GEOM, g) or g} ({_TYPE_NAMES[int(gtype[g])]})" for g in bad[:5]
+      )
       raise ValueError(
-          f"render: {len(bad)} visible geom(s) have types the ray caster does not support: {names}. "
-          "Use primitives (plane, sphere, capsule, ellipsoid, cylinder, box), move them to geom group "
-          ">= 3, or pass RenderOptions(skip_unsupported=True) to leave them out.")
+        f"render: {len(bad)} visible geom(s) have types the ray caster does not support: {names}. "
+        "Use primitives (plane, sphere, capsule, ellipsoid, cylinder, box), move them to geom group "
+        ">= 3, or pass RenderOptions(skip_unsupported=True) to leave them out."
+      )
     vis &= ~unsupported
   ids, segs, start = [], [], 0
   for t in SUPPORTED_TYPES:
@@ -247,9 +265,16 @@ def _static_info(mx: mjx.Model, opts: RenderOptions) -> _Static:
   ltypes = tuple(int(x) for x in lt) if lt is not None else (None,) * mx.nlight
   hl_zero = (not opts.headlight_active) or not any(opts.headlight_specular)
   expo = 64 if mx.nmat == 0 else None  # default material: shininess 0.5 -> OpenGL exponent 128 * 0.5
-  return _Static(geom_ids=geom_ids, segments=tuple(segs), types=gtype[geom_ids].astype(np.int32),
-                 geom_group_dr=drg, casts_shadow=casts, light_types=ltypes,
-                 headlight_specular_zero=hl_zero, spec_exponent=expo)
+  return _Static(
+    geom_ids=geom_ids,
+    segments=tuple(segs),
+    types=gtype[geom_ids].astype(np.int32),
+    geom_group_dr=drg,
+    casts_shadow=casts,
+    light_types=ltypes,
+    headlight_specular_zero=hl_zero,
+    spec_exponent=expo,
+  )
 
 
 def _name(mx: mjx.Model, objtype, i: int) -> str:
@@ -382,13 +407,20 @@ def _hit_box(ox, oy, oz, dx, dy, dz, s0, s1, s2, tmin, tmax):
     tnear = jnp.maximum(tnear, jnp.minimum(t1, t2))
     tfar = jnp.minimum(tfar, jnp.maximum(t1, t2))
   ok = tnear <= tfar
-  t = jnp.where(ok & (tnear >= tmin) & (tnear <= tmax), tnear,
-                jnp.where(ok & (tfar >= tmin) & (tfar <= tmax), tfar, _INF))
+  t = jnp.where(
+    ok & (tnear >= tmin) & (tnear <= tmax), tnear, jnp.where(ok & (tfar >= tmin) & (tfar <= tmax), tfar, _INF)
+  )
   return t
 
 
-_HIT = {PLANE: _hit_plane, SPHERE: _hit_sphere, CAPSULE: _hit_capsule, ELLIPSOID: _hit_ellipsoid,
-        CYLINDER: _hit_cylinder, BOX: _hit_box}
+_HIT = {
+  PLANE: _hit_plane,
+  SPHERE: _hit_sphere,
+  CAPSULE: _hit_capsule,
+  ELLIPSOID: _hit_ellipsoid,
+  CYLINDER: _hit_cylinder,
+  BOX: _hit_box,
+}
 
 
 def _normal_local(gtype, q, size, present=SUPPORTED_TYPES):
@@ -409,15 +441,25 @@ def _normal_local(gtype, q, size, present=SUPPORTED_TYPES):
     bx = (ax >= ay) & (ax >= az)
     by = ~bx & (ay >= az)
     bz = ~bx & ~by
-    n = pick(gtype == BOX, (jnp.where(bx, jnp.sign(qx), zero), jnp.where(by, jnp.sign(qy), zero),
-                            jnp.where(bz, jnp.sign(qz), zero)), n)
+    n = pick(
+      gtype == BOX,
+      (
+        jnp.where(bx, jnp.sign(qx), zero),
+        jnp.where(by, jnp.sign(qy), zero),
+        jnp.where(bz, jnp.sign(qz), zero),
+      ),
+      n,
+    )
   if CAPSULE in present:
     n = pick(gtype == CAPSULE, (qx, qy, qz - jnp.clip(qz, -s1, s1)), n)
   if CYLINDER in present:
     rho = jnp.sqrt(qx * qx + qy * qy)
     on_cap = (s1 - jnp.abs(qz)) < (s0 - rho)
-    n = pick(gtype == CYLINDER, (jnp.where(on_cap, zero, qx), jnp.where(on_cap, zero, qy),
-                                 jnp.where(on_cap, jnp.sign(qz), zero)), n)
+    n = pick(
+      gtype == CYLINDER,
+      (jnp.where(on_cap, zero, qx), jnp.where(on_cap, zero, qy), jnp.where(on_cap, jnp.sign(qz), zero)),
+      n,
+    )
   if ELLIPSOID in present:
     n = pick(gtype == ELLIPSOID, tuple(v / jnp.maximum(sz * sz, _EPS) for v, sz in zip(q, size)), n)
   if PLANE in present:
@@ -462,8 +504,10 @@ def _frame(mx, data, st: _Static, cam, opts: RenderOptions, dr_key, dr: DomainRa
   if nl:
     if opts.light_bodyid is not None:
       if len(opts.light_bodyid) != nl:
-        raise ValueError(f"render: RenderOptions.light_bodyid has {len(opts.light_bodyid)} entries "
-                         f"but the model has {nl} lights; build it with RenderOptions.from_model")
+        raise ValueError(
+          f"render: RenderOptions.light_bodyid has {len(opts.light_bodyid)} entries "
+          f"but the model has {nl} lights; build it with RenderOptions.from_model"
+        )
       bid = np.asarray(opts.light_bodyid)
       mode = np.asarray(mx.light_mode)
       bpos, bmat = data.xpos[bid], data.xmat[bid]
@@ -500,14 +544,50 @@ def _frame(mx, data, st: _Static, cam, opts: RenderOptions, dr_key, dr: DomainRa
     hl_amb = jnp.clip(hl_amb + dr.ambient * jax.random.uniform(k[4], (), minval=-1.0, maxval=1.0), 0.0)
     cam_pos = cam_pos + dr.camera_pos * jax.random.uniform(k[5], (3,), minval=-1.0, maxval=1.0)
     cam_mat = _random_rotations(k[6], 1, dr.camera_rot_deg)[0] @ cam_mat
-  table = jnp.concatenate([xmat.reshape(-1, 9), xpos, size, rgba[:, :3], spec[:, None], shin[:, None],
-                           emis[:, None], jnp.asarray(st.types, xpos.dtype)[:, None]], axis=1)  # (G, 22)
-  return dict(table=table, xpos=xpos, xmat=xmat, size=size, rgba=rgba, spec=spec, shin=shin, emis=emis,
-              visible=visible, types=jnp.asarray(st.types), cam_pos=cam_pos, cam_mat=cam_mat,
-              fovy=fovy, znear=opts.znear * extent, zfar=opts.zfar * extent,
-              lpos=lpos, ldir=ldir, lamb=lamb, ldif=ldif, lspe=lspe, ltype=ltype, lact=lact,
-              lshadow=lshadow, latt=latt, lcut=lcut, lexp=lexp,
-              hl_amb=hl_amb, hl_dif=hl_dif, hl_spe=hl_spe)
+  table = jnp.concatenate(
+    [
+      xmat.reshape(-1, 9),
+      xpos,
+      size,
+      rgba[:, :3],
+      spec[:, None],
+      shin[:, None],
+      emis[:, None],
+      jnp.asarray(st.types, xpos.dtype)[:, None],
+    ],
+    axis=1,
+  )  # (G, 22)
+  return dict(
+    table=table,
+    xpos=xpos,
+    xmat=xmat,
+    size=size,
+    rgba=rgba,
+    spec=spec,
+    shin=shin,
+    emis=emis,
+    visible=visible,
+    types=jnp.asarray(st.types),
+    cam_pos=cam_pos,
+    cam_mat=cam_mat,
+    fovy=fovy,
+    znear=opts.znear * extent,
+    zfar=opts.zfar * extent,
+    lpos=lpos,
+    ldir=ldir,
+    lamb=lamb,
+    ldif=ldif,
+    lspe=lspe,
+    ltype=ltype,
+    lact=lact,
+    lshadow=lshadow,
+    latt=latt,
+    lcut=lcut,
+    lexp=lexp,
+    hl_amb=hl_amb,
+    hl_dif=hl_dif,
+    hl_spe=hl_spe,
+  )
 
 
 def _random_rotations(key, n, max_deg):
@@ -567,10 +647,10 @@ def _intersect(fr, segs, o, d, tmin, tmax, any_hit=False, geom_loop="vectorized"
     # Elementwise (no dot_general) so XLA can fuse the transform into the intersection and the min;
     # for the shared camera origin this is a (Gt,) computation done once per frame.
     rel = [o[j] - x[None, :, j] for j in range(3)]  # (1 or P, Gt)
-    lo = [rel[0] * R[None, :, 0, i] + rel[1] * R[None, :, 1, i] + rel[2] * R[None, :, 2, i]
-          for i in range(3)]
-    ld = [d[0] * R[None, :, 0, i] + d[1] * R[None, :, 1, i] + d[2] * R[None, :, 2, i]
-          for i in range(3)]  # (P, Gt)
+    lo = [rel[0] * R[None, :, 0, i] + rel[1] * R[None, :, 1, i] + rel[2] * R[None, :, 2, i] for i in range(3)]
+    ld = [
+      d[0] * R[None, :, 0, i] + d[1] * R[None, :, 1, i] + d[2] * R[None, :, 2, i] for i in range(3)
+    ]  # (P, Gt)
     t = _HIT[t_](*lo, *ld, sz[None, :, 0], sz[None, :, 1], sz[None, :, 2], tmin, tmax)  # (P, Gt)
     t = jnp.where(fr["visible"][None, a:b], t, _INF)
     if any_hit:
@@ -593,7 +673,9 @@ def _min_argmin(t, offset):
     take_y = (y[0] < x[0]) | ((y[0] == x[0]) & (y[1] < x[1]))
     return jnp.where(take_y, y[0], x[0]), jnp.where(take_y, y[1], x[1])
 
-  return jax.lax.reduce((t, idx), (jnp.array(_INF, t.dtype), jnp.array(np.iinfo(np.int32).max, jnp.int32)), pick, (1,))
+  return jax.lax.reduce(
+    (t, idx), (jnp.array(_INF, t.dtype), jnp.array(np.iinfo(np.int32).max, jnp.int32)), pick, (1,)
+  )
 
 
 def _pixel_dirs(fr, idx, height, width):
@@ -650,15 +732,19 @@ def _render_block(fr, st, idx, height, width, want_rgb, shadows, geom_loop):
     """(ambient rgb, attenuated diffuse + specular rgb) of one light; L: unit vector to the light."""
     ndl = jnp.maximum(_dot(n, L), 0.0)
     if spe_zero:  # statically known zero specular: skip the highlight
-      return (tuple(amb[c] * base[c] for c in range(3)),
-                tuple(atten * dif[c] * base[c] * ndl for c in range(3)))
+      return (
+        tuple(amb[c] * base[c] for c in range(3)),
+        tuple(atten * dif[c] * base[c] * ndl for c in range(3)),
+      )
     h = _unit(tuple(L[j] + view[j] for j in range(3)))
     ndh = jnp.maximum(_dot(n, h), 0.0)
     # a static integer exponent becomes repeated squaring (no exp/log per pixel and light)
-    powed = ndh ** st.spec_exponent if st.spec_exponent is not None else ndh ** expo
+    powed = ndh**st.spec_exponent if st.spec_exponent is not None else ndh**expo
     sp = jnp.where(ndl > 0, powed, 0.0) * spec
-    return (tuple(amb[c] * base[c] for c in range(3)),
-            tuple(atten * (dif[c] * base[c] * ndl + spe[c] * sp) for c in range(3)))
+    return (
+      tuple(amb[c] * base[c] for c in range(3)),
+      tuple(atten * (dif[c] * base[c] * ndl + spe[c] * sp) for c in range(3)),
+    )
 
   def add(c, a, ds):
     return tuple(c[i] + a[i] + ds[i] for i in range(3))
@@ -684,8 +770,9 @@ def _render_block(fr, st, idx, height, width, want_rgb, shadows, geom_loop):
       inv = 1.0 / jnp.maximum(dist, _EPS)
       L = tuple(jnp.where(directional, -ldir[j], to_l[j] * inv) for j in range(3))
       att = fr["latt"][l]
-      atten = jnp.where(directional, 1.0,
-                        1.0 / jnp.maximum(att[0] + att[1] * dist + att[2] * dist * dist, _EPS))
+      atten = jnp.where(
+        directional, 1.0, 1.0 / jnp.maximum(att[0] + att[1] * dist + att[2] * dist * dist, _EPS)
+      )
       cosang = -_dot(L, ldir)
       in_cone = cosang >= jnp.cos(jnp.deg2rad(fr["lcut"][l]))
       spot = jnp.where(in_cone, jnp.maximum(cosang, 0.0) ** fr["lexp"][l], 0.0)
@@ -725,7 +812,9 @@ def block_size_for(batch: int, n_pixels: int, rays_per_step: int | None = None) 
   if rays_per_step is None:
     rays_per_step = MIN_BLOCK_SIZE * batch if jax.default_backend() == "cpu" else RAYS_PER_STEP
   if n_pixels <= 0 or rays_per_step <= 0:
-    raise ValueError(f"block_size_for: n_pixels and rays_per_step must be positive, got {n_pixels}, {rays_per_step}")
+    raise ValueError(
+      f"block_size_for: n_pixels and rays_per_step must be positive, got {n_pixels}, {rays_per_step}"
+    )
   per_image = max(MIN_BLOCK_SIZE, rays_per_step // batch)
   if per_image >= n_pixels:
     return n_pixels
@@ -733,11 +822,23 @@ def block_size_for(batch: int, n_pixels: int, rays_per_step: int | None = None) 
   return -(-n_pixels // nb)
 
 
-def render(mx: mjx.Model, data: mjx.Data, camera: str | int | jax.Array, height: int, width: int, *,
-           rgb: bool = True, depth: bool = False, segmentation: bool = False, shadows: bool = True,
-           block_size: int = 8192, geom_loop: str = "vectorized", options: RenderOptions | None = None,
-           dr_key: jax.Array | None = None, dr_config: DomainRandomization | None = None,
-           ) -> jax.Array | dict[str, jax.Array]:
+def render(
+  mx: mjx.Model,
+  data: mjx.Data,
+  camera: str | int | jax.Array,
+  height: int,
+  width: int,
+  *,
+  rgb: bool = True,
+  depth: bool = False,
+  segmentation: bool = False,
+  shadows: bool = True,
+  block_size: int = 8192,
+  geom_loop: str = "vectorized",
+  options: RenderOptions | None = None,
+  dr_key: jax.Array | None = None,
+  dr_config: DomainRandomization | None = None,
+) -> jax.Array | dict[str, jax.Array]:
   """Renders camera `camera` of one MJX state.
 
   Args:
@@ -766,7 +867,9 @@ def render(mx: mjx.Model, data: mjx.Data, camera: str | int | jax.Array, height:
     raise ValueError("render: nothing requested; set at least one of rgb, depth, segmentation")
   height, width, block_size = int(height), int(width), int(block_size)
   if height <= 0 or width <= 0 or block_size <= 0:
-    raise ValueError(f"render: height, width, block_size must be positive, got {height}, {width}, {block_size}")
+    raise ValueError(
+      f"render: height, width, block_size must be positive, got {height}, {width}, {block_size}"
+    )
   opts = options if options is not None else options_for(mx)
   st = _static_info(mx, opts)
   cam = camera_id(mx, camera)
@@ -796,13 +899,16 @@ def render(mx: mjx.Model, data: mjx.Data, camera: str | int | jax.Array, height:
   return out
 
 
-def kinematics_data(mx: mjx.Model, qpos: jax.Array, mocap_pos: jax.Array | None = None,
-                    mocap_quat: jax.Array | None = None) -> mjx.Data:
+def kinematics_data(
+  mx: mjx.Model, qpos: jax.Array, mocap_pos: jax.Array | None = None, mocap_quat: jax.Array | None = None
+) -> mjx.Data:
   """mjx.Data with the poses of bodies, geoms and cameras of physics position `qpos` (nq,)."""
   qpos = jnp.asarray(qpos)
   if qpos.shape != (mx.nq,):
-    raise ValueError(f"render_qpos: qpos has shape {qpos.shape}, the model needs ({mx.nq},); pass the "
-                     "stored physics qpos ('physics_qpos'), not the 14-dim joint observation")
+    raise ValueError(
+      f"render_qpos: qpos has shape {qpos.shape}, the model needs ({mx.nq},); pass the "
+      "stored physics qpos ('physics_qpos'), not the 14-dim joint observation"
+    )
   d = mjx.make_data(mx).replace(qpos=qpos.astype(jnp.float32))
   if mocap_pos is not None:
     d = d.replace(mocap_pos=jnp.asarray(mocap_pos, jnp.float32))
@@ -812,14 +918,24 @@ def kinematics_data(mx: mjx.Model, qpos: jax.Array, mocap_pos: jax.Array | None 
   return mjx.camlight(mx, d)
 
 
-def render_qpos(mx: mjx.Model, qpos: jax.Array, camera: str | int | jax.Array, height: int, width: int, *,
-                mocap_pos: jax.Array | None = None, mocap_quat: jax.Array | None = None, **kw):
+def render_qpos(
+  mx: mjx.Model,
+  qpos: jax.Array,
+  camera: str | int | jax.Array,
+  height: int,
+  width: int,
+  *,
+  mocap_pos: jax.Array | None = None,
+  mocap_quat: jax.Array | None = None,
+  **kw,
+):
   """Runs MJX kinematics (+ camlight) on physics position `qpos` (nq,) and renders; kw as `render`."""
   return render(mx, kinematics_data(mx, qpos, mocap_pos, mocap_quat), camera, height, width, **kw)
 
 
-def render_qpos_cameras(mx: mjx.Model, qpos: jax.Array, cameras: Sequence[str | int], height: int,
-                        width: int, **kw) -> jax.Array:
+def render_qpos_cameras(
+  mx: mjx.Model, qpos: jax.Array, cameras: Sequence[str | int], height: int, width: int, **kw
+) -> jax.Array:
   """Several cameras of one physics state, kinematics run once: uint8 (N_cam, H, W, 3).
 
   Only rgb output (for the policy's multi-camera input); `kw` as `render` (rgb-only options).
@@ -830,8 +946,9 @@ def render_qpos_cameras(mx: mjx.Model, qpos: jax.Array, cameras: Sequence[str | 
   return jnp.stack([render(mx, d, cam, height, width, **kw) for cam in cameras])
 
 
-def project_points(mx: mjx.Model, data: mjx.Data, camera: str | int | jax.Array, height: int, width: int,
-                   points: jax.Array) -> tuple[jax.Array, jax.Array]:
+def project_points(
+  mx: mjx.Model, data: mjx.Data, camera: str | int | jax.Array, height: int, width: int, points: jax.Array
+) -> tuple[jax.Array, jax.Array]:
   """World points (N, 3) -> (pixel (N, 2) as continuous (row, col), depth (N,)) for this camera.
 
   Pixel (i, j) covers [i, i + 1) x [j, j + 1); the centre of pixel (i, j) projects to (i + 0.5, j + 0.5).

@@ -44,19 +44,21 @@ EE_ROLL_STIFFNESS = {"transfer_cube": 2.0, "insertion": 0.0}
 
 # (name, kp, force limit or None, frictionloss, range) per arm joint, from the original XML/actuators.
 _ARM_JOINTS = (
-    ("waist", 800, 150, 50, (-3.14158, 3.14158), (0, 0, 1)),
-    ("shoulder", 1600, 300, 60, (-1.85005, 1.25664), (0, 1, 0)),
-    ("elbow", 800, 100, 60, (-1.76278, 1.6057), (0, 1, 0)),
-    ("forearm_roll", 10, 100, 30, (-3.14158, 3.14158), (1, 0, 0)),
-    ("wrist_angle", 50, None, 30, (-1.8675, 2.23402), (0, 1, 0)),
-    ("wrist_rotate", 20, None, 30, (-3.14158, 3.14158), (1, 0, 0)),
+  ("waist", 800, 150, 50, (-3.14158, 3.14158), (0, 0, 1)),
+  ("shoulder", 1600, 300, 60, (-1.85005, 1.25664), (0, 1, 0)),
+  ("elbow", 800, 100, 60, (-1.76278, 1.6057), (0, 1, 0)),
+  ("forearm_roll", 10, 100, 30, (-3.14158, 3.14158), (1, 0, 0)),
+  ("wrist_angle", 50, None, 30, (-1.8675, 2.23402), (0, 1, 0)),
+  ("wrist_rotate", 20, None, 30, (-3.14158, 3.14158), (1, 0, 0)),
 )
 
 _ARM_RGBA = "0.15 0.15 0.15 1"
 _LINK_RGBA = "0.25 0.25 0.27 1"
 _PAD_RGBA = "0.85 0.85 0.85 1"
 _VIS = 'contype="0" conaffinity="0" group="1"'
-_COL = 'contype="0" conaffinity="0" condim="4" friction="1 0.005 0.0001" solref="0.01 1" solimp="0.95 0.99 0.001"'
+_COL = (
+  'contype="0" conaffinity="0" condim="4" friction="1 0.005 0.0001" solref="0.01 1" solimp="0.95 0.99 0.001"'
+)
 
 
 def _v(x) -> str:
@@ -124,24 +126,28 @@ def _arm_xml(side: str, control: str = "joint", task: str = "transfer_cube") -> 
     </body>"""
 
 
-_OBJ = 'condim="4" friction="1 0.005 0.0001" solref="0.01 1" solimp="0.95 0.99 0.001" contype="0" conaffinity="0"'
+_OBJ = (
+  'condim="4" friction="1 0.005 0.0001" solref="0.01 1" solimp="0.95 0.99 0.001" contype="0" conaffinity="0"'
+)
 
 
 def _objects_xml(task: str) -> tuple[str, list[str]]:
   """Task objects and the names of their collision geoms."""
   if task == "transfer_cube":
     return (
-        f"""
+      f"""
     <body name="box" pos="0.2 0.5 0.05">
       <freejoint name="red_box_joint"/>
       <inertial pos="0 0 0" mass="0.05" diaginertia="0.002 0.002 0.002"/>
       <geom name="red_box" type="box" size="0.02 0.02 0.02" rgba="1 0 0 1" {_OBJ}/>
     </body>""",
-        ["red_box"],
+      ["red_box"],
     )
-  sock = 'condim="4" friction="1 0.05 0.001" solref="0.01 1" solimp="0.95 0.99 0.001" contype="0" conaffinity="0"'
+  sock = (
+    'condim="4" friction="1 0.05 0.001" solref="0.01 1" solimp="0.95 0.99 0.001" contype="0" conaffinity="0"'
+  )
   return (
-      f"""
+    f"""
     <body name="peg" pos="0.2 0.5 0.05">
       <freejoint name="red_peg_joint"/>
       <inertial pos="0 0 0" mass="0.05" diaginertia="0.002 0.002 0.002"/>
@@ -156,7 +162,7 @@ def _objects_xml(task: str) -> tuple[str, list[str]]:
       <geom name="socket-4" type="box" pos="0 -0.02 0" size="0.06 0.002 0.018" rgba="0 0 1 1" {sock}/>
       <geom name="pin" type="box" pos="0 0 0" size="0.04 0.01 0.01" rgba="1 0 0 1" {_OBJ}/>
     </body>""",
-      ["red_peg", "socket-1", "socket-2", "socket-3", "socket-4", "pin"],
+    ["red_peg", "socket-1", "socket-2", "socket-3", "socket-4", "pin"],
   )
 
 
@@ -186,16 +192,22 @@ def _actuators_xml(control: str) -> str:
         force = f' forcerange="{-flim} {flim}"' if flim else ""
         lines.append(f'<position name="{p}/{n}" joint="{p}/{n}" kp="{kp}" ctrlrange="{_v(rng)}"{force}/>')
     lo, hi = c.FINGER_RANGE
-    lines.append(f'<position name="{p}/left_finger" joint="{p}/left_finger" kp="{FINGER_KP}" ctrlrange="{lo} {hi}"/>')
-    lines.append(f'<position name="{p}/right_finger" joint="{p}/right_finger" kp="{FINGER_KP}" ctrlrange="{-hi} {-lo}"/>')
+    lines.append(
+      f'<position name="{p}/left_finger" joint="{p}/left_finger" kp="{FINGER_KP}" ctrlrange="{lo} {hi}"/>'
+    )
+    lines.append(
+      f'<position name="{p}/right_finger" joint="{p}/right_finger" kp="{FINGER_KP}" ctrlrange="{-hi} {-lo}"/>'
+    )
   return "\n    ".join(lines)
 
 
 def _mocap_xml() -> str:
   out = []
   for arm, pos in (("left", c.INIT_MOCAP_LEFT), ("right", c.INIT_MOCAP_RIGHT)):
-    out.append(f'<body name="mocap_{arm}" mocap="true" pos="{_v(pos)}">'
-               f'<site name="mocap_{arm}_site" size="0.005" rgba="1 0 0 0"/></body>')
+    out.append(
+      f'<body name="mocap_{arm}" mocap="true" pos="{_v(pos)}">'
+      f'<site name="mocap_{arm}_site" size="0.005" rgba="1 0 0 0"/></body>'
+    )
   return "\n    ".join(out)
 
 
@@ -206,8 +218,9 @@ def _welds_xml() -> str:
   left = f"{-TCP_OFFSET} 0 0 1 0 0 0"
   right = f"{TCP_OFFSET} 0 0 0 0 0 1"
   return "\n    ".join(
-      f'<weld body1="mocap_{arm}" body2="vx300s_{arm}/gripper_link" relpose="{rel}" solref="{WELD_SOLREF}" solimp="{WELD_SOLIMP}"/>'
-      for arm, rel in (("left", left), ("right", right)))
+    f'<weld body1="mocap_{arm}" body2="vx300s_{arm}/gripper_link" relpose="{rel}" solref="{WELD_SOLREF}" solimp="{WELD_SOLIMP}"/>'
+    for arm, rel in (("left", left), ("right", right))
+  )
 
 
 def scene_xml(task: str, control: str = "joint") -> str:

@@ -31,7 +31,9 @@ Q_ID = np.array([1.0, 0.0, 0.0, 0.0])
 Q_RX90 = np.array([_SQ, _SQ, 0.0, 0.0])
 MEET_TRANSFER = np.array([0.0, 0.5, 0.25])
 MEET_INSERTION = np.array([0.0, 0.5, 0.15])
-INSERTION_LIFT = 0.0125  # right arm lift at the meeting point (original 0.00715; our pads grasp the peg lower)
+INSERTION_LIFT = (
+  0.0125  # right arm lift at the meeting point (original 0.00715; our pads grasp the peg lower)
+)
 # Final right-arm x offset from the meeting point (original 0.05): 1.5 cm further, so the peg keeps pressing on the pin after it slips in the grasp on impact.
 INSERTION_PUSH = 0.035
 
@@ -47,8 +49,14 @@ def init_tool_positions() -> tuple[np.ndarray, np.ndarray]:
 
 
 def _row(t, xyz, quat, grip):
-  return jp.concatenate([jp.array([t], jp.float32), jp.asarray(xyz, jp.float32),
-                         jp.asarray(quat, jp.float32), jp.array([grip], jp.float32)])
+  return jp.concatenate(
+    [
+      jp.array([t], jp.float32),
+      jp.asarray(xyz, jp.float32),
+      jp.asarray(quat, jp.float32),
+      jp.array([grip], jp.float32),
+    ]
+  )
 
 
 def waypoints(task: str, object_poses: jax.Array) -> tuple[jax.Array, jax.Array]:
@@ -59,16 +67,23 @@ def waypoints(task: str, object_poses: jax.Array) -> tuple[jax.Array, jax.Array]
     meet = MEET_TRANSFER
     q_pick = _quat_y(-60)
     right = [
-        _row(0, right0, Q_ID, 0), _row(90, cube + jp.array([0, 0, 0.08]), q_pick, 1),
-        _row(130, cube + jp.array([0, 0, -0.015]), q_pick, 1), _row(170, cube + jp.array([0, 0, -0.015]), q_pick, 0),
-        _row(200, meet + np.array([0.05, 0, 0]), q_pick, 0), _row(220, meet, q_pick, 0),
-        _row(310, meet, q_pick, 1), _row(360, meet + np.array([0.1, 0, 0]), q_pick, 1),
-        _row(400, meet + np.array([0.1, 0, 0]), q_pick, 1),
+      _row(0, right0, Q_ID, 0),
+      _row(90, cube + jp.array([0, 0, 0.08]), q_pick, 1),
+      _row(130, cube + jp.array([0, 0, -0.015]), q_pick, 1),
+      _row(170, cube + jp.array([0, 0, -0.015]), q_pick, 0),
+      _row(200, meet + np.array([0.05, 0, 0]), q_pick, 0),
+      _row(220, meet, q_pick, 0),
+      _row(310, meet, q_pick, 1),
+      _row(360, meet + np.array([0.1, 0, 0]), q_pick, 1),
+      _row(400, meet + np.array([0.1, 0, 0]), q_pick, 1),
     ]
     left = [
-        _row(0, left0, Q_ID, 0), _row(100, meet + np.array([-0.1, 0, -0.02]), Q_RX90, 1),
-        _row(260, meet + np.array([0.02, 0, -0.02]), Q_RX90, 1), _row(310, meet + np.array([0.02, 0, -0.02]), Q_RX90, 0),
-        _row(360, meet + np.array([-0.1, 0, -0.02]), Q_ID, 0), _row(400, meet + np.array([-0.1, 0, -0.02]), Q_ID, 0),
+      _row(0, left0, Q_ID, 0),
+      _row(100, meet + np.array([-0.1, 0, -0.02]), Q_RX90, 1),
+      _row(260, meet + np.array([0.02, 0, -0.02]), Q_RX90, 1),
+      _row(310, meet + np.array([0.02, 0, -0.02]), Q_RX90, 0),
+      _row(360, meet + np.array([-0.1, 0, -0.02]), Q_ID, 0),
+      _row(400, meet + np.array([-0.1, 0, -0.02]), Q_ID, 0),
     ]
   else:
     peg, sock = object_poses[0, :3], object_poses[1, :3]
@@ -76,16 +91,22 @@ def waypoints(task: str, object_poses: jax.Array) -> tuple[jax.Array, jax.Array]
     lift = np.array([0, 0, INSERTION_LIFT])
     qr, ql = _quat_y(-60), _quat_y(60)
     right = [
-        _row(0, right0, Q_ID, 0), _row(120, peg + jp.array([0, 0, 0.08]), qr, 1),
-        _row(170, peg + jp.array([0, 0, -0.03]), qr, 1), _row(220, peg + jp.array([0, 0, -0.03]), qr, 0),
-        _row(285, meet + np.array([0.1, 0, 0]) + lift, qr, 0), _row(340, meet + np.array([INSERTION_PUSH, 0, 0]) + lift, qr, 0),
-        _row(400, meet + np.array([INSERTION_PUSH, 0, 0]) + lift, qr, 0),
+      _row(0, right0, Q_ID, 0),
+      _row(120, peg + jp.array([0, 0, 0.08]), qr, 1),
+      _row(170, peg + jp.array([0, 0, -0.03]), qr, 1),
+      _row(220, peg + jp.array([0, 0, -0.03]), qr, 0),
+      _row(285, meet + np.array([0.1, 0, 0]) + lift, qr, 0),
+      _row(340, meet + np.array([INSERTION_PUSH, 0, 0]) + lift, qr, 0),
+      _row(400, meet + np.array([INSERTION_PUSH, 0, 0]) + lift, qr, 0),
     ]
     left = [
-        _row(0, left0, Q_ID, 0), _row(120, sock + jp.array([0, 0, 0.08]), ql, 1),
-        _row(170, sock + jp.array([0, 0, -0.03]), ql, 1), _row(220, sock + jp.array([0, 0, -0.03]), ql, 0),
-        _row(285, meet + np.array([-0.1, 0, 0]), ql, 0), _row(340, meet + np.array([-0.05, 0, 0]), ql, 0),
-        _row(400, meet + np.array([-0.05, 0, 0]), ql, 0),
+      _row(0, left0, Q_ID, 0),
+      _row(120, sock + jp.array([0, 0, 0.08]), ql, 1),
+      _row(170, sock + jp.array([0, 0, -0.03]), ql, 1),
+      _row(220, sock + jp.array([0, 0, -0.03]), ql, 0),
+      _row(285, meet + np.array([-0.1, 0, 0]), ql, 0),
+      _row(340, meet + np.array([-0.05, 0, 0]), ql, 0),
+      _row(400, meet + np.array([-0.05, 0, 0]), ql, 0),
     ]
   return jp.stack(left), jp.stack(right)
 

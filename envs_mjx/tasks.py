@@ -21,19 +21,19 @@ from envs_mjx import constants as c
 _PADS = {a: (f"vx300s_{a}/left_pad", f"vx300s_{a}/right_pad") for a in c.ARMS}
 _SOCKET = ("socket-1", "socket-2", "socket-3", "socket-4")
 _GROUPS = {
-    "transfer_cube": {
-        "left_cube": (_PADS["left"], ("red_box",)),
-        "right_cube": (_PADS["right"], ("red_box",)),
-        "cube_table": (("table",), ("red_box",)),
-    },
-    "insertion": {
-        "left_socket": (_PADS["left"], _SOCKET),
-        "right_peg": (_PADS["right"], ("red_peg",)),
-        "peg_table": (("table",), ("red_peg",)),
-        "socket_table": (("table",), _SOCKET),
-        "peg_socket": (("red_peg",), _SOCKET),
-        "peg_pin": (("red_peg",), ("pin",)),
-    },
+  "transfer_cube": {
+    "left_cube": (_PADS["left"], ("red_box",)),
+    "right_cube": (_PADS["right"], ("red_box",)),
+    "cube_table": (("table",), ("red_box",)),
+  },
+  "insertion": {
+    "left_socket": (_PADS["left"], _SOCKET),
+    "right_peg": (_PADS["right"], ("red_peg",)),
+    "peg_table": (("table",), ("red_peg",)),
+    "socket_table": (("table",), _SOCKET),
+    "peg_socket": (("red_peg",), _SOCKET),
+    "peg_pin": (("red_peg",), ("pin",)),
+  },
 }
 OBJECT_BODIES = {"transfer_cube": ("box",), "insertion": ("peg", "socket")}
 STRICT_WINDOW = {"transfer_cube": 20, "insertion": 1}  # last steps over which the strict check must hold

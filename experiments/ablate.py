@@ -20,7 +20,6 @@ and strict, Wilson 95 % intervals) per variant and mode, beside the paper's find
 from __future__ import annotations
 
 import copy
-import json
 import os
 import time
 from typing import Any, Sequence
@@ -35,10 +34,18 @@ _CONFIG_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), 'configs'
 # study -> (config field, the paper's values, parser of one --values entry, what the paper found;
 # the findings are from ../shared/reference/ACT_FACTS.md).
 STUDIES: dict[str, dict[str, Any]] = {
-    'chunk_size': {'field': 'model.chunk_size', 'values': (1, 10, 50, 100), 'label': 'chunk',
-                   'paper': 'success rises with chunk size up to about 100'},
-    'cvae': {'field': 'model.use_cvae', 'values': (True, False), 'label': 'cvae',
-             'paper': 'removing the CVAE: no change on scripted data (35.3 % -> 2 % on human data)'},
+  'chunk_size': {
+    'field': 'model.chunk_size',
+    'values': (1, 10, 50, 100),
+    'label': 'chunk',
+    'paper': 'success rises with chunk size up to about 100',
+  },
+  'cvae': {
+    'field': 'model.use_cvae',
+    'values': (True, False),
+    'label': 'cvae',
+    'paper': 'removing the CVAE: no change on scripted data (35.3 % -> 2 % on human data)',
+  },
 }
 MIN_CALL_S = 30.0  # below this much time left, a variant is not started (the rerun picks it up)
 
@@ -92,8 +99,10 @@ def _summary_row(name: str, value, report: dict | None, status: str) -> dict:
   if report is None:
     return row
   row['train'] = report['train']
-  row['eval'] = {m: {'success': r['success'], 'strict_success': r.get('strict_success'),
-                     'num_envs': r['num_envs']} for m, r in report['eval'].items()}
+  row['eval'] = {
+    m: {'success': r['success'], 'strict_success': r.get('strict_success'), 'num_envs': r['num_envs']}
+    for m, r in report['eval'].items()
+  }
   pm = (report.get('paired') or {}).get('paper_metric')
   if pm:
     row['paired_mcnemar_p'] = pm['mcnemar_exact_p']
@@ -103,15 +112,25 @@ def _summary_row(name: str, value, report: dict | None, status: str) -> dict:
 def write_summary(workdir: str, task: str, study: str, rows: list[dict]) -> dict:
   """WORKDIR/<study>.json, .md and .png from the variants' rows (those without a report are pending)."""
   info = STUDIES[study]
-  summary = {'task': task, 'study': study, 'field': info['field'], 'paper_finding': info['paper'],
-             'variants': rows}
+  summary = {
+    'task': task,
+    'study': study,
+    'field': info['field'],
+    'paper_finding': info['paper'],
+    'variants': rows,
+  }
   write_json_atomic(os.path.join(workdir, f'{study}.json'), summary)
   modes = [m for m in reproduce.EVAL_MODES if any(m in r.get('eval', {}) for r in rows)]
-  lines = [f'# act-jax ablation on {task}: {study} (`config.{info["field"]}`)', '',
-           f"The paper: {info['paper']}.", '',
-           '| variant | ' + ' | '.join(f'{m}, paper metric [95 % CI] | {m}, strict' for m in modes)
-           + ' | best val loss | val L1 at z = 0 | step |',
-           '|---|' + '---|---|' * len(modes) + '---|---|---|']
+  lines = [
+    f'# act-jax ablation on {task}: {study} (`config.{info["field"]}`)',
+    '',
+    f"The paper: {info['paper']}.",
+    '',
+    '| variant | '
+    + ' | '.join(f'{m}, paper metric [95 % CI] | {m}, strict' for m in modes)
+    + ' | best val loss | val L1 at z = 0 | step |',
+    '|---|' + '---|---|' * len(modes) + '---|---|---|',
+  ]
   for r in rows:
     if 'eval' not in r:
       lines.append(f"| {r['variant']} | " + ' | '.join(['not done'] * (2 * len(modes))) + ' | | | |')
@@ -119,21 +138,29 @@ def write_summary(workdir: str, task: str, study: str, rows: list[dict]) -> dict
     cells = []
     for m in modes:
       e = r['eval'].get(m)
-      cells += (['n/a', 'n/a'] if e is None else
-                [reproduce._rate_cell(e['success']),  # pylint: disable=protected-access
-                 'n/a' if e['strict_success'] is None else
-                 reproduce._rate_cell(e['strict_success'])])  # pylint: disable=protected-access
+      cells += (
+        ['n/a', 'n/a']
+        if e is None
+        else [
+          reproduce._rate_cell(e['success']),  # pylint: disable=protected-access
+          'n/a' if e['strict_success'] is None else reproduce._rate_cell(e['strict_success']),
+        ]
+      )  # pylint: disable=protected-access
     t = r['train']
     loss = t.get('best_val_loss')
     loss = f'{loss:.4g}' if isinstance(loss, (int, float)) else 'n/a'
     prior = (t.get('last_val') or {}).get('prior_l1')
     prior = f'{prior:.4g}' if isinstance(prior, (int, float)) else 'n/a'
-    lines.append(f"| {r['variant']} | " + ' | '.join(cells)
-                 + f" | {loss} | {prior} | {t.get('final_step')} |")
-  lines += ['', 'best val loss is the training objective on the validation episodes (L1 + kl_weight x KL, '
-            'the CVAE encoder run on the true chunk), so it is not comparable between CVAE on and off. '
-            '"val L1 at z = 0" is the last validation\'s L1 of the chunk predicted as at inference '
-            '(prior latent, padded steps left out): comparable between variants of one chunk size.']
+    lines.append(
+      f"| {r['variant']} | " + ' | '.join(cells) + f" | {loss} | {prior} | {t.get('final_step')} |"
+    )
+  lines += [
+    '',
+    'best val loss is the training objective on the validation episodes (L1 + kl_weight x KL, '
+    'the CVAE encoder run on the true chunk), so it is not comparable between CVAE on and off. '
+    '"val L1 at z = 0" is the last validation\'s L1 of the chunk predicted as at inference '
+    '(prior latent, padded steps left out): comparable between variants of one chunk size.',
+  ]
   write_text_atomic(os.path.join(workdir, f'{study}.md'), '\n'.join(lines) + '\n')
   if any('eval' in r for r in rows):
     _plot(os.path.join(workdir, f'{study}.png'), task, study, rows, modes)
@@ -142,9 +169,11 @@ def write_summary(workdir: str, task: str, study: str, rows: list[dict]) -> dict
 
 def _plot(path: str, task: str, study: str, rows: list[dict], modes: list[str]) -> None:
   import matplotlib  # pylint: disable=import-outside-toplevel
+
   matplotlib.use('Agg')
   import matplotlib.pyplot as plt  # pylint: disable=import-outside-toplevel
   import numpy as np  # pylint: disable=import-outside-toplevel
+
   fig, ax = plt.subplots(figsize=(1.6 + 1.3 * len(rows), 3.8))
   x = np.arange(len(rows))
   width = 0.8 / max(2 * len(modes), 1)
@@ -159,9 +188,17 @@ def _plot(path: str, task: str, study: str, rows: list[dict], modes: list[str]) 
         rates.append(rate)
         err[0].append(rate - lo)
         err[1].append(hi - rate)
-      ax.bar(x + (k - (2 * len(modes) - 1) / 2) * width, rates, width, yerr=err, capsize=2,
-             hatch=hatch, color=f'C{modes.index(m)}', alpha=0.9 if hatch is None else 0.5,
-             label=f"{m}, {'paper metric' if metric == 'success' else 'strict'}")
+      ax.bar(
+        x + (k - (2 * len(modes) - 1) / 2) * width,
+        rates,
+        width,
+        yerr=err,
+        capsize=2,
+        hatch=hatch,
+        color=f'C{modes.index(m)}',
+        alpha=0.9 if hatch is None else 0.5,
+        label=f"{m}, {'paper metric' if metric == 'success' else 'strict'}",
+      )
       k += 1
   ax.set_xticks(x, [r['variant'] for r in rows])
   ax.set_ylim(0, 100)
@@ -173,9 +210,19 @@ def _plot(path: str, task: str, study: str, rows: list[dict], modes: list[str]) 
   plt.close(fig)
 
 
-def ablate(config, task: str, study: str, workdir: str, *, values: Sequence | None = None,
-           dataset: str | None = None, time_limit_s: float | None = None,
-           pretrain_steps: int = 0, pretrain_config=None, **pipeline_kw) -> dict:
+def ablate(
+  config,
+  task: str,
+  study: str,
+  workdir: str,
+  *,
+  values: Sequence | None = None,
+  dataset: str | None = None,
+  time_limit_s: float | None = None,
+  pretrain_steps: int = 0,
+  pretrain_config=None,
+  **pipeline_kw,
+) -> dict:
   """Runs (or resumes) every variant of `study`, then writes the summary.
 
   Returns {'status': 'done'|'paused', 'summary': ...}; 'paused' when a variant's training stopped at
@@ -194,11 +241,18 @@ def ablate(config, task: str, study: str, workdir: str, *, values: Sequence | No
   os.makedirs(workdir, exist_ok=True)
   if dataset is None:  # one set of demos for every variant
     dataset = os.path.join(workdir, 'data')
-    reproduce.run_collect(task, dataset, pipeline_kw.get('num_episodes', 50),
-                          pipeline_kw.get('collect_envs', 64), pipeline_kw.get('seed', 0))
+    reproduce.run_collect(
+      task,
+      dataset,
+      pipeline_kw.get('num_episodes', 50),
+      pipeline_kw.get('collect_envs', 64),
+      pipeline_kw.get('seed', 0),
+    )
   elif not os.path.isdir(dataset):
-    raise FileNotFoundError(f'--dataset={dataset!r} is not a folder; collect demos first '
-                            '(python -m experiments.collect) or leave --dataset out.')
+    raise FileNotFoundError(
+      f'--dataset={dataset!r} is not a folder; collect demos first '
+      '(python -m experiments.collect) or leave --dataset out.'
+    )
   if pretrain_config is not None:  # one pretrained backbone for every variant
     backbone_file = os.path.join(workdir, 'backbone.npz')
     reproduce.run_pretrain(config, dataset, backbone_file, pretrain_config)
@@ -215,8 +269,9 @@ def ablate(config, task: str, study: str, workdir: str, *, values: Sequence | No
       status = 'paused'
       continue
     print(f'[ablate] {study} = {v!r}: {vdir}', flush=True)
-    out = reproduce.reproduce(variant_config(config, study, v), task, vdir, dataset=dataset,
-                              time_limit_s=left, **pipeline_kw)
+    out = reproduce.reproduce(
+      variant_config(config, study, v), task, vdir, dataset=dataset, time_limit_s=left, **pipeline_kw
+    )
     if out['status'] == 'paused':
       status = 'paused'
     rows.append(_summary_row(name, v, out['report'], out['status']))
@@ -232,24 +287,32 @@ def define_flags() -> None:
   flags.DEFINE_enum('study', 'chunk_size', list(STUDIES), 'which ablation')
   flags.DEFINE_string('values', None, "comma-separated variants (default: the paper's)")
   flags.DEFINE_string('workdir', None, 'study folder (default: runs/ablate/<task>)')
-  flags.DEFINE_string('dataset', None, 'collected demos shared by the variants (default: collect '
-                      'into WORKDIR/data)')
+  flags.DEFINE_string(
+    'dataset', None, 'collected demos shared by the variants (default: collect into WORKDIR/data)'
+  )
   flags.DEFINE_integer('num_episodes', 50, 'scripted demos to collect (the paper: 50)')
   flags.DEFINE_integer('collect_envs', 64, 'demos simulated at once')
   flags.DEFINE_integer('seed', 0, 'demo seed')
-  flags.DEFINE_float('time_limit_s', None, 'stop after about this many seconds of this call '
-                     '(training is checkpointed; exit 3 = rerun)')
+  flags.DEFINE_float(
+    'time_limit_s',
+    None,
+    'stop after about this many seconds of this call (training is checkpointed; exit 3 = rerun)',
+  )
   flags.DEFINE_integer('eval_envs', 500, 'rollouts per evaluation mode and variant')
   flags.DEFINE_integer('eval_group_size', 250, 'envs per jitted evaluation scan (memory bound)')
-  flags.DEFINE_float('ensemble_m', 0.01, 'temporal-ensemble decay m of the temporal_agg evaluations '
-                     '(the original: 0.01)')
+  flags.DEFINE_float(
+    'ensemble_m', 0.01, 'temporal-ensemble decay m of the temporal_agg evaluations (the original: 0.01)'
+  )
   flags.DEFINE_integer('eval_episode_len', None, 'control steps per rollout (default: 400)')
   flags.DEFINE_integer('num_videos', 2, 'mp4s of this many successes and failures per evaluation')
   flags.DEFINE_bool('progress', True, 'tqdm progress bar while training')
   reproduce.define_pretrain_flags()
-  config_flags.DEFINE_config_file('config', os.path.join(_CONFIG_DIR, 'paper.py'),
-                                  'training config file (the study field is set per variant)',
-                                  lock_config=True)
+  config_flags.DEFINE_config_file(
+    'config',
+    os.path.join(_CONFIG_DIR, 'paper.py'),
+    'training config file (the study field is set per variant)',
+    lock_config=True,
+  )
   compile_cache.define_absl_flag()
 
 
@@ -258,14 +321,29 @@ def main(argv) -> None:
     raise app.UsageError(f'unexpected arguments {argv[1:]}; use --flag=value.')
   logging.set_verbosity(logging.WARNING)
   f = flags.FLAGS
-  reproduce.run_or_exit(lambda: ablate(
-      f.config, f.task, f.study, f.workdir or os.path.join('runs', 'ablate', f.task),
-      values=parse_values(f.study, f.values), dataset=f.dataset, time_limit_s=f.time_limit_s,
-      num_episodes=f.num_episodes, collect_envs=f.collect_envs, seed=f.seed,
-      eval_envs=f.eval_envs, eval_group_size=f.eval_group_size,
-      eval_episode_len=f.eval_episode_len, num_videos=f.num_videos, progress=f.progress,
-      ensemble_m=f.ensemble_m, pretrain_steps=f.pretrain_steps, pretrain_config=f.pretrain),
-      compilation_cache=f.compilation_cache)
+  reproduce.run_or_exit(
+    lambda: ablate(
+      f.config,
+      f.task,
+      f.study,
+      f.workdir or os.path.join('runs', 'ablate', f.task),
+      values=parse_values(f.study, f.values),
+      dataset=f.dataset,
+      time_limit_s=f.time_limit_s,
+      num_episodes=f.num_episodes,
+      collect_envs=f.collect_envs,
+      seed=f.seed,
+      eval_envs=f.eval_envs,
+      eval_group_size=f.eval_group_size,
+      eval_episode_len=f.eval_episode_len,
+      num_videos=f.num_videos,
+      progress=f.progress,
+      ensemble_m=f.ensemble_m,
+      pretrain_steps=f.pretrain_steps,
+      pretrain_config=f.pretrain,
+    ),
+    compilation_cache=f.compilation_cache,
+  )
 
 
 if __name__ == '__main__':

@@ -18,6 +18,7 @@ def time_back_to_back(fn, args, calls: int) -> float:
   runs them (JAX dispatches asynchronously, so each call's dispatch overlaps the previous one's work)."""
   import time  # pylint: disable=import-outside-toplevel
   import jax  # pylint: disable=import-outside-toplevel
+
   jax.block_until_ready(fn(*args))
   t = time.perf_counter()
   outs = [fn(*args) for _ in range(calls)]

@@ -20,22 +20,30 @@ from __future__ import annotations
 import argparse
 import os
 import time
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+  import flax
+  import jax
 
 TORCH_MODES = ('auto', 'off', 'only')
 
 
-def init_backbone(net: "flax.linen.Module", batch: int, height: int,
-                  width: int) -> tuple[dict, dict, "jax.Array"]:
+def init_backbone(
+  net: "flax.linen.Module", batch: int, height: int, width: int
+) -> tuple[dict, dict, "jax.Array"]:
   """(params, frozen collections, input) of a ResNet18 module on a fixed random float32 batch."""
   import jax  # pylint: disable=import-outside-toplevel
   import jax.numpy as jnp  # pylint: disable=import-outside-toplevel
+
   x = jax.random.normal(jax.random.PRNGKey(0), (batch, height, width, 3), jnp.float32)  # (B, H, W, 3)
   variables = net.init(jax.random.PRNGKey(1), x[:1])
   return variables['params'], {k: v for k, v in variables.items() if k != 'params'}, x
 
 
-def jax_backbone_pass(batch: int, height: int, width: int, dtype: str, fold_bn: bool = False,
-                      fast_stem: bool = False):
+def jax_backbone_pass(
+  batch: int, height: int, width: int, dtype: str, fold_bn: bool = False, fast_stem: bool = False
+):
   """(jitted fn, args, FLOPs) of ResNet18's forward + backward w.r.t. its kernels; ``fast_stem`` computes
   the stem with the space-to-depth conv and the separable pool, the fastest pool on an H100 (the same
   function; FLOPs are still the 7x7 stem's)."""
@@ -43,10 +51,14 @@ def jax_backbone_pass(batch: int, height: int, width: int, dtype: str, fold_bn: 
   import jax.numpy as jnp  # pylint: disable=import-outside-toplevel
   from act_jax.backbone import ResNet18  # pylint: disable=import-outside-toplevel
   from experiments.bench_train import FP32_PRECISION, jaxpr_flops  # pylint: disable=import-outside-toplevel
+
   compute = jnp.bfloat16 if dtype == 'bfloat16' else jnp.float32
   plain = ResNet18(dtype=compute, fold_bn=fold_bn)
-  net = (ResNet18(dtype=compute, fold_bn=fold_bn, stem_space_to_depth=True, maxpool_impl='separable')
-         if fast_stem else plain)
+  net = (
+    ResNet18(dtype=compute, fold_bn=fold_bn, stem_space_to_depth=True, maxpool_impl='separable')
+    if fast_stem
+    else plain
+  )
   params, frozen, x = init_backbone(net, batch, height, width)
 
   def loss_of(model):
@@ -54,7 +66,9 @@ def jax_backbone_pass(batch: int, height: int, width: int, dtype: str, fold_bn: 
 
   with jax.default_matmul_precision(FP32_PRECISION.get(dtype)):  # TF32 for float32, as bench train
     grad = jax.jit(jax.grad(loss_of(net)))
-    flops = jaxpr_flops(jax.make_jaxpr(jax.grad(loss_of(plain)))(params, x))  # the model's, not s2d's zero taps
+    flops = jaxpr_flops(
+      jax.make_jaxpr(jax.grad(loss_of(plain)))(params, x)
+    )  # the model's, not s2d's zero taps
     compiled = grad.lower(params, x).compile()
   return compiled, (params, x), flops
 
@@ -64,6 +78,7 @@ def time_torch(batch: int, height: int, width: int, dtype: str, steps: int) -> f
   import torch  # pylint: disable=import-outside-toplevel
   import torchvision  # pylint: disable=import-outside-toplevel
   from torchvision.ops.misc import FrozenBatchNorm2d  # pylint: disable=import-outside-toplevel
+
   if not torch.cuda.is_available():
     raise RuntimeError('PyTorch sees no CUDA device')
   torch.backends.cudnn.benchmark = True
@@ -89,7 +104,7 @@ def time_torch(batch: int, height: int, width: int, dtype: str, steps: int) -> f
     step()
   torch.cuda.synchronize()
   out = (time.perf_counter() - t) / steps
-  del trunk, x
+  trunk = x = None  # frees the CUDA memory before empty_cache
   torch.cuda.empty_cache()
   return out
 
@@ -107,49 +122,71 @@ def torch_available() -> str | None:
 
 
 def main(argv: list[str]) -> list[dict]:
-  p = argparse.ArgumentParser(prog='python -m experiments.bench backbone', description=__doc__,
-                              formatter_class=argparse.RawDescriptionHelpFormatter)
+  p = argparse.ArgumentParser(
+    prog='python -m experiments.bench backbone',
+    description=__doc__,
+    formatter_class=argparse.RawDescriptionHelpFormatter,
+  )
   p.add_argument('--batches', default='8,64,128', help='comma-separated')
   p.add_argument('--dtypes', default='float32,bfloat16', help='float32 (TF32) and/or bfloat16')
   p.add_argument('--height', type=int, default=480)
   p.add_argument('--width', type=int, default=640)
   p.add_argument('--steps', type=int, default=10, help='timed passes per row')
   p.add_argument('--fold_bn', action='store_true', help='fold the frozen BNs into their convolutions')
-  p.add_argument('--fast_stem', action='store_true',
-                 help='space-to-depth stem conv and separable stem pool (model.stem_space_to_depth, '
-                      'model.maxpool_impl=separable)')
-  p.add_argument('--torch', default='auto', choices=TORCH_MODES,
-                 help='auto: torchvision rows where PyTorch with CUDA is importable; off; only')
+  p.add_argument(
+    '--fast_stem',
+    action='store_true',
+    help='space-to-depth stem conv and separable stem pool (model.stem_space_to_depth, '
+    'model.maxpool_impl=separable)',
+  )
+  p.add_argument(
+    '--torch',
+    default='auto',
+    choices=TORCH_MODES,
+    help='auto: torchvision rows where PyTorch with CUDA is importable; off; only',
+  )
   p.add_argument('--peak_tflops', type=float, default=0.0, help='peak FLOP/s for MFU on unknown devices')
   a = p.parse_args(argv)
   batches = [int(b) for b in a.batches.split(',') if b]
   dtypes = [d for d in a.dtypes.split(',') if d]
   bad = [d for d in dtypes if d not in ('float32', 'bfloat16')]
   if bad or not dtypes or not batches or min(batches) < 1 or a.steps < 1:
-    raise SystemExit(f'error: --dtypes takes float32 and/or bfloat16 (got {a.dtypes!r}); --batches '
-                     f'positive integers (got {a.batches!r}); --steps >= 1 (got {a.steps}).')
+    raise SystemExit(
+      f'error: --dtypes takes float32 and/or bfloat16 (got {a.dtypes!r}); --batches '
+      f'positive integers (got {a.batches!r}); --steps >= 1 (got {a.steps}).'
+    )
   # both frameworks share the GPU: XLA must not take 75 % of its memory up front
   os.environ.setdefault('XLA_PYTHON_CLIENT_PREALLOCATE', 'false')
   import jax  # pylint: disable=import-outside-toplevel
   from experiments.bench import time_back_to_back  # pylint: disable=import-outside-toplevel
   from experiments.bench_train import is_out_of_memory, peak_flops  # pylint: disable=import-outside-toplevel
+
   why_not = torch_available() if a.torch != 'off' else 'switched off (--torch=off)'
   if a.torch == 'only' and why_not:
     raise SystemExit(f'error: --torch=only but {why_not}.')
   kind = jax.devices()[0].device_kind
-  print(f'bench_backbone: ResNet-18 trunk forward+backward, {a.height}x{a.width}, {kind} '
-        f'({jax.default_backend()}), jax {jax.__version__}, frozen BN {"folded" if a.fold_bn else "separate"}, '
-        f'stem {"space-to-depth + separable max" if a.fast_stem else "7x7 conv + reduce_window"}',
-        flush=True)
+  print(
+    f'bench_backbone: ResNet-18 trunk forward+backward, {a.height}x{a.width}, {kind} '
+    f'({jax.default_backend()}), jax {jax.__version__}, frozen BN {"folded" if a.fold_bn else "separate"}, '
+    f'stem {"space-to-depth + separable max" if a.fast_stem else "7x7 conv + reduce_window"}',
+    flush=True,
+  )
   if why_not:
     print(f'torchvision reference skipped: {why_not}', flush=True)
   else:
     import torch  # pylint: disable=import-outside-toplevel
     import torchvision  # pylint: disable=import-outside-toplevel
-    print(f'torchvision reference: torch {torch.__version__} (CUDA {torch.version.cuda}, cuDNN '
-          f'{torch.backends.cudnn.version()}), torchvision {torchvision.__version__}', flush=True)
-  print(f'{"dtype":9} {"batch":>5} {"impl":12} {"step_ms":>9} {"img/s":>9} {"GFLOP":>9} {"TFLOP/s":>8} '
-        f'{"MFU%":>6} {"x torch":>8}', flush=True)
+
+    print(
+      f'torchvision reference: torch {torch.__version__} (CUDA {torch.version.cuda}, cuDNN '
+      f'{torch.backends.cudnn.version()}), torchvision {torchvision.__version__}',
+      flush=True,
+    )
+  print(
+    f'{"dtype":9} {"batch":>5} {"impl":12} {"step_ms":>9} {"img/s":>9} {"GFLOP":>9} {"TFLOP/s":>8} '
+    f'{"MFU%":>6} {"x torch":>8}',
+    flush=True,
+  )
   rows = []
   for dtype in dtypes:
     for b in batches:
@@ -169,14 +206,20 @@ def main(argv: list[str]) -> list[dict]:
           continue
         ratio = f'{t / t_torch:8.2f}' if t_torch else f'{"n/a":>8}'
         mfu = f'{100 * flops / t / peak:6.2f}' if peak else f'{"n/a":>6}'
-        print(f'{dtype:9} {b:5d} {impl:12} {1e3 * t:9.2f} {b / t:9.1f} {flops / 1e9:9.1f} '
-              f'{flops / t / 1e12:8.1f} {mfu} {ratio}', flush=True)
+        print(
+          f'{dtype:9} {b:5d} {impl:12} {1e3 * t:9.2f} {b / t:9.1f} {flops / 1e9:9.1f} '
+          f'{flops / t / 1e12:8.1f} {mfu} {ratio}',
+          flush=True,
+        )
         rows.append(dict(dtype=dtype, batch=b, impl=impl, step_s=t, flops=flops))
-  print('x torch: step time over torchvision\'s in the same run (below 1: ours is faster). FLOPs: '
-        'convolution FLOPs of the pass counted from our jaxpr, used for both rows.')
+  print(
+    'x torch: step time over torchvision\'s in the same run (below 1: ours is faster). FLOPs: '
+    'convolution FLOPs of the pass counted from our jaxpr, used for both rows.'
+  )
   return rows
 
 
 if __name__ == '__main__':
   import sys
+
   main(sys.argv[1:])

@@ -64,12 +64,14 @@ def run_modes(cmd: str, work: str, *, timeout_s: float = 3600) -> list[dict]:
     r = subprocess.run(argv, env=env, capture_output=True, text=True, timeout=timeout_s)
     wall = time.perf_counter() - t
     if r.returncode != 0:
-      raise RuntimeError(f'bench cache: {shlex.join(argv)} ({mode}) exited {r.returncode}:\n'
-                         f'{r.stderr[-3000:]}')
+      raise RuntimeError(
+        f'bench cache: {shlex.join(argv)} ({mode}) exited {r.returncode}:\n{r.stderr[-3000:]}'
+      )
     out_dirs = [run_dir] + [a.split('=', 1)[1] for a in argv if a.startswith('--out=')]
     entries = len(os.listdir(cache)) if os.path.isdir(cache) else 0
-    rows.append({'mode': mode, 'wall_s': wall, 'compile_s': _compile_s(out_dirs, since),
-                 'cache_entries': entries})
+    rows.append(
+      {'mode': mode, 'wall_s': wall, 'compile_s': _compile_s(out_dirs, since), 'cache_entries': entries}
+    )
     print(f'  cache {mode}: {wall:.1f} s, {entries} cache entries', flush=True)
   base = rows[0]
   for row in rows:
@@ -84,15 +86,17 @@ def format_table(rows: list[dict]) -> str:
   for r in rows:
     comp = '' if r['compile_s'] is None else f"{r['compile_s']:.1f}"
     xc = f"{r['x_compile_vs_off']:.2f}" if 'x_compile_vs_off' in r else ''
-    lines.append(f"| {r['mode']} | {r['wall_s']:.1f} | {r['x_wall_vs_off']:.2f} | {comp} | {xc} | "
-                 f"{r['cache_entries']} |")
+    lines.append(
+      f"| {r['mode']} | {r['wall_s']:.1f} | {r['x_wall_vs_off']:.2f} | {comp} | {xc} | {r['cache_entries']} |"
+    )
   return '\n'.join(lines)
 
 
 def main(argv: list[str] | None = None) -> list[dict]:
   p = argparse.ArgumentParser(prog='python -m experiments.bench cache', description=__doc__.split('\n\n')[0])
-  p.add_argument('--cmd', required=True, help="module and flags to run with python -m; {run} = a fresh "
-                 'folder per run')
+  p.add_argument(
+    '--cmd', required=True, help="module and flags to run with python -m; {run} = a fresh folder per run"
+  )
   p.add_argument('--work', default=None, help='folder for the runs and the cache (default: a temp dir)')
   p.add_argument('--json', default=None, help='also write the rows to this JSON file')
   args = p.parse_args(argv)
@@ -100,8 +104,10 @@ def main(argv: list[str] | None = None) -> list[dict]:
     raise SystemExit('bench cache: --cmd needs a module first, e.g. --cmd="experiments.eval --workdir=W"')
   work = args.work or tempfile.mkdtemp(prefix='bench_cache_')
   if os.path.isdir(work) and os.listdir(work):
-    raise SystemExit(f'bench cache: {work} is not empty (a cache or runs of an earlier bench); pass an '
-                     'empty or new --work folder')
+    raise SystemExit(
+      f'bench cache: {work} is not empty (a cache or runs of an earlier bench); pass an '
+      'empty or new --work folder'
+    )
   rows = run_modes(args.cmd, work)
   print(f'python -m {args.cmd}')
   print(format_table(rows))

@@ -28,6 +28,7 @@ def _worker_init():
 def _native_worker(args):
   task, poses, ee_actions = args
   from envs_mjx import native, tasks  # pylint: disable=import-outside-toplevel
+
   r = native.rollout(task, "ee", poses, ee_actions)
   joint = r["qpos"].copy()
   joint[:, 6], joint[:, 13] = ee_actions[:, 7], ee_actions[:, 15]
@@ -39,11 +40,13 @@ def _native_inputs(task, n, seed):
   import jax  # pylint: disable=import-outside-toplevel
   import jax.numpy as jp  # pylint: disable=import-outside-toplevel
   from envs_mjx import collect, scripted, tasks  # pylint: disable=import-outside-toplevel
+
   keys = collect.episode_keys(seed, 0, n)
   pose_keys = jax.vmap(lambda k: jax.random.split(k)[0])(keys)
   poses = jax.vmap(lambda k: tasks.sample_object_poses(task, k))(pose_keys)
-  acts = jax.vmap(lambda p: jax.vmap(lambda t: scripted.ee_action(scripted.waypoints(task, p), t))(
-      jp.arange(400.0)))(poses)
+  acts = jax.vmap(
+    lambda p: jax.vmap(lambda t: scripted.ee_action(scripted.waypoints(task, p), t))(jp.arange(400.0))
+  )(poses)
   return [(task, np.asarray(poses[i], np.float64), np.asarray(acts[i], np.float64)) for i in range(n)]
 
 
@@ -55,14 +58,21 @@ def bench_native(task: str, n: int, procs: int, seed: int = 0) -> dict:
     t0 = time.perf_counter()
     ok = pool.map(_native_worker, inputs)
     dt = time.perf_counter() - t0
-  return dict(engine=f"native C x{procs} procs", batch=n, seconds=dt, demos_per_s=n / dt,
-              verified_per_s=sum(ok) / dt, physics_steps_per_s=n * PHYSICS_STEPS_PER_DEMO / dt,
-              strict=sum(ok) / n)
+  return dict(
+    engine=f"native C x{procs} procs",
+    batch=n,
+    seconds=dt,
+    demos_per_s=n / dt,
+    verified_per_s=sum(ok) / dt,
+    physics_steps_per_s=n * PHYSICS_STEPS_PER_DEMO / dt,
+    strict=sum(ok) / n,
+  )
 
 
 def bench_mjx(task: str, n: int, devices: int, seed: int = 0) -> dict:
   import jax  # pylint: disable=import-outside-toplevel
   from envs_mjx import collect  # pylint: disable=import-outside-toplevel
+
   keys = collect.episode_keys(seed, 0, n)
   t0 = time.perf_counter()
   collect.collect_batch(task, keys, devices=devices)  # compile + first run
@@ -72,39 +82,62 @@ def bench_mjx(task: str, n: int, devices: int, seed: int = 0) -> dict:
   out = collect.collect_batch(task, keys, devices=devices)
   dt = time.perf_counter() - t0
   ok = int(out["strict_success"].sum())
-  return dict(engine=f"MJX {jax.devices()[0].platform} x{devices}", batch=n, seconds=dt, first_call_s=t_first,
-              demos_per_s=n / dt, verified_per_s=ok / dt, physics_steps_per_s=n * PHYSICS_STEPS_PER_DEMO / dt,
-              strict=ok / n)
+  return dict(
+    engine=f"MJX {jax.devices()[0].platform} x{devices}",
+    batch=n,
+    seconds=dt,
+    first_call_s=t_first,
+    demos_per_s=n / dt,
+    verified_per_s=ok / dt,
+    physics_steps_per_s=n * PHYSICS_STEPS_PER_DEMO / dt,
+    strict=ok / n,
+  )
 
 
 def main(argv: list[str]) -> None:
   global PHYSICS_STEPS_PER_DEMO
   from envs_mjx import constants as c  # pylint: disable=import-outside-toplevel
+
   PHYSICS_STEPS_PER_DEMO = 2 * c.EPISODE_LEN * c.N_SUBSTEPS
   p = argparse.ArgumentParser(prog="python -m experiments.bench collect")
   p.add_argument("--task", default="transfer_cube", choices=c.TASKS)
   p.add_argument("--batches", default="64,512", help="comma-separated MJX batch sizes")
   p.add_argument("--native_demos", type=int, default=0, help="demos for the native baseline (0: 4 per core)")
-  p.add_argument("--procs", type=int, default=os.cpu_count(), help="native worker processes (default: all cores)")
-  p.add_argument("--devices", type=int, default=1,
-                 help="measure on 1, 2, 4, ... and this many devices: each batch in --batches is then per "
-                      "device (global batch = batch x devices), with the scaling efficiency against 1 device")
+  p.add_argument(
+    "--procs", type=int, default=os.cpu_count(), help="native worker processes (default: all cores)"
+  )
+  p.add_argument(
+    "--devices",
+    type=int,
+    default=1,
+    help="measure on 1, 2, 4, ... and this many devices: each batch in --batches is then per "
+    "device (global batch = batch x devices), with the scaling efficiency against 1 device",
+  )
   p.add_argument("--out", default="", help="optional JSON file for the results")
   a = p.parse_args(argv)
   batches = [int(b) for b in a.batches.split(",") if b]
   import jax  # pylint: disable=import-outside-toplevel
-  print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
-        f"jax devices: {jax.devices()}")
+
+  print(
+    f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
+    f"jax devices: {jax.devices()}"
+  )
   rows = [bench_native(a.task, a.native_demos or 4 * a.procs, a.procs)]
-  print(f"{'engine':28s} {'batch':>6s} {'time s':>8s} {'phys steps/s':>14s} {'demos/s':>9s} {'verified/s':>10s} "
-        f"{'strict':>7s} {'x native':>8s}")
+  print(
+    f"{'engine':28s} {'batch':>6s} {'time s':>8s} {'phys steps/s':>14s} {'demos/s':>9s} {'verified/s':>10s} "
+    f"{'strict':>7s} {'x native':>8s}"
+  )
 
   def show(r):
     ratio = r["physics_steps_per_s"] / rows[0]["physics_steps_per_s"]
-    print(f"{r['engine']:28s} {r['batch']:6d} {r['seconds']:8.2f} {r['physics_steps_per_s']:14.3e} "
-          f"{r['demos_per_s']:9.2f} {r['verified_per_s']:10.2f} {100 * r['strict']:6.1f}% {ratio:8.2f}", flush=True)
+    print(
+      f"{r['engine']:28s} {r['batch']:6d} {r['seconds']:8.2f} {r['physics_steps_per_s']:14.3e} "
+      f"{r['demos_per_s']:9.2f} {r['verified_per_s']:10.2f} {100 * r['strict']:6.1f}% {ratio:8.2f}",
+      flush=True,
+    )
 
   from experiments.bench import device_counts, scaling_efficiency  # pylint: disable=import-outside-toplevel
+
   counts = device_counts(a.devices)
   if counts[-1] > jax.device_count():
     raise SystemExit(f"error: --devices={a.devices} but only {jax.device_count()} devices are visible")
@@ -118,9 +151,11 @@ def main(argv: list[str]) -> None:
       r["scaling_efficiency"] = scaling_efficiency(r["demos_per_s"], d, one["demos_per_s"])
       rows.append(r)
       show(r)
-      print(f"    (first call incl. compilation {r['first_call_s']:.1f} s"
-            + (f"; {d} devices: scaling efficiency {100 * r['scaling_efficiency']:.1f} %)" if d > 1 else ")"),
-            flush=True)
+      print(
+        f"    (first call incl. compilation {r['first_call_s']:.1f} s"
+        + (f"; {d} devices: scaling efficiency {100 * r['scaling_efficiency']:.1f} %)" if d > 1 else ")"),
+        flush=True,
+      )
   if a.out:
     with open(a.out, "w") as f:
       json.dump(rows, f, indent=2)

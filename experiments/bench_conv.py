@@ -24,6 +24,7 @@ from experiments.bench import time_back_to_back
 def resnet18_convs(height: int, width: int) -> list[tuple[int, int, int, int, int, int]]:
   """Distinct (H, W, C_in, C_out, kernel, stride) of ResNet-18's convolutions on an H x W image."""
   from act_jax.backbone import RESNET18_STAGES  # pylint: disable=import-outside-toplevel
+
   out_size = lambda n, k, s: (n + 2 * (k // 2) - k) // s + 1
   convs = [(height, width, 3, 64, 7, 2)]
   h, w = out_size(out_size(height, 7, 2), 3, 2), out_size(out_size(width, 7, 2), 3, 2)  # stem conv + pool
@@ -42,14 +43,17 @@ def time_conv(shape, batch: int, impl: str, steps: int) -> dict:
   import jax  # pylint: disable=import-outside-toplevel
   import jax.numpy as jnp  # pylint: disable=import-outside-toplevel
   from act_jax.backbone import conv2d  # pylint: disable=import-outside-toplevel
+
   h, w, c, o, k, s = shape
   x = jax.random.normal(jax.random.PRNGKey(0), (batch, h, w, c), jnp.float32)
   kernel = jax.random.normal(jax.random.PRNGKey(1), (k, k, c, o), jnp.float32) / (k * k * c) ** 0.5
   fwd = jax.jit(lambda x, kernel: conv2d(x, kernel, s, k // 2, impl))
   grad = jax.jit(jax.grad(lambda x, kernel: jnp.sum(conv2d(x, kernel, s, k // 2, impl) ** 2), argnums=(0, 1)))
-  return {'fwd_ms': 1e3 * time_back_to_back(fwd, (x, kernel), steps),
-          'fwd_bwd_ms': 1e3 * time_back_to_back(grad, (x, kernel), steps),
-          'out': fwd(x, kernel)}
+  return {
+    'fwd_ms': 1e3 * time_back_to_back(fwd, (x, kernel), steps),
+    'fwd_bwd_ms': 1e3 * time_back_to_back(grad, (x, kernel), steps),
+    'out': fwd(x, kernel),
+  }
 
 
 def time_backbone(batch: int, height: int, width: int, impl: str, steps: int) -> dict:
@@ -58,24 +62,32 @@ def time_backbone(batch: int, height: int, width: int, impl: str, steps: int) ->
   import jax.numpy as jnp  # pylint: disable=import-outside-toplevel
   from act_jax.backbone import ResNet18  # pylint: disable=import-outside-toplevel
   from experiments.bench_backbone import init_backbone  # pylint: disable=import-outside-toplevel
+
   net = ResNet18(conv_impl=impl)
   params, frozen, x = init_backbone(net, batch, height, width)
   loss = lambda p, x: jnp.sum(net.apply({'params': p, **frozen}, x))
   fwd = jax.jit(lambda p, x: net.apply({'params': p, **frozen}, x))
   grad = jax.jit(jax.grad(loss))
-  return {'fwd_ms': 1e3 * time_back_to_back(fwd, (params, x), steps),
-          'fwd_bwd_ms': 1e3 * time_back_to_back(grad, (params, x), steps), 'out': fwd(params, x)}
+  return {
+    'fwd_ms': 1e3 * time_back_to_back(fwd, (params, x), steps),
+    'fwd_bwd_ms': 1e3 * time_back_to_back(grad, (params, x), steps),
+    'out': fwd(params, x),
+  }
 
 
 def _rel_err(out, ref) -> float:
   import numpy as np  # pylint: disable=import-outside-toplevel
+
   out, ref = np.asarray(out, np.float64), np.asarray(ref, np.float64)
   return float(np.abs(out - ref).max() / max(np.abs(ref).max(), 1e-30))
 
 
 def main(argv: list[str]) -> list[dict]:
-  p = argparse.ArgumentParser(prog='python -m experiments.bench conv', description=__doc__,
-                              formatter_class=argparse.RawDescriptionHelpFormatter)
+  p = argparse.ArgumentParser(
+    prog='python -m experiments.bench conv',
+    description=__doc__,
+    formatter_class=argparse.RawDescriptionHelpFormatter,
+  )
   p.add_argument('--batch', type=int, default=16)
   p.add_argument('--height', type=int, default=64)
   p.add_argument('--width', type=int, default=80)
@@ -85,6 +97,7 @@ def main(argv: list[str]) -> list[dict]:
   p.add_argument('--json', default=None, help='also write the rows to this JSON file')
   args = p.parse_args(argv)
   from act_jax.backbone import CONV_IMPLS  # pylint: disable=import-outside-toplevel
+
   impls = [i for i in args.impls.split(',') if i]
   bad = [i for i in impls if i not in CONV_IMPLS]
   if bad or not impls:
@@ -94,10 +107,14 @@ def main(argv: list[str]) -> list[dict]:
     print('--batch, --height, --width and --steps must be positive', file=sys.stderr)
     sys.exit(2)
   import jax  # pylint: disable=import-outside-toplevel
-  print(f'device: {jax.devices()[0].device_kind} ({jax.default_backend()}), batch {args.batch}, '
-        f'{args.height}x{args.width}, baseline {impls[0]}', flush=True)
+
+  print(
+    f'device: {jax.devices()[0].device_kind} ({jax.default_backend()}), batch {args.batch}, '
+    f'{args.height}x{args.width}, baseline {impls[0]}',
+    flush=True,
+  )
   rows = []
-  cases = ([('conv', s) for s in resnet18_convs(args.height, args.width)] if args.layers == 'on' else [])
+  cases = [('conv', s) for s in resnet18_convs(args.height, args.width)] if args.layers == 'on' else []
   cases.append(('backbone', None))
   for kind, shape in cases:
     base = None
@@ -111,9 +128,13 @@ def main(argv: list[str]) -> list[dict]:
       out = r.pop('out')
       if base is None:
         base = dict(r, out=out)
-      row = {'case': name, 'impl': impl, **{k: round(v, 3) for k, v in r.items()},
-             'speedup_fwd_bwd': round(base['fwd_bwd_ms'] / r['fwd_bwd_ms'], 2),
-             'rel_err_vs_baseline': _rel_err(out, base['out'])}
+      row = {
+        'case': name,
+        'impl': impl,
+        **{k: round(v, 3) for k, v in r.items()},
+        'speedup_fwd_bwd': round(base['fwd_bwd_ms'] / r['fwd_bwd_ms'], 2),
+        'rel_err_vs_baseline': _rel_err(out, base['out']),
+      }
       if 'fwd_ms' in r:
         row['speedup_fwd'] = round(base['fwd_ms'] / r['fwd_ms'], 2)
       rows.append(row)
@@ -122,6 +143,7 @@ def main(argv: list[str]) -> list[dict]:
       print(f'{name:32s} {impl:8s} {times}  {ratio}  rel err {row["rel_err_vs_baseline"]:.1e}', flush=True)
   if args.json:
     from experiments.atomic_io import write_json_atomic  # pylint: disable=import-outside-toplevel
+
     write_json_atomic(args.json, {'args': vars(args), 'rows': rows})
   return rows
 

@@ -14,6 +14,7 @@ The defaults are the paper's sizes (for a GPU); shrink them for CPU, e.g.
   --hidden_dim=64 --dim_feedforward=256 --enc_layers=2 --chunk_size=20 --image_size=64x80
   --eval_envs=1,64 --eval_episode_len=20
 """
+
 from __future__ import annotations
 
 import argparse
@@ -57,6 +58,7 @@ def _ints(s: str) -> list[int]:
 
 def _model_config(args):
   from act_jax import model as model_lib  # pylint: disable=import-outside-toplevel
+
   c = model_lib.default_config()
   c.hidden_dim, c.dim_feedforward, c.nheads = args.hidden_dim, args.dim_feedforward, args.nheads
   c.enc_layers, c.dec_layers, c.chunk_size = args.enc_layers, args.dec_layers, args.chunk_size
@@ -78,6 +80,7 @@ def _timeit(fn, iters: int) -> tuple[float, float]:
 # The original's temporal aggregation with a growing all_time_actions array, in JAX (fixed shapes).
 def original_agg_init(t_len: int, k: int, a: int, batch: int):
   import jax.numpy as jnp  # pylint: disable=import-outside-toplevel
+
   return jnp.zeros((batch, t_len, t_len + k, a), jnp.float32)  # (B, T, T+K, A)
 
 
@@ -101,6 +104,7 @@ def bench_ensemble(t_len: int, k: int, batches: Sequence[int], a: int = 14) -> l
   import jax  # pylint: disable=import-outside-toplevel
   import jax.numpy as jnp  # pylint: disable=import-outside-toplevel
   from act_jax import ensemble  # pylint: disable=import-outside-toplevel
+
   rows = []
   for b in batches:
     chunks = jax.random.uniform(jax.random.PRNGKey(0), (t_len, b, k, a), minval=0.1, maxval=1.0)
@@ -110,6 +114,7 @@ def bench_ensemble(t_len: int, k: int, batches: Sequence[int], a: int = 14) -> l
       def body(buf, xs):
         c, t = xs
         return ensemble.update(buf, c, t)
+
       return jax.lax.scan(body, ensemble.init(k, a, (b,)), (chunks, jnp.arange(t_len)))[1]
 
     @jax.jit
@@ -117,6 +122,7 @@ def bench_ensemble(t_len: int, k: int, batches: Sequence[int], a: int = 14) -> l
       def body(buf, xs):
         c, t = xs
         return original_agg_step(buf, c, t)
+
       return jax.lax.scan(body, original_agg_init(t_len, k, a, b), (chunks, jnp.arange(t_len)))[1]
 
     r = ring_episode(chunks).block_until_ready()
@@ -125,16 +131,25 @@ def bench_ensemble(t_len: int, k: int, batches: Sequence[int], a: int = 14) -> l
     iters = 5 if b * t_len * (t_len + k) * a * 4 > 2e8 else 10
     ring_s, _ = _timeit(lambda: ring_episode(chunks).block_until_ready(), iters)
     orig_s, _ = _timeit(lambda: orig_episode(chunks).block_until_ready(), iters)
-    row = {'batch': b, 'episode_len': t_len, 'chunk_size': k,
-           'ring_us_per_step': ring_s / t_len * 1e6, 'original_us_per_step': orig_s / t_len * 1e6,
-           'original_over_ring': orig_s / ring_s,
-           'ring_buffer_bytes': b * (k * k * a * 4 + k * 4),
-           'original_buffer_bytes': b * t_len * (t_len + k) * a * 4, 'max_abs_diff': err}
+    row = {
+      'batch': b,
+      'episode_len': t_len,
+      'chunk_size': k,
+      'ring_us_per_step': ring_s / t_len * 1e6,
+      'original_us_per_step': orig_s / t_len * 1e6,
+      'original_over_ring': orig_s / ring_s,
+      'ring_buffer_bytes': b * (k * k * a * 4 + k * 4),
+      'original_buffer_bytes': b * t_len * (t_len + k) * a * 4,
+      'max_abs_diff': err,
+    }
     rows.append(row)
-    print(f"ensemble  B={b:5d} T={t_len} K={k}: ring {row['ring_us_per_step']:9.1f} us/step, original "
-          f"{row['original_us_per_step']:9.1f} us/step, original/ring = {row['original_over_ring']:.2f}x; "
-          f"buffers {row['ring_buffer_bytes'] / 2**20:.2f} MiB vs {row['original_buffer_bytes'] / 2**20:.1f} MiB; "
-          f"max |diff| {err:.1e}", flush=True)
+    print(
+      f"ensemble  B={b:5d} T={t_len} K={k}: ring {row['ring_us_per_step']:9.1f} us/step, original "
+      f"{row['original_us_per_step']:9.1f} us/step, original/ring = {row['original_over_ring']:.2f}x; "
+      f"buffers {row['ring_buffer_bytes'] / 2**20:.2f} MiB vs {row['original_buffer_bytes'] / 2**20:.1f} MiB; "
+      f"max |diff| {err:.1e}",
+      flush=True,
+    )
   return rows
 
 
@@ -151,18 +166,24 @@ def main(argv: Sequence[str]) -> None:
   h, w = parse_image_size(args.image_size)
   cfg = _model_config(args)
   out = {'device': jax.devices()[0].device_kind, 'config': {k: v for k, v in vars(args).items()}}
-  print(f'bench infer on {out["device"]}: hidden {cfg.hidden_dim}, ff {cfg.dim_feedforward}, enc '
-        f'{cfg.enc_layers}, dec {cfg.dec_layers}, chunk {cfg.chunk_size}, top camera {h}x{w}, '
-        f'{"bf16" if args.bf16 else "fp32"}', flush=True)
+  print(
+    f'bench infer on {out["device"]}: hidden {cfg.hidden_dim}, ff {cfg.dim_feedforward}, enc '
+    f'{cfg.enc_layers}, dec {cfg.dec_layers}, chunk {cfg.chunk_size}, top camera {h}x{w}, '
+    f'{"bf16" if args.bf16 else "fp32"}',
+    flush=True,
+  )
 
   pol = None
   if not {'latency', 'eval'} <= skip:
     t0 = time.perf_counter()
     variables = jax.jit(lambda r: model_lib.init_params(cfg, r, (h, w)))(jax.random.PRNGKey(0))
-    pol = policy_lib.from_variables(cfg, variables, policy_lib.identity_stats(), image_size=(h, w),
-                                    bf16=args.bf16)
-    print(f'  init {time.perf_counter() - t0:.1f} s, {model_lib.count_params(variables["params"]):,} params',
-          flush=True)
+    pol = policy_lib.from_variables(
+      cfg, variables, policy_lib.identity_stats(), image_size=(h, w), bf16=args.bf16
+    )
+    print(
+      f'  init {time.perf_counter() - t0:.1f} s, {model_lib.count_params(variables["params"]):,} params',
+      flush=True,
+    )
 
   if 'latency' not in skip:
     obs = {'qpos': jnp.zeros((1, 14)), 'images': jnp.zeros((1, 1, h, w, 3), jnp.uint8)}
@@ -171,31 +192,53 @@ def main(argv: Sequence[str]) -> None:
     compile_s = time.perf_counter() - t0
     med, best = _timeit(lambda: pol.act(pol.params, obs).block_until_ready(), args.latency_iters)
     out['latency'] = {'batch': 1, 'median_ms': med * 1e3, 'min_ms': best * 1e3, 'compile_s': compile_s}
-    print(f'latency   batch 1: median {med * 1e3:.2f} ms, min {best * 1e3:.2f} ms per query '
-          f'(compile {compile_s:.1f} s; the original reports ~10 ms on a GPU)', flush=True)
+    print(
+      f'latency   batch 1: median {med * 1e3:.2f} ms, min {best * 1e3:.2f} ms per query '
+      f'(compile {compile_s:.1f} s; the original reports ~10 ms on a GPU)',
+      flush=True,
+    )
 
   if 'ensemble' not in skip:
     out['ensemble'] = bench_ensemble(args.episode_len, cfg.chunk_size, _ints(args.ensemble_batch))
 
   if 'eval' not in skip:
     from envs_mjx import registry  # pylint: disable=import-outside-toplevel
+
     env = registry.make(args.task, 'joint')
     rows = []
     base = None
     for n in _ints(args.eval_envs):
-      kw = dict(chunk_size=cfg.chunk_size, num_envs=n, episode_len=args.eval_episode_len,
-                group_size=min(args.group_size, n), cameras=pol.cameras, image_size=(h, w),
-                temporal_agg=True, record=False)
+      kw = dict(
+        chunk_size=cfg.chunk_size,
+        num_envs=n,
+        episode_len=args.eval_episode_len,
+        group_size=min(args.group_size, n),
+        cameras=pol.cameras,
+        image_size=(h, w),
+        temporal_agg=True,
+        record=False,
+      )
       first = evaluate.evaluate(env, pol.act, pol.params, **kw)  # compiles; first run warms up
       res = evaluate.evaluate(env, pol.act, pol.params, seed=1, **kw)  # cached executable, timed
       res.compile_s = first.compile_s
       sps = res.env_steps_per_s
       base = sps if base is None else base
-      rows.append({'num_envs': n, 'group_size': res.group_size, 'env_steps_per_s': sps, 'compile_s': res.compile_s,
-                   'rollout_s': res.run_s, 'speedup_vs_first': sps / base})
-      print(f'eval      {n:5d} envs x {args.eval_episode_len} steps (temporal ensemble, render + query '
-            f'every step): {sps:9.1f} env-steps/s ({sps / base:.1f}x the {_ints(args.eval_envs)[0]}-env '
-            f'rate), rollout {res.run_s:.1f} s, compile {res.compile_s:.1f} s', flush=True)
+      rows.append(
+        {
+          'num_envs': n,
+          'group_size': res.group_size,
+          'env_steps_per_s': sps,
+          'compile_s': res.compile_s,
+          'rollout_s': res.run_s,
+          'speedup_vs_first': sps / base,
+        }
+      )
+      print(
+        f'eval      {n:5d} envs x {args.eval_episode_len} steps (temporal ensemble, render + query '
+        f'every step): {sps:9.1f} env-steps/s ({sps / base:.1f}x the {_ints(args.eval_envs)[0]}-env '
+        f'rate), rollout {res.run_s:.1f} s, compile {res.compile_s:.1f} s',
+        flush=True,
+      )
     out['eval'] = rows
 
   if args.json:
@@ -205,4 +248,5 @@ def main(argv: Sequence[str]) -> None:
 
 if __name__ == '__main__':
   import sys
+
   main(sys.argv[1:])

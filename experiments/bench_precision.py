@@ -14,13 +14,16 @@ import argparse
 
 
 def main(argv: list[str]) -> dict:
-  p = argparse.ArgumentParser(prog='python -m experiments.bench precision', description=__doc__.split('\n\n')[0])
+  p = argparse.ArgumentParser(
+    prog='python -m experiments.bench precision', description=__doc__.split('\n\n')[0]
+  )
   p.add_argument('--size', type=int, default=8192, help='N of the N x N x N matmul')
   p.add_argument('--repeats', type=int, default=20)
   a = p.parse_args(argv)
   import jax  # pylint: disable=import-outside-toplevel
   import jax.numpy as jnp  # pylint: disable=import-outside-toplevel
   from experiments.bench import time_back_to_back  # pylint: disable=import-outside-toplevel
+
   n = a.size
   k = jax.random.PRNGKey(0)
   mat = jax.random.normal(k, (n, n), jnp.float32)
@@ -31,10 +34,15 @@ def main(argv: list[str]) -> dict:
   for name in ('float32', 'default', 'tensorfloat32'):
     with jax.default_matmul_precision(None if name == 'default' else name):
       mm = jax.jit(lambda m: m @ m)
-      cv = jax.jit(lambda x, w: jax.lax.conv_general_dilated(
-          x, w, (1, 1), 'SAME', dimension_numbers=('NHWC', 'HWIO', 'NHWC')))
-      rates[name] = (2.0 * n ** 3 / time_back_to_back(mm, (mat,), a.repeats),
-                     conv_flops / time_back_to_back(cv, (x, w), 5 * a.repeats))
+      cv = jax.jit(
+        lambda x, w: jax.lax.conv_general_dilated(
+          x, w, (1, 1), 'SAME', dimension_numbers=('NHWC', 'HWIO', 'NHWC')
+        )
+      )
+      rates[name] = (
+        2.0 * n**3 / time_back_to_back(mm, (mat,), a.repeats),
+        conv_flops / time_back_to_back(cv, (x, w), 5 * a.repeats),
+      )
   base = rates['float32']
   print(f'bench_precision: {jax.devices()[0].device_kind} ({jax.default_backend()}), jax {jax.__version__}')
   print(f'{"precision":14} {"matmul TFLOP/s":>15} {"x float32":>9} {"conv TFLOP/s":>13} {"x float32":>9}')
@@ -45,4 +53,5 @@ def main(argv: list[str]) -> dict:
 
 if __name__ == '__main__':
   import sys
+
   main(sys.argv[1:])

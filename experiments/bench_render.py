@@ -24,6 +24,7 @@ import numpy as np  # noqa: E402
 
 def _sizes(text: str) -> list[tuple[int, int]]:
   from envs_mjx.constants import parse_image_size  # pylint: disable=import-outside-toplevel
+
   return [parse_image_size(s) for s in text.split(",") if s]
 
 
@@ -37,6 +38,7 @@ def _ints(text: str) -> list[int]:
 def make_states(m, n: int, seed: int = 0) -> np.ndarray:
   """n physics qpos of the scene: arms perturbed around the start pose, objects moved on the table."""
   from envs_mjx import constants as c  # pylint: disable=import-outside-toplevel
+
   rng = np.random.default_rng(seed)
   q = np.tile(m.qpos0, (n, 1))
   q[:, :16] = np.r_[c.START_ARM_POSE, c.START_ARM_POSE]
@@ -46,14 +48,16 @@ def make_states(m, n: int, seed: int = 0) -> np.ndarray:
   return q.astype(np.float32)
 
 
-def bench_jax(mx, states: np.ndarray, camera: str, height: int, width: int, repeats: int,
-              **kw) -> tuple[float, float, float]:
+def bench_jax(
+  mx, states: np.ndarray, camera: str, height: int, width: int, repeats: int, **kw
+) -> tuple[float, float, float]:
   """(images/s, compile seconds, process CPU seconds per image) of jit(vmap(render_qpos)) on `states`.
 
   CPU seconds per image (all threads) is the steadier number on a shared CPU machine."""
   import jax  # pylint: disable=import-outside-toplevel
   import jax.numpy as jnp  # pylint: disable=import-outside-toplevel
   from envs_mjx import render as R  # pylint: disable=import-outside-toplevel
+
   cam = R.camera_id(mx, camera)
   kw.setdefault("block_size", R.block_size_for(states.shape[0], height * width))
   fn = jax.jit(jax.vmap(lambda q: R.render_qpos(mx, q, cam, height, width, **kw)))
@@ -71,15 +75,18 @@ def bench_jax(mx, states: np.ndarray, camera: str, height: int, width: int, repe
 def bench_opengl(m, states: np.ndarray, camera: str, height: int, width: int) -> float:
   """frames/s of mujoco.Renderer on `states`, one after the other."""
   import mujoco  # pylint: disable=import-outside-toplevel
+
   d = mujoco.MjData(m)
   r = mujoco.Renderer(m, height, width)
   try:
+
     def one(q):
       d.qpos[:] = q
       mujoco.mj_kinematics(m, d)
       mujoco.mj_camlight(m, d)
       r.update_scene(d, camera)
       return r.render()
+
     one(states[0])  # warm-up (context, buffers)
     t0 = time.perf_counter()
     for q in states:
@@ -96,11 +103,22 @@ def main(argv: list[str]) -> None:
   p.add_argument("--sizes", default="240x320,480x640")
   p.add_argument("--batches", default="1,64,512")
   p.add_argument("--repeats", type=int, default=3, help="timed calls per (size, batch) after the warm-up")
-  p.add_argument("--block_size", type=int, default=None, help="rays per lax.map step per image (default: envs_mjx.render.block_size_for the batch)")
-  p.add_argument("--geom_loop", default="vectorized", choices=("vectorized", "unrolled"),
-                 help="loop order over geoms inside a pixel block (see docs/notes/render.md)")
+  p.add_argument(
+    "--block_size",
+    type=int,
+    default=None,
+    help="rays per lax.map step per image (default: envs_mjx.render.block_size_for the batch)",
+  )
+  p.add_argument(
+    "--geom_loop",
+    default="vectorized",
+    choices=("vectorized", "unrolled"),
+    help="loop order over geoms inside a pixel block (see docs/notes/render.md)",
+  )
   p.add_argument("--no_shadows", action="store_true")
-  p.add_argument("--gl_frames", type=int, default=50, help="frames timed for the OpenGL baseline (0: skip it)")
+  p.add_argument(
+    "--gl_frames", type=int, default=50, help="frames timed for the OpenGL baseline (0: skip it)"
+  )
   p.add_argument("--seed", type=int, default=0)
   args = p.parse_args(argv)
   sizes, batches = _sizes(args.sizes), _ints(args.batches)
@@ -120,8 +138,10 @@ def main(argv: list[str]) -> None:
   kw = dict(shadows=not args.no_shadows, geom_loop=args.geom_loop)
   if args.block_size:
     kw["block_size"] = args.block_size
-  print(f"jax devices: {jax.devices()}; CPU cores: {os.cpu_count()}; MUJOCO_GL={os.environ.get('MUJOCO_GL')}; "
-        f"task {args.task}, camera {args.camera}, {kw}")
+  print(
+    f"jax devices: {jax.devices()}; CPU cores: {os.cpu_count()}; MUJOCO_GL={os.environ.get('MUJOCO_GL')}; "
+    f"task {args.task}, camera {args.camera}, {kw}"
+  )
   gl = {}
   for h, w in sizes:
     if args.gl_frames > 0:
@@ -129,8 +149,10 @@ def main(argv: list[str]) -> None:
         gl[(h, w)] = bench_opengl(m, states[: args.gl_frames], args.camera, h, w)
       except Exception as e:  # pylint: disable=broad-except
         print(f"OpenGL baseline at {h}x{w} unavailable: {type(e).__name__}: {e}")
-  print(f"{'size':>9} {'batch':>6} {'jax img/s':>11} {'cpu-s/img':>10} {'compile s':>10} {'OpenGL fps':>11} "
-        f"{'ratio':>7}")
+  print(
+    f"{'size':>9} {'batch':>6} {'jax img/s':>11} {'cpu-s/img':>10} {'compile s':>10} {'OpenGL fps':>11} "
+    f"{'ratio':>7}"
+  )
   for h, w in sizes:
     for b in batches:
       ips, comp, cpu = bench_jax(mx, states[:b], args.camera, h, w, args.repeats, **kw)
@@ -143,4 +165,5 @@ def main(argv: list[str]) -> None:
 
 if __name__ == "__main__":
   import sys
+
   main(sys.argv[1:])

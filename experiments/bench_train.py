@@ -39,11 +39,11 @@ import time
 
 # peak dense FLOP/s by device kind (substring match, first hit wins): (bf16, tf32, fp32)
 PEAK_FLOPS = (
-    ('H100', (989e12, 494e12, 67e12)),  # H100 SXM, dense (no sparsity)
-    ('H200', (989e12, 494e12, 67e12)),  # same GH100 compute as H100 SXM
-    ('A100', (312e12, 156e12, 19.5e12)),
-    ('V100', (125e12, 15.7e12, 15.7e12)),
-    ('L4', (121e12, 60e12, 30.3e12)),
+  ('H100', (989e12, 494e12, 67e12)),  # H100 SXM, dense (no sparsity)
+  ('H200', (989e12, 494e12, 67e12)),  # same GH100 compute as H100 SXM
+  ('A100', (312e12, 156e12, 19.5e12)),
+  ('V100', (125e12, 15.7e12, 15.7e12)),
+  ('L4', (121e12, 60e12, 30.3e12)),
 )
 # --dtypes names -> float32 matmul/conv arithmetic (config.model.matmul_precision)
 FP32_PRECISION = {'float32': 'tensorfloat32', 'float32-full': 'float32'}
@@ -66,6 +66,7 @@ def peak_flops(device_kind: str, dtype: str, override_tflops: float | None) -> f
 
 def load_config(name: str):
   import importlib.util  # pylint: disable=import-outside-toplevel
+
   path = name
   if not os.path.exists(path):
     path = os.path.join(os.path.dirname(os.path.abspath(__file__)), 'configs', f'{name}.py')
@@ -80,6 +81,7 @@ def load_config(name: str):
 def parse_overrides(items) -> list[tuple[str, object]]:
   """['model.x=True', ...] -> [('model.x', True), ...] (values as in the module docstring)."""
   import ast  # pylint: disable=import-outside-toplevel
+
   out = []
   for item in items:
     key, sep, text = item.partition('=')
@@ -118,13 +120,16 @@ def parse_variants(spec: str) -> list[tuple[str, list[tuple[str, object]]]]:
   parts = [v.strip() for v in spec.split(';') if v.strip()]
   if not parts:
     return [('base', [])]
-  return [(f'v{i}', [] if v == 'base' else parse_overrides(x for x in v.split(',') if x.strip()))
-          for i, v in enumerate(parts)]
+  return [
+    (f'v{i}', [] if v == 'base' else parse_overrides(x for x in v.split(',') if x.strip()))
+    for i, v in enumerate(parts)
+  ]
 
 
 def _time(fn, args, steps: int) -> float:
   """Median seconds per call after one warm-up call (args fixed; outputs discarded)."""
   import jax  # pylint: disable=import-outside-toplevel
+
   jax.block_until_ready(fn(*args))
   times = []
   for _ in range(steps):
@@ -146,6 +151,7 @@ def _flops(compiled) -> float | None:
 def _eqn_flops(eqn) -> float:
   """2 x multiply-adds of one dot_general / conv_general_dilated equation (0 for anything else)."""
   import numpy as np  # pylint: disable=import-outside-toplevel
+
   name = eqn.primitive.name
   if name == 'dot_general':
     (lc, _), (lb, _) = eqn.params['dimension_numbers']
@@ -176,6 +182,7 @@ def model_flops(config, state, batch, key, mesh) -> float:
   of SAME_FUNCTION_FLOP_SETTINGS the row uses."""
   import jax  # pylint: disable=import-outside-toplevel
   from act_jax import train as train_lib  # pylint: disable=import-outside-toplevel
+
   flop_config = config.copy_and_resolve_references()
   with flop_config.unlocked():
     for k, v in SAME_FUNCTION_FLOP_SETTINGS.items():
@@ -188,6 +195,7 @@ def jaxpr_flops(jaxpr) -> float:
   """Matmul + convolution FLOPs of a (closed) jaxpr, recursing into sub-jaxprs (scan bodies times
   their length)."""
   from jax.extend import core as jax_core  # pylint: disable=import-outside-toplevel
+
   total = 0.0
   for eqn in getattr(jaxpr, 'jaxpr', jaxpr).eqns:
     total += _eqn_flops(eqn)
@@ -200,9 +208,19 @@ def jaxpr_flops(jaxpr) -> float:
   return total
 
 
-def bench_one(config, batch: int, dtype: str, steps: int, mx_render, nq: int, qpos0,
-              parts: str = 'full', devices: int = 0, profile_dir: str | None = None,
-              profile_steps: int = 3):
+def bench_one(
+  config,
+  batch: int,
+  dtype: str,
+  steps: int,
+  mx_render,
+  nq: int,
+  qpos0,
+  parts: str = 'full',
+  devices: int = 0,
+  profile_dir: str | None = None,
+  profile_steps: int = 3,
+):
   import jax  # pylint: disable=import-outside-toplevel
   import jax.numpy as jnp  # pylint: disable=import-outside-toplevel
   import numpy as np  # pylint: disable=import-outside-toplevel
@@ -222,33 +240,40 @@ def bench_one(config, batch: int, dtype: str, steps: int, mx_render, nq: int, qp
   k = min(16, nq)  # jiggle the arm joints so the rendered images vary
   phys[..., :k] += 0.05 * rng.normal(size=(e_n, t_len, k)).astype(np.float32)
   data = data_lib.EpisodeData(
-      qpos=rng.normal(size=(e_n, t_len, 14)).astype(np.float32),
-      action=rng.normal(size=(e_n, t_len, 14)).astype(np.float32),
-      lengths=np.full((e_n,), t_len, np.int32), action_pad=np.zeros(14, np.float32),
-      physics_qpos=phys)
+    qpos=rng.normal(size=(e_n, t_len, 14)).astype(np.float32),
+    action=rng.normal(size=(e_n, t_len, 14)).astype(np.float32),
+    lengths=np.full((e_n,), t_len, np.int32),
+    action_pad=np.zeros(14, np.float32),
+    physics_qpos=phys,
+  )
   data = train_lib.replicate(data, mesh)
   state = train_lib.replicate(train_lib.create_train_state(config, jax.random.PRNGKey(0)), mesh)
   key = jax.random.PRNGKey(1)
 
-  full = train_lib.jit_train_step(train_lib.make_train_step(config, render_fn=mx_render, mesh=mesh),
-                                  mesh, donate=False)
+  full = train_lib.jit_train_step(
+    train_lib.make_train_step(config, render_fn=mx_render, mesh=mesh), mesh, donate=False
+  )
 
   def render_only(data, key):
     b = train_lib._get_batch(config, data, key, jnp.int32(0))  # pylint: disable=protected-access
-    b = jax.lax.with_sharding_constraint(b, jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec('data')))
+    b = jax.lax.with_sharding_constraint(
+      b, jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec('data'))
+    )
     return dict(b, images=mx_render(b.pop('physics_qpos')))
 
   render_jit = jax.jit(render_only)
   batch_in = jax.block_until_ready(render_jit(data, key))
   batch_in = {k: batch_in[k] for k in ('qpos', 'actions', 'is_pad', 'images')}
-  model = train_lib.jit_train_step(train_lib.make_train_step(config, mesh=mesh), mesh, donate=False,
-                                   batch_input=True)
+  model = train_lib.jit_train_step(
+    train_lib.make_train_step(config, mesh=mesh), mesh, donate=False, batch_input=True
+  )
   t0 = time.perf_counter()
   model_c = model.lower(state, batch_in, key).compile()
   full_c = full.lower(state, data, key).compile() if parts == 'full' else None
   compile_s = time.perf_counter() - t0
   flops = model_flops(config, state, batch_in, key, mesh)
   from experiments.bench import time_back_to_back  # pylint: disable=import-outside-toplevel
+
   t_model = time_back_to_back(model_c, (state, batch_in, key), steps)
   if parts == 'full':
     t_full = time_back_to_back(full_c, (state, data, key), steps)
@@ -260,59 +285,102 @@ def bench_one(config, batch: int, dtype: str, steps: int, mx_render, nq: int, qp
     fn, args = (full_c, (state, data, key)) if parts == 'full' else (model_c, (state, batch_in, key))
     with jax.profiler.trace(profile_dir):
       jax.block_until_ready([fn(*args) for _ in range(profile_steps)])
-  return dict(t_full=t_full, t_model=t_model, t_render=t_render, t_sync=t_sync, flops=flops,
-              compile_s=compile_s, xla_flops=_flops(model_c))
+  return dict(
+    t_full=t_full,
+    t_model=t_model,
+    t_render=t_render,
+    t_sync=t_sync,
+    flops=flops,
+    compile_s=compile_s,
+    xla_flops=_flops(model_c),
+  )
 
 
 def print_profile(folder: str, steps: int) -> None:
   """Where a profiled row's device time went; a trace without a device timeline (CPU) says so."""
   from experiments import profile_trace  # pylint: disable=import-outside-toplevel
+
   try:
-    table = profile_trace.format_tables(profile_trace.kernel_table(profile_trace.load_events(folder)),
-                                        top=15, steps=steps)
+    table = profile_trace.format_tables(
+      profile_trace.kernel_table(profile_trace.load_events(folder)), top=15, steps=steps
+    )
   except ValueError as e:
     table = f'no kernel table: {e}'
   print(f'profile ({folder}):\n' + '\n'.join('  ' + l for l in table.splitlines()), flush=True)
 
 
 def main(argv: list[str]) -> None:
-  p = argparse.ArgumentParser(prog='python -m experiments.bench train', description=__doc__,
-                              formatter_class=argparse.RawDescriptionHelpFormatter)
+  p = argparse.ArgumentParser(
+    prog='python -m experiments.bench train',
+    description=__doc__,
+    formatter_class=argparse.RawDescriptionHelpFormatter,
+  )
   p.add_argument('--config', default='paper', help='preset name (paper, tiny) or config file')
   p.add_argument('--batches', default='8,16,32,64,128', help='comma-separated, increasing')
-  p.add_argument('--dtypes', default='float32,bfloat16',
-                 help='float32 (TF32 tensor cores, the paper config), float32-full (no TF32), bfloat16')
-  p.add_argument('--parts', default='full', choices=('full', 'model'),
-                 help='full: also time the step with in-graph rendering and rendering alone; '
-                      'model: only the step on a pre-rendered batch (faster to compile)')
-  p.add_argument('--rays_per_step', default='',
-                 help='comma-separated renderer rays per step over the batch, one row each (default: the '
-                      "backend's, see envs_mjx.render.block_size_for; 0: fixed 8192-ray blocks per image, "
-                      'the earlier behaviour)')
-  p.add_argument('--geom_loop', default='',
-                 help='comma-separated renderer loop orders over geoms (vectorized, unrolled), one row each '
-                      "(default: the config's data.geom_loop, what training uses)")
-  p.add_argument('--fold_bn', action='store_true',
-                 help='fold the frozen batch norms into their convolutions (config.model.fold_frozen_bn)')
-  p.add_argument('--set', dest='overrides', action='append', default=[], metavar='KEY=VALUE',
-                 help='config override for every row (repeatable), e.g. --set model.stem_space_to_depth=True '
-                      '--set dropout_rng_impl=rbg')
-  p.add_argument('--variants', default='',
-                 help="';'-separated config variants, one row group each: 'base' or KEY=VALUE[,KEY=VALUE...] "
-                      '(see above)')
+  p.add_argument(
+    '--dtypes',
+    default='float32,bfloat16',
+    help='float32 (TF32 tensor cores, the paper config), float32-full (no TF32), bfloat16',
+  )
+  p.add_argument(
+    '--parts',
+    default='full',
+    choices=('full', 'model'),
+    help='full: also time the step with in-graph rendering and rendering alone; '
+    'model: only the step on a pre-rendered batch (faster to compile)',
+  )
+  p.add_argument(
+    '--rays_per_step',
+    default='',
+    help='comma-separated renderer rays per step over the batch, one row each (default: the '
+    "backend's, see envs_mjx.render.block_size_for; 0: fixed 8192-ray blocks per image, "
+    'the earlier behaviour)',
+  )
+  p.add_argument(
+    '--geom_loop',
+    default='',
+    help='comma-separated renderer loop orders over geoms (vectorized, unrolled), one row each '
+    "(default: the config's data.geom_loop, what training uses)",
+  )
+  p.add_argument(
+    '--fold_bn',
+    action='store_true',
+    help='fold the frozen batch norms into their convolutions (config.model.fold_frozen_bn)',
+  )
+  p.add_argument(
+    '--set',
+    dest='overrides',
+    action='append',
+    default=[],
+    metavar='KEY=VALUE',
+    help='config override for every row (repeatable), e.g. --set model.stem_space_to_depth=True '
+    '--set dropout_rng_impl=rbg',
+  )
+  p.add_argument(
+    '--variants',
+    default='',
+    help="';'-separated config variants, one row group each: 'base' or KEY=VALUE[,KEY=VALUE...] (see above)",
+  )
   p.add_argument('--steps', type=int, default=10, help='timed calls per function (median)')
   p.add_argument('--height', type=int, default=0, help='override image height')
   p.add_argument('--width', type=int, default=0, help='override image width')
-  p.add_argument('--profile', default='',
-                 help='folder: also trace --profile_steps back-to-back steps of each row with jax.profiler '
-                      'into FOLDER/<row>/ (FOLDER/<variant>_<row>/ with --variants) and print where the '
-                      'device time goes (experiments.profile_trace)')
+  p.add_argument(
+    '--profile',
+    default='',
+    help='folder: also trace --profile_steps back-to-back steps of each row with jax.profiler '
+    'into FOLDER/<row>/ (FOLDER/<variant>_<row>/ with --variants) and print where the '
+    'device time goes (experiments.profile_trace)',
+  )
   p.add_argument('--profile_steps', type=int, default=3, help='steps traced per row with --profile')
   p.add_argument('--peak_tflops', type=float, default=0.0, help='peak FLOP/s for MFU on unknown devices')
-  p.add_argument('--devices', type=int, default=0,
-                 help='data-parallel scaling: measure on 1, 2, 4, ... and this many devices, each batch in '
-                      '--batches per device (global batch = batch x devices), with the scaling efficiency '
-                      'against 1 device (default: one run over all devices)')
+  p.add_argument(
+    '--devices',
+    type=int,
+    default=0,
+    help='data-parallel scaling: measure on 1, 2, 4, ... and this many devices, each batch in '
+    '--batches per device (global batch = batch x devices), with the scaling efficiency '
+    'against 1 device (default: one run over all devices)',
+  )
   a = p.parse_args(argv)
   if a.profile_steps < 1:
     raise SystemExit(f'error: --profile_steps must be >= 1, got {a.profile_steps}')
@@ -344,7 +412,9 @@ def main(argv: list[str]) -> None:
   rays = [int(r) for r in a.rays_per_step.split(',') if r] or [None]
   loops = [g for g in a.geom_loop.split(',') if g] or [config.data.get('geom_loop', 'vectorized')]
   if any(g not in render_lib.GEOM_LOOPS for g in loops):
-    raise SystemExit(f'error: --geom_loop takes {" and/or ".join(render_lib.GEOM_LOOPS)}, got {a.geom_loop!r}')
+    raise SystemExit(
+      f'error: --geom_loop takes {" and/or ".join(render_lib.GEOM_LOOPS)}, got {a.geom_loop!r}'
+    )
   variants = [(r, g) for r in rays for g in loops]
   mx = mjx.put_model(m)
   renders = {}
@@ -356,18 +426,27 @@ def main(argv: list[str]) -> None:
     return renders[key]
 
   kind = jax.devices()[0].device_kind
-  print(f'bench_train: config={a.config} images {config.data.image_height}x{config.data.image_width} '
-        f'cameras {tuple(config.model.camera_names)} chunk {config.model.chunk_size} hidden '
-        f'{config.model.hidden_dim}, frozen BN {"folded" if config.model.get("fold_frozen_bn") else "separate"}; '
-        f'{jax.device_count()} x {kind} ({jax.default_backend()})', flush=True)
+  print(
+    f'bench_train: config={a.config} images {config.data.image_height}x{config.data.image_width} '
+    f'cameras {tuple(config.model.camera_names)} chunk {config.model.chunk_size} hidden '
+    f'{config.model.hidden_dim}, frozen BN {"folded" if config.model.get("fold_frozen_bn") else "separate"}; '
+    f'{jax.device_count()} x {kind} ({jax.default_backend()})',
+    flush=True,
+  )
   if a.overrides:
     print(f'config overrides (every row): {", ".join(a.overrides)}', flush=True)
   if a.variants:
     for label, overrides, _ in variant_configs:
-      print(f'variant {label}: {", ".join(f"{k}={v!r}" for k, v in overrides) or "base (no change)"}', flush=True)
-  print(f'{"variant":7} {"dtype":12} {"rays/step":>9} {"batch":>5} {"step_ms":>9} {"samples/s":>10} {"x base":>7} {"model_ms":>9} '
-        f'{"render_ms":>9} {"render%":>8} {"GFLOP/step":>11} {"XLA_GFLOP":>9} {"MFU%":>6} {"sync_ms":>8} {"compile_s":>9}', flush=True)
+      print(
+        f'variant {label}: {", ".join(f"{k}={v!r}" for k, v in overrides) or "base (no change)"}', flush=True
+      )
+  print(
+    f'{"variant":7} {"dtype":12} {"rays/step":>9} {"batch":>5} {"step_ms":>9} {"samples/s":>10} {"x base":>7} {"model_ms":>9} '
+    f'{"render_ms":>9} {"render%":>8} {"GFLOP/step":>11} {"XLA_GFLOP":>9} {"MFU%":>6} {"sync_ms":>8} {"compile_s":>9}',
+    flush=True,
+  )
   from experiments.bench import device_counts, scaling_efficiency  # pylint: disable=import-outside-toplevel
+
   counts = device_counts(a.devices) if a.devices else [0]
   if counts[-1] > jax.device_count():
     raise SystemExit(f'error: --devices={a.devices} but only {jax.device_count()} devices are visible')
@@ -381,39 +460,53 @@ def main(argv: list[str]) -> None:
       b = b_dev * max(d, 1)
       try:
         row = f'{dtype}_b{b}_{r_name.replace("/", "-")}'
-        prof = (os.path.join(a.profile, f'{label}_{row}' if a.variants else row) if a.profile else None)
+        prof = os.path.join(a.profile, f'{label}_{row}' if a.variants else row) if a.profile else None
         r = bench_one(vconfig, b, dtype, a.steps, render, m.nq, m.qpos0, a.parts, d, prof, a.profile_steps)
       except Exception as e:  # pylint: disable=broad-except
         if is_out_of_memory(e):
-          print(f'{label:7} {dtype:12} {r_name:>9} {b:5d}  out of memory: the largest batch that fits is the row above',
-                flush=True)
+          print(
+            f'{label:7} {dtype:12} {r_name:>9} {b:5d}  out of memory: the largest batch that fits is the row above',
+            flush=True,
+          )
           break
         raise
       sps = b / r['t_full']
       base = sps if base is None else base
       if d <= 1:
         one_device = sps
-      eff = (f'  {d} devices: scaling efficiency {100 * scaling_efficiency(sps, d, one_device):.1f} %'
-             if d > 1 else '')
+      eff = (
+        f'  {d} devices: scaling efficiency {100 * scaling_efficiency(sps, d, one_device):.1f} %'
+        if d > 1
+        else ''
+      )
       peak = peak_flops(kind, dtype, a.peak_tflops)
-      mfu = (f'{100 * r["flops"] / r["t_full"] / peak:6.2f}' if (peak and r['flops']) else '   n/a')
+      mfu = f'{100 * r["flops"] / r["t_full"] / peak:6.2f}' if (peak and r['flops']) else '   n/a'
       gfl = f'{r["flops"] / 1e9:11.1f}' if r['flops'] else '        n/a'
       xla = f'{r["xla_flops"] / 1e9:9.1f}' if r['xla_flops'] else '      n/a'
-      rend = (f'{1e3 * r["t_render"]:9.1f} {100 * r["t_render"] / r["t_full"]:7.1f}%'
-              if r['t_render'] is not None else f'{"-":>9} {"-":>8}')
-      print(f'{label:7} {dtype:12} {r_name:>9} {b:5d} {1e3 * r["t_full"]:9.1f} {sps:10.1f} {sps / base:7.2f} '
-            f'{1e3 * r["t_model"]:9.1f} {rend} {gfl} {xla} {mfu} {1e3 * r["t_sync"]:8.1f} '
-            f'{r["compile_s"]:9.1f}{eff}', flush=True)
+      rend = (
+        f'{1e3 * r["t_render"]:9.1f} {100 * r["t_render"] / r["t_full"]:7.1f}%'
+        if r['t_render'] is not None
+        else f'{"-":>9} {"-":>8}'
+      )
+      print(
+        f'{label:7} {dtype:12} {r_name:>9} {b:5d} {1e3 * r["t_full"]:9.1f} {sps:10.1f} {sps / base:7.2f} '
+        f'{1e3 * r["t_model"]:9.1f} {rend} {gfl} {xla} {mfu} {1e3 * r["t_sync"]:8.1f} '
+        f'{r["compile_s"]:9.1f}{eff}',
+        flush=True,
+      )
       if prof:
         print_profile(prof, a.profile_steps)
-  print('step_ms: time per step of back-to-back steps (as in training) of the full step (sample + render + '
-        'forward/backward + AdamW) with --parts=full, of the step on a pre-rendered batch with '
-        '--parts=model; model_ms and render_ms likewise; sync_ms: one step waited for on its own '
-        '(dispatch latency included). MFU: matmul + convolution FLOPs counted from the '
-        "step's jaxpr (forward, backward) over step_ms, against the dense peak of the row's arithmetic "
-        '(H100 SXM: bf16 989, TF32 494, fp32 67 TFLOP/s).')
+  print(
+    'step_ms: time per step of back-to-back steps (as in training) of the full step (sample + render + '
+    'forward/backward + AdamW) with --parts=full, of the step on a pre-rendered batch with '
+    '--parts=model; model_ms and render_ms likewise; sync_ms: one step waited for on its own '
+    '(dispatch latency included). MFU: matmul + convolution FLOPs counted from the '
+    "step's jaxpr (forward, backward) over step_ms, against the dense peak of the row's arithmetic "
+    '(H100 SXM: bf16 989, TF32 494, fp32 67 TFLOP/s).'
+  )
 
 
 if __name__ == '__main__':
   import sys
+
   main(sys.argv[1:])

@@ -21,5 +21,7 @@ def run_main(main: Callable[[Sequence[str]], Any], argv: Sequence[str] | None = 
 def require_dataset(path: str) -> None:
   """Bad-input check shared by the diagnostics that read a collected dataset (--dataset=DIR)."""
   if not os.path.exists(path):
-    raise ValueError(f'dataset directory {path!r} does not exist; pass --dataset=DIR written by '
-                     'python -m experiments.collect.')
+    raise ValueError(
+      f'dataset directory {path!r} does not exist; pass --dataset=DIR written by '
+      'python -m experiments.collect.'
+    )

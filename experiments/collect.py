@@ -33,8 +33,12 @@ def define_flags() -> None:
   flags.DEFINE_integer("num_episodes", 50, "verified demos to keep (the paper uses 50)")
   flags.DEFINE_string("out", None, "output folder (default: data/<task>)")
   flags.DEFINE_integer("seed", 0, "run seed: episode i uses fold_in(PRNGKey(seed), i)")
-  flags.DEFINE_float("noise", 0.0, "uniform noise (m) on scripted waypoint positions; the original offers 0.01")
-  flags.DEFINE_string("cameras", "", "comma-separated cameras to render and store (default: none, state only)")
+  flags.DEFINE_float(
+    "noise", 0.0, "uniform noise (m) on scripted waypoint positions; the original offers 0.01"
+  )
+  flags.DEFINE_string(
+    "cameras", "", "comma-separated cameras to render and store (default: none, state only)"
+  )
   flags.DEFINE_string("image_size", "480x640", "HxW of stored images when --cameras is given")
   flags.DEFINE_bool("overwrite", False, "replace an existing dataset or unrelated files in --out")
   flags.DEFINE_integer("max_batches", 0, "give up after this many batches (0: enough for a 50 % pass rate)")
@@ -63,9 +67,19 @@ def _render_batch(task: str, physics_qpos: np.ndarray, cameras, image_size) -> d
   return out
 
 
-def run(task: str, num_envs: int, num_episodes: int, out: str, seed: int = 0, noise: float = 0.0,
-        cameras: tuple[str, ...] = (), image_size: tuple[int, int] = (480, 640), overwrite: bool = False,
-        max_batches: int = 0, log=print) -> dict:
+def run(
+  task: str,
+  num_envs: int,
+  num_episodes: int,
+  out: str,
+  seed: int = 0,
+  noise: float = 0.0,
+  cameras: tuple[str, ...] = (),
+  image_size: tuple[int, int] = (480, 640),
+  overwrite: bool = False,
+  max_batches: int = 0,
+  log=print,
+) -> dict:
   """Collects `num_episodes` verified demos into `out`; returns a summary dict."""
   from envs_mjx import collect as collect_lib  # pylint: disable=import-outside-toplevel
   from envs_mjx import dataset  # pylint: disable=import-outside-toplevel
@@ -78,8 +92,15 @@ def run(task: str, num_envs: int, num_episodes: int, out: str, seed: int = 0, no
     raise ValueError(f"--noise must be >= 0, got {noise}")
   batch = min(num_envs, num_episodes)
   progress = os.path.join(out, "_progress")
-  manifest = dict(task=task, batch=batch, seed=seed, noise=noise, cameras=list(cameras),
-                  image_size=list(image_size) if cameras else None, episode_len=c.EPISODE_LEN)
+  manifest = dict(
+    task=task,
+    batch=batch,
+    seed=seed,
+    noise=noise,
+    cameras=list(cameras),
+    image_size=list(image_size) if cameras else None,
+    episode_len=c.EPISODE_LEN,
+  )
 
   final = dataset.dataset_dir(out, task)
   if os.path.exists(out) and os.listdir(out):
@@ -93,8 +114,10 @@ def run(task: str, num_envs: int, num_episodes: int, out: str, seed: int = 0, no
       with open(os.path.join(progress, "manifest.json")) as f:
         old = json.load(f)
       if old != manifest:
-        raise ValueError(f"{out} holds an interrupted collection with other settings {old}: rerun with those "
-                         "settings to resume it, or pass --overwrite to start clean")
+        raise ValueError(
+          f"{out} holds an interrupted collection with other settings {old}: rerun with those "
+          "settings to resume it, or pass --overwrite to start clean"
+        )
       log(f"resuming the interrupted collection in {progress}")
   os.makedirs(progress, exist_ok=True)
   with open(os.path.join(progress, "manifest.json"), "w") as f:
@@ -108,8 +131,10 @@ def run(task: str, num_envs: int, num_episodes: int, out: str, seed: int = 0, no
   try:
     while sum(len(k) for k in kept) < num_episodes:
       if b >= max_batches:
-        raise RuntimeError(f"only {sum(len(k) for k in kept)} of {attempted} scripted demos passed the strict check "
-                           f"after {b} batches; the scripted policy is failing (see BUILD_NOTES.md)")
+        raise RuntimeError(
+          f"only {sum(len(k) for k in kept)} of {attempted} scripted demos passed the strict check "
+          f"after {b} batches; the scripted policy is failing (see BUILD_NOTES.md)"
+        )
       path = os.path.join(progress, f"batch_{b:05d}.npz")
       if os.path.exists(path):
         res = dict(np.load(path))
@@ -118,7 +143,12 @@ def run(task: str, num_envs: int, num_episodes: int, out: str, seed: int = 0, no
         res = collect_lib.collect(task, seed, batch, noise_scale=noise, start=b * batch)
         res = {k: v for k, v in res.items() if k not in ("ee_tool", "replay_tool", "strict_flags")}
         if cameras:
-          res.update({f"images/{k}": v for k, v in _render_batch(task, res["physics_qpos"], cameras, image_size).items()})
+          res.update(
+            {
+              f"images/{k}": v
+              for k, v in _render_batch(task, res["physics_qpos"], cameras, image_size).items()
+            }
+          )
         _save_atomic(path, **res)
         new_time += time.time() - t0
         new_demos += batch
@@ -130,12 +160,16 @@ def run(task: str, num_envs: int, num_episodes: int, out: str, seed: int = 0, no
       rate = new_demos / new_time if new_time else float("nan")
       need = max(0, num_episodes - have)
       eta = need / max(n_strict / attempted, 1e-6) / rate if new_time else float("nan")
-      log(f"batch {b}: {attempted} demos simulated ({rate:.1f} demos/s), strict {n_strict}/{attempted}, "
-          f"paper {n_paper}/{attempted}, kept {min(have, num_episodes)}/{num_episodes}, ETA {eta:.0f} s")
+      log(
+        f"batch {b}: {attempted} demos simulated ({rate:.1f} demos/s), strict {n_strict}/{attempted}, "
+        f"paper {n_paper}/{attempted}, kept {min(have, num_episodes)}/{num_episodes}, ETA {eta:.0f} s"
+      )
       b += 1
   except KeyboardInterrupt:
-    log(f"\ninterrupted: {b} finished batch(es) are saved in {progress}; no dataset was written. "
-        f"Rerun the same command to resume, or pass --overwrite to start clean.")
+    log(
+      f"\ninterrupted: {b} finished batch(es) are saved in {progress}; no dataset was written. "
+      f"Rerun the same command to resume, or pass --overwrite to start clean."
+    )
     raise
 
   # Assemble the first num_episodes verified demos in episode order and write the dataset.
@@ -152,16 +186,26 @@ def run(task: str, num_envs: int, num_episodes: int, out: str, seed: int = 0, no
   episodes = episodes[:num_episodes]
   folder = dataset.write_dataset(out, task, episodes, cameras=cameras, overwrite=overwrite)
   shutil.rmtree(progress)
-  summary = dict(task=task, dataset=folder, episodes=len(episodes), attempted=attempted,
-                 strict_success_rate=n_strict / attempted, paper_success_rate=n_paper / attempted,
-                 wall_s=time.time() - t_start)
+  summary = dict(
+    task=task,
+    dataset=folder,
+    episodes=len(episodes),
+    attempted=attempted,
+    strict_success_rate=n_strict / attempted,
+    paper_success_rate=n_paper / attempted,
+    wall_s=time.time() - t_start,
+  )
   with open(os.path.join(out, "collect_summary.json"), "w") as f:
     json.dump(summary, f, indent=2)
-  log(f"scripted success over {attempted} demos: strict {100 * n_strict / attempted:.1f} %, "
-      f"paper metric (stage 4 at any step) {100 * n_paper / attempted:.1f} %")
+  log(
+    f"scripted success over {attempted} demos: strict {100 * n_strict / attempted:.1f} %, "
+    f"paper metric (stage 4 at any step) {100 * n_paper / attempted:.1f} %"
+  )
   log(f"wrote {len(episodes)} verified demos to {folder}")
-  log(f"load it with: envs_mjx.dataset.read_dataset({out!r}) or "
-      f"tensorflow_datasets.builder_from_directory({folder!r}).as_data_source()['train']")
+  log(
+    f"load it with: envs_mjx.dataset.read_dataset({out!r}) or "
+    f"tensorflow_datasets.builder_from_directory({folder!r}).as_data_source()['train']"
+  )
   return summary
 
 
@@ -169,9 +213,18 @@ def main(argv) -> None:
   del argv
   try:
     compile_cache.enable(FLAGS.compilation_cache)
-    run(FLAGS.task, FLAGS.num_envs, FLAGS.num_episodes, FLAGS.out or os.path.join("data", FLAGS.task),
-        seed=FLAGS.seed, noise=FLAGS.noise, cameras=c.check_cameras(FLAGS.cameras) if FLAGS.cameras else (),
-        image_size=c.parse_image_size(FLAGS.image_size), overwrite=FLAGS.overwrite, max_batches=FLAGS.max_batches)
+    run(
+      FLAGS.task,
+      FLAGS.num_envs,
+      FLAGS.num_episodes,
+      FLAGS.out or os.path.join("data", FLAGS.task),
+      seed=FLAGS.seed,
+      noise=FLAGS.noise,
+      cameras=c.check_cameras(FLAGS.cameras) if FLAGS.cameras else (),
+      image_size=c.parse_image_size(FLAGS.image_size),
+      overwrite=FLAGS.overwrite,
+      max_batches=FLAGS.max_batches,
+    )
   except KeyboardInterrupt:
     sys.exit(130)
   except (ValueError, FileExistsError, FileNotFoundError, RuntimeError) as e:

@@ -36,8 +36,9 @@ def mcnemar_exact_p(a_only: int, b_only: int) -> float:
   if n == 0:
     return 1.0
   # Sum in log space: math.comb is exact, but 2**-n underflows a float for n > ~1070.
-  logs = [math.lgamma(n + 1) - math.lgamma(i + 1) - math.lgamma(n - i + 1) - n * math.log(2.0)
-          for i in range(k + 1)]
+  logs = [
+    math.lgamma(n + 1) - math.lgamma(i + 1) - math.lgamma(n - i + 1) - n * math.log(2.0) for i in range(k + 1)
+  ]
   top = max(logs)
   tail = math.exp(top) * sum(math.exp(v - top) for v in logs)
   return min(1.0, 2.0 * tail)
@@ -49,9 +50,17 @@ def paired_table(a: np.ndarray, b: np.ndarray) -> dict:
   both, a_only = int(np.sum(a & b)), int(np.sum(a & ~b))
   b_only, neither = int(np.sum(~a & b)), int(np.sum(~a & ~b))
   n = len(a)
-  return {'envs': n, 'both': both, 'a_only': a_only, 'b_only': b_only, 'neither': neither,
-          'a_rate': (both + a_only) / n, 'b_rate': (both + b_only) / n,
-          'difference': (a_only - b_only) / n, 'mcnemar_exact_p': mcnemar_exact_p(a_only, b_only)}
+  return {
+    'envs': n,
+    'both': both,
+    'a_only': a_only,
+    'b_only': b_only,
+    'neither': neither,
+    'a_rate': (both + a_only) / n,
+    'b_rate': (both + b_only) / n,
+    'difference': (a_only - b_only) / n,
+    'mcnemar_exact_p': mcnemar_exact_p(a_only, b_only),
+  }
 
 
 def stage_crosstab(a_stage: np.ndarray, b_stage: np.ndarray, max_stage: int = 4) -> list[list[int]]:
@@ -63,11 +72,15 @@ def stage_crosstab(a_stage: np.ndarray, b_stage: np.ndarray, max_stage: int = 4)
 
 def _load(path: str) -> dict:
   if not os.path.exists(path):
-    raise ValueError(f'{path} does not exist; pass the results.json files of two python -m experiments.eval runs.')
+    raise ValueError(
+      f'{path} does not exist; pass the results.json files of two python -m experiments.eval runs.'
+    )
   with open(path) as f:
     res = json.load(f)
   if 'per_env' not in res:
-    raise ValueError(f'{path} has no per_env outcomes; it is not a results.json of python -m experiments.eval.')
+    raise ValueError(
+      f'{path} has no per_env outcomes; it is not a results.json of python -m experiments.eval.'
+    )
   return res
 
 
@@ -85,12 +98,16 @@ def compare(path_a: str, path_b: str, out_dir: str | None = None) -> dict:
   ra, rb = _load(path_a), _load(path_b)
   for key in ('task', 'seed'):
     if ra.get(key) != rb.get(key):
-      raise ValueError(f'the two evaluations differ in {key} ({ra.get(key)!r} vs {rb.get(key)!r}): their envs '
-                       'start from different states, so they cannot be compared env by env.')
+      raise ValueError(
+        f'the two evaluations differ in {key} ({ra.get(key)!r} vs {rb.get(key)!r}): their envs '
+        'start from different states, so they cannot be compared env by env.'
+      )
   ids_a, ids_b = list(ra['per_env']['env_id']), list(rb['per_env']['env_id'])
   common = sorted(set(ids_a) & set(ids_b))
   if not common:
-    raise ValueError('the two evaluations share no env id; evaluate both with the same --seed and envs 0..N-1.')
+    raise ValueError(
+      'the two evaluations share no env id; evaluate both with the same --seed and envs 0..N-1.'
+    )
   ia = {e: i for i, e in enumerate(ids_a)}
   ib = {e: i for i, e in enumerate(ids_b)}
   pa, pb = [ia[e] for e in common], [ib[e] for e in common]
@@ -98,15 +115,18 @@ def compare(path_a: str, path_b: str, out_dir: str | None = None) -> dict:
   sa = np.asarray(ra['per_env']['max_reward'])[pa]
   sb = np.asarray(rb['per_env']['max_reward'])[pb]
   out = {
-      'task': ra['task'], 'seed': ra['seed'], 'paired_envs': len(common),
-      'a': {'results': path_a, 'label': _label(ra, path_a), 'envs': len(ids_a)},
-      'b': {'results': path_b, 'label': _label(rb, path_b), 'envs': len(ids_b)},
-      'paper_metric': paired_table(sa >= max_stage, sb >= max_stage),
-      'stage_crosstab': stage_crosstab(sa, sb, max_stage),
+    'task': ra['task'],
+    'seed': ra['seed'],
+    'paired_envs': len(common),
+    'a': {'results': path_a, 'label': _label(ra, path_a), 'envs': len(ids_a)},
+    'b': {'results': path_b, 'label': _label(rb, path_b), 'envs': len(ids_b)},
+    'paper_metric': paired_table(sa >= max_stage, sb >= max_stage),
+    'stage_crosstab': stage_crosstab(sa, sb, max_stage),
   }
   if 'strict_success' in ra['per_env'] and 'strict_success' in rb['per_env']:
-    out['strict'] = paired_table(np.asarray(ra['per_env']['strict_success'])[pa],
-                                 np.asarray(rb['per_env']['strict_success'])[pb])
+    out['strict'] = paired_table(
+      np.asarray(ra['per_env']['strict_success'])[pa], np.asarray(rb['per_env']['strict_success'])[pb]
+    )
   out_dir = out_dir or os.path.dirname(os.path.abspath(path_a))
   os.makedirs(out_dir, exist_ok=True)
   write_json_atomic(os.path.join(out_dir, 'compare.json'), out)
@@ -116,8 +136,10 @@ def compare(path_a: str, path_b: str, out_dir: str | None = None) -> dict:
 
 def _plot(path: str, out: dict) -> None:
   import matplotlib  # pylint: disable=import-outside-toplevel
+
   matplotlib.use('Agg')
   import matplotlib.pyplot as plt  # pylint: disable=import-outside-toplevel
+
   tab = np.asarray(out['stage_crosstab'])
   fig, ax = plt.subplots(figsize=(5.2, 4.6))
   ax.imshow(tab, cmap='Blues')
@@ -126,28 +148,37 @@ def _plot(path: str, out: dict) -> None:
   ax.set_xlabel(f"highest stage, B: {out['b']['label']}")
   ax.set_ylabel(f"highest stage, A: {out['a']['label']}")
   pm = out['paper_metric']
-  ax.set_title(f"{out['task']}, {pm['envs']} paired envs: A {100 * pm['a_rate']:.1f} %, "
-               f"B {100 * pm['b_rate']:.1f} %\nA only {pm['a_only']}, B only {pm['b_only']}, "
-               f"McNemar p = {pm['mcnemar_exact_p']:.2g}", fontsize=9)
+  ax.set_title(
+    f"{out['task']}, {pm['envs']} paired envs: A {100 * pm['a_rate']:.1f} %, "
+    f"B {100 * pm['b_rate']:.1f} %\nA only {pm['a_only']}, B only {pm['b_only']}, "
+    f"McNemar p = {pm['mcnemar_exact_p']:.2g}",
+    fontsize=9,
+  )
   fig.tight_layout()
   save_figure_atomic(fig, path, dpi=120)
   plt.close(fig)
 
 
 def format_table(out: dict) -> str:
-  lines = [f"{out['task']}, seed {out['seed']}, {out['paired_envs']} paired envs; "
-           f"A = {out['a']['label']}, B = {out['b']['label']}"]
+  lines = [
+    f"{out['task']}, seed {out['seed']}, {out['paired_envs']} paired envs; "
+    f"A = {out['a']['label']}, B = {out['b']['label']}"
+  ]
   for name in ('paper_metric', 'strict'):
     if name in out:
       t = out[name]
-      lines.append(f"{name:12s} A {100 * t['a_rate']:5.1f} %  B {100 * t['b_rate']:5.1f} %  both {t['both']}  "
-                   f"A only {t['a_only']}  B only {t['b_only']}  neither {t['neither']}  "
-                   f"McNemar exact p = {t['mcnemar_exact_p']:.3g}")
+      lines.append(
+        f"{name:12s} A {100 * t['a_rate']:5.1f} %  B {100 * t['b_rate']:5.1f} %  both {t['both']}  "
+        f"A only {t['a_only']}  B only {t['b_only']}  neither {t['neither']}  "
+        f"McNemar exact p = {t['mcnemar_exact_p']:.3g}"
+      )
   return '\n'.join(lines)
 
 
 def main(argv: Sequence[str] | None = None) -> dict:
-  p = argparse.ArgumentParser(prog='python -m experiments.compare_evals', description=__doc__.split('\n\n')[0])
+  p = argparse.ArgumentParser(
+    prog='python -m experiments.compare_evals', description=__doc__.split('\n\n')[0]
+  )
   p.add_argument('a', help='results.json of evaluation A')
   p.add_argument('b', help='results.json of evaluation B')
   p.add_argument('--out', default=None, help='output folder (default: beside A)')

@@ -11,6 +11,7 @@ Where the cache goes, first match wins: `--compilation_cache=DIR`; the environme
 `none` turns it off. Programs that compile in under a second are not stored (JAX's default).
 The benchmarks leave it off, so that their compile times are always cold.
 """
+
 from __future__ import annotations
 
 import os
@@ -19,9 +20,11 @@ ENV_VAR = 'ACT_JAX_COMPILATION_CACHE'
 DEFAULT_DIR = os.path.join('~', '.cache', 'act_jax', 'xla')
 OFF = ('none', 'off', '')
 
-HELP = ("directory of JAX's persistent compilation cache, so that rerunning a command loads its "
-        f"compiled programs instead of compiling them again; 'none' turns it off (default: ${ENV_VAR}, "
-        f"else $JAX_COMPILATION_CACHE_DIR, else {DEFAULT_DIR})")
+HELP = (
+  "directory of JAX's persistent compilation cache, so that rerunning a command loads its "
+  f"compiled programs instead of compiling them again; 'none' turns it off (default: ${ENV_VAR}, "
+  f"else $JAX_COMPILATION_CACHE_DIR, else {DEFAULT_DIR})"
+)
 
 
 def default_dir() -> str:
@@ -35,6 +38,7 @@ def default_dir() -> str:
 def define_absl_flag() -> None:
   """Defines `--compilation_cache` for an absl command line (call once, beside its other flags)."""
   from absl import flags  # pylint: disable=import-outside-toplevel
+
   flags.DEFINE_string('compilation_cache', default_dir(), HELP)
 
 
@@ -51,6 +55,7 @@ def enable(path: str | None) -> str | None:
   the cache is used.
   """
   import jax  # pylint: disable=import-outside-toplevel
+
   if path is None:
     path = default_dir()
   if path.strip().lower() in OFF:
@@ -61,11 +66,15 @@ def enable(path: str | None) -> str | None:
     try:
       os.makedirs(path, exist_ok=True)
     except OSError as e:
-      raise ValueError(f'--compilation_cache: cannot create {path!r} ({e.strerror}); pass a writable '
-                       'directory or --compilation_cache=none.') from e
+      raise ValueError(
+        f'--compilation_cache: cannot create {path!r} ({e.strerror}); pass a writable '
+        'directory or --compilation_cache=none.'
+      ) from e
   if not os.path.isdir(path) or not os.access(path, os.W_OK | os.X_OK):
-    raise ValueError(f'--compilation_cache: {path!r} is not a writable directory; pass a writable '
-                     'directory or --compilation_cache=none.')
+    raise ValueError(
+      f'--compilation_cache: {path!r} is not a writable directory; pass a writable '
+      'directory or --compilation_cache=none.'
+    )
   jax.config.update('jax_enable_compilation_cache', True)
   jax.config.update('jax_compilation_cache_dir', path)
   return path

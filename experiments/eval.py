@@ -13,6 +13,7 @@ A comma-separated ``--ensemble_m`` (with ``--temporal_agg``) or ``--query_period
 per value on the same start states, each in OUT/<label>/, and writes the comparison table
 OUT/sweep.json, sweep.md and sweep.png (``experiments.eval_sweep``).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -31,33 +32,55 @@ from experiments.atomic_io import write_json_atomic
 def _parser() -> argparse.ArgumentParser:
   p = argparse.ArgumentParser(prog='python -m experiments.eval', description=__doc__.split('\n\n')[0])
   p.add_argument('--workdir', required=True, help='training workdir (holds checkpoints/, config.json)')
-  p.add_argument('--which', default='best', choices=('best', 'latest'),
-                 help="checkpoint kind: 'best' (lowest validation loss, as the original) or 'latest'")
+  p.add_argument(
+    '--which',
+    default='best',
+    choices=('best', 'latest'),
+    help="checkpoint kind: 'best' (lowest validation loss, as the original) or 'latest'",
+  )
   p.add_argument('--step', type=int, default=None, help='a specific saved step (default: newest)')
-  p.add_argument('--task', default=None,
-                 help="task to evaluate on; must match the checkpoint's dataset (needed when the "
-                      'checkpoint does not record its task)')
+  p.add_argument(
+    '--task',
+    default=None,
+    help="task to evaluate on; must match the checkpoint's dataset (needed when the "
+    'checkpoint does not record its task)',
+  )
   p.add_argument('--num_envs', type=int, default=50, help='episodes (the original evaluates 50)')
   p.add_argument('--seed', type=int, default=0, help='env i is reset with fold_in(PRNGKey(seed), i)')
-  p.add_argument('--temporal_agg', action='store_true',
-                 help='temporal ensemble (query every step); default: open loop, query every chunk')
-  p.add_argument('--ensemble_m', default=None,
-                 help='temporal-ensemble decay m: weights exp(-m i), i = 0 the oldest prediction (default '
-                 '0.01, the original; 0 = plain mean; < 0 favours the newest, a diagnostic). A comma-'
-                 'separated list runs a sweep: one evaluation per value on the same starts, and a table')
-  p.add_argument('--query_period', default=None,
-                 help='open-loop query period in steps (default: chunk size, as the original); a comma-'
-                 'separated list runs a sweep')
+  p.add_argument(
+    '--temporal_agg',
+    action='store_true',
+    help='temporal ensemble (query every step); default: open loop, query every chunk',
+  )
+  p.add_argument(
+    '--ensemble_m',
+    default=None,
+    help='temporal-ensemble decay m: weights exp(-m i), i = 0 the oldest prediction (default '
+    '0.01, the original; 0 = plain mean; < 0 favours the newest, a diagnostic). A comma-'
+    'separated list runs a sweep: one evaluation per value on the same starts, and a table',
+  )
+  p.add_argument(
+    '--query_period',
+    default=None,
+    help='open-loop query period in steps (default: chunk size, as the original); a comma-'
+    'separated list runs a sweep',
+  )
   p.add_argument('--episode_len', type=int, default=None, help='control steps (default: the env, 400)')
   p.add_argument('--group_size', type=int, default=50, help='envs per jitted scan (memory bound)')
-  p.add_argument('--cameras', default=None,
-                 help="comma-separated policy cameras; must be the ones the policy was trained on")
+  p.add_argument(
+    '--cameras',
+    default=None,
+    help="comma-separated policy cameras; must be the ones the policy was trained on",
+  )
   p.add_argument('--bf16', action='store_true', help='run the model in bfloat16')
   p.add_argument('--out', default=None, help='output directory (default: under WORKDIR/eval/)')
   p.add_argument('--num_videos', type=int, default=2, help='mp4s of this many successes and failures')
   p.add_argument('--video_camera', default=None, help="camera of the videos (default: the policy's first)")
-  p.add_argument('--video_size', default=None,
-                 help="HxW of the videos, e.g. 240x320 (default: the policy's training image size)")
+  p.add_argument(
+    '--video_size',
+    default=None,
+    help="HxW of the videos, e.g. 240x320 (default: the policy's training image size)",
+  )
   p.add_argument('--quiet', action='store_true')
   compile_cache.add_argparse_flag(p)
   return p
@@ -73,44 +96,57 @@ def _parse_size(s: str) -> tuple[int, int]:
 def resolve_task(policy_task: str | None, flag_task: str | None, workdir: str) -> str:
   """The task to evaluate: the checkpoint's, checked against --task when both are known."""
   from envs_mjx import constants  # pylint: disable=import-outside-toplevel
+
   if flag_task is not None:
     constants.check_task(flag_task)
   if policy_task is not None and flag_task is not None and policy_task != flag_task:
-    raise ValueError(f'--task={flag_task} but the checkpoint in {workdir!r} was trained on a '
-                     f'{policy_task} dataset; evaluate it on {policy_task} (or drop --task).')
+    raise ValueError(
+      f'--task={flag_task} but the checkpoint in {workdir!r} was trained on a '
+      f'{policy_task} dataset; evaluate it on {policy_task} (or drop --task).'
+    )
   task = policy_task or flag_task
   if task is None:
-    raise ValueError(f'the checkpoint in {workdir!r} does not record its dataset task; pass '
-                     f'--task (one of {", ".join(constants.TASKS)}).')
+    raise ValueError(
+      f'the checkpoint in {workdir!r} does not record its dataset task; pass '
+      f'--task (one of {", ".join(constants.TASKS)}).'
+    )
   return constants.check_task(task)
 
 
 def resolve_cameras(policy_cameras: Sequence[str], flag: str | None) -> tuple[str, ...]:
   """The policy's cameras; a --cameras override must name exactly those (same order)."""
   from envs_mjx import constants  # pylint: disable=import-outside-toplevel
+
   policy_cameras = tuple(policy_cameras)
   if flag is None:
     return policy_cameras
   cams = constants.check_cameras(flag)
   if cams != policy_cameras:
     extra = [c for c in cams if c not in policy_cameras]
-    what = (f'camera(s) {", ".join(extra)} the policy was not trained on' if extra
-            else f'cameras {cams} in another number/order')
-    raise ValueError(f'--cameras asks for {what}; the policy takes {policy_cameras} (its training '
-                     'cameras). Drop --cameras or train a policy with those cameras.')
+    what = (
+      f'camera(s) {", ".join(extra)} the policy was not trained on'
+      if extra
+      else f'cameras {cams} in another number/order'
+    )
+    raise ValueError(
+      f'--cameras asks for {what}; the policy takes {policy_cameras} (its training '
+      'cameras). Drop --cameras or train a policy with those cameras.'
+    )
   return cams
 
 
-def render_frames(mx, physics_qpos: np.ndarray, camera: str, height: int, width: int,
-                  block: int = 50) -> np.ndarray:
+def render_frames(
+  mx, physics_qpos: np.ndarray, camera: str, height: int, width: int, block: int = 50
+) -> np.ndarray:
   """Frames (T, H, W, 3) uint8 of one rollout from its physics qpos (T, nq), ``block`` at a time."""
   import jax  # pylint: disable=import-outside-toplevel
+
   t_len = physics_qpos.shape[0]
   block = max(1, min(block, t_len))
   fn = _frame_fn(mx, camera, height, width)
   pad = (-t_len) % block
   q = np.concatenate([physics_qpos, np.repeat(physics_qpos[-1:], pad, 0)]) if pad else physics_qpos
-  out = [np.asarray(fn(jax.numpy.asarray(q[i:i + block]))) for i in range(0, len(q), block)]
+  out = [np.asarray(fn(jax.numpy.asarray(q[i : i + block]))) for i in range(0, len(q), block)]
   return np.concatenate(out)[:t_len]
 
 
@@ -120,6 +156,7 @@ _FRAME_FNS: dict = {}
 def _frame_fn(mx, camera, height, width):
   import jax  # pylint: disable=import-outside-toplevel
   from envs_mjx import render as render_lib  # pylint: disable=import-outside-toplevel
+
   key = (id(mx), camera, height, width)
   if key not in _FRAME_FNS:
     _FRAME_FNS[key] = jax.jit(jax.vmap(lambda q: render_lib.render_qpos(mx, q, camera, height, width)))
@@ -133,9 +170,11 @@ def write_video(path: str, frames: np.ndarray, fps: float) -> str:
   GIF beside it instead (same name, .gif) and says so, rather than losing the evaluation's results.
   """
   import imageio.v2 as imageio  # pylint: disable=import-outside-toplevel
+
   try:
-    with imageio.get_writer(path, fps=fps, codec='libx264', macro_block_size=1,
-                            ffmpeg_log_level='error') as w:
+    with imageio.get_writer(
+      path, fps=fps, codec='libx264', macro_block_size=1, ffmpeg_log_level='error'
+    ) as w:
       for f in frames:
         w.append_data(f)
     return path
@@ -143,30 +182,47 @@ def write_video(path: str, frames: np.ndarray, fps: float) -> str:
     if os.path.exists(path):
       os.remove(path)
     gif = os.path.splitext(path)[0] + '.gif'
-    print(f'warning: could not write {os.path.basename(path)} ({type(e).__name__}: {e}); '
-          f'writing {os.path.basename(gif)} instead (pip install imageio-ffmpeg for mp4)', file=sys.stderr)
+    print(
+      f'warning: could not write {os.path.basename(path)} ({type(e).__name__}: {e}); '
+      f'writing {os.path.basename(gif)} instead (pip install imageio-ffmpeg for mp4)',
+      file=sys.stderr,
+    )
     imageio.mimsave(gif, list(frames), duration=1000.0 / fps, loop=0)
     return gif
 
 
-def plot_joints(path: str, qpos: np.ndarray, targets: np.ndarray, rewards: np.ndarray, title: str,
-                spread: np.ndarray | None = None) -> None:
+def plot_joints(
+  path: str,
+  qpos: np.ndarray,
+  targets: np.ndarray,
+  rewards: np.ndarray,
+  title: str,
+  spread: np.ndarray | None = None,
+) -> None:
   """14 panels: commanded joint target and observed qpos over time (like the original's plots).
 
   spread (T, 14), with temporal ensembling: target +- the weighted std of the averaged predictions.
   """
   import matplotlib  # pylint: disable=import-outside-toplevel
+
   matplotlib.use('Agg')
   import matplotlib.pyplot as plt  # pylint: disable=import-outside-toplevel
   from envs_mjx import constants  # pylint: disable=import-outside-toplevel
+
   t = np.arange(targets.shape[0])
   fig, axes = plt.subplots(7, 2, figsize=(12, 14), sharex=True)
   for j, name in enumerate(constants.JOINT_NAMES):
     ax = axes[j % 7, j // 7]
     ax.plot(t, targets[:, j], label='target (action)', lw=1.2)
     if spread is not None:
-      ax.fill_between(t, targets[:, j] - spread[:, j], targets[:, j] + spread[:, j], alpha=0.25,
-                      lw=0, label='+- ensemble spread')
+      ax.fill_between(
+        t,
+        targets[:, j] - spread[:, j],
+        targets[:, j] + spread[:, j],
+        alpha=0.25,
+        lw=0,
+        label='+- ensemble spread',
+      )
     ax.plot(t, qpos[:, j], label='observed qpos', lw=1.0, ls='--')
     ax.set_title(name, fontsize=9)
     ax.tick_params(labelsize=7)
@@ -189,45 +245,61 @@ def spread_summary(res) -> dict | None:
   if res.ensemble_spread is None:
     return None
   from envs_mjx import constants  # pylint: disable=import-outside-toplevel
+
   sp = np.asarray(res.ensemble_spread, np.float64)  # (N, T, 14)
 
   def mean(mask):
     return [round(float(v), 6) for v in sp[mask].mean(axis=(0, 1))] if mask.any() else None
 
-  return {'joint_names': list(constants.JOINT_NAMES), 'all': mean(np.ones(len(sp), bool)),
-          'success': mean(res.success), 'failure': mean(~res.success),
-          'what': 'mean over steps of the weighted std of the predictions averaged at each step'}
+  return {
+    'joint_names': list(constants.JOINT_NAMES),
+    'all': mean(np.ones(len(sp), bool)),
+    'success': mean(res.success),
+    'failure': mean(~res.success),
+    'what': 'mean over steps of the weighted std of the predictions averaged at each step',
+  }
 
 
 def summarize(res, task: str) -> dict:
   """The metrics block of results.json."""
   from act_jax import stats  # pylint: disable=import-outside-toplevel
+
   n = res.num_envs
   out = {
-      'success': dict(stats.rate_summary(int(res.success.sum()), n),
-                      metric='paper: reward stage 4 reached at any step of the episode'),
-      'reward_at_least': {str(r): {'count': int((res.max_reward >= r).sum()), 'share': share}
-                          for r, share in res.stage_shares().items()},
-      'mean_return': float(res.episode_return.mean()),
-      'mean_max_reward': float(res.max_reward.mean()),
+    'success': dict(
+      stats.rate_summary(int(res.success.sum()), n),
+      metric='paper: reward stage 4 reached at any step of the episode',
+    ),
+    'reward_at_least': {
+      str(r): {'count': int((res.max_reward >= r).sum()), 'share': share}
+      for r, share in res.stage_shares().items()
+    },
+    'mean_return': float(res.episode_return.mean()),
+    'mean_max_reward': float(res.max_reward.mean()),
   }
   if res.strict_success is not None:
     from envs_mjx import tasks  # pylint: disable=import-outside-toplevel
+
     out['strict_success'] = dict(
-        stats.rate_summary(int(res.strict_success.sum()), n),
-        metric=f'strict: envs_mjx.tasks.strict_step holds over the last {tasks.STRICT_WINDOW[task]} '
-               'step(s) of the episode')
+      stats.rate_summary(int(res.strict_success.sum()), n),
+      metric=f'strict: envs_mjx.tasks.strict_step holds over the last {tasks.STRICT_WINDOW[task]} '
+      'step(s) of the episode',
+    )
   return out
 
 
 def format_summary(summary: dict, n: int) -> str:
   s = summary['success']
-  lines = [f"Success rate (stage 4 at any step): {s['rate'] * 100:.1f}%  "
-           f"[{s['ci95'][0] * 100:.1f}, {s['ci95'][1] * 100:.1f}] ({s['successes']}/{n})"]
+  lines = [
+    f"Success rate (stage 4 at any step): {s['rate'] * 100:.1f}%  "
+    f"[{s['ci95'][0] * 100:.1f}, {s['ci95'][1] * 100:.1f}] ({s['successes']}/{n})"
+  ]
   if 'strict_success' in summary:
     st = summary['strict_success']
-    lines.append(f"Strict success (end of episode):    {st['rate'] * 100:.1f}%  "
-                 f"[{st['ci95'][0] * 100:.1f}, {st['ci95'][1] * 100:.1f}] ({st['successes']}/{n})")
+    lines.append(
+      f"Strict success (end of episode):    {st['rate'] * 100:.1f}%  "
+      f"[{st['ci95'][0] * 100:.1f}, {st['ci95'][1] * 100:.1f}] ({st['successes']}/{n})"
+    )
   lines.append(f"Average return: {summary['mean_return']:.2f}")
   for r, v in summary['reward_at_least'].items():
     lines.append(f"Reward >= {r}: {v['count']}/{n} = {v['share'] * 100:.1f}%")
@@ -262,16 +334,28 @@ def run(args: argparse.Namespace) -> dict:
   load_s = time.perf_counter() - t_start
 
   mode = 'temporal_agg' if args.temporal_agg else 'open_loop'
-  ctx = dict(pol=pol, task=task, cameras=cameras, env=env, episode_len=episode_len, load_s=load_s,
-             video_size=video_size, device=jax.devices()[0].device_kind, num_devices=jax.device_count())
+  ctx = dict(
+    pol=pol,
+    task=task,
+    cameras=cameras,
+    env=env,
+    episode_len=episode_len,
+    load_s=load_s,
+    video_size=video_size,
+    device=jax.devices()[0].device_kind,
+    num_devices=jax.device_count(),
+  )
   name = f'{pol.which}{pol.step}_{mode}'
   if len(sweep) == 1:
     out_dir = args.out or os.path.join(args.workdir, 'eval', f'{name}_n{args.num_envs}_seed{args.seed}')
     return _run_one(args, ctx, sweep[0], out_dir)
   out_dir = args.out or os.path.join(args.workdir, 'eval', f'{name}_sweep_n{args.num_envs}_seed{args.seed}')
   if not args.quiet:
-    print(f'act-jax eval sweep: {len(sweep)} settings ('
-          f'{"; ".join(eval_sweep.describe(s, pol.chunk_size) for s in sweep)}) into {out_dir}', flush=True)
+    print(
+      f'act-jax eval sweep: {len(sweep)} settings ('
+      f'{"; ".join(eval_sweep.describe(s, pol.chunk_size) for s in sweep)}) into {out_dir}',
+      flush=True,
+    )
   runs = [_run_one(args, ctx, s, os.path.join(out_dir, s['label'])) for s in sweep]
   table = eval_sweep.summarize(out_dir, sweep, runs)
   if not args.quiet:
@@ -284,71 +368,116 @@ def _run_one(args: argparse.Namespace, ctx: dict, setting: dict, out_dir: str) -
   """One evaluation of the loaded policy with one execution setting; writes OUT_DIR/results.json."""
   from act_jax import evaluate  # pylint: disable=import-outside-toplevel
   from envs_mjx import constants  # pylint: disable=import-outside-toplevel
+
   t_start = time.perf_counter()
   pol, task, cameras, env = ctx['pol'], ctx['task'], ctx['cameras'], ctx['env']
   episode_len, temporal_agg = ctx['episode_len'], setting['temporal_agg']
   mode = 'temporal_agg' if temporal_agg else 'open_loop'
   os.makedirs(out_dir, exist_ok=True)
   if not args.quiet:
-    print(f'act-jax eval: {task}, checkpoint {pol.which} step {pol.step}, '
-          f'{eval_sweep.describe(setting, pol.chunk_size)}, {args.num_envs} envs '
-          f'(groups of {evaluate.group_size_for(min(args.group_size, args.num_envs), args.num_envs)}), cameras {cameras} at '
-          f'{pol.image_size[0]}x{pol.image_size[1]}, device {ctx["device"]}', flush=True)
+    print(
+      f'act-jax eval: {task}, checkpoint {pol.which} step {pol.step}, '
+      f'{eval_sweep.describe(setting, pol.chunk_size)}, {args.num_envs} envs '
+      f'(groups of {evaluate.group_size_for(min(args.group_size, args.num_envs), args.num_envs)}), cameras {cameras} at '
+      f'{pol.image_size[0]}x{pol.image_size[1]}, device {ctx["device"]}',
+      flush=True,
+    )
 
   res = evaluate.evaluate(
-      env, pol.act, pol.params, chunk_size=pol.chunk_size, num_envs=args.num_envs, seed=args.seed,
-      episode_len=episode_len, group_size=min(args.group_size, args.num_envs), cameras=cameras,
-      image_size=pol.image_size, temporal_agg=temporal_agg, m=setting['m'],
-      query_period=setting['query_period'], verbose=not args.quiet)
+    env,
+    pol.act,
+    pol.params,
+    chunk_size=pol.chunk_size,
+    num_envs=args.num_envs,
+    seed=args.seed,
+    episode_len=episode_len,
+    group_size=min(args.group_size, args.num_envs),
+    cameras=cameras,
+    image_size=pol.image_size,
+    temporal_agg=temporal_agg,
+    m=setting['m'],
+    query_period=setting['query_period'],
+    verbose=not args.quiet,
+  )
   summary = summarize(res, task)
 
   # Media: a few successes and failures, and the joint targets of one rollout.
   t_media = time.perf_counter()
   vcam = args.video_camera or (cameras[0] if cameras else constants.CAMERA_NAMES[0])  # state-only: top
   vh, vw = ctx['video_size'] or pol.image_size
-  ok = np.flatnonzero(res.success)[:args.num_videos]
-  bad = np.flatnonzero(~res.success)[:args.num_videos]
+  ok = np.flatnonzero(res.success)[: args.num_videos]
+  bad = np.flatnonzero(~res.success)[: args.num_videos]
   videos = []
   for label, idx in (('success', ok), ('failure', bad)):
     for i in idx:
       frames = render_frames(env.mjx_model, res.physics_qpos[i], vcam, vh, vw)
       path = os.path.join(out_dir, f'{label}_env{int(res.env_ids[i])}.mp4')
       path = write_video(path, frames, fps=1.0 / constants.DT)
-      videos.append({'path': path, 'env_id': int(res.env_ids[i]), 'max_reward': int(res.max_reward[i]),
-                     'success': bool(res.success[i]),
-                     'strict_success': None if res.strict_success is None else bool(res.strict_success[i])})
+      videos.append(
+        {
+          'path': path,
+          'env_id': int(res.env_ids[i]),
+          'max_reward': int(res.max_reward[i]),
+          'success': bool(res.success[i]),
+          'strict_success': None if res.strict_success is None else bool(res.strict_success[i]),
+        }
+      )
   plot_env = int(ok[0]) if len(ok) else 0
   plot_path = os.path.join(out_dir, f'joints_env{int(res.env_ids[plot_env])}.png')
-  plot_joints(plot_path, res.qpos[plot_env], res.targets[plot_env], res.rewards[plot_env],
-              f'{task} env {int(res.env_ids[plot_env])} ({mode}), max stage {int(res.max_reward[plot_env])}',
-              spread=None if res.ensemble_spread is None else res.ensemble_spread[plot_env])
+  plot_joints(
+    plot_path,
+    res.qpos[plot_env],
+    res.targets[plot_env],
+    res.rewards[plot_env],
+    f'{task} env {int(res.env_ids[plot_env])} ({mode}), max stage {int(res.max_reward[plot_env])}',
+    spread=None if res.ensemble_spread is None else res.ensemble_spread[plot_env],
+  )
   media_s = time.perf_counter() - t_media
 
   results = {
-      'task': task, 'workdir': os.path.abspath(args.workdir),
-      'checkpoint': {'which': pol.which, 'step': pol.step, 'dataset_task': pol.task},
-      'num_envs': res.num_envs, 'seed': args.seed, 'episode_len': episode_len,
-      'mode': mode, 'ensemble_m': setting['m'] if temporal_agg else None,
-      'query_period': None if temporal_agg else (setting['query_period'] or pol.chunk_size),
-      'chunk_size': pol.chunk_size, 'cameras': list(cameras), 'image_size': list(pol.image_size),
-      'bf16': bool(args.bf16),
-      **summary,
-      # load_s: loading the checkpoint and building the env, once per command (shared by a sweep's runs)
-      'timing': {'load_s': ctx['load_s'], 'compile_s': res.compile_s, 'rollout_s': res.run_s,
-                 'env_steps_per_s': res.env_steps_per_s, 'media_s': media_s,
-                 'total_s': ctx['load_s'] + time.perf_counter() - t_start, 'group_size': res.group_size,
-                 'device': ctx['device'], 'num_devices': ctx['num_devices']},
-      'videos': videos, 'joint_plot': plot_path,
-      'ensemble_spread': spread_summary(res),
-      'per_env': {'env_id': res.env_ids.tolist(), 'max_reward': res.max_reward.tolist(),
-                  'return': res.episode_return.tolist(),
-                  'strict_success': None if res.strict_success is None else res.strict_success.tolist()},
+    'task': task,
+    'workdir': os.path.abspath(args.workdir),
+    'checkpoint': {'which': pol.which, 'step': pol.step, 'dataset_task': pol.task},
+    'num_envs': res.num_envs,
+    'seed': args.seed,
+    'episode_len': episode_len,
+    'mode': mode,
+    'ensemble_m': setting['m'] if temporal_agg else None,
+    'query_period': None if temporal_agg else (setting['query_period'] or pol.chunk_size),
+    'chunk_size': pol.chunk_size,
+    'cameras': list(cameras),
+    'image_size': list(pol.image_size),
+    'bf16': bool(args.bf16),
+    **summary,
+    # load_s: loading the checkpoint and building the env, once per command (shared by a sweep's runs)
+    'timing': {
+      'load_s': ctx['load_s'],
+      'compile_s': res.compile_s,
+      'rollout_s': res.run_s,
+      'env_steps_per_s': res.env_steps_per_s,
+      'media_s': media_s,
+      'total_s': ctx['load_s'] + time.perf_counter() - t_start,
+      'group_size': res.group_size,
+      'device': ctx['device'],
+      'num_devices': ctx['num_devices'],
+    },
+    'videos': videos,
+    'joint_plot': plot_path,
+    'ensemble_spread': spread_summary(res),
+    'per_env': {
+      'env_id': res.env_ids.tolist(),
+      'max_reward': res.max_reward.tolist(),
+      'return': res.episode_return.tolist(),
+      'strict_success': None if res.strict_success is None else res.strict_success.tolist(),
+    },
   }
   write_json_atomic(os.path.join(out_dir, 'results.json'), results)
   if not args.quiet:
     print(format_summary(summary, res.num_envs))
-    print(f"Timing: compile {res.compile_s:.1f} s, rollouts {res.run_s:.1f} s "
-          f"({res.env_steps_per_s:.0f} env-steps/s), media {media_s:.1f} s")
+    print(
+      f"Timing: compile {res.compile_s:.1f} s, rollouts {res.run_s:.1f} s "
+      f"({res.env_steps_per_s:.0f} env-steps/s), media {media_s:.1f} s"
+    )
     print(f'Wrote {out_dir}/results.json, {len(videos)} videos, {os.path.basename(plot_path)}')
   results['out_dir'] = out_dir
   return results

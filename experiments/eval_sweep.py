@@ -31,7 +31,9 @@ def _parse_list(text: str, kind: type, flag: str) -> tuple:
     try:
       out.append(kind(s))
     except ValueError:
-      raise ValueError(f'{flag} takes {"integers" if kind is int else "numbers"}, got {s!r} in {text!r}.') from None
+      raise ValueError(
+        f'{flag} takes {"integers" if kind is int else "numbers"}, got {s!r} in {text!r}.'
+      ) from None
   if len(set(out)) != len(out):
     raise ValueError(f'{flag} lists a value twice: {text!r}.')
   return tuple(out)
@@ -43,6 +45,7 @@ def settings(temporal_agg: bool, ensemble_m: str | None, query_period: str | Non
   ensemble_m / query_period: the raw flag text (one value or a comma-separated list) or None.
   """
   from act_jax.ensemble import DEFAULT_M  # pylint: disable=import-outside-toplevel
+
   if temporal_agg:
     if query_period is not None:
       raise ValueError('--query_period is for open-loop execution; drop it or --temporal_agg.')
@@ -60,11 +63,16 @@ def settings(temporal_agg: bool, ensemble_m: str | None, query_period: str | Non
 
 def check_periods(sweep: Sequence[dict], chunk_size: int) -> None:
   """Every open-loop period in [1, chunk_size]: checked before the first evaluation runs."""
-  bad = [s['query_period'] for s in sweep
-         if s['query_period'] is not None and not 1 <= s['query_period'] <= chunk_size]
+  bad = [
+    s['query_period']
+    for s in sweep
+    if s['query_period'] is not None and not 1 <= s['query_period'] <= chunk_size
+  ]
   if bad:
-    raise ValueError(f'--query_period {bad} outside [1, chunk_size={chunk_size}]: a chunk cannot be '
-                     'executed beyond its last prediction.')
+    raise ValueError(
+      f'--query_period {bad} outside [1, chunk_size={chunk_size}]: a chunk cannot be '
+      'executed beyond its last prediction.'
+    )
 
 
 def describe(setting: dict, chunk_size: int) -> str:
@@ -76,6 +84,7 @@ def describe(setting: dict, chunk_size: int) -> str:
 def summarize(out_dir: str, sweep: Sequence[dict], results: Sequence[dict]) -> dict:
   """Writes OUT/sweep.json, sweep.md and sweep.png from each setting's results dict; returns the table."""
   from experiments import compare_evals  # pylint: disable=import-outside-toplevel
+
   if len(sweep) != len(results) or not results:
     raise ValueError('summarize needs one results dict per setting.')
   first = results[0]
@@ -86,20 +95,34 @@ def summarize(out_dir: str, sweep: Sequence[dict], results: Sequence[dict]) -> d
     if r['per_env']['env_id'] != first['per_env']['env_id'] or r['seed'] != first['seed']:
       raise ValueError('the settings of a sweep must evaluate the same envs (same seed and count).')
     ok = np.asarray(r['per_env']['max_reward']) >= MAX_STAGE
-    row = {'label': s['label'], 'execution': describe(s, r['chunk_size']), 'mode': r['mode'],
-           'ensemble_m': r['ensemble_m'], 'query_period': r['query_period'],
-           'results': os.path.join(s['label'], 'results.json'),
-           'success': r['success'], 'strict_success': r.get('strict_success'),
-           'reward_at_least': r['reward_at_least'], 'mean_return': r['mean_return'],
-           'rollout_s': r['timing']['rollout_s'], 'compile_s': r['timing']['compile_s'],
-           'vs_first': compare_evals.paired_table(ok, base_ok)}
+    row = {
+      'label': s['label'],
+      'execution': describe(s, r['chunk_size']),
+      'mode': r['mode'],
+      'ensemble_m': r['ensemble_m'],
+      'query_period': r['query_period'],
+      'results': os.path.join(s['label'], 'results.json'),
+      'success': r['success'],
+      'strict_success': r.get('strict_success'),
+      'reward_at_least': r['reward_at_least'],
+      'mean_return': r['mean_return'],
+      'rollout_s': r['timing']['rollout_s'],
+      'compile_s': r['timing']['compile_s'],
+      'vs_first': compare_evals.paired_table(ok, base_ok),
+    }
     strict = r['per_env'].get('strict_success')
     if strict is not None and base_strict is not None:
       row['vs_first_strict'] = compare_evals.paired_table(strict, base_strict)
     rows.append(row)
-  table = {'task': first['task'], 'seed': first['seed'], 'num_envs': first['num_envs'],
-           'checkpoint': first['checkpoint'], 'episode_len': first['episode_len'],
-           'baseline': rows[0]['label'], 'rows': rows}
+  table = {
+    'task': first['task'],
+    'seed': first['seed'],
+    'num_envs': first['num_envs'],
+    'checkpoint': first['checkpoint'],
+    'episode_len': first['episode_len'],
+    'baseline': rows[0]['label'],
+    'rows': rows,
+  }
   os.makedirs(out_dir, exist_ok=True)
   write_json_atomic(os.path.join(out_dir, 'sweep.json'), table)
   write_text_atomic(os.path.join(out_dir, 'sweep.md'), format_table(table) + '\n')
@@ -115,25 +138,36 @@ def _cell(s: dict | None) -> str:
 
 
 def format_table(table: dict) -> str:
-  lines = [f"# Sweep: {table['task']}, checkpoint {table['checkpoint']['which']} step "
-           f"{table['checkpoint']['step']}, {table['num_envs']} envs, seed {table['seed']}", '',
-           'Every setting starts env i from the same state; "vs first" counts the envs that succeed '
-           f"only in this setting / only in {table['baseline']}, with McNemar's exact p.", '',
-           '| execution | paper metric [95 % CI] | strict [95 % CI] | reward >= 2 | vs first (paper) | '
-           'vs first (strict) | rollouts s |', '|---|---|---|---|---|---|---|']
+  lines = [
+    f"# Sweep: {table['task']}, checkpoint {table['checkpoint']['which']} step "
+    f"{table['checkpoint']['step']}, {table['num_envs']} envs, seed {table['seed']}",
+    '',
+    'Every setting starts env i from the same state; "vs first" counts the envs that succeed '
+    f"only in this setting / only in {table['baseline']}, with McNemar's exact p.",
+    '',
+    '| execution | paper metric [95 % CI] | strict [95 % CI] | reward >= 2 | vs first (paper) | '
+    'vs first (strict) | rollouts s |',
+    '|---|---|---|---|---|---|---|',
+  ]
   for i, r in enumerate(table['rows']):
+
     def vs(t):
       return '' if i == 0 or t is None else f"+{t['a_only']} / -{t['b_only']}, p = {t['mcnemar_exact_p']:.2g}"
-    lines.append(f"| {r['execution']} | {_cell(r['success'])} | {_cell(r['strict_success'])} | "
-                 f"{100 * r['reward_at_least']['2']['share']:.1f} % | {vs(r['vs_first'])} | "
-                 f"{vs(r.get('vs_first_strict'))} | {r['rollout_s']:.1f} |")
+
+    lines.append(
+      f"| {r['execution']} | {_cell(r['success'])} | {_cell(r['strict_success'])} | "
+      f"{100 * r['reward_at_least']['2']['share']:.1f} % | {vs(r['vs_first'])} | "
+      f"{vs(r.get('vs_first_strict'))} | {r['rollout_s']:.1f} |"
+    )
   return '\n'.join(lines)
 
 
 def _plot(path: str, table: dict) -> None:
   import matplotlib  # pylint: disable=import-outside-toplevel
+
   matplotlib.use('Agg')
   import matplotlib.pyplot as plt  # pylint: disable=import-outside-toplevel
+
   rows = table['rows']
   x = np.arange(len(rows))
   fig, ax = plt.subplots(figsize=(max(4.5, 1.3 * len(rows) + 2), 3.8))
@@ -146,8 +180,12 @@ def _plot(path: str, table: dict) -> None:
     lo = rate - np.array([100 * s['ci95'][0] for _, s in pts])
     hi = np.array([100 * s['ci95'][1] for _, s in pts]) - rate
     ax.errorbar(xs, rate, yerr=[lo, hi], fmt='o', capsize=4, label=name)
-  ax.set_xticks(x, [r['execution'].replace('temporal ensembling ', 'TE ').replace('open loop, ', 'OL ')
-                    for r in rows], fontsize=8, rotation=15)
+  ax.set_xticks(
+    x,
+    [r['execution'].replace('temporal ensembling ', 'TE ').replace('open loop, ', 'OL ') for r in rows],
+    fontsize=8,
+    rotation=15,
+  )
   ax.set_ylabel('success (%), 95 % CI')
   ax.set_ylim(0, 100)
   ax.grid(axis='y', alpha=0.3)

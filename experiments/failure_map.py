@@ -29,13 +29,15 @@ def eval_object_xy(task: str, seed: int, env_ids: np.ndarray) -> np.ndarray:
   import jax  # pylint: disable=import-outside-toplevel
   from act_jax import evaluate  # pylint: disable=import-outside-toplevel
   from envs_mjx import tasks  # pylint: disable=import-outside-toplevel
+
   keys = evaluate.env_keys(seed, int(env_ids.max()) + 1)[np.asarray(env_ids)]
   poses = jax.vmap(lambda k: tasks.sample_object_poses(task, k))(keys)  # (N, n_obj, 7)
   return np.asarray(poses)[..., :2]
 
 
-def analyse(eval_xy: np.ndarray, max_reward: np.ndarray, demo_xy: np.ndarray, max_stage: int = 4,
-            start_range=None) -> dict:
+def analyse(
+  eval_xy: np.ndarray, max_reward: np.ndarray, demo_xy: np.ndarray, max_stage: int = 4, start_range=None
+) -> dict:
   """Success rate by nearest-demo distance (quartiles) and by thirds of each start-range axis.
 
   `start_range` is one object's (lo, hi) or a sequence of them, one per object; with it the result
@@ -49,15 +51,26 @@ def analyse(eval_xy: np.ndarray, max_reward: np.ndarray, demo_xy: np.ndarray, ma
   by_dist = []
   for i, (lo, hi) in enumerate(zip(edges[:-1], edges[1:])):
     m = (dist >= lo) & ((dist < hi) if i < 3 else (dist <= hi))
-    by_dist.append({'from_cm': 100 * lo, 'to_cm': 100 * hi, 'envs': int(m.sum()),
-                    'success': float(success[m].mean()) if m.any() else None})
-  out = {'success': float(success.mean()), 'envs': int(len(success)),
-         'by_nearest_demo_distance': by_dist, 'median_nearest_demo_cm': float(100 * np.median(dist))}
+    by_dist.append(
+      {
+        'from_cm': 100 * lo,
+        'to_cm': 100 * hi,
+        'envs': int(m.sum()),
+        'success': float(success[m].mean()) if m.any() else None,
+      }
+    )
+  out = {
+    'success': float(success.mean()),
+    'envs': int(len(success)),
+    'by_nearest_demo_distance': by_dist,
+    'median_nearest_demo_cm': float(100 * np.median(dist)),
+  }
   if start_range is not None:
     # one (lo, hi) range for object 0, or one per object (insertion: peg, socket)
     ranges = [start_range] if np.ndim(start_range[0]) == 1 else list(start_range)
-    out['by_object'] = [dict(object=j, **_thirds(eval_xy[:, j], success, r, demo_xy[:, j]))
-                        for j, r in enumerate(ranges)]
+    out['by_object'] = [
+      dict(object=j, **_thirds(eval_xy[:, j], success, r, demo_xy[:, j])) for j, r in enumerate(ranges)
+    ]
     out.update(out['by_object'][0])  # by_x_third / by_y_third of object 0 at the top level too
     del out['object']
   return out
@@ -80,8 +93,14 @@ def _thirds(xy: np.ndarray, success: np.ndarray, start_range, demo_xy: np.ndarra
     rows = []
     for a, b in zip(cuts[:-1], cuts[1:]):
       m = (xy[:, ax] >= a) & (xy[:, ax] <= b)
-      rows.append({'from': float(a), 'to': float(b), 'envs': int(m.sum()),
-                   'success': float(success[m].mean()) if m.any() else None})
+      rows.append(
+        {
+          'from': float(a),
+          'to': float(b),
+          'envs': int(m.sum()),
+          'success': float(success[m].mean()) if m.any() else None,
+        }
+      )
     out[f'by_{name}_third'] = rows
   ex, ey = (_third_index(xy[:, ax], lo[ax], hi[ax]) for ax in (0, 1))
   dx, dy = (_third_index(demo_xy[:, ax], lo[ax], hi[ax]) for ax in (0, 1))
@@ -89,17 +108,25 @@ def _thirds(xy: np.ndarray, success: np.ndarray, start_range, demo_xy: np.ndarra
   for i in range(3):
     for j in range(3):
       m = (ex == i) & (ey == j)
-      cells.append({'x_third': i, 'y_third': j, 'envs': int(m.sum()),
-                    'success': float(success[m].mean()) if m.any() else None,
-                    'demos': int(((dx == i) & (dy == j)).sum())})
+      cells.append(
+        {
+          'x_third': i,
+          'y_third': j,
+          'envs': int(m.sum()),
+          'success': float(success[m].mean()) if m.any() else None,
+          'demos': int(((dx == i) & (dy == j)).sum()),
+        }
+      )
   out['by_cell'] = cells
   return out
 
 
 def plot(path: str, eval_xy: np.ndarray, max_reward: np.ndarray, demo_xy: np.ndarray, title: str) -> None:
   import matplotlib  # pylint: disable=import-outside-toplevel
+
   matplotlib.use('Agg')
   import matplotlib.pyplot as plt  # pylint: disable=import-outside-toplevel
+
   n_obj = eval_xy.shape[1]
   fig, axes = plt.subplots(1, n_obj, figsize=(6.5 * n_obj, 5.2), squeeze=False)
   for j, ax in enumerate(axes[0]):
@@ -121,6 +148,7 @@ def _train_episode_ids(workdir: str | None) -> list[int] | None:
   if not workdir or not os.path.isdir(os.path.join(workdir, 'checkpoints')):
     return None
   from act_jax import checkpoint as ckpt_lib  # pylint: disable=import-outside-toplevel
+
   ckpt = ckpt_lib.Checkpointer(workdir)
   meta = ckpt.read_meta('best') or {}
   ckpt.close()
@@ -130,19 +158,25 @@ def _train_episode_ids(workdir: str | None) -> list[int] | None:
 def _split_from_config(config_path: str, num_episodes: int) -> list[int]:
   """The training split a run's config.json implies (act_jax.data.split_episodes of its data fields)."""
   from act_jax import data as data_lib  # pylint: disable=import-outside-toplevel
+
   if not os.path.isfile(config_path):
-    raise ValueError(f'{config_path} does not exist; pass the config.json a training run wrote beside '
-                     'its checkpoints.')
+    raise ValueError(
+      f'{config_path} does not exist; pass the config.json a training run wrote beside its checkpoints.'
+    )
   with open(config_path) as f:
     d = json.load(f).get('data', {})
   if 'split_seed' not in d or 'train_ratio' not in d:
-    raise ValueError(f'{config_path} has no data.split_seed / data.train_ratio: is it a training config.json?')
+    raise ValueError(
+      f'{config_path} has no data.split_seed / data.train_ratio: is it a training config.json?'
+    )
   return data_lib.split_episodes(num_episodes, int(d['split_seed']), float(d['train_ratio']))[0].tolist()
 
 
-def run(results_path: str, dataset_dir: str, out_dir: str | None = None,
-        train_config: str | None = None) -> dict:
+def run(
+  results_path: str, dataset_dir: str, out_dir: str | None = None, train_config: str | None = None
+) -> dict:
   from envs_mjx import constants, dataset  # pylint: disable=import-outside-toplevel
+
   if not os.path.exists(results_path):
     raise ValueError(f'{results_path} does not exist; pass the results.json of python -m experiments.eval.')
   with open(results_path) as f:
@@ -160,12 +194,22 @@ def run(results_path: str, dataset_dir: str, out_dir: str | None = None,
   ev = eval_object_xy(task, int(res['seed']), env_ids)
   ranges = list(constants.OBJECT_START_RANGES[task])
   summary = analyse(ev, max_reward, demo, start_range=ranges)
-  summary.update(task=task, mode=res.get('mode'), seed=res['seed'], demos=len(demo),
-                 demos_are='training split' if train_ids is not None else 'all episodes of the dataset')
+  summary.update(
+    task=task,
+    mode=res.get('mode'),
+    seed=res['seed'],
+    demos=len(demo),
+    demos_are='training split' if train_ids is not None else 'all episodes of the dataset',
+  )
   out_dir = out_dir or os.path.dirname(os.path.abspath(results_path))
   os.makedirs(out_dir, exist_ok=True)
-  plot(os.path.join(out_dir, 'failure_map.png'), ev, max_reward, demo,
-       f'{task} {res.get("mode", "")}: success {100 * summary["success"]:.1f} % of {len(ev)}')
+  plot(
+    os.path.join(out_dir, 'failure_map.png'),
+    ev,
+    max_reward,
+    demo,
+    f'{task} {res.get("mode", "")}: success {100 * summary["success"]:.1f} % of {len(ev)}',
+  )
   with open(os.path.join(out_dir, 'failure_map.json'), 'w') as f:
     json.dump(summary, f, indent=1)
   return summary
@@ -176,25 +220,34 @@ def main(argv: Sequence[str] | None = None) -> dict:
   p.add_argument('--results', required=True, help='results.json of an evaluation')
   p.add_argument('--dataset', required=True, help='the dataset the policy was trained on')
   p.add_argument('--out', default=None, help='output folder (default: beside results.json)')
-  p.add_argument('--train_config', default=None,
-                 help="the training run's config.json, for the training split when the results' "
-                      'checkpoint is not on this machine (default: all episodes of the dataset)')
+  p.add_argument(
+    '--train_config',
+    default=None,
+    help="the training run's config.json, for the training split when the results' "
+    'checkpoint is not on this machine (default: all episodes of the dataset)',
+  )
   a = p.parse_args(argv)
   s = run(a.results, a.dataset, a.out, a.train_config)
+
   def rate(x):  # a bin without envs has no rate
     return f'{100 * x:.1f} %' if x is not None else '-'
 
   for row in s['by_nearest_demo_distance']:
-    print(f"nearest demo {row['from_cm']:.1f}-{row['to_cm']:.1f} cm: success {rate(row['success'])} "
-          f"({row['envs']} envs)")
+    print(
+      f"nearest demo {row['from_cm']:.1f}-{row['to_cm']:.1f} cm: success {rate(row['success'])} "
+      f"({row['envs']} envs)"
+    )
   for obj in s.get('by_object', []):
     for name in ('x', 'y'):
-      cells = ', '.join(f"{r['from']:.3f}-{r['to']:.3f}: {rate(r['success'])} ({r['envs']})"
-                        for r in obj[f'by_{name}_third'])
+      cells = ', '.join(
+        f"{r['from']:.3f}-{r['to']:.3f}: {rate(r['success'])} ({r['envs']})" for r in obj[f'by_{name}_third']
+      )
       print(f"object {obj['object']} {name} thirds: {cells}")
     for c in obj['by_cell']:
-      print(f"object {obj['object']} cell x{c['x_third'] + 1} y{c['y_third'] + 1}: {rate(c['success'])} "
-            f"({c['envs']} envs, {c['demos']} demos)")
+      print(
+        f"object {obj['object']} cell x{c['x_third'] + 1} y{c['y_third'] + 1}: {rate(c['success'])} "
+        f"({c['envs']} envs, {c['demos']} demos)"
+      )
   return s
 
 

@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import os
 import time
 from typing import Sequence
@@ -29,6 +28,7 @@ from experiments import atomic_io, cli
 @dataclasses.dataclass(frozen=True)
 class Probe:
   """One arm's grasp of one object: the scripted times at which to look, and when it is closed."""
+
   arm: str  # 'left' or 'right'
   obj: int  # object index in the physics qpos (0: cube / peg, 1: socket)
   times: tuple[int, ...]  # control steps: above the object, descending, at it, closing
@@ -38,8 +38,8 @@ class Probe:
 # From the scripted waypoints (ACT_FACTS): transfer_cube's right arm is above the cube at t90, at it
 # from t130, closed by t170; insertion's arms are above peg / socket at t120, down at t170, closed t220.
 PROBES = {
-    'transfer_cube': (Probe('right', 0, (90, 125, 150, 170), 190),),
-    'insertion': (Probe('right', 0, (120, 150, 170, 220), 230), Probe('left', 1, (120, 150, 170, 220), 230)),
+  'transfer_cube': (Probe('right', 0, (90, 125, 150, 170), 190),),
+  'insertion': (Probe('right', 0, (120, 150, 170, 220), 230), Probe('left', 1, (120, 150, 170, 220), 230)),
 }
 GRIPPER_QPOS = {'left': 6, 'right': 13}  # the arm's gripper in the 14-dim qpos observation
 
@@ -49,6 +49,7 @@ def tool_minus_object(task: str, physics_qpos: np.ndarray, probe: Probe) -> np.n
   import mujoco  # pylint: disable=import-outside-toplevel
   from act_jax import data as data_lib  # pylint: disable=import-outside-toplevel
   from envs_mjx import scene  # pylint: disable=import-outside-toplevel
+
   model = scene.make_model(task, 'joint')
   pq = np.asarray(physics_qpos, np.float64)
   if pq.ndim != 3 or pq.shape[-1] != model.nq:
@@ -70,45 +71,70 @@ def _stats(offsets: np.ndarray, opening: np.ndarray, probe: Probe) -> dict:
   out = {'count': int(offsets.shape[0])}
   if not offsets.shape[0]:
     return out
-  out['offset_m'] = {str(t): {'mean': offsets[:, t].mean(0).round(5).tolist(),
-                              'sd': offsets[:, t].std(0).round(5).tolist(),
-                              'mean_xy_dist': float(np.linalg.norm(offsets[:, t, :2], axis=-1).mean().round(5))}
-                     for t in probe.times}
-  out['gripper_opening_closed_t'] = {'mean': float(opening.mean().round(4)), 'sd': float(opening.std().round(4))}
+  out['offset_m'] = {
+    str(t): {
+      'mean': offsets[:, t].mean(0).round(5).tolist(),
+      'sd': offsets[:, t].std(0).round(5).tolist(),
+      'mean_xy_dist': float(np.linalg.norm(offsets[:, t, :2], axis=-1).mean().round(5)),
+    }
+    for t in probe.times
+  }
+  out['gripper_opening_closed_t'] = {
+    'mean': float(opening.mean().round(4)),
+    'sd': float(opening.std().round(4)),
+  }
   return out
 
 
-def analyse(task: str, rollout_pq: np.ndarray, rollout_qpos: np.ndarray, success: np.ndarray,
-            demo_pq: np.ndarray, demo_qpos: np.ndarray) -> dict:
+def analyse(
+  task: str,
+  rollout_pq: np.ndarray,
+  rollout_qpos: np.ndarray,
+  success: np.ndarray,
+  demo_pq: np.ndarray,
+  demo_qpos: np.ndarray,
+) -> dict:
   """Per probe: offsets and gripper openings of the demos, the successful and the failed rollouts."""
   success = np.asarray(success, bool)
   result = {'task': task, 'probes': []}
   for probe in PROBES[task]:
     g = GRIPPER_QPOS[probe.arm]
     roll, demo = tool_minus_object(task, rollout_pq, probe), tool_minus_object(task, demo_pq, probe)
-    r_open, d_open = np.asarray(rollout_qpos)[:, probe.closed_t, g], np.asarray(demo_qpos)[:, probe.closed_t, g]
-    result['probes'].append({
+    r_open, d_open = (
+      np.asarray(rollout_qpos)[:, probe.closed_t, g],
+      np.asarray(demo_qpos)[:, probe.closed_t, g],
+    )
+    result['probes'].append(
+      {
         **dataclasses.asdict(probe),
         'demos': _stats(demo, d_open, probe),
         'success': _stats(roll[success], r_open[success], probe),
         'failure': _stats(roll[~success], r_open[~success], probe),
-        '_arrays': {'demos': (demo, d_open), 'success': (roll[success], r_open[success]),
-                    'failure': (roll[~success], r_open[~success])}})
+        '_arrays': {
+          'demos': (demo, d_open),
+          'success': (roll[success], r_open[success]),
+          'failure': (roll[~success], r_open[~success]),
+        },
+      }
+    )
   return result
 
 
 def format_table(result: dict) -> str:
   lines = []
   for p in result['probes']:
-    lines.append(f"{p['arm']} arm, object {p['obj']}: tool point - object (x, y, z) in cm, and the gripper "
-                 f"opening at t={p['closed_t']} (normalised, 0 = shut)")
+    lines.append(
+      f"{p['arm']} arm, object {p['obj']}: tool point - object (x, y, z) in cm, and the gripper "
+      f"opening at t={p['closed_t']} (normalised, 0 = shut)"
+    )
     for group in ('demos', 'success', 'failure'):
       s = p[group]
       if not s['count']:
         lines.append(f'  {group:8s} n=  0')
         continue
-      cells = '  '.join(f"t{t}: ({', '.join(f'{100 * v:+.1f}' for v in s['offset_m'][str(t)]['mean'])})"
-                        for t in p['times'])
+      cells = '  '.join(
+        f"t{t}: ({', '.join(f'{100 * v:+.1f}' for v in s['offset_m'][str(t)]['mean'])})" for t in p['times']
+      )
       o = s['gripper_opening_closed_t']
       lines.append(f"  {group:8s} n={s['count']:3d}  {cells}  opening {o['mean']:.2f} +- {o['sd']:.2f}")
   return '\n'.join(lines)
@@ -117,8 +143,10 @@ def format_table(result: dict) -> str:
 def plot(result: dict, path: str) -> None:
   """Per probe: x-z offsets at the probe time when the tool should be at the object, and openings."""
   import matplotlib  # pylint: disable=import-outside-toplevel
+
   matplotlib.use('Agg')
   import matplotlib.pyplot as plt  # pylint: disable=import-outside-toplevel
+
   probes = result['probes']
   fig, axes = plt.subplots(len(probes), 2, figsize=(10, 4 * len(probes)), squeeze=False)
   colours = {'demos': 'tab:blue', 'success': 'tab:green', 'failure': 'tab:red'}
@@ -126,12 +154,18 @@ def plot(result: dict, path: str) -> None:
     t = p['times'][2]
     for group, (off, opening) in p['_arrays'].items():
       if len(off):
-        row[0].scatter(100 * off[:, t, 0], 100 * off[:, t, 2], s=10, c=colours[group], label=f'{group} ({len(off)})')
+        row[0].scatter(
+          100 * off[:, t, 0], 100 * off[:, t, 2], s=10, c=colours[group], label=f'{group} ({len(off)})'
+        )
         row[1].hist(opening, bins=np.linspace(-0.1, 1.0, 45), alpha=0.5, color=colours[group], label=group)
-    row[0].set(xlabel='tool - object, x (cm)', ylabel='tool - object, z (cm)',
-               title=f"{p['arm']} arm at t={t}")
-    row[1].set(xlabel=f"gripper opening at t={p['closed_t']} (0 = shut)", ylabel='rollouts',
-               title='does the gripper close on the object?')
+    row[0].set(
+      xlabel='tool - object, x (cm)', ylabel='tool - object, z (cm)', title=f"{p['arm']} arm at t={t}"
+    )
+    row[1].set(
+      xlabel=f"gripper opening at t={p['closed_t']} (0 = shut)",
+      ylabel='rollouts',
+      title='does the gripper close on the object?',
+    )
     row[0].legend(fontsize=8)
     row[1].legend(fontsize=8)
   fig.suptitle(f"{result['task']}: where the gripper closes, policy vs demos")
@@ -150,8 +184,12 @@ def _parser() -> argparse.ArgumentParser:
   p.add_argument('--seed', type=int, default=1000, help='evaluation reset seed (as experiments.eval)')
   p.add_argument('--temporal_agg', action='store_true', help='temporal ensemble (default: open loop)')
   p.add_argument('--group_size', type=int, default=50, help='envs per jitted scan')
-  p.add_argument('--episode_len', type=int, default=None,
-                 help='control steps per rollout (default: the env, 400; must pass the probe times)')
+  p.add_argument(
+    '--episode_len',
+    type=int,
+    default=None,
+    help='control steps per rollout (default: the env, 400; must pass the probe times)',
+  )
   p.add_argument('--out', default=None, help='output folder (default: WORKDIR/grasp_probe)')
   return p
 
@@ -163,6 +201,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
   cli.require_dataset(args.dataset)
   from act_jax import evaluate, policy as policy_lib  # pylint: disable=import-outside-toplevel
   from envs_mjx import dataset as dataset_lib, registry  # pylint: disable=import-outside-toplevel
+
   dataset = dataset_lib.read_dataset(args.dataset)
   t0 = time.perf_counter()
   pol = policy_lib.load_policy(args.workdir, which=args.which, step=args.step)
@@ -174,16 +213,38 @@ def main(argv: Sequence[str] | None = None) -> dict:
   last = max(max(p.times + (p.closed_t,)) for p in PROBES[task])
   if episode_len <= last:
     raise ValueError(f'--episode_len={episode_len} ends before the last probe step ({last}); pass more.')
-  res = evaluate.evaluate(env, pol.act, pol.params, chunk_size=pol.chunk_size, num_envs=args.num_envs,
-                          seed=args.seed, episode_len=episode_len, group_size=args.group_size,
-                          cameras=pol.cameras, image_size=pol.image_size, temporal_agg=args.temporal_agg,
-                          verbose=True)
+  res = evaluate.evaluate(
+    env,
+    pol.act,
+    pol.params,
+    chunk_size=pol.chunk_size,
+    num_envs=args.num_envs,
+    seed=args.seed,
+    episode_len=episode_len,
+    group_size=args.group_size,
+    cameras=pol.cameras,
+    image_size=pol.image_size,
+    temporal_agg=args.temporal_agg,
+    verbose=True,
+  )
   eps = dataset.episodes
-  result = analyse(task, res.physics_qpos, res.qpos, res.success,
-                   np.stack([e['physics_qpos'] for e in eps]), np.stack([e['qpos'] for e in eps]))
-  result.update(workdir=args.workdir, dataset=dataset.path, num_envs=args.num_envs, seed=args.seed,
-                mode='temporal_agg' if args.temporal_agg else 'open_loop',
-                checkpoint_step=pol.step, success_rate=float(res.success.mean()))
+  result = analyse(
+    task,
+    res.physics_qpos,
+    res.qpos,
+    res.success,
+    np.stack([e['physics_qpos'] for e in eps]),
+    np.stack([e['qpos'] for e in eps]),
+  )
+  result.update(
+    workdir=args.workdir,
+    dataset=dataset.path,
+    num_envs=args.num_envs,
+    seed=args.seed,
+    mode='temporal_agg' if args.temporal_agg else 'open_loop',
+    checkpoint_step=pol.step,
+    success_rate=float(res.success.mean()),
+  )
   out = args.out or os.path.join(args.workdir, 'grasp_probe')
   os.makedirs(out, exist_ok=True)
   plot(result, os.path.join(out, 'grasp_probe.png'))

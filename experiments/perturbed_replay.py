@@ -43,6 +43,7 @@ def tool_shift_mm(task: str, physics_qpos: np.ndarray, sigma: float, rng: np.ran
   import mujoco  # pylint: disable=import-outside-toplevel
   from envs_mjx import constants as c  # pylint: disable=import-outside-toplevel
   from envs_mjx import scene  # pylint: disable=import-outside-toplevel
+
   m = scene.make_model(task, 'joint')
   d = mujoco.MjData(m)
   tcp = [m.site(f'{a}_tcp').id for a in c.ARMS]
@@ -62,37 +63,49 @@ def _mjx_replay_fn(task: str):
   import jax  # pylint: disable=import-outside-toplevel
   import jax.numpy as jp  # pylint: disable=import-outside-toplevel
   from envs_mjx import registry, tasks  # pylint: disable=import-outside-toplevel
+
   env = registry.make(task, 'joint')
 
   def replay(poses, actions):  # (n_obj, 7), (T, 14) -> highest stage, strict success
     def body(s, a):
       s2 = env.step(s, a)
       return s2, (s2.reward, s2.info['strict'])
+
     _, (reward, strict) = jax.lax.scan(body, env.reset_to(poses), actions)
     return jp.max(reward), tasks.strict_success(task, strict)
+
   return jax.jit(jax.vmap(replay))
 
 
 def replay_both(task: str, poses: np.ndarray, actions: np.ndarray, mjx_fn=None) -> dict[str, np.ndarray]:
   """Highest stage and strict success of each episode in MJX and in C: poses (E, n_obj, 7), actions (E, T, 14)."""
   from envs_mjx import collect, native, scene, tasks  # pylint: disable=import-outside-toplevel
+
   mjx_fn = mjx_fn or _mjx_replay_fn(task)
-  stage, strict = collect.map_in_cpu_chunks(mjx_fn, np.asarray(poses, np.float32), np.asarray(actions, np.float32))
+  stage, strict = collect.map_in_cpu_chunks(
+    mjx_fn, np.asarray(poses, np.float32), np.asarray(actions, np.float32)
+  )
   model = scene.make_model(task, 'joint')
   c_stage, c_strict = [], []
   for i in range(len(poses)):
     rec = native.rollout(task, 'joint', poses[i], actions[i].astype(np.float32), model=model)
     c_stage.append(int(rec['reward'].max())), c_strict.append(bool(tasks.strict_success(task, rec['strict'])))
-  return {'mjx_stage': stage.astype(int), 'mjx_strict': strict.astype(bool),
-          'c_stage': np.array(c_stage), 'c_strict': np.array(c_strict)}
+  return {
+    'mjx_stage': stage.astype(int),
+    'mjx_strict': strict.astype(bool),
+    'c_stage': np.array(c_stage),
+    'c_strict': np.array(c_strict),
+  }
 
 
-def run(task: str, poses: np.ndarray, actions: np.ndarray, sigmas: Sequence[float], seed: int = 0,
-        log=print) -> list[dict]:
+def run(
+  task: str, poses: np.ndarray, actions: np.ndarray, sigmas: Sequence[float], seed: int = 0, log=print
+) -> list[dict]:
   """One row per sigma (see the module doc); poses (E, n_obj, 7), actions (E, T, 14)."""
   if len(poses) != len(actions) or not len(poses):
-    raise ValueError(f'need one start pose per action sequence and at least one, got {len(poses)} and '
-                     f'{len(actions)}.')
+    raise ValueError(
+      f'need one start pose per action sequence and at least one, got {len(poses)} and {len(actions)}.'
+    )
   rng = np.random.default_rng(seed)
   mjx_fn = _mjx_replay_fn(task)
   rows = []
@@ -100,21 +113,33 @@ def run(task: str, poses: np.ndarray, actions: np.ndarray, sigmas: Sequence[floa
     t0 = time.time()
     out = replay_both(task, poses, actions + arm_offsets(len(poses), sigma, rng)[:, None, :], mjx_fn)
     paired = paired_table(out['mjx_stage'] == 4, out['c_stage'] == 4)
-    row = {'sigma_rad': float(sigma), 'episodes': len(poses),
-           'mjx_success': paired['a_rate'], 'c_success': paired['b_rate'],
-           'mjx_strict': float(out['mjx_strict'].mean()), 'c_strict': float(out['c_strict'].mean()),
-           'only_mjx': paired['a_only'], 'only_c': paired['b_only'], 'mcnemar_exact_p': paired['mcnemar_exact_p'],
-           'mjx_stages': np.bincount(out['mjx_stage'], minlength=5).tolist(),
-           'c_stages': np.bincount(out['c_stage'], minlength=5).tolist(), 'wall_s': time.time() - t0}
-    log(f"sigma {sigma:.3f} rad: MJX {100 * row['mjx_success']:5.1f} % (strict {100 * row['mjx_strict']:5.1f} %), "
-        f"C {100 * row['c_success']:5.1f} % (strict {100 * row['c_strict']:5.1f} %), only MJX {row['only_mjx']}, "
-        f"only C {row['only_c']}, p {row['mcnemar_exact_p']:.3f}  [{row['wall_s']:.0f} s]")
+    row = {
+      'sigma_rad': float(sigma),
+      'episodes': len(poses),
+      'mjx_success': paired['a_rate'],
+      'c_success': paired['b_rate'],
+      'mjx_strict': float(out['mjx_strict'].mean()),
+      'c_strict': float(out['c_strict'].mean()),
+      'only_mjx': paired['a_only'],
+      'only_c': paired['b_only'],
+      'mcnemar_exact_p': paired['mcnemar_exact_p'],
+      'mjx_stages': np.bincount(out['mjx_stage'], minlength=5).tolist(),
+      'c_stages': np.bincount(out['c_stage'], minlength=5).tolist(),
+      'wall_s': time.time() - t0,
+    }
+    log(
+      f"sigma {sigma:.3f} rad: MJX {100 * row['mjx_success']:5.1f} % (strict {100 * row['mjx_strict']:5.1f} %), "
+      f"C {100 * row['c_success']:5.1f} % (strict {100 * row['c_strict']:5.1f} %), only MJX {row['only_mjx']}, "
+      f"only C {row['only_c']}, p {row['mcnemar_exact_p']:.3f}  [{row['wall_s']:.0f} s]"
+    )
     rows.append(row)
   return rows
 
 
 def main(argv: Sequence[str] | None = None) -> dict:
-  p = argparse.ArgumentParser(prog='python -m experiments.perturbed_replay', description=__doc__.split('\n\n')[0])
+  p = argparse.ArgumentParser(
+    prog='python -m experiments.perturbed_replay', description=__doc__.split('\n\n')[0]
+  )
   p.add_argument('--dataset', required=True, help='a dataset written by experiments.collect')
   p.add_argument('--sigmas', default='0,0.01,0.02,0.03,0.04', help='comma-separated offset std devs, rad')
   p.add_argument('--num_episodes', type=int, default=48, help='the first N demos of the dataset')
@@ -133,19 +158,26 @@ def main(argv: Sequence[str] | None = None) -> dict:
   from envs_mjx import constants as c  # pylint: disable=import-outside-toplevel
   from envs_mjx import dataset as dataset_lib  # pylint: disable=import-outside-toplevel
   from envs_mjx import scene  # pylint: disable=import-outside-toplevel
+
   ds = dataset_lib.read_dataset(args.dataset)
-  episodes = list(ds.episodes)[:args.num_episodes]
+  episodes = list(ds.episodes)[: args.num_episodes]
   n_obj = len(c.OBJECT_START_RANGES[ds.task])
   adr = scene.object_qpos_adr(scene.make_model(ds.task, 'joint'))
-  poses = np.stack([ep['physics_qpos'][0, adr:adr + 7 * n_obj].reshape(n_obj, 7) for ep in episodes])
+  poses = np.stack([ep['physics_qpos'][0, adr : adr + 7 * n_obj].reshape(n_obj, 7) for ep in episodes])
   actions = np.stack([ep['action'] for ep in episodes])
-  print(f'{ds.task}: {len(episodes)} demos replayed with constant arm-joint offsets, MJX against the C engine')
+  print(
+    f'{ds.task}: {len(episodes)} demos replayed with constant arm-joint offsets, MJX against the C engine'
+  )
   rows = run(ds.task, poses, actions, sigmas, args.seed)
   states = np.concatenate([ep['physics_qpos'][[100, 200, 300]] for ep in episodes])  # (3 E, nq)
   for row in rows:  # what each sigma means at the tool (a separate stream: the replays stay as they are)
-    row['tool_shift_mm_median'] = tool_shift_mm(ds.task, states, row['sigma_rad'], np.random.default_rng(args.seed))
-    print(f"sigma {row['sigma_rad']:.3f} rad: median tool shift {row['tool_shift_mm_median']:.1f} mm "
-          '(forward kinematics at t = 100, 200, 300)')
+    row['tool_shift_mm_median'] = tool_shift_mm(
+      ds.task, states, row['sigma_rad'], np.random.default_rng(args.seed)
+    )
+    print(
+      f"sigma {row['sigma_rad']:.3f} rad: median tool shift {row['tool_shift_mm_median']:.1f} mm "
+      '(forward kinematics at t = 100, 200, 300)'
+    )
   table = {'task': ds.task, 'dataset': args.dataset, 'seed': args.seed, 'rows': rows}
   if args.out:
     write_json_atomic(args.out, table)

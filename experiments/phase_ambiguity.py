@@ -34,8 +34,8 @@ def phase_errors(train_qpos: Sequence[np.ndarray], val_qpos: Sequence[np.ndarray
     x = np.asarray(q, np.float64) / std  # (T, D)
     nearest = np.empty(len(x), np.int64)
     for s in range(0, len(x), 64):  # (64, N) distances at a time
-      d2 = ((x[s:s + 64, None, :] - bank[None]) ** 2).sum(-1)
-      nearest[s:s + 64] = d2.argmin(1)
+      d2 = ((x[s : s + 64, None, :] - bank[None]) ** 2).sum(-1)
+      nearest[s : s + 64] = d2.argmin(1)
     out.append(np.abs(bank_t[nearest] - np.arange(len(x))))
   return out
 
@@ -47,16 +47,29 @@ def summarize(errors: Sequence[np.ndarray], window: int = 50, threshold: int = 1
   t_max = max(len(e) for e in errors)
   rows = []
   for s in range(0, t_max, window):
-    w = np.concatenate([e[s:s + window] for e in errors if len(e) > s])
-    rows.append({'from_step': s, 'to_step': min(s + window, t_max) - 1, 'median': float(np.median(w)),
-                 'share_above': float(np.mean(w > threshold))})
+    w = np.concatenate([e[s : s + window] for e in errors if len(e) > s])
+    rows.append(
+      {
+        'from_step': s,
+        'to_step': min(s + window, t_max) - 1,
+        'median': float(np.median(w)),
+        'share_above': float(np.mean(w > threshold)),
+      }
+    )
   allv = np.concatenate(list(errors))
-  return {'threshold_steps': threshold, 'window_steps': window, 'windows': rows,
-          'median': float(np.median(allv)), 'share_above': float(np.mean(allv > threshold))}
+  return {
+    'threshold_steps': threshold,
+    'window_steps': window,
+    'windows': rows,
+    'median': float(np.median(allv)),
+    'share_above': float(np.mean(allv > threshold)),
+  }
 
 
 def main(argv: Sequence[str] | None = None) -> dict:
-  p = argparse.ArgumentParser(prog='python -m experiments.phase_ambiguity', description=__doc__.split('\n\n')[0])
+  p = argparse.ArgumentParser(
+    prog='python -m experiments.phase_ambiguity', description=__doc__.split('\n\n')[0]
+  )
   p.add_argument('--dataset', required=True, help='a dataset written by experiments.collect')
   p.add_argument('--seed', type=int, default=0, help='split seed (the training default: 0)')
   p.add_argument('--window', type=int, default=50, help='steps per row of the table')
@@ -65,18 +78,29 @@ def main(argv: Sequence[str] | None = None) -> dict:
   cli.require_dataset(args.dataset)
   from act_jax import data as data_lib  # pylint: disable=import-outside-toplevel
   from envs_mjx import dataset as dataset_lib  # pylint: disable=import-outside-toplevel
+
   ds = dataset_lib.read_dataset(args.dataset)
   episodes = list(ds.episodes)
   train_ids, val_ids = data_lib.split_episodes(len(episodes), args.seed, 0.8)
   errs = phase_errors([episodes[i]['qpos'] for i in train_ids], [episodes[i]['qpos'] for i in val_ids])
-  table = dict(summarize(errs, args.window), task=getattr(ds, 'task', ''), train_episodes=len(train_ids),
-               val_episodes=len(val_ids))
-  print(f"{table['task']}: phase error |t - t_nearest| of {len(val_ids)} validation demos against "
-        f"{len(train_ids)} training demos")
+  table = dict(
+    summarize(errs, args.window),
+    task=getattr(ds, 'task', ''),
+    train_episodes=len(train_ids),
+    val_episodes=len(val_ids),
+  )
+  print(
+    f"{table['task']}: phase error |t - t_nearest| of {len(val_ids)} validation demos against "
+    f"{len(train_ids)} training demos"
+  )
   for r in table['windows']:
-    print(f"  t {r['from_step']:4d}-{r['to_step']:4d}: median {r['median']:5.1f}, "
-          f"> {table['threshold_steps']} steps {100 * r['share_above']:5.1f} %")
-  print(f"  all: median {table['median']:.1f}, > {table['threshold_steps']} steps {100 * table['share_above']:.1f} %")
+    print(
+      f"  t {r['from_step']:4d}-{r['to_step']:4d}: median {r['median']:5.1f}, "
+      f"> {table['threshold_steps']} steps {100 * r['share_above']:5.1f} %"
+    )
+  print(
+    f"  all: median {table['median']:.1f}, > {table['threshold_steps']} steps {100 * table['share_above']:.1f} %"
+  )
   if args.out:
     write_json_atomic(args.out, table)
   return table

@@ -24,25 +24,37 @@ from experiments import compile_cache
 
 _CONFIG_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), 'configs')
 
+
 def define_flags() -> None:
   """The command line's flags (defined only when run as a program, so that other command lines, such as
   experiments.reproduce, can import this module)."""
   flags.DEFINE_string('dataset', None, 'state-only dataset directory (experiments.collect).')
   flags.DEFINE_string('out', None, 'output .npz file (torchvision ResNet-18 state dict).')
   flags.DEFINE_bool('overwrite', False, 'replace an existing --out instead of keeping it.')
-  config_flags.DEFINE_config_file('config', os.path.join(_CONFIG_DIR, 'paper.py'),
-                                  'ACT training config (camera, image size, dtype, split).', lock_config=True)
+  config_flags.DEFINE_config_file(
+    'config',
+    os.path.join(_CONFIG_DIR, 'paper.py'),
+    'ACT training config (camera, image size, dtype, split).',
+    lock_config=True,
+  )
   from act_jax import pretrain  # pylint: disable=import-outside-toplevel
-  config_flags.DEFINE_config_dict('pretrain', pretrain.default_config(),
-                                  'pretraining settings (act_jax/pretrain.py).')
+
+  config_flags.DEFINE_config_dict(
+    'pretrain', pretrain.default_config(), 'pretraining settings (act_jax/pretrain.py).'
+  )
   compile_cache.define_absl_flag()
 
 
 def _format(row: dict) -> str:
   parts = [f'step {row["step"]}']
-  for key, label, fmt in (('train/loss', 'loss', '.4f'), ('train/object_err_cm', 'object err', '.2f'),
-                          ('val/loss', 'val loss', '.4f'), ('val/object_err_cm', 'val object err', '.2f'),
-                          ('val/arm_err', 'val arm err', '.4f'), ('steps_per_s', 'steps/s', '.2f')):
+  for key, label, fmt in (
+    ('train/loss', 'loss', '.4f'),
+    ('train/object_err_cm', 'object err', '.2f'),
+    ('val/loss', 'val loss', '.4f'),
+    ('val/object_err_cm', 'val object err', '.2f'),
+    ('val/arm_err', 'val arm err', '.4f'),
+    ('steps_per_s', 'steps/s', '.2f'),
+  ):
     if key in row:
       parts.append(f'{label} {row[key]:{fmt}}{" cm" if key.endswith("_cm") else ""}')
   if 'eta_s' in row:
@@ -55,9 +67,12 @@ def plot_history(history: list[dict], png_path: str) -> None:
   import matplotlib.pyplot as plt  # pylint: disable=import-outside-toplevel
   from act_jax import metrics_io  # pylint: disable=import-outside-toplevel
   from experiments import atomic_io  # pylint: disable=import-outside-toplevel
+
   fig = metrics_io.split_curves_figure(
-      history, [('loss', 'loss (MSE, normalised)', None), ('object_err_cm', 'object error (cm)', None)],
-      val_label='held-out')
+    history,
+    [('loss', 'loss (MSE, normalised)', None), ('object_err_cm', 'object error (cm)', None)],
+    val_label='held-out',
+  )
   atomic_io.save_figure_atomic(fig, png_path, dpi=100)
   plt.close(fig)
 
@@ -81,34 +96,52 @@ def run(config, cfg, dataset_dir: str, out: str, *, overwrite: bool = False, log
     raise ValueError('the ACT config has no cameras, so there is no image backbone to pretrain.')
   t0 = time.time()
   loaded = data_lib.load_training_data(
-      dataset_dir, cameras=tuple(config.model.camera_names),
-      image_size=(config.data.image_height, config.data.image_width), chunk_size=1,
-      seed=config.data.split_seed, train_ratio=config.data.train_ratio)
+    dataset_dir,
+    cameras=tuple(config.model.camera_names),
+    image_size=(config.data.image_height, config.data.image_width),
+    chunk_size=1,
+    seed=config.data.split_seed,
+    train_ratio=config.data.train_ratio,
+  )
   if loaded.image_source != 'render':
-    raise ValueError(f'{dataset_dir!r} stores images; pretraining renders moved-object frames from '
-                     'stored physics states, so it needs a state-only dataset (experiments.collect).')
+    raise ValueError(
+      f'{dataset_dir!r} stores images; pretraining renders moved-object frames from '
+      'stored physics states, so it needs a state-only dataset (experiments.collect).'
+    )
   render_fn = train_lib.make_scene_render_fn(config, loaded.task)
-  log(f'pretraining the backbone on {loaded.task}: {len(loaded.train_ids)} train / {len(loaded.val_ids)} '
-      f'held-out episodes, {cfg.steps} steps of batch {cfg.batch_size}, camera(s) '
-      f'{",".join(config.model.camera_names)} at {config.data.image_height}x{config.data.image_width}')
-  backbone, history = pretrain.pretrain_backbone(config, cfg, loaded, render_fn,
-                                                 log=lambda r: log(_format(r)))
+  log(
+    f'pretraining the backbone on {loaded.task}: {len(loaded.train_ids)} train / {len(loaded.val_ids)} '
+    f'held-out episodes, {cfg.steps} steps of batch {cfg.batch_size}, camera(s) '
+    f'{",".join(config.model.camera_names)} at {config.data.image_height}x{config.data.image_width}'
+  )
+  backbone, history = pretrain.pretrain_backbone(
+    config, cfg, loaded, render_fn, log=lambda r: log(_format(r))
+  )
   state_dict = convert.export_resnet18(backbone)
   os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
   tmp = f'{out}.tmp.npz'
   with open(tmp, 'wb') as f:
     np.savez(f, **state_dict)
   os.replace(tmp, out)
-  result = {**pretrain.summary(history), 'task': loaded.task, 'wall_s': time.time() - t0,
-            'train_episodes': loaded.train_ids.tolist(), 'val_episodes': loaded.val_ids.tolist(),
-            'pretrain_config': cfg.to_dict(), 'camera_names': list(config.model.camera_names),
-            'image_size': [config.data.image_height, config.data.image_width], 'history': history}
+  result = {
+    **pretrain.summary(history),
+    'task': loaded.task,
+    'wall_s': time.time() - t0,
+    'train_episodes': loaded.train_ids.tolist(),
+    'val_episodes': loaded.val_ids.tolist(),
+    'pretrain_config': cfg.to_dict(),
+    'camera_names': list(config.model.camera_names),
+    'image_size': [config.data.image_height, config.data.image_width],
+    'history': history,
+  }
   atomic_io.write_json_atomic(summary_path(out), result)
   plot_history(history, os.path.splitext(out)[0] + '.png')
   s, e = result['val_at_start'], result['val_at_end']
-  log(f'held-out object error {s["object_err_cm"]:.2f} -> {e["object_err_cm"]:.2f} cm, arm error '
-      f'{s["arm_err"]:.4f} -> {e["arm_err"]:.4f}; wrote {out} ({result["wall_s"]:.0f} s). Train ACT with '
-      f'--config.backbone_weights={out}')
+  log(
+    f'held-out object error {s["object_err_cm"]:.2f} -> {e["object_err_cm"]:.2f} cm, arm error '
+    f'{s["arm_err"]:.4f} -> {e["arm_err"]:.4f}; wrote {out} ({result["wall_s"]:.0f} s). Train ACT with '
+    f'--config.backbone_weights={out}'
+  )
   return result
 
 

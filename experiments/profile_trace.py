@@ -22,12 +22,18 @@ from typing import Any
 # First match wins. Kernel names are cuDNN/cuBLAS/CUTLASS/XLA symbols; the patterns cover the
 # families these libraries use on Ampere/Hopper.
 CATEGORIES = (
-    ('convolution', re.compile(r'conv|cudnn|implicit_gemm|xmma_fprop|xmma_dgrad|xmma_wgrad|'
-                               r'fprop|dgrad|wgrad|winograd', re.I)),
-    ('matmul', re.compile(r'gemm|cublas|cutlass|nvjet|sm\d+_xmma|triton_gemm|dot', re.I)),
-    ('copy/transpose', re.compile(r'memcpy|memset|copy|transpose', re.I)),
-    ('reduction', re.compile(r'reduce|reduction', re.I)),
-    ('xla fusion', re.compile(r'fusion|loop_|input_|wrapped_', re.I)),
+  (
+    'convolution',
+    re.compile(
+      r'conv|cudnn|implicit_gemm|xmma_fprop|xmma_dgrad|xmma_wgrad|'
+      r'fprop|dgrad|wgrad|winograd',
+      re.I,
+    ),
+  ),
+  ('matmul', re.compile(r'gemm|cublas|cutlass|nvjet|sm\d+_xmma|triton_gemm|dot', re.I)),
+  ('copy/transpose', re.compile(r'memcpy|memset|copy|transpose', re.I)),
+  ('reduction', re.compile(r'reduce|reduction', re.I)),
+  ('xla fusion', re.compile(r'fusion|loop_|input_|wrapped_', re.I)),
 )
 
 
@@ -47,8 +53,10 @@ def find_trace(path: str) -> str:
     return path
   found = glob.glob(os.path.join(path, '**', '*.trace.json.gz'), recursive=True)
   if not found:
-    raise FileNotFoundError(f'no *.trace.json.gz under {path!r}: pass the folder given to '
-                            'jax.profiler.trace (or bench train --profile).')
+    raise FileNotFoundError(
+      f'no *.trace.json.gz under {path!r}: pass the folder given to '
+      'jax.profiler.trace (or bench train --profile).'
+    )
   return max(found, key=os.path.getmtime)
 
 
@@ -72,8 +80,10 @@ def kernel_table(trace: dict[str, Any], device_prefix: str = '/device:') -> list
       threads[(e['pid'], e.get('tid'))] = e.get('args', {}).get('name', '')
   dev = {pid for pid, n in procs.items() if n.startswith(device_prefix)}
   if not dev:
-    raise ValueError(f'the trace has no device timeline (no process named {device_prefix}...): '
-                     f'processes are {sorted(set(procs.values()))}. Profile on an accelerator.')
+    raise ValueError(
+      f'the trace has no device timeline (no process named {device_prefix}...): '
+      f'processes are {sorted(set(procs.values()))}. Profile on an accelerator.'
+    )
   # GPU traces put each kernel on its stream's line ('Stream #N(...)') and repeat the same time on
   # derived lines ('XLA Modules', 'XLA Ops', 'Steps', ...): keep the stream lines where there are any.
   dev_threads = {k: n for k, n in threads.items() if k[0] in dev}
@@ -111,22 +121,31 @@ def category_table(kernels: list[dict[str, Any]]) -> list[dict[str, Any]]:
 def format_tables(kernels: list[dict[str, Any]], top: int = 20, steps: int = 1) -> str:
   """Category and top-kernel tables, times per step (`steps` = how many steps the trace holds)."""
   total = sum(k['total_us'] for k in kernels)
-  lines = [f'device kernel time {total / 1e3 / steps:.2f} ms per step ({steps} step(s) traced)',
-           f'{"category":16} {"ms/step":>8} {"share":>6} {"calls/step":>10}']
+  lines = [
+    f'device kernel time {total / 1e3 / steps:.2f} ms per step ({steps} step(s) traced)',
+    f'{"category":16} {"ms/step":>8} {"share":>6} {"calls/step":>10}',
+  ]
   for c in category_table(kernels):
-    lines.append(f'{c["category"]:16} {c["total_us"] / 1e3 / steps:8.2f} {100 * c["share"]:5.1f}% '
-                 f'{c["calls"] / steps:10.1f}')
+    lines.append(
+      f'{c["category"]:16} {c["total_us"] / 1e3 / steps:8.2f} {100 * c["share"]:5.1f}% '
+      f'{c["calls"] / steps:10.1f}'
+    )
   lines.append(f'{"top kernels":60} {"ms/step":>8} {"share":>6} {"calls":>6}  category')
   for k in kernels[:top]:
     n = k['name'] if len(k['name']) <= 60 else k['name'][:57] + '...'
-    lines.append(f'{n:60} {k["total_us"] / 1e3 / steps:8.3f} {100 * k["total_us"] / (total or 1):5.1f}% '
-                 f'{k["calls"]:6d}  {k["category"]}')
+    lines.append(
+      f'{n:60} {k["total_us"] / 1e3 / steps:8.3f} {100 * k["total_us"] / (total or 1):5.1f}% '
+      f'{k["calls"]:6d}  {k["category"]}'
+    )
   return '\n'.join(lines)
 
 
 def main(argv: list[str] | None = None) -> None:
-  p = argparse.ArgumentParser(prog='python -m experiments.profile_trace', description=__doc__,
-                              formatter_class=argparse.RawDescriptionHelpFormatter)
+  p = argparse.ArgumentParser(
+    prog='python -m experiments.profile_trace',
+    description=__doc__,
+    formatter_class=argparse.RawDescriptionHelpFormatter,
+  )
   p.add_argument('trace', help='jax.profiler log folder or *.trace.json.gz file')
   p.add_argument('--top', type=int, default=20, help='how many kernels to list')
   p.add_argument('--steps', type=int, default=1, help='steps the trace holds (for per-step times)')

@@ -22,7 +22,9 @@ from experiments import compile_cache
 
 def _parser() -> argparse.ArgumentParser:
   p = argparse.ArgumentParser(prog="python -m experiments.render", description=__doc__.split("\n")[0])
-  p.add_argument("--dataset", required=True, help="dataset folder (a collect --out folder or the versioned folder)")
+  p.add_argument(
+    "--dataset", required=True, help="dataset folder (a collect --out folder or the versioned folder)"
+  )
   p.add_argument("--episode", type=int, default=0, help="episode index (0-based, in episode_index order)")
   p.add_argument("--camera", default="top", help="camera name of the scene")
   p.add_argument("--out", required=True, help="output .mp4 path")
@@ -31,7 +33,9 @@ def _parser() -> argparse.ArgumentParser:
   p.add_argument("--stride", type=int, default=1, help="render every n-th step")
   p.add_argument("--batch", type=int, default=16, help="frames rendered per vmapped call")
   p.add_argument("--no_shadows", action="store_true", help="render without shadow rays")
-  p.add_argument("--compare", action="store_true", help="put the stored images of --camera next to the renders")
+  p.add_argument(
+    "--compare", action="store_true", help="put the stored images of --camera next to the renders"
+  )
   compile_cache.add_argparse_flag(p)
   return p
 
@@ -62,8 +66,10 @@ def _render_episode(args, height: int, width: int) -> str:
 
   ds = ds_lib.read_dataset(args.dataset)
   if not 0 <= args.episode < len(ds.episodes):
-    raise ValueError(f"--episode={args.episode} out of range: the dataset at {ds.path} has "
-                     f"{len(ds.episodes)} episodes (0..{len(ds.episodes) - 1})")
+    raise ValueError(
+      f"--episode={args.episode} out of range: the dataset at {ds.path} has "
+      f"{len(ds.episodes)} episodes (0..{len(ds.episodes) - 1})"
+    )
   ep = ds.episodes[args.episode]
   m = scene.make_model(ds.task)
   R.register_model(m)
@@ -71,16 +77,19 @@ def _render_episode(args, height: int, width: int) -> str:
   names = R.camera_names(mx)
   if args.camera not in names:
     raise ValueError(f"unknown camera {args.camera!r}: the {ds.task} scene has cameras {list(names)}")
-  qpos = np.asarray(ep["physics_qpos"], np.float32)[::args.stride]  # (T, nq)
+  qpos = np.asarray(ep["physics_qpos"], np.float32)[:: args.stride]  # (T, nq)
   if qpos.shape[-1] != m.nq:
-    raise ValueError(f"episode physics_qpos has {qpos.shape[-1]} entries per step but the {ds.task} scene "
-                     f"has nq={m.nq}: the dataset was made with a different scene version")
+    raise ValueError(
+      f"episode physics_qpos has {qpos.shape[-1]} entries per step but the {ds.task} scene "
+      f"has nq={m.nq}: the dataset was made with a different scene version"
+    )
   stored = None
   if args.compare:
     if args.camera not in ep["images"]:
-      raise ValueError(f"--compare: the dataset stores no images for camera {args.camera!r} "
-                       f"(it has {list(ep['images'])})")
-    stored = ep["images"][args.camera][::args.stride]
+      raise ValueError(
+        f"--compare: the dataset stores no images for camera {args.camera!r} (it has {list(ep['images'])})"
+      )
+    stored = ep["images"][args.camera][:: args.stride]
   cam = R.camera_id(mx, args.camera)
   fn = jax.jit(jax.vmap(lambda q: R.render_qpos(mx, q, cam, height, width, shadows=not args.no_shadows)))
   n = qpos.shape[0]
@@ -90,18 +99,20 @@ def _render_episode(args, height: int, width: int) -> str:
   t0 = time.time()
   with imageio.get_writer(args.out, fps=args.fps, codec="libx264", quality=8, macro_block_size=1) as w:
     for s in range(0, q_all.shape[0], args.batch):
-      frames = np.asarray(fn(jnp.asarray(q_all[s:s + args.batch])))[: max(0, min(args.batch, n - s))]
+      frames = np.asarray(fn(jnp.asarray(q_all[s : s + args.batch])))[: max(0, min(args.batch, n - s))]
       for k, f in enumerate(frames):
         if stored is not None:
           ref = stored[s + k]
           if ref.shape[:2] != f.shape[:2]:  # nearest-neighbour resize of the stored frame
-            ri = (np.arange(f.shape[0]) * ref.shape[0] // f.shape[0])
-            ci = (np.arange(f.shape[1]) * ref.shape[1] // f.shape[1])
+            ri = np.arange(f.shape[0]) * ref.shape[0] // f.shape[0]
+            ci = np.arange(f.shape[1]) * ref.shape[1] // f.shape[1]
             ref = ref[ri][:, ci]
           f = np.concatenate([ref, f], axis=1)
         w.append_data(f)
-  print(f"wrote {args.out}: {n} frames of {args.camera} at {height}x{width} "
-        f"({ds.task}, episode {args.episode}) in {time.time() - t0:.1f}s")
+  print(
+    f"wrote {args.out}: {n} frames of {args.camera} at {height}x{width} "
+    f"({ds.task}, episode {args.episode}) in {time.time() - t0:.1f}s"
+  )
   return args.out
 
 

@@ -24,13 +24,23 @@ _DATASET = flags.DEFINE_string('dataset', None, 'dataset directory (envs_mjx.dat
 _WORKDIR = flags.DEFINE_string('workdir', None, 'output directory; rerun with the same one to resume.')
 _MULTIHOST = flags.DEFINE_bool('multihost', False, 'call jax.distributed.initialize() first.')
 _PROGRESS = flags.DEFINE_bool('progress', True, 'show a tqdm progress bar.')
-_MAX_STEPS = flags.DEFINE_integer('max_steps', None, 'train at most this many steps in this call, then '
-                                  'save and exit (rerun to continue); for wall-clock-limited jobs.')
-_TIME_LIMIT = flags.DEFINE_float('time_limit_s', None, 'stop this call after about this many seconds, '
-                                 'saving the latest checkpoint (rerun to continue).')
-config_flags.DEFINE_config_file('config', os.path.join(_CONFIG_DIR, 'paper.py'),
-                                'training config file (experiments/configs/paper.py or tiny.py).',
-                                lock_config=True)
+_MAX_STEPS = flags.DEFINE_integer(
+  'max_steps',
+  None,
+  'train at most this many steps in this call, then '
+  'save and exit (rerun to continue); for wall-clock-limited jobs.',
+)
+_TIME_LIMIT = flags.DEFINE_float(
+  'time_limit_s',
+  None,
+  'stop this call after about this many seconds, saving the latest checkpoint (rerun to continue).',
+)
+config_flags.DEFINE_config_file(
+  'config',
+  os.path.join(_CONFIG_DIR, 'paper.py'),
+  'training config file (experiments/configs/paper.py or tiny.py).',
+  lock_config=True,
+)
 compile_cache.define_absl_flag()
 
 
@@ -41,6 +51,7 @@ def main(argv):
     raise app.UsageError('pass both --dataset=DIR and --workdir=DIR.')
   logging.set_verbosity(logging.WARNING)  # orbax logs every save at INFO
   import jax  # pylint: disable=import-outside-toplevel
+
   try:
     compile_cache.enable(flags.FLAGS.compilation_cache)
   except ValueError as e:
@@ -49,18 +60,26 @@ def main(argv):
   if _MULTIHOST.value:
     jax.distributed.initialize()
   from act_jax import train as train_lib  # pylint: disable=import-outside-toplevel
+
   config = flags.FLAGS.config
   try:
-    summary = train_lib.train_and_evaluate(config, _DATASET.value, _WORKDIR.value,
-                                           progress=_PROGRESS.value, max_steps=_MAX_STEPS.value,
-                                           time_limit_s=_TIME_LIMIT.value)
+    summary = train_lib.train_and_evaluate(
+      config,
+      _DATASET.value,
+      _WORKDIR.value,
+      progress=_PROGRESS.value,
+      max_steps=_MAX_STEPS.value,
+      time_limit_s=_TIME_LIMIT.value,
+    )
   except ValueError as e:
     print(f'error: {e}', file=sys.stderr)
     sys.exit(2)
   if jax.process_index() == 0:
     state = 'done' if summary['complete'] else 'paused (rerun the same command to continue)'
-    print(f'{state}: step {summary["final_step"]}, best validation loss '
-          f'{summary["best_val_loss"]:.5f}; outputs in {os.path.abspath(_WORKDIR.value)}')
+    print(
+      f'{state}: step {summary["final_step"]}, best validation loss '
+      f'{summary["best_val_loss"]:.5f}; outputs in {os.path.abspath(_WORKDIR.value)}'
+    )
 
 
 if __name__ == '__main__':

@@ -66,6 +66,7 @@ def _mappings_and_rss() -> tuple[int, int]:
 def pytest_configure(config):  # pylint: disable=unused-argument
   """The test process uses the session's compilation cache too (before anything compiles)."""
   from experiments import compile_cache  # pylint: disable=import-outside-toplevel
+
   compile_cache.enable(SESSION_CACHE or 'none')
 
 
@@ -76,6 +77,7 @@ def _drop_compiled_programs_when_large():
   if maps > _MAX_MAPPINGS or rss > _MAX_RSS_BYTES:
     import gc  # pylint: disable=import-outside-toplevel
     import jax  # pylint: disable=import-outside-toplevel
+
     jax.clear_caches()
     gc.collect()
 
@@ -87,6 +89,7 @@ def _session_demos(task: str) -> dict:
   import fcntl  # pylint: disable=import-outside-toplevel
   import numpy as np  # pylint: disable=import-outside-toplevel
   from envs_mjx import collect  # pylint: disable=import-outside-toplevel
+
   os.makedirs(DEMOS_DIR, exist_ok=True)
   path = os.path.join(DEMOS_DIR, f'{task}_seed0_{N_DEMOS}.npz')
   with open(path + '.lock', 'w') as lock:
@@ -125,6 +128,7 @@ def _write_tiny_checkpoint(workdir, task='transfer_cube', camera_names=('top',))
   from act_jax import model as model_lib
   from act_jax import train as train_lib
   from experiments.configs import paper
+
   m = model_lib.default_config()
   m.hidden_dim, m.nheads, m.dim_feedforward = 32, 2, 64
   m.enc_layers, m.dec_layers, m.cvae_enc_layers = 1, 1, 1
@@ -133,11 +137,22 @@ def _write_tiny_checkpoint(workdir, task='transfer_cube', camera_names=('top',))
   config.data.image_height, config.data.image_width = 32, 64
   state = train_lib.create_train_state(config, jax.random.PRNGKey(0)).replace(step=jnp.int32(3))
   from envs_mjx import constants
+
   start = np.concatenate([constants.START_ARM_POSE[:6], [1.0], constants.START_ARM_POSE[:6], [1.0]])
-  stats = data_lib.NormStats(qpos_mean=start.astype(np.float32), qpos_std=np.full(14, 0.1, np.float32),
-                             action_mean=start.astype(np.float32), action_std=np.full(14, 0.01, np.float32))
-  meta = {'norm_stats': stats.to_dict(), 'config': train_lib.config_to_json(config), 'task': task,
-          'step': 3, 'val_loss': 1.0, 'best_val_loss': 1.0}
+  stats = data_lib.NormStats(
+    qpos_mean=start.astype(np.float32),
+    qpos_std=np.full(14, 0.1, np.float32),
+    action_mean=start.astype(np.float32),
+    action_std=np.full(14, 0.01, np.float32),
+  )
+  meta = {
+    'norm_stats': stats.to_dict(),
+    'config': train_lib.config_to_json(config),
+    'task': task,
+    'step': 3,
+    'val_loss': 1.0,
+    'best_val_loss': 1.0,
+  }
   ck = ckpt_lib.Checkpointer(str(workdir), async_save=False)
   ck.save_best(3, state, meta)
   ck.wait()

@@ -30,22 +30,40 @@ class FakePipeline:
 
   def reproduce(self, config, task, workdir, *, dataset=None, time_limit_s=None, **kw):
     chunk = int(config.model.chunk_size)
-    self.calls.append({'chunk': chunk, 'cvae': bool(config.model.use_cvae), 'workdir': workdir,
-                       'config_backbone': config.get('backbone_weights', ''),
-                       'dataset': dataset, 'time_limit_s': time_limit_s, 'kw': kw})
+    self.calls.append(
+      {
+        'chunk': chunk,
+        'cvae': bool(config.model.use_cvae),
+        'workdir': workdir,
+        'config_backbone': config.get('backbone_weights', ''),
+        'dataset': dataset,
+        'time_limit_s': time_limit_s,
+        'kw': kw,
+      }
+    )
     name = os.path.basename(workdir)
     if name in self.pause:
       self.pause.discard(name)
       return {'status': 'paused', 'report': None}
     # success grows with chunk size so the table's order can be checked
-    report = {'task': task,
-              'train': {'final_step': 20, 'best_val_loss': 0.5 / chunk, 'complete': True,
-                        'last_val': {'loss': 0.5 / chunk, 'prior_l1': 0.25 / chunk}},
-              'eval': {'temporal_agg': {'num_envs': 10, 'success': _rate(min(chunk, 10), 10),
-                                        'strict_success': _rate(min(chunk, 10) // 2, 10)},
-                       'open_loop': {'num_envs': 10, 'success': _rate(min(chunk, 10) - 1, 10),
-                                     'strict_success': None}},
-              'paired': {'paper_metric': {'mcnemar_exact_p': 0.5}}}
+    report = {
+      'task': task,
+      'train': {
+        'final_step': 20,
+        'best_val_loss': 0.5 / chunk,
+        'complete': True,
+        'last_val': {'loss': 0.5 / chunk, 'prior_l1': 0.25 / chunk},
+      },
+      'eval': {
+        'temporal_agg': {
+          'num_envs': 10,
+          'success': _rate(min(chunk, 10), 10),
+          'strict_success': _rate(min(chunk, 10) // 2, 10),
+        },
+        'open_loop': {'num_envs': 10, 'success': _rate(min(chunk, 10) - 1, 10), 'strict_success': None},
+      },
+      'paired': {'paper_metric': {'mcnemar_exact_p': 0.5}},
+    }
     os.makedirs(workdir, exist_ok=True)
     with open(os.path.join(workdir, 'report.json'), 'w') as f:
       json.dump(report, f)
@@ -63,14 +81,15 @@ def fake(monkeypatch):
 def test_chunk_size_study_shares_demos_resumes_and_tabulates(tmp_path, fake):
   wd = str(tmp_path / 'ab')
   cfg = tiny.get_config()
-  out = ablate.ablate(cfg, 'transfer_cube', 'chunk_size', wd, values=(1, 10), eval_envs=10,
-                      num_episodes=4)
+  out = ablate.ablate(cfg, 'transfer_cube', 'chunk_size', wd, values=(1, 10), eval_envs=10, num_episodes=4)
   # demos collected once, into WORKDIR/data, and passed to every variant
   assert fake.collects == [('transfer_cube', os.path.join(wd, 'data'), 4, 0)]
   assert [c['chunk'] for c in fake.calls] == [1, 10]
   assert all(c['dataset'] == os.path.join(wd, 'data') for c in fake.calls)
-  assert [c['workdir'] for c in fake.calls] == [os.path.join(wd, 'chunk_size', 'chunk_1'),
-                                                os.path.join(wd, 'chunk_size', 'chunk_10')]
+  assert [c['workdir'] for c in fake.calls] == [
+    os.path.join(wd, 'chunk_size', 'chunk_1'),
+    os.path.join(wd, 'chunk_size', 'chunk_10'),
+  ]
   assert all(c['kw']['eval_envs'] == 10 for c in fake.calls)
   assert cfg.model.chunk_size == 20  # the caller's config is not modified
   # the chunk-10 variant paused: the study says so and its row is not a result
@@ -81,8 +100,7 @@ def test_chunk_size_study_shares_demos_resumes_and_tabulates(tmp_path, fake):
   assert '| chunk_10 | not done' in md
 
   # the rerun continues: the same command finishes the study
-  out = ablate.ablate(cfg, 'transfer_cube', 'chunk_size', wd, values=(1, 10), eval_envs=10,
-                      num_episodes=4)
+  out = ablate.ablate(cfg, 'transfer_cube', 'chunk_size', wd, values=(1, 10), eval_envs=10, num_episodes=4)
   assert out['status'] == 'done' and len(fake.calls) == 4
   s = json.load(open(os.path.join(wd, 'chunk_size.json')))
   assert s['field'] == 'model.chunk_size' and s['paper_finding'] == ablate.STUDIES['chunk_size']['paper']
@@ -90,7 +108,10 @@ def test_chunk_size_study_shares_demos_resumes_and_tabulates(tmp_path, fake):
   assert s['variants'][1]['eval']['temporal_agg']['success']['successes'] == 10
   assert s['variants'][1]['paired_mcnemar_p'] == 0.5
   md = open(os.path.join(wd, 'chunk_size.md')).read()
-  assert '| chunk_1 | 10.0 % [0.0, 20.0] (1/10) | 0.0 % [0.0, 10.0] (0/10) | 0.0 % [0.0, 10.0] (0/10) | n/a | 0.5 | 0.25 | 20 |' in md
+  assert (
+    '| chunk_1 | 10.0 % [0.0, 20.0] (1/10) | 0.0 % [0.0, 10.0] (0/10) | 0.0 % [0.0, 10.0] (0/10) | n/a | 0.5 | 0.25 | 20 |'
+    in md
+  )
   assert 'not comparable between CVAE on and off' in md
   assert '| chunk_10 | 100.0 % [90.0, 100.0] (10/10)' in md
   assert os.path.getsize(os.path.join(wd, 'chunk_size.png')) > 1000
@@ -109,11 +130,11 @@ def test_cvae_study_turns_the_encoder_off_and_uses_the_given_demos(tmp_path, fak
 
 def test_time_limit_is_shared_and_a_spent_budget_starts_nothing(tmp_path, fake):
   wd = str(tmp_path / 'ab')
-  out = ablate.ablate(tiny.get_config(), 'transfer_cube', 'chunk_size', wd, values=(1,),
-                      time_limit_s=120.0)
+  out = ablate.ablate(tiny.get_config(), 'transfer_cube', 'chunk_size', wd, values=(1,), time_limit_s=120.0)
   assert 0 < fake.calls[0]['time_limit_s'] <= 120.0
-  out = ablate.ablate(tiny.get_config(), 'transfer_cube', 'chunk_size', wd, values=(1, 50),
-                      time_limit_s=ablate.MIN_CALL_S / 2)
+  out = ablate.ablate(
+    tiny.get_config(), 'transfer_cube', 'chunk_size', wd, values=(1, 50), time_limit_s=ablate.MIN_CALL_S / 2
+  )
   # chunk_1 has its report, so it is summarised again; chunk_50 is not started with 15 s left
   assert [c['chunk'] for c in fake.calls] == [1, 1]
   assert out['status'] == 'paused'
@@ -134,17 +155,24 @@ def test_bad_input_is_refused_with_a_clear_message(tmp_path):
   assert ablate.parse_values('cvae', 'off,on') == (False, True)
   assert ablate.parse_values('chunk_size', None) == (1, 10, 50, 100)
   with pytest.raises(FileNotFoundError, match='collect demos first'):
-    ablate.ablate(tiny.get_config(), 'transfer_cube', 'cvae', str(tmp_path / 'x'),
-                  dataset=str(tmp_path / 'missing'))
+    ablate.ablate(
+      tiny.get_config(), 'transfer_cube', 'cvae', str(tmp_path / 'x'), dataset=str(tmp_path / 'missing')
+    )
 
 
 def test_command_line_refuses_bad_values_before_any_work(tmp_path):
   import subprocess  # pylint: disable=import-outside-toplevel
   import sys  # pylint: disable=import-outside-toplevel
+
   root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
   wd = tmp_path / 'ab'
-  p = subprocess.run([sys.executable, '-m', 'experiments.ablate', '--study=chunk_size', '--values=0,10',
-                      f'--workdir={wd}'], cwd=root, capture_output=True, text=True, timeout=300)
+  p = subprocess.run(
+    [sys.executable, '-m', 'experiments.ablate', '--study=chunk_size', '--values=0,10', f'--workdir={wd}'],
+    cwd=root,
+    capture_output=True,
+    text=True,
+    timeout=300,
+  )
   assert p.returncode == 2, p.stderr
   assert 'error: chunk sizes must be >= 1, got 0.' in p.stderr
   assert not wd.exists()  # nothing was collected or written

@@ -6,6 +6,7 @@ import pytest
 
 from experiments import bench_backbone
 
+
 # (in, out, kernel, stride) of every ResNet-18 convolution, with the output's downsampling factor
 def _resnet18_convs():
   convs = [(3, 64, 7, 2, 2)]  # stem conv, output at /2 (max pool then /4)
@@ -43,8 +44,19 @@ def test_flops_are_three_passes_of_every_conv_but_the_stems_input_grad():
 
 
 def test_cli_rows_and_bad_flags(capsys):
-  rows = bench_backbone.main(['--batches=1', '--dtypes=bfloat16', '--height=32', '--width=32',
-                              '--steps=1', '--torch=off', '--peak_tflops=1', '--fold_bn', '--fast_stem'])
+  rows = bench_backbone.main(
+    [
+      '--batches=1',
+      '--dtypes=bfloat16',
+      '--height=32',
+      '--width=32',
+      '--steps=1',
+      '--torch=off',
+      '--peak_tflops=1',
+      '--fold_bn',
+      '--fast_stem',
+    ]
+  )
   out = capsys.readouterr().out
   assert 'frozen BN folded' in out and 'stem space-to-depth + separable max' in out
   assert 'torchvision reference skipped: switched off' in out

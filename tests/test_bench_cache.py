@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import os
-import sys
 
 import pytest
 
@@ -34,8 +33,9 @@ def test_off_cold_warm(tmp_path, monkeypatch, capsys):
   monkeypatch.setenv('PYTHONPATH', os.pathsep.join([str(tmp_path / 'mods'), ROOT]))
   monkeypatch.setenv('JAX_PLATFORMS', 'cpu')
   work = tmp_path / 'work'
-  rows = bench_cache.main(['--cmd', 'cache_probe --out={run}/o', '--work', str(work),
-                           '--json', str(tmp_path / 'b.json')])
+  rows = bench_cache.main(
+    ['--cmd', 'cache_probe --out={run}/o', '--work', str(work), '--json', str(tmp_path / 'b.json')]
+  )
   assert [r['mode'] for r in rows] == ['off', 'cold', 'warm']
   off, cold, warm = rows
   assert off['cache_entries'] == 0 and cold['cache_entries'] > 0
@@ -55,8 +55,9 @@ def test_bad_input(tmp_path):
   with pytest.raises(SystemExit, match='is not empty'):
     bench_cache.main(['--cmd', 'experiments.eval', '--work', str(tmp_path)])
   with pytest.raises(RuntimeError, match='exited'):
-    bench_cache.main(['--cmd', 'experiments.eval --workdir=' + str(tmp_path / 'missing'),
-                      '--work', str(tmp_path / 'w')])
+    bench_cache.main(
+      ['--cmd', 'experiments.eval --workdir=' + str(tmp_path / 'missing'), '--work', str(tmp_path / 'w')]
+    )
 
 
 def test_command_argv_keeps_evaluations_out_of_the_workdir():

@@ -29,8 +29,9 @@ def test_listed_convolutions_are_the_networks():
 
 def test_cli_rows_ratios_and_json(tmp_path, capsys):
   out = tmp_path / 'conv.json'
-  rows = bench_conv.main(['--batch=1', '--height=32', '--width=32', '--steps=1', '--layers=off',
-                          f'--json={out}'])
+  rows = bench_conv.main(
+    ['--batch=1', '--height=32', '--width=32', '--steps=1', '--layers=off', f'--json={out}']
+  )
   assert [(r['case'], r['impl']) for r in rows] == [('resnet18', 'xla'), ('resnet18', 'patches')]
   assert rows[0]['speedup_fwd_bwd'] == 1.0 and rows[0]['rel_err_vs_baseline'] == 0.0
   assert rows[1]['rel_err_vs_baseline'] < 1e-4 and rows[1]['fwd_ms'] > 0

@@ -11,7 +11,7 @@ def _loss(w, x):
   y = jax.lax.conv_general_dilated(x, w['conv'], (2, 2), 'SAME', dimension_numbers=('NHWC', 'HWIO', 'NHWC'))
   y = jax.nn.relu(y).reshape(y.shape[0], -1) @ w['dense']  # (4, 10)
   y = jax.lax.scan(lambda c, _: (c @ w['square'], None), y, None, length=3)[0]
-  return (y ** 2).sum()
+  return (y**2).sum()
 
 
 def test_jaxpr_flops_matches_hand_count_and_xla():
@@ -39,6 +39,7 @@ def test_peak_flops_per_arithmetic():
 
 def test_device_counts_and_scaling_efficiency():
   from experiments import bench
+
   assert bench.device_counts(1) == [1]
   assert bench.device_counts(2) == [1, 2]
   assert bench.device_counts(6) == [1, 2, 4, 6]
@@ -50,8 +51,19 @@ def test_device_counts_and_scaling_efficiency():
 
 def test_profile_writes_a_trace_per_row(tmp_path, capsys):
   from experiments import profile_trace
-  bench_train.main(['--config=tiny', '--batches=2', '--dtypes=float32', '--steps=1', '--parts=model',
-                    f'--profile={tmp_path}', '--profile_steps=1', '--fold_bn'])
+
+  bench_train.main(
+    [
+      '--config=tiny',
+      '--batches=2',
+      '--dtypes=float32',
+      '--steps=1',
+      '--parts=model',
+      f'--profile={tmp_path}',
+      '--profile_steps=1',
+      '--fold_bn',
+    ]
+  )
   out = capsys.readouterr().out
   assert 'frozen BN folded' in out
   row = tmp_path / 'float32_b2_default'
@@ -63,9 +75,20 @@ def test_profile_writes_a_trace_per_row(tmp_path, capsys):
 
 
 def test_variants_run_as_labelled_row_groups_with_their_own_traces(tmp_path, capsys):
-  bench_train.main(['--config=tiny', '--batches=2', '--dtypes=float32', '--steps=1', '--parts=model',
-                    f'--profile={tmp_path}', '--profile_steps=1', '--set', 'dropout_rng_impl=rbg',
-                    '--variants=base;model.stem_space_to_depth=True,model.maxpool_impl=strided_max'])
+  bench_train.main(
+    [
+      '--config=tiny',
+      '--batches=2',
+      '--dtypes=float32',
+      '--steps=1',
+      '--parts=model',
+      f'--profile={tmp_path}',
+      '--profile_steps=1',
+      '--set',
+      'dropout_rng_impl=rbg',
+      '--variants=base;model.stem_space_to_depth=True,model.maxpool_impl=strided_max',
+    ]
+  )
   out = capsys.readouterr().out
   assert 'config overrides (every row): dropout_rng_impl=rbg' in out
   assert 'variant v0: base (no change)' in out
@@ -77,8 +100,15 @@ def test_variants_run_as_labelled_row_groups_with_their_own_traces(tmp_path, cap
 
 def test_config_overrides_parse_and_refuse_unknown_keys():
   assert bench_train.parse_overrides(['model.fold_frozen_bn=true', 'batch_size=3', 'lr=0.5', 'x=rbg']) == [
-      ('model.fold_frozen_bn', True), ('batch_size', 3), ('lr', 0.5), ('x', 'rbg')]
-  assert bench_train.parse_variants('base; model.dropout=0.2') == [('v0', []), ('v1', [('model.dropout', 0.2)])]
+    ('model.fold_frozen_bn', True),
+    ('batch_size', 3),
+    ('lr', 0.5),
+    ('x', 'rbg'),
+  ]
+  assert bench_train.parse_variants('base; model.dropout=0.2') == [
+    ('v0', []),
+    ('v1', [('model.dropout', 0.2)]),
+  ]
   config = bench_train.load_config('tiny')
   bench_train.apply_overrides(config, [('model.stem_space_to_depth', True), ('dropout_rng_impl', 'rbg')])
   assert config.model.stem_space_to_depth and config.dropout_rng_impl == 'rbg'
@@ -96,6 +126,7 @@ def test_model_flops_do_not_count_the_space_to_depth_stems_zero_taps():
   import jax
   import jax.numpy as jnp
   from act_jax import train as train_lib
+
   config = bench_train.load_config('tiny')
   qpos, images, actions, is_pad = train_lib.dummy_inputs(config, batch_size=2)
   batch = dict(qpos=qpos, actions=actions, is_pad=is_pad, images=images.astype(jnp.uint8))

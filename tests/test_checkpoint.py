@@ -20,6 +20,7 @@ def _state(hidden=32, seed=0):
 
 def _meta(cfg, **kw):
   from act_jax import data as data_lib
+
   st = data_lib.compute_norm_stats(tt.make_episodes(2))
   return dict(config=train_lib.config_to_json(cfg), norm_stats=st.to_dict(), **kw)
 
@@ -29,10 +30,15 @@ def trained():
   """A state at step 3 with non-trivial params and Adam moments (host numpy, no train compile)."""
   cfg, state = _state()
   rng = np.random.default_rng(0)
-  noisy = lambda t: jax.tree.map(lambda x: np.asarray(x) + rng.normal(size=np.shape(x)).astype(
-      np.asarray(x).dtype) if np.issubdtype(np.asarray(x).dtype, np.floating) else np.asarray(x), t)
-  return cfg, state.replace(step=np.int32(3), params=noisy(state.params),
-                            opt_state=noisy(state.opt_state))
+  noisy = lambda t: jax.tree.map(
+    lambda x: (
+      np.asarray(x) + rng.normal(size=np.shape(x)).astype(np.asarray(x).dtype)
+      if np.issubdtype(np.asarray(x).dtype, np.floating)
+      else np.asarray(x)
+    ),
+    t,
+  )
+  return cfg, state.replace(step=np.int32(3), params=noisy(state.params), opt_state=noisy(state.opt_state))
 
 
 def test_save_restore_bit_identical(tmp_path, trained):
@@ -49,8 +55,9 @@ def test_save_restore_bit_identical(tmp_path, trained):
   loaded = ckpt_lib.load_checkpoint(str(tmp_path), 'best')  # no target (evaluation side)
   jax.tree.map(np.testing.assert_array_equal, loaded['params'], jax.device_get(state.params))
   assert loaded['step'] == 3 and loaded['config'].model.hidden_dim == 32
-  np.testing.assert_array_equal(loaded['norm_stats'].qpos_std,
-                                np.asarray(meta['norm_stats']['qpos_std'], np.float32))
+  np.testing.assert_array_equal(
+    loaded['norm_stats'].qpos_std, np.asarray(meta['norm_stats']['qpos_std'], np.float32)
+  )
   ck.close()
 
 
@@ -107,9 +114,23 @@ def test_fold_frozen_bn_does_not_block_a_resume():
   """model.fold_frozen_bn (and the stem options, and dropout_rng_impl) change how, not what:
   checkpoints resume across them, and older ones lack them."""
   saved = {'model': {'hidden_dim': 32}, 'data': {'image_height': 8}}
-  assert ckpt_lib.config_differences(saved, {'model': {'hidden_dim': 32, 'fold_frozen_bn': True,
-                                                       'stem_space_to_depth': True, 'maxpool_impl': 'strided_max',
-                                                       'conv_impl': 'patches'},
-                                             'data': {'image_height': 8}, 'dropout_rng_impl': 'rbg'}) == []
-  assert ckpt_lib.config_differences(saved, {'model': {'hidden_dim': 16, 'fold_frozen_bn': False},
-                                             'data': {'image_height': 8}}) == ['model.hidden_dim: 32 -> 16']
+  assert (
+    ckpt_lib.config_differences(
+      saved,
+      {
+        'model': {
+          'hidden_dim': 32,
+          'fold_frozen_bn': True,
+          'stem_space_to_depth': True,
+          'maxpool_impl': 'strided_max',
+          'conv_impl': 'patches',
+        },
+        'data': {'image_height': 8},
+        'dropout_rng_impl': 'rbg',
+      },
+    )
+    == []
+  )
+  assert ckpt_lib.config_differences(
+    saved, {'model': {'hidden_dim': 16, 'fold_frozen_bn': False}, 'data': {'image_height': 8}}
+  ) == ['model.hidden_dim: 32 -> 16']

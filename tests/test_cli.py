@@ -34,15 +34,19 @@ def test_run_main_turns_value_errors_into_exit_2(capsys):
     cli.run_main(broken, [])
 
 
-@pytest.mark.parametrize('module,args,message', [
+@pytest.mark.parametrize(
+  'module,args,message',
+  [
     ('experiments.phase_ambiguity', ['--dataset=/nonexistent/demos'], 'does not exist'),
     ('experiments.perturbed_replay', ['--dataset=/nonexistent/demos'], 'does not exist'),
     ('experiments.compare_evals', ['/nonexistent/a.json', '/nonexistent/b.json'], 'does not exist'),
     ('experiments.eval', ['--workdir=/nonexistent/run'], 'does not exist'),
-])
+  ],
+)
 def test_command_lines_exit_2_on_bad_input(module, args, message):
-  r = subprocess.run([sys.executable, '-m', module, *args], cwd=ROOT, capture_output=True, text=True,
-                     timeout=300)
+  r = subprocess.run(
+    [sys.executable, '-m', module, *args], cwd=ROOT, capture_output=True, text=True, timeout=300
+  )
   assert r.returncode == 2, r.stderr
   assert r.stderr.strip().splitlines()[-1].startswith('error: ') and message in r.stderr
   assert 'Traceback' not in r.stderr

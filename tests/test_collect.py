@@ -21,7 +21,9 @@ from tests.conftest import N_DEMOS
 def test_scripted_policy_passes_the_strict_check(task, demos):
   d = demos(task)
   strict, paper, ee = int(d["strict_success"].sum()), int(d["success"].sum()), int(d["ee_success"].sum())
-  print(f"\n{task}: strict {strict}/{N_DEMOS}, paper metric {paper}/{N_DEMOS}, EE rollout stage 4 {ee}/{N_DEMOS}")
+  print(
+    f"\n{task}: strict {strict}/{N_DEMOS}, paper metric {paper}/{N_DEMOS}, EE rollout stage 4 {ee}/{N_DEMOS}"
+  )
   assert strict >= 0.95 * N_DEMOS
   assert paper >= strict  # strict success implies stage 4 was reached
   assert d["action"].shape == (N_DEMOS, c.EPISODE_LEN, 14)
@@ -36,8 +38,9 @@ def test_gripper_action_is_the_opening_in_force_like_the_original(task, demos):
   d = demos(task)
   for i in range(2):
     left, right = scripted.waypoints(task, jp.asarray(d["init_object_poses"][i]))
-    cmd = np.stack([np.asarray(scripted.ee_action((left, right), jp.float32(t)))[[7, 15]]
-                    for t in range(c.EPISODE_LEN)])  # (T, 2) commanded openings, noise-free demos
+    cmd = np.stack(
+      [np.asarray(scripted.ee_action((left, right), jp.float32(t)))[[7, 15]] for t in range(c.EPISODE_LEN)]
+    )  # (T, 2) commanded openings, noise-free demos
     want = np.concatenate([np.zeros((1, 2), np.float32), cmd[:-1]])
     np.testing.assert_allclose(d["action"][i][:, [6, 13]], want, atol=1e-6)
 
@@ -56,7 +59,8 @@ def test_batched_step_equals_unbatched():
   env = registry.make("transfer_cube", "joint")
   keys = jax.random.split(jax.random.PRNGKey(1), 3)
   actions = jax.random.uniform(jax.random.PRNGKey(2), (3, 14), minval=-0.3, maxval=0.3) + jp.asarray(
-      np.r_[c.START_ARM_POSE[:6], 0.5, c.START_ARM_POSE[:6], 0.5])
+    np.r_[c.START_ARM_POSE[:6], 0.5, c.START_ARM_POSE[:6], 0.5]
+  )
   step_b = jax.jit(jax.vmap(env.step))
   step_1 = jax.jit(env.step)
   sb = jax.jit(jax.vmap(env.reset))(keys)  # jitted: op-by-op MJX dispatch of the resets is slow
@@ -87,7 +91,9 @@ def test_ee_and_joint_scenes_share_kinematics(task, demos):
   # Dynamic replay: the joint-space replay follows the EE rollout's tool path (one step behind, since
   # action t is the EE rollout's joint position at t, as in the original's recording).
   err = np.linalg.norm(d["replay_tool"][:, 1:] - d["ee_tool"][:, :-1], axis=-1)
-  print(f"\n{task}: replay tool error mean {1000 * err.mean():.1f} mm, 95th pct {1000 * np.percentile(err, 95):.1f} mm")
+  print(
+    f"\n{task}: replay tool error mean {1000 * err.mean():.1f} mm, 95th pct {1000 * np.percentile(err, 95):.1f} mm"
+  )
   assert err.mean() < 0.01
 
 
@@ -112,8 +118,10 @@ def test_mjx_matches_mujoco_c_engine(task, demos):
     arm = np.r_[0:6, 7:13]
     dq = np.abs(ref["qpos"][:, arm] - d["qpos"][i][:, arm])
     n_off = int((dq.max(axis=1) > 0.02).sum())
-    print(f"\n{task} demo {i}: |arm joint MJX - C| max {dq.max():.4f} rad, p99 {np.percentile(dq, 99):.4f}, "
-          f"mean {dq.mean():.5f}, steps above 0.02 rad: {n_off}")
+    print(
+      f"\n{task} demo {i}: |arm joint MJX - C| max {dq.max():.4f} rad, p99 {np.percentile(dq, 99):.4f}, "
+      f"mean {dq.mean():.5f}, steps above 0.02 rad: {n_off}"
+    )
     assert np.percentile(dq, 99) < 0.01
     assert dq.max() < 0.2 and n_off <= 15
     assert ref["reward"].max() == d["reward"][i].max()
@@ -145,10 +153,12 @@ def test_collection_split_over_devices_equals_one_device():
   import os
   import subprocess
   import sys
+
   env = dict(os.environ, XLA_FLAGS='--xla_force_host_platform_device_count=2')
   root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-  r = subprocess.run([sys.executable, '-c', _SPLIT_SCRIPT], cwd=root, env=env, capture_output=True,
-                     text=True, timeout=2400)
+  r = subprocess.run(
+    [sys.executable, '-c', _SPLIT_SCRIPT], cwd=root, env=env, capture_output=True, text=True, timeout=2400
+  )
   assert r.returncode == 0, r.stderr[-3000:]
   diff = json.loads(r.stdout.strip().splitlines()[-1])
   assert set(diff) >= {'qpos', 'action', 'reward'}

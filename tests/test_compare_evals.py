@@ -10,13 +10,15 @@ import pytest
 
 from experiments import compare_evals
 
-RESULTS = os.path.join(os.path.dirname(__file__), '..', 'docs', 'results', 'transfer_cube_cal_lrb4_h100_2026-12-13')
+RESULTS = os.path.join(
+  os.path.dirname(__file__), '..', 'docs', 'results', 'transfer_cube_cal_lrb4_h100_2026-12-13'
+)
 
 
 def _exact_p(b, c):
   """Reference: the two-sided exact McNemar p from integer binomial coefficients, as an exact fraction."""
   n, k = b + c, min(b, c)
-  return min(Fraction(1), 2 * Fraction(sum(math.comb(n, i) for i in range(k + 1)), 2 ** n))
+  return min(Fraction(1), 2 * Fraction(sum(math.comb(n, i) for i in range(k + 1)), 2**n))
 
 
 @pytest.mark.parametrize('b,c', [(1, 5), (0, 7), (4, 4), (12, 3), (350, 17), (600, 560), (2, 0)])
@@ -43,20 +45,40 @@ def test_paired_table_counts():
 def _write(path, seed, env_ids, max_reward, strict, mode='open_loop'):
   os.makedirs(os.path.dirname(path), exist_ok=True)
   with open(path, 'w') as f:
-    json.dump({'task': 'transfer_cube', 'seed': seed, 'mode': mode, 'query_period': 100, 'ensemble_m': 0.01,
-               'per_env': {'env_id': env_ids, 'max_reward': max_reward, 'strict_success': strict}}, f)
+    json.dump(
+      {
+        'task': 'transfer_cube',
+        'seed': seed,
+        'mode': mode,
+        'query_period': 100,
+        'ensemble_m': 0.01,
+        'per_env': {'env_id': env_ids, 'max_reward': max_reward, 'strict_success': strict},
+      },
+      f,
+    )
   return path
 
 
 def test_compare_pairs_envs_by_id_and_refuses_different_starts(tmp_path):
   a = _write(str(tmp_path / 'a' / 'results.json'), 3, [0, 1, 2, 3], [4, 4, 1, 0], [True, False, False, False])
   # B lists its envs in another order and has one env A lacks: only ids 0..3 pair, matched by id.
-  b = _write(str(tmp_path / 'b' / 'results.json'), 3, [3, 2, 1, 0, 9], [4, 2, 4, 1, 4],
-             [True, False, True, False, True], mode='temporal_agg')
+  b = _write(
+    str(tmp_path / 'b' / 'results.json'),
+    3,
+    [3, 2, 1, 0, 9],
+    [4, 2, 4, 1, 4],
+    [True, False, True, False, True],
+    mode='temporal_agg',
+  )
   out = compare_evals.compare(a, b, str(tmp_path / 'cmp'))
   pm = out['paper_metric']
   assert out['paired_envs'] == 4
-  assert (pm['both'], pm['a_only'], pm['b_only'], pm['neither']) == (1, 1, 1, 1)  # env 1 both, 0 A, 3 B, 2 none
+  assert (pm['both'], pm['a_only'], pm['b_only'], pm['neither']) == (
+    1,
+    1,
+    1,
+    1,
+  )  # env 1 both, 0 A, 3 B, 2 none
   tab = np.asarray(out['stage_crosstab'])
   assert tab[4, 1] == 1 and tab[4, 4] == 1 and tab[1, 2] == 1 and tab[0, 4] == 1 and tab.sum() == 4
   assert (out['strict']['a_only'], out['strict']['b_only']) == (1, 2)
@@ -72,8 +94,13 @@ def test_compare_pairs_envs_by_id_and_refuses_different_starts(tmp_path):
 
 def test_cli_on_the_session_3_h100_evaluations(tmp_path, capsys):
   """The committed 1000-rollout GPU results: open loop vs temporal ensembling over the same 1000 starts."""
-  out = compare_evals.main([os.path.join(RESULTS, 'eval_open_loop', 'results.json'),
-                            os.path.join(RESULTS, 'eval_temporal_agg', 'results.json'), f'--out={tmp_path}'])
+  out = compare_evals.main(
+    [
+      os.path.join(RESULTS, 'eval_open_loop', 'results.json'),
+      os.path.join(RESULTS, 'eval_temporal_agg', 'results.json'),
+      f'--out={tmp_path}',
+    ]
+  )
   pm = out['paper_metric']
   assert out['paired_envs'] == 1000
   assert (pm['both'], pm['a_only'], pm['b_only'], pm['neither']) == (325, 350, 17, 308)

@@ -27,8 +27,9 @@ print(used, float(f(jnp.arange(12.0).reshape(3, 4)).sum()))
 
 def _run_snippet(cache_env: str) -> tuple[str, str]:
   env = dict(os.environ, ACT_JAX_COMPILATION_CACHE=cache_env, JAX_PLATFORMS='cpu')
-  r = subprocess.run([sys.executable, '-c', _SNIPPET], cwd=ROOT, env=env, capture_output=True, text=True,
-                     timeout=300)
+  r = subprocess.run(
+    [sys.executable, '-c', _SNIPPET], cwd=ROOT, env=env, capture_output=True, text=True, timeout=300
+  )
   assert r.returncode == 0, r.stderr[-3000:]
   used, value = r.stdout.split()
   return used, value
@@ -71,22 +72,30 @@ def test_unwritable_dir_is_a_clear_error(tmp_path):
     compile_cache.enable(str(blocker))
 
 
-@pytest.mark.parametrize('cli, args, code', [
+@pytest.mark.parametrize(
+  'cli, args, code',
+  [
     ('experiments.eval', ['--workdir', 'unused'], 2),
     ('experiments.train', ['--dataset=unused', '--workdir=unused'], 2),
     ('experiments.collect', ['--num_episodes=1', '--out=unused'], 2),
     ('experiments.reproduce', ['--workdir=unused'], 2),
     ('experiments.ablate', ['--workdir=unused'], 2),
     ('experiments.render', ['--dataset=unused', '--out=unused.mp4'], 1),  # render's errors exit 1
-])
+  ],
+)
 def test_command_lines_take_the_flag(tmp_path, cli, args, code):
   """Every command line reads --compilation_cache before its work starts: a bad one is an error exit
   with a hint."""
   blocker = tmp_path / 'a_file'
   blocker.write_text('x')
-  r = subprocess.run([sys.executable, '-m', cli, *args, f'--compilation_cache={blocker}'], cwd=tmp_path,
-                     env=dict(os.environ, PYTHONPATH=ROOT, JAX_PLATFORMS='cpu'), capture_output=True,
-                     text=True, timeout=300)
+  r = subprocess.run(
+    [sys.executable, '-m', cli, *args, f'--compilation_cache={blocker}'],
+    cwd=tmp_path,
+    env=dict(os.environ, PYTHONPATH=ROOT, JAX_PLATFORMS='cpu'),
+    capture_output=True,
+    text=True,
+    timeout=300,
+  )
   assert r.returncode == code, (r.returncode, r.stderr[-2000:])
   assert 'not a writable directory' in r.stderr and '--compilation_cache=none' in r.stderr
   assert not os.path.exists(tmp_path / 'unused'), 'the command started working before checking the flag'
@@ -97,6 +106,7 @@ def test_the_suite_shares_one_session_cache():
   is executed a second time as tests.conftest (tests/test_collect.py imports it)."""
   import jax  # pylint: disable=import-outside-toplevel
   import tests.conftest as second  # pylint: disable=import-outside-toplevel
+
   if second.SESSION_CACHE is None:  # ACT_JAX_TEST_COMPILATION_CACHE=none
     assert os.environ[compile_cache.ENV_VAR] == 'none' and not jax.config.jax_enable_compilation_cache
     return
@@ -115,13 +125,15 @@ def test_session_demos_are_collected_once_and_loaded_bit_identical(tmp_path, mon
   import numpy as np  # pylint: disable=import-outside-toplevel
   import tests.conftest as conf  # pylint: disable=import-outside-toplevel
   from envs_mjx import collect  # pylint: disable=import-outside-toplevel
+
   calls, made = [], []
 
   def fake_collect(task, seed, n):
     calls.append((task, seed, n))
     rng = np.random.default_rng(len(calls))
-    made.append({'action': rng.normal(size=(n, 3, 14)).astype(np.float32),
-                 'strict_success': rng.random(n) > 0.5})
+    made.append(
+      {'action': rng.normal(size=(n, 3, 14)).astype(np.float32), 'strict_success': rng.random(n) > 0.5}
+    )
     return made[-1]
 
   monkeypatch.setattr(collect, 'collect', fake_collect)

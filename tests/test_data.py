@@ -14,15 +14,17 @@ def make_episodes(n=6, lengths=None, nq=20, seed=0, cams=(), hw=(8, 10)):
   eps = []
   for i, t_len in enumerate(lengths):
     t = np.arange(t_len)[:, None]
-    qpos = (np.sin(0.1 * t + np.arange(14) * 0.3 + i) + 0.05 * rng.normal(size=(t_len, 14)))
+    qpos = np.sin(0.1 * t + np.arange(14) * 0.3 + i) + 0.05 * rng.normal(size=(t_len, 14))
     qpos[:, 5] = 0.25  # a constant dimension: std clipped to 0.01
-    ep = {'qpos': qpos.astype(np.float32),
-          'qvel': rng.normal(size=(t_len, 14)).astype(np.float32),
-          'action': (qpos + 0.1 * rng.normal(size=(t_len, 14)) + 1.0).astype(np.float32),
-          'physics_qpos': rng.normal(size=(t_len, nq)).astype(np.float32),
-          'reward': np.zeros(t_len, np.int32),
-          'images': {c: rng.integers(0, 256, size=(t_len, *hw, 3), dtype=np.uint8) for c in cams},
-          'metadata': {}}
+    ep = {
+      'qpos': qpos.astype(np.float32),
+      'qvel': rng.normal(size=(t_len, 14)).astype(np.float32),
+      'action': (qpos + 0.1 * rng.normal(size=(t_len, 14)) + 1.0).astype(np.float32),
+      'physics_qpos': rng.normal(size=(t_len, nq)).astype(np.float32),
+      'reward': np.zeros(t_len, np.int32),
+      'images': {c: rng.integers(0, 256, size=(t_len, *hw, 3), dtype=np.uint8) for c in cams},
+      'metadata': {},
+    }
     eps.append(ep)
   return eps
 
@@ -35,7 +37,7 @@ def original_getitem(ep, start_ts, stats, cameras, is_sim=True):
     action = ep['action'][start_ts:]
     action_len = episode_len - start_ts
   else:
-    action = ep['action'][max(0, start_ts - 1):]
+    action = ep['action'][max(0, start_ts - 1) :]
     action_len = episode_len - max(0, start_ts - 1)
   padded = np.zeros(ep['action'].shape, np.float32)
   padded[:action_len] = action
@@ -82,8 +84,9 @@ def test_norm_stats_from_training_split_only():
   eps = make_episodes(10)
   for i in range(10):
     eps[i]['action'] = eps[i]['action'] + 100.0 * i  # every episode distinct
-  loaded = data_lib.load_training_data('', cameras=(), image_size=(8, 10), chunk_size=5,
-                                       dataset=_FakeDataset(eps), need_images=False)
+  loaded = data_lib.load_training_data(
+    '', cameras=(), image_size=(8, 10), chunk_size=5, dataset=_FakeDataset(eps), need_images=False
+  )
   ref = data_lib.compute_norm_stats([eps[i] for i in loaded.train_ids])
   np.testing.assert_array_equal(loaded.stats.action_mean, ref.action_mean)
   allst = data_lib.compute_norm_stats(eps)
@@ -112,8 +115,7 @@ def test_sampling_matches_original_getitem(offset):
       q, a, p, im = original_getitem(eps[e], t, stats, cams, is_sim=(offset == 0))
       np.testing.assert_allclose(b['qpos'][i], q, rtol=1e-5, atol=1e-5)
       # the original pads to the episode length; the policy keeps the first chunk_size steps
-      a_ref = np.concatenate([a, np.broadcast_to((0 - stats.action_mean) / stats.action_std,
-                                                 (k, 14))])[:k]
+      a_ref = np.concatenate([a, np.broadcast_to((0 - stats.action_mean) / stats.action_std, (k, 14))])[:k]
       p_ref = np.concatenate([p, np.ones(k, bool)])[:k]
       np.testing.assert_allclose(b['actions'][i], a_ref, rtol=1e-5, atol=1e-5)
       np.testing.assert_array_equal(b['is_pad'][i], p_ref)
@@ -125,8 +127,11 @@ def test_sampling_matches_original_getitem(offset):
 def test_timesteps_cover_episode_uniformly():
   eps = make_episodes(3, lengths=[10, 10, 10])
   arr = data_lib.put_replicated(data_lib.stack_episodes(eps, data_lib.compute_norm_stats(eps)))
-  f = jax.jit(lambda s: data_lib.sample_batch(arr, jax.random.PRNGKey(0), s, 4000, 4,
-                                               episode_sampling='uniform')['timestep'])
+  f = jax.jit(
+    lambda s: data_lib.sample_batch(arr, jax.random.PRNGKey(0), s, 4000, 4, episode_sampling='uniform')[
+      'timestep'
+    ]
+  )
   ts = np.asarray(f(0))
   counts = np.bincount(ts, minlength=10)
   assert counts.min() > 0.8 * 400 and counts.max() < 1.2 * 400 and ts.max() == 9
@@ -138,16 +143,17 @@ def test_epoch_sampling_visits_each_episode_once_per_epoch():
   f = jax.jit(lambda s: data_lib.sample_batch(arr, jax.random.PRNGKey(1), s, 4, 3)['episode'])
   ids = np.concatenate([np.asarray(f(s)) for s in range(10)])  # 40 draws = 8 epochs
   for ep in range(8):
-    assert sorted(ids[5 * ep:5 * ep + 5]) == list(range(5))
-  assert len({tuple(ids[5 * e:5 * e + 5]) for e in range(8)}) > 1  # permutations differ
+    assert sorted(ids[5 * ep : 5 * ep + 5]) == list(range(5))
+  assert len({tuple(ids[5 * e : 5 * e + 5]) for e in range(8)}) > 1  # permutations differ
   with pytest.raises(ValueError, match='episode_sampling'):
     data_lib.sample_batch(arr, jax.random.PRNGKey(1), 0, 4, 3, episode_sampling='bogus')
 
 
 def test_render_source_gathers_physics_qpos():
   eps = make_episodes(3, nq=9)
-  loaded = data_lib.load_training_data('', cameras=('top',), image_size=(8, 10), chunk_size=5,
-                                       dataset=_FakeDataset(eps))
+  loaded = data_lib.load_training_data(
+    '', cameras=('top',), image_size=(8, 10), chunk_size=5, dataset=_FakeDataset(eps)
+  )
   assert loaded.image_source == 'render' and loaded.nq == 9
   arr = data_lib.put_replicated(loaded.train)
   b = jax.jit(lambda r: data_lib.sample_batch(arr, r, 0, 4, 5))(jax.random.PRNGKey(0))
@@ -158,8 +164,12 @@ def test_render_source_gathers_physics_qpos():
 
 def test_bad_datasets_raise_clear_errors():
   mk = lambda eps, **kw: data_lib.load_training_data(
-      '', cameras=kw.get('cams', ('top',)), image_size=kw.get('hw', (8, 10)),
-      chunk_size=kw.get('k', 5), dataset=_FakeDataset(eps))
+    '',
+    cameras=kw.get('cams', ('top',)),
+    image_size=kw.get('hw', (8, 10)),
+    chunk_size=kw.get('k', 5),
+    dataset=_FakeDataset(eps),
+  )
   with pytest.raises(ValueError, match='no episodes'):
     mk([])
   bad = make_episodes(3)
@@ -186,42 +196,66 @@ def test_object_state_is_each_objects_position_in_mujoco(task):
   """object_state reads each object's position as MuJoCo's own kinematics places the free bodies."""
   import mujoco
   from envs_mjx import scene
+
   m = scene.make_model(task, 'joint')
   d = mujoco.MjData(m)
   rng = np.random.default_rng(1)
   free = [j for j in range(m.njnt) if m.jnt_type[j] == mujoco.mjtJoint.mjJNT_FREE]
   for j in free:
     a = m.jnt_qposadr[j]
-    d.qpos[a:a + 3] = rng.uniform(-0.3, 0.3, 3) + [0, 0.5, 0.05]
+    d.qpos[a : a + 3] = rng.uniform(-0.3, 0.3, 3) + [0, 0.5, 0.05]
     quat = rng.normal(size=4)
-    d.qpos[a + 3:a + 7] = quat / np.linalg.norm(quat)
+    d.qpos[a + 3 : a + 7] = quat / np.linalg.norm(quat)
   mujoco.mj_kinematics(m, d)
   expected = np.concatenate([d.xpos[m.jnt_bodyid[j]] for j in free])  # (3 n_obj,)
   got = data_lib.object_state(d.qpos[None].astype(np.float32))[0]
   assert got.shape == (3 * len(free),)
   np.testing.assert_allclose(got, expected, atol=1e-6)
-  np.testing.assert_allclose(np.asarray(data_lib.object_state(jnp.asarray(d.qpos[None], jnp.float32)))[0],
-                             expected, atol=1e-6)
+  np.testing.assert_allclose(
+    np.asarray(data_lib.object_state(jnp.asarray(d.qpos[None], jnp.float32)))[0], expected, atol=1e-6
+  )
 
 
 def test_load_with_object_state_appends_positions_and_normalises_them():
   eps = make_episodes(5, nq=23)  # 16 arm dofs + one free object
-  loaded = data_lib.load_training_data('', cameras=(), image_size=(8, 10), chunk_size=5,
-                                       dataset=_FakeDataset(eps), need_images=False, object_state=True)
+  loaded = data_lib.load_training_data(
+    '',
+    cameras=(),
+    image_size=(8, 10),
+    chunk_size=5,
+    dataset=_FakeDataset(eps),
+    need_images=False,
+    object_state=True,
+  )
   assert loaded.train.qpos.shape[-1] == 17 and loaded.stats.qpos_mean.shape == (17,)
   i = int(loaded.train_ids[0])
   raw = np.concatenate([eps[i]['qpos'], eps[i]['physics_qpos'][:, 16:19]], axis=-1)
-  np.testing.assert_allclose(loaded.train.qpos[0, :30], loaded.stats.normalize_qpos(raw), rtol=1e-5, atol=1e-5)
+  np.testing.assert_allclose(
+    loaded.train.qpos[0, :30], loaded.stats.normalize_qpos(raw), rtol=1e-5, atol=1e-5
+  )
   assert eps[i]['qpos'].shape[-1] == 14  # the caller's episodes are not changed
   with pytest.raises(ValueError, match='16 arm dofs'):
-    data_lib.load_training_data('', cameras=(), image_size=(8, 10), chunk_size=5,
-                                dataset=_FakeDataset(make_episodes(3, nq=20)), need_images=False,
-                                object_state=True)
+    data_lib.load_training_data(
+      '',
+      cameras=(),
+      image_size=(8, 10),
+      chunk_size=5,
+      dataset=_FakeDataset(make_episodes(3, nq=20)),
+      need_images=False,
+      object_state=True,
+    )
   nophys = make_episodes(3, nq=23)
   del nophys[2]['physics_qpos']
   with pytest.raises(ValueError, match='object_state cannot read'):
-    data_lib.load_training_data('', cameras=(), image_size=(8, 10), chunk_size=5,
-                                dataset=_FakeDataset(nophys), need_images=False, object_state=True)
+    data_lib.load_training_data(
+      '',
+      cameras=(),
+      image_size=(8, 10),
+      chunk_size=5,
+      dataset=_FakeDataset(nophys),
+      need_images=False,
+      object_state=True,
+    )
 
 
 def test_empty_dataset_dir_clear_error(tmp_path):
@@ -242,6 +276,7 @@ def test_augmentations():
 
 def test_make_render_fn_stacks_cameras_in_order(monkeypatch):
   from envs_mjx import render as render_lib
+
   cams = ('top', 'angle', 'left_wrist')
   code = {c: i for i, c in enumerate(cams)}
 
@@ -253,9 +288,13 @@ def test_make_render_fn_stacks_cameras_in_order(monkeypatch):
     return jnp.full((h, w, 3), 10 * code[cam], jnp.uint8) + q[0].astype(jnp.uint8)
 
   monkeypatch.setattr(render_lib, 'render_qpos', fake_one)
-  monkeypatch.setattr(render_lib, 'render_qpos_cameras',
-                      lambda mx, q, cs, h, w, block_size, geom_loop: jnp.stack(
-                          [fake_one(mx, q, c, h, w, block_size, geom_loop) for c in cs]))
+  monkeypatch.setattr(
+    render_lib,
+    'render_qpos_cameras',
+    lambda mx, q, cs, h, w, block_size, geom_loop: jnp.stack(
+      [fake_one(mx, q, c, h, w, block_size, geom_loop) for c in cs]
+    ),
+  )
   q = jnp.array([[1.0, 0.0], [2.0, 0.0]])
   for cameras in (cams, ('angle',)):
     out = np.asarray(data_lib.make_render_fn(None, cameras, 4, 5)(q))

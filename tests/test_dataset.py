@@ -20,14 +20,16 @@ def _fake_batch(n, t=6, nq=23, start=0, fail_every=0):
   if fail_every:
     strict[::fail_every] = False
   return {
-      "action": rng.normal(size=(n, t, 14)).astype(np.float32),
-      "qpos": rng.normal(size=(n, t, 14)).astype(np.float32),
-      "qvel": rng.normal(size=(n, t, 14)).astype(np.float32),
-      "physics_qpos": rng.normal(size=(n, t, nq)).astype(np.float32),
-      "reward": rng.integers(0, 5, size=(n, t)).astype(np.int32),
-      "init_object_poses": rng.normal(size=(n, 1, 7)).astype(np.float32),
-      "success": np.ones(n, bool), "strict_success": strict, "max_reward": np.full(n, 4, np.int32),
-      "ee_success": np.ones(n, bool),
+    "action": rng.normal(size=(n, t, 14)).astype(np.float32),
+    "qpos": rng.normal(size=(n, t, 14)).astype(np.float32),
+    "qvel": rng.normal(size=(n, t, 14)).astype(np.float32),
+    "physics_qpos": rng.normal(size=(n, t, nq)).astype(np.float32),
+    "reward": rng.integers(0, 5, size=(n, t)).astype(np.int32),
+    "init_object_poses": rng.normal(size=(n, 1, 7)).astype(np.float32),
+    "success": np.ones(n, bool),
+    "strict_success": strict,
+    "max_reward": np.full(n, 4, np.int32),
+    "ee_success": np.ones(n, bool),
   }
 
 
@@ -42,7 +44,9 @@ def test_round_trip_through_tfds(tmp_path):
   ex = by_index[11]
   steps = list(ex["steps"])
   np.testing.assert_array_equal(np.stack([s["action"] for s in steps]), batch["action"][1])
-  np.testing.assert_array_equal(np.stack([s["observation"]["physics_qpos"] for s in steps]), batch["physics_qpos"][1])
+  np.testing.assert_array_equal(
+    np.stack([s["observation"]["physics_qpos"] for s in steps]), batch["physics_qpos"][1]
+  )
   assert steps[0]["is_first"] and steps[-1]["is_last"] and not steps[-1]["is_terminal"]
   assert int(ex["episode_metadata"]["seed"]) == 7
   # And with our reader.
@@ -142,15 +146,23 @@ def test_non_empty_output_folder_is_refused(tmp_path, fake_physics):
   assert (tmp_path / "notes.txt").read_text() == "mine"
 
 
-@pytest.mark.parametrize("args, message", [
+@pytest.mark.parametrize(
+  "args, message",
+  [
     (["--task=pick_banana"], "unknown task"),
     (["--num_envs=0"], "must be positive"),
     (["--num_episodes=-3"], "must be positive"),
     (["--cameras=top,fisheye"], "unknown camera"),
     (["--image_size=big"], "bad image size"),
-])
+  ],
+)
 def test_command_line_rejects_bad_input(tmp_path, args, message):
-  r = subprocess.run([sys.executable, "-m", "experiments.collect", f"--out={tmp_path}/o", *args],
-                     capture_output=True, text=True, cwd=os.path.dirname(os.path.dirname(__file__)), timeout=300)
+  r = subprocess.run(
+    [sys.executable, "-m", "experiments.collect", f"--out={tmp_path}/o", *args],
+    capture_output=True,
+    text=True,
+    cwd=os.path.dirname(os.path.dirname(__file__)),
+    timeout=300,
+  )
   assert r.returncode == 2, r.stderr
   assert message in r.stderr

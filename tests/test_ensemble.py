@@ -1,4 +1,5 @@
 """Temporal ensembling and open-loop execution against a direct reference of the original formula."""
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -18,7 +19,7 @@ def original_temporal_agg(chunks: np.ndarray, m: float) -> np.ndarray:
   all_time_actions = np.zeros((t_len, t_len + k, a), np.float64)
   out = np.zeros((t_len, a), np.float64)
   for t in range(t_len):
-    all_time_actions[t, t:t + k] = chunks[t]
+    all_time_actions[t, t : t + k] = chunks[t]
     for_curr = all_time_actions[:, t]  # (T, A)
     populated = np.all(for_curr != 0, axis=1)
     for_curr = for_curr[populated]
@@ -36,7 +37,9 @@ def random_chunks(seed: int, t_len: int, k: int, a: int) -> np.ndarray:
   return (mag * sign).astype(np.float32)
 
 
-@pytest.mark.parametrize('t_len,k,a,m', [
+@pytest.mark.parametrize(
+  't_len,k,a,m',
+  [
     (1, 1, 3, 0.01),
     (7, 1, 2, 0.01),
     (5, 8, 3, 0.01),  # episode shorter than a chunk: only the first-K regime
@@ -47,7 +50,8 @@ def random_chunks(seed: int, t_len: int, k: int, a: int) -> np.ndarray:
     (130, 100, 2, 1.0),  # paper chunk, weights down to exp(-99): no underflow to 0/0
     (60, 20, 3, -0.1),  # m < 0: the newest prediction weighs most
     (130, 100, 2, -1.0),  # ... steeply, weights up to exp(99) before normalising: no overflow
-])
+  ],
+)
 def test_ring_buffer_matches_original_formula(t_len, k, a, m):
   chunks = random_chunks(t_len * 1000 + k, t_len, k, a)
   ref = original_temporal_agg(chunks, m)
@@ -160,7 +164,7 @@ def test_spread_is_the_weighted_std_of_the_original_populated_predictions():
     _, plain = ensemble.update(prev, both[t], t)  # the same action as without the spread
     np.testing.assert_array_equal(np.asarray(action), np.asarray(plain))
     prev = buf
-    all_time[t, t:t + k] = chunks[t]
+    all_time[t, t : t + k] = chunks[t]
     preds = all_time[:, t][np.all(all_time[:, t] != 0, axis=1)]  # the original's populated rows
     w = np.exp(-m * np.arange(len(preds)))
     w = w / w.sum()

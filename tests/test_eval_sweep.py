@@ -8,23 +8,28 @@ import pytest
 
 from experiments import compare_evals, eval_sweep
 
-SWEEP = os.path.join(os.path.dirname(__file__), '..', 'docs', 'results', 'transfer_cube_lrb4_h100_2026-12-13',
-                     'sweep')
+SWEEP = os.path.join(
+  os.path.dirname(__file__), '..', 'docs', 'results', 'transfer_cube_lrb4_h100_2026-12-13', 'sweep'
+)
 
 
 def test_settings_from_flags():
   assert eval_sweep.settings(True, None, None) == [
-      {'label': 'm0.01', 'temporal_agg': True, 'm': 0.01, 'query_period': None}]
+    {'label': 'm0.01', 'temporal_agg': True, 'm': 0.01, 'query_period': None}
+  ]
   got = eval_sweep.settings(True, '0.01, 0.5,0', None)
   assert [s['m'] for s in got] == [0.01, 0.5, 0.0] and [s['label'] for s in got] == ['m0.01', 'm0.5', 'm0']
   assert eval_sweep.settings(False, None, None) == [
-      {'label': 'open_loop', 'temporal_agg': False, 'm': 0.01, 'query_period': None}]
+    {'label': 'open_loop', 'temporal_agg': False, 'm': 0.01, 'query_period': None}
+  ]
   got = eval_sweep.settings(False, None, '25,50,100')
   assert [s['query_period'] for s in got] == [25, 50, 100] and not any(s['temporal_agg'] for s in got)
   assert [s['label'] for s in got] == ['period25', 'period50', 'period100']
 
 
-@pytest.mark.parametrize('temporal_agg,m,qp,match', [
+@pytest.mark.parametrize(
+  'temporal_agg,m,qp,match',
+  [
     (True, None, '10', 'for open-loop execution'),
     (False, '0.1', None, 'add --temporal_agg'),
     (True, '0.1,abc', None, "numbers, got 'abc'"),
@@ -32,7 +37,8 @@ def test_settings_from_flags():
     (True, '0.1,,0.5', None, 'comma-separated list'),
     (True, '0.1,0.1', None, 'twice'),
     (True, 'nan', None, 'finite'),
-])
+  ],
+)
 def test_settings_bad_flags(temporal_agg, m, qp, match):
   with pytest.raises(ValueError, match=match):
     eval_sweep.settings(temporal_agg, m, qp)
@@ -58,8 +64,11 @@ def test_summarize_the_session7_sweep(tmp_path):
   assert [r['label'] for r in table['rows']] == ['m0.1', 'm0.5'] and table['baseline'] == 'm0.1'
   assert table['num_envs'] == 500 and table['seed'] == 0
   assert table['rows'][1]['success']['successes'] == 324 and table['rows'][0]['success']['successes'] == 290
-  ref = compare_evals.compare(os.path.join(SWEEP, 'temporal_agg_m0.5.json'),
-                              os.path.join(SWEEP, 'temporal_agg_m0.1.json'), str(tmp_path / 'cmp'))
+  ref = compare_evals.compare(
+    os.path.join(SWEEP, 'temporal_agg_m0.5.json'),
+    os.path.join(SWEEP, 'temporal_agg_m0.1.json'),
+    str(tmp_path / 'cmp'),
+  )
   vs = table['rows'][1]['vs_first']
   assert (vs['a_only'], vs['b_only'], vs['both'], vs['neither']) == (58, 24, 266, 152)
   assert vs == ref['paper_metric'] and table['rows'][1]['vs_first_strict'] == ref['strict']

@@ -1,4 +1,5 @@
 """Vmapped evaluation: batching/grouping invariance, replay oracle, open loop vs ensemble paths."""
+
 from __future__ import annotations
 
 import os
@@ -33,6 +34,7 @@ class _ToyState:
 
 class _ToyEnv:
   """qpos chases the action with a nonlinearity; stage = how many of 4 thresholds to a goal are met."""
+
   mjx_model = None
 
   def _stage(self, q, goal):
@@ -45,16 +47,22 @@ class _ToyEnv:
     d = jax.random.normal(k1, (14,))
     goal = jax.random.uniform(k2, (), minval=0.0, maxval=2.5) * d / jnp.linalg.norm(d)
     r = self._stage(q, goal)
-    return _ToyState(_ToyData(q), {'qpos': q, 'qvel': jnp.zeros(14)}, r, r, jnp.int32(0),
-                     {'goal': goal, 'strict': r >= 3})
+    return _ToyState(
+      _ToyData(q), {'qpos': q, 'qvel': jnp.zeros(14)}, r, r, jnp.int32(0), {'goal': goal, 'strict': r >= 3}
+    )
 
   def step(self, state, action):
     q = state.data.qpos
     q = q + 0.3 * (action - q) + 0.05 * jnp.sin(3.0 * q)
     r = self._stage(q, state.info['goal'])
-    return state.replace(data=_ToyData(q), obs={'qpos': q, 'qvel': jnp.zeros(14)}, reward=r,
-                         max_reward=jnp.maximum(state.max_reward, r), step=state.step + 1,
-                         info={**state.info, 'strict': r >= 3})
+    return state.replace(
+      data=_ToyData(q),
+      obs={'qpos': q, 'qvel': jnp.zeros(14)},
+      reward=r,
+      max_reward=jnp.maximum(state.max_reward, r),
+      step=state.step + 1,
+      info={**state.info, 'strict': r >= 3},
+    )
 
 
 def _toy_policy(params, obs):
@@ -75,19 +83,29 @@ def test_vmapped_equals_separate_evaluations_toy():
   full = evaluate.evaluate(env, pol, jnp.float32(0.2), chunk_size=k, num_envs=n, seed=3, episode_len=t_len)
   keys = evaluate.env_keys(3, n)
   for i in range(n):
-    one = evaluate.evaluate(env, pol, jnp.float32(0.2), chunk_size=k, reset_keys=keys[i:i + 1],
-                            env_ids=[i], episode_len=t_len)
+    one = evaluate.evaluate(
+      env, pol, jnp.float32(0.2), chunk_size=k, reset_keys=keys[i : i + 1], env_ids=[i], episode_len=t_len
+    )
     np.testing.assert_array_equal(one.rewards[0], full.rewards[i])
     np.testing.assert_allclose(one.targets[0], full.targets[i], rtol=1e-5, atol=1e-6)
   # Groups (with a padded last group) give the same outcomes as one batch.
-  grouped = evaluate.evaluate(env, pol, jnp.float32(0.2), chunk_size=k, num_envs=n, seed=3,
-                              episode_len=t_len, group_size=4)
+  grouped = evaluate.evaluate(
+    env, pol, jnp.float32(0.2), chunk_size=k, num_envs=n, seed=3, episode_len=t_len, group_size=4
+  )
   np.testing.assert_array_equal(grouped.rewards, full.rewards)
   np.testing.assert_allclose(grouped.qpos, full.qpos, rtol=1e-5, atol=1e-6)
   assert grouped.num_envs == n and grouped.group_size == 4
   # A group larger than the number of envs is padded, not shrunk; outcomes unchanged.
-  padded = evaluate.evaluate(env, pol, jnp.float32(0.2), chunk_size=k, reset_keys=keys[1:3],
-                             env_ids=[1, 2], episode_len=t_len, group_size=4)
+  padded = evaluate.evaluate(
+    env,
+    pol,
+    jnp.float32(0.2),
+    chunk_size=k,
+    reset_keys=keys[1:3],
+    env_ids=[1, 2],
+    episode_len=t_len,
+    group_size=4,
+  )
   np.testing.assert_array_equal(padded.rewards, full.rewards[1:3])
   assert padded.num_envs == 2
   # Outcomes actually vary across envs (the check above is not vacuous) and success = max stage 4.
@@ -109,16 +127,18 @@ def test_cpu_groups_are_capped_with_unchanged_outcomes(monkeypatch):
   whole = evaluate.evaluate(env, pol, jnp.float32(0.2), chunk_size=k, num_envs=n, seed=3, episode_len=t_len)
   assert whole.group_size == n  # 6 <= CPU_MAX_BATCH: one group
   monkeypatch.setattr(constants, 'CPU_MAX_BATCH', 4)
-  capped = evaluate.evaluate(env, pol, jnp.float32(0.2), chunk_size=k, num_envs=n, seed=3,
-                             episode_len=t_len, group_size=6)
+  capped = evaluate.evaluate(
+    env, pol, jnp.float32(0.2), chunk_size=k, num_envs=n, seed=3, episode_len=t_len, group_size=6
+  )
   assert capped.group_size == (4 if jax.default_backend() == 'cpu' else 6)
   np.testing.assert_array_equal(capped.rewards, whole.rewards)
   np.testing.assert_allclose(capped.qpos, whole.qpos, rtol=1e-5, atol=1e-6)
 
 
 def test_env_keys_do_not_depend_on_count():
-  np.testing.assert_array_equal(np.asarray(evaluate.env_keys(5, 10))[3:7],
-                                np.asarray(evaluate.env_keys(5, 4, first_env=3)))
+  np.testing.assert_array_equal(
+    np.asarray(evaluate.env_keys(5, 10))[3:7], np.asarray(evaluate.env_keys(5, 4, first_env=3))
+  )
   assert not np.array_equal(np.asarray(evaluate.env_keys(5, 2)), np.asarray(evaluate.env_keys(6, 2)))
 
 
@@ -129,8 +149,9 @@ def test_replay_oracle_reproduces_open_loop_actions(temporal_agg):
   rng = np.random.default_rng(0)
   demos = rng.normal(size=(n, t_len, 14)).astype(np.float32)
   pol, params = evaluate.replay_policy(demos, k)
-  res = evaluate.evaluate(env, pol, params, chunk_size=k, num_envs=n, episode_len=t_len,
-                          temporal_agg=temporal_agg)
+  res = evaluate.evaluate(
+    env, pol, params, chunk_size=k, num_envs=n, episode_len=t_len, temporal_agg=temporal_agg
+  )
   np.testing.assert_allclose(res.targets, demos, rtol=1e-5, atol=1e-5)
   if temporal_agg:  # every averaged prediction of a step is the same demo action: no spread
     assert res.ensemble_spread.shape == (n, t_len, 14)
@@ -147,8 +168,9 @@ def test_open_loop_queries_only_every_period():
     jax.debug.callback(lambda s: calls.append(int(s[0])), obs['step'])
     return _toy_policy(_toy_params(k), obs)
 
-  evaluate.evaluate(env, pol, None, chunk_size=k, num_envs=n, episode_len=t_len, temporal_agg=False,
-                    query_period=4)
+  evaluate.evaluate(
+    env, pol, None, chunk_size=k, num_envs=n, episode_len=t_len, temporal_agg=False, query_period=4
+  )
   assert calls == list(range(0, t_len, 4))
 
 
@@ -156,8 +178,9 @@ def test_verbose_progress_per_group(capsys):
   """Each group prints envs done, env-steps/s, episodes/s and the ETA of the groups left."""
   env, k = _ToyEnv(), 4
   pol = lambda p, o: _toy_policy({'k': k, 'w': p}, o)
-  evaluate.evaluate(env, pol, jnp.float32(0.2), chunk_size=k, num_envs=5, episode_len=6,
-                    group_size=2, verbose=True)
+  evaluate.evaluate(
+    env, pol, jnp.float32(0.2), chunk_size=k, num_envs=5, episode_len=6, group_size=2, verbose=True
+  )
   lines = [l for l in capsys.readouterr().out.splitlines() if l.strip().startswith('envs ')]
   assert [l.split()[1] for l in lines] == ['2/5', '4/5', '5/5']
   assert all('env-steps/s' in l and 'episodes/s' in l and 'ETA' in l for l in lines)
@@ -204,8 +227,11 @@ def oracle_run(demos):
   then successes, so the replay has to reproduce both outcomes.
   """
   from envs_mjx import collect, constants, registry
+
   batch = demos('transfer_cube')
-  order = np.concatenate([np.flatnonzero(~batch['strict_success'])[:2], np.flatnonzero(batch['strict_success'])])
+  order = np.concatenate(
+    [np.flatnonzero(~batch['strict_success'])[:2], np.flatnonzero(batch['strict_success'])]
+  )
   idx = np.sort(order[:ORACLE_ENVS])
   demo = {k: np.asarray(v)[idx] for k, v in batch.items()}
   # collect() draws the initial object poses from the first half of each episode key's split.
@@ -213,8 +239,16 @@ def oracle_run(demos):
   reset_keys = jax.vmap(lambda k: jax.random.split(k)[0])(keys)
   env = registry.make('transfer_cube', 'joint')
   pol, params = evaluate.replay_policy(demo['action'], ORACLE_K)
-  res = evaluate.evaluate(env, pol, params, chunk_size=ORACLE_K, reset_keys=reset_keys,
-                          episode_len=constants.EPISODE_LEN, temporal_agg=False, group_size=ORACLE_ENVS)
+  res = evaluate.evaluate(
+    env,
+    pol,
+    params,
+    chunk_size=ORACLE_K,
+    reset_keys=reset_keys,
+    episode_len=constants.EPISODE_LEN,
+    temporal_agg=False,
+    group_size=ORACLE_ENVS,
+  )
   return demo, env, pol, params, reset_keys, res
 
 
@@ -230,7 +264,9 @@ def test_oracle_replay_reaches_scripted_success_rate(oracle_run):
   # compare closely before the grasp and by outcome after it.
   np.testing.assert_allclose(res.physics_qpos[:, :120], demo['physics_qpos'][:, :120], atol=1e-4)
   # Per env and in aggregate: the oracle reaches the scripted outcomes (paper and strict metric).
-  msg = f"oracle {res.max_reward} / {res.strict_success} vs demos {demo['max_reward']} / {demo['strict_success']}"
+  msg = (
+    f"oracle {res.max_reward} / {res.strict_success} vs demos {demo['max_reward']} / {demo['strict_success']}"
+  )
   np.testing.assert_array_equal(res.success, demo['success'], err_msg=msg)
   np.testing.assert_array_equal(res.strict_success, demo['strict_success'], err_msg=msg)
   assert res.success.mean() == demo['success'].mean() and res.success.any()
@@ -241,8 +277,17 @@ def test_mjx_vmapped_equals_separate_evaluations(oracle_run):
   """Each env evaluated on its own (a group of copies of itself) gives what the batch gave it."""
   _, env, pol, params, reset_keys, res = oracle_run
   for i in (0, 3):
-    one = evaluate.evaluate(env, pol, params, chunk_size=ORACLE_K, reset_keys=reset_keys[i:i + 1],
-                            env_ids=[i], episode_len=400, temporal_agg=False, group_size=ORACLE_ENVS)
+    one = evaluate.evaluate(
+      env,
+      pol,
+      params,
+      chunk_size=ORACLE_K,
+      reset_keys=reset_keys[i : i + 1],
+      env_ids=[i],
+      episode_len=400,
+      temporal_agg=False,
+      group_size=ORACLE_ENVS,
+    )
     assert one.num_envs == 1
     np.testing.assert_array_equal(one.rewards[0], res.rewards[i])
     np.testing.assert_array_equal(one.physics_qpos[0], res.physics_qpos[i])
@@ -263,10 +308,28 @@ def test_cli_end_to_end(tiny_workdir, tmp_path):
   import json
   import os
   from experiments import eval as eval_cli
+
   out = str(tmp_path / 'ev')
-  res = eval_cli.main(['--workdir', tiny_workdir, '--num_envs', '3', '--group_size', '2',
-                       '--episode_len', '12', '--temporal_agg', '--seed', '1', '--out', out,
-                       '--num_videos', '1', '--quiet'])
+  res = eval_cli.main(
+    [
+      '--workdir',
+      tiny_workdir,
+      '--num_envs',
+      '3',
+      '--group_size',
+      '2',
+      '--episode_len',
+      '12',
+      '--temporal_agg',
+      '--seed',
+      '1',
+      '--out',
+      out,
+      '--num_videos',
+      '1',
+      '--quiet',
+    ]
+  )
   with open(os.path.join(out, 'results.json')) as f:
     saved = json.load(f)
   assert saved['task'] == 'transfer_cube' and saved['num_envs'] == 3 and saved['mode'] == 'temporal_agg'
@@ -279,6 +342,7 @@ def test_cli_end_to_end(tiny_workdir, tmp_path):
   vids = [v['path'] for v in saved['videos']]
   assert vids and all(os.path.getsize(p) > 0 and p.endswith('.mp4') for p in vids)
   import imageio.v2 as imageio
+
   frames = imageio.mimread(vids[0])
   assert len(frames) == 12 and frames[0].shape == (32, 64, 3)
   assert os.path.getsize(saved['joint_plot']) > 0 and saved['joint_plot'].endswith('.png')
@@ -294,8 +358,23 @@ def test_cli_ensemble_m_sweep(tiny_workdir, tmp_path):
   single-m command, and the sweep table over them."""
   import json
   from experiments import eval as eval_cli
-  common = ['--workdir', tiny_workdir, '--num_envs', '3', '--group_size', '3', '--episode_len', '12',
-            '--temporal_agg', '--seed', '2', '--num_videos', '0', '--quiet']
+
+  common = [
+    '--workdir',
+    tiny_workdir,
+    '--num_envs',
+    '3',
+    '--group_size',
+    '3',
+    '--episode_len',
+    '12',
+    '--temporal_agg',
+    '--seed',
+    '2',
+    '--num_videos',
+    '0',
+    '--quiet',
+  ]
   out = str(tmp_path / 'sweep')
   res = eval_cli.main(common + ['--ensemble_m', '0.01,2', '--out', out])
   assert res['out_dir'] == out and [r['ensemble_m'] for r in res['runs']] == [0.01, 2.0]
@@ -321,6 +400,7 @@ def test_cli_ensemble_m_sweep(tiny_workdir, tmp_path):
 
 def test_cli_bad_inputs(tiny_workdir, tmp_path):
   from experiments import eval as eval_cli
+
   with pytest.raises(ValueError, match='does not exist'):
     eval_cli.main(['--workdir', str(tmp_path / 'missing')])
   with pytest.raises(ValueError, match='no checkpoints'):
@@ -343,6 +423,7 @@ def test_write_video_mp4_and_gif_fallback(tmp_path, monkeypatch):
   """mp4 through ffmpeg; without a working ffmpeg a GIF of the same frames instead."""
   import imageio.v2 as imageio
   from experiments import eval as eval_cli
+
   frames = np.random.default_rng(0).integers(0, 256, (6, 16, 24, 3), dtype=np.uint8)
   mp4 = eval_cli.write_video(str(tmp_path / 'a.mp4'), frames, fps=50.0)
   assert mp4.endswith('a.mp4') and len(imageio.mimread(mp4)) == 6

@@ -12,7 +12,9 @@ def test_analyse_bins_by_nearest_demo_distance():
   ev = np.array([[[0.01 * k, 0.5]] for k in range(1, 9)])
   ev[:, 0, 0] = [0.01, 0.02, 0.03, 0.04, 0.05, 0.06, 0.07, 0.08]
   stages = np.array([4, 4, 4, 4, 2, 1, 0, 3])
-  out = failure_map.analyse(ev, stages, demo, start_range=(np.array([0.0, 0.4, 0.05]), np.array([0.2, 0.6, 0.05])))
+  out = failure_map.analyse(
+    ev, stages, demo, start_range=(np.array([0.0, 0.4, 0.05]), np.array([0.2, 0.6, 0.05]))
+  )
   assert out['success'] == 0.5 and out['envs'] == 8
   rows = out['by_nearest_demo_distance']
   assert [r['envs'] for r in rows] == [2, 2, 2, 2]
@@ -41,6 +43,7 @@ def test_cells_count_envs_success_and_demos():
 def test_eval_positions_are_the_evaluation_reset():
   from act_jax import evaluate
   from envs_mjx import registry
+
   env = registry.make('transfer_cube', 'joint')
   ids = np.array([0, 3, 7])
   keys = evaluate.env_keys(5, 8)
@@ -73,6 +76,7 @@ def test_training_split_from_a_config_json(tmp_path):
   import json
   import pytest
   from act_jax import data as data_lib
+
   cfg = tmp_path / 'config.json'
   cfg.write_text(json.dumps({'data': {'split_seed': 3, 'train_ratio': 0.8}}))
   ids = failure_map._split_from_config(str(cfg), 50)  # pylint: disable=protected-access

@@ -1,4 +1,5 @@
 """experiments.grasp_probe: tool-object offsets by MuJoCo kinematics, grouped by outcome; the CLI."""
+
 from __future__ import annotations
 
 import json
@@ -32,32 +33,41 @@ def test_scripted_demos_close_on_the_cube_and_a_moved_cube_shows_up(demos):
   assert 0.2 < demo['gripper_opening_closed_t']['mean'] < 0.8
   # The unmoved rollouts reproduce the demos' numbers; the moved cube shifts the offset by -3 cm in x.
   for t in map(str, probe['times']):
-    np.testing.assert_allclose(fail['offset_m'][t]['mean'][0],
-                               np.mean(np.asarray(res['probes'][0]['_arrays']['demos'][0])[-4:, int(t), 0]) - 0.03,
-                               atol=2e-5)  # stats are rounded to 0.01 mm
-  np.testing.assert_allclose(succ['offset_m']['150']['mean'],
-                             np.asarray(probe['_arrays']['demos'][0])[:-4, 150].mean(0), atol=1e-5)
+    np.testing.assert_allclose(
+      fail['offset_m'][t]['mean'][0],
+      np.mean(np.asarray(res['probes'][0]['_arrays']['demos'][0])[-4:, int(t), 0]) - 0.03,
+      atol=2e-5,
+    )  # stats are rounded to 0.01 mm
+  np.testing.assert_allclose(
+    succ['offset_m']['150']['mean'], np.asarray(probe['_arrays']['demos'][0])[:-4, 150].mean(0), atol=1e-5
+  )
   with pytest.raises(ValueError, match='physics_qpos must be'):
-    grasp_probe.tool_minus_object('transfer_cube', pq[:, :, :20], probe=grasp_probe.PROBES['transfer_cube'][0])
+    grasp_probe.tool_minus_object(
+      'transfer_cube', pq[:, :, :20], probe=grasp_probe.PROBES['transfer_cube'][0]
+    )
 
 
 def test_tool_point_is_mujocos_site_position():
   # Independent of our code: at the start pose MuJoCo places the right tool site where mj_forward does.
   import mujoco
   from envs_mjx import scene
+
   model = scene.make_model('transfer_cube', 'joint')
   d = mujoco.MjData(model)
   poses = np.array([[0.1, 0.5, 0.02, 1.0, 0.0, 0.0, 0.0]])
   d.qpos[:] = scene.start_qpos(model, poses)
   mujoco.mj_forward(model, d)
   want = d.site_xpos[model.site('right_tcp').id] - d.xpos[model.body('box').id]
-  got = grasp_probe.tool_minus_object('transfer_cube', np.asarray(d.qpos)[None, None], grasp_probe.PROBES['transfer_cube'][0])
+  got = grasp_probe.tool_minus_object(
+    'transfer_cube', np.asarray(d.qpos)[None, None], grasp_probe.PROBES['transfer_cube'][0]
+  )
   np.testing.assert_allclose(got[0, 0], want, atol=1e-9)
 
 
 @pytest.mark.slow
 def test_cli_end_to_end(demos, write_tiny_checkpoint, tmp_path):
   from envs_mjx import collect, dataset
+
   batch = demos('transfer_cube')
   eps = collect.split_episodes({k: np.asarray(v)[:3] for k, v in batch.items()}, 'transfer_cube', 0, 0)
   data_dir = str(tmp_path / 'demos')
@@ -65,8 +75,22 @@ def test_cli_end_to_end(demos, write_tiny_checkpoint, tmp_path):
   wd = tmp_path / 'run'
   write_tiny_checkpoint(wd, camera_names=())  # state only: no rendering in the rollout
   out = str(tmp_path / 'probe')
-  res = grasp_probe.main(['--workdir', str(wd), '--dataset', data_dir, '--num_envs', '2', '--seed', '3',
-                          '--episode_len', '200', '--out', out])
+  res = grasp_probe.main(
+    [
+      '--workdir',
+      str(wd),
+      '--dataset',
+      data_dir,
+      '--num_envs',
+      '2',
+      '--seed',
+      '3',
+      '--episode_len',
+      '200',
+      '--out',
+      out,
+    ]
+  )
   with open(os.path.join(out, 'grasp_probe.json')) as f:
     saved = json.load(f)
   assert saved['num_envs'] == 2 and saved['mode'] == 'open_loop' and saved['task'] == 'transfer_cube'

@@ -20,10 +20,12 @@ def test_writer_drops_rows_after_the_resume_step(tmp_path):
 
 def test_split_curves_figure_has_one_panel_per_key_with_train_and_val_lines():
   import matplotlib.pyplot as plt
+
   rows = [{'step': s, 'train/loss': 2.0 / s, 'train/err': 0.0} for s in range(1, 6)]
   rows += [{'step': 5, 'val/loss': 0.5}]
-  fig = metrics_io.split_curves_figure(rows, [('loss', 'loss', 'the loss'), ('err', 'error', None)],
-                                       val_label='held-out')
+  fig = metrics_io.split_curves_figure(
+    rows, [('loss', 'loss', 'the loss'), ('err', 'error', None)], val_label='held-out'
+  )
   loss_ax, err_ax = fig.axes
   assert [l.get_label() for l in loss_ax.get_lines()] == ['train', 'held-out']
   assert loss_ax.get_title() == 'the loss' and loss_ax.get_yscale() == 'log'
@@ -34,7 +36,8 @@ def test_split_curves_figure_has_one_panel_per_key_with_train_and_val_lines():
 
 def test_plot_curves_writes_a_png(tmp_path):
   path = tmp_path / 'metrics.jsonl'
-  path.write_text(''.join(json.dumps({'step': s, 'train/loss': 1.0 / s, 'train/l1': 0.5 / s}) + '\n'
-                          for s in range(1, 4)))
+  path.write_text(
+    ''.join(json.dumps({'step': s, 'train/loss': 1.0 / s, 'train/l1': 0.5 / s}) + '\n' for s in range(1, 4))
+  )
   out = metrics_io.plot_curves(str(path), str(tmp_path / 'curves.png'))
   assert os.path.getsize(out) > 1000

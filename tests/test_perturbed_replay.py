@@ -18,9 +18,12 @@ def test_offsets_touch_only_the_arm_joints_with_the_asked_spread():
 
 def test_tool_shift_is_zero_without_offsets_and_grows_with_sigma():
   from envs_mjx import scene
+
   m = scene.make_model('transfer_cube', 'joint')
   q = np.tile(scene.start_qpos(m, np.array([[0.1, 0.5, 0.05, 1, 0, 0, 0]])), (4, 1))  # (4, nq)
-  shifts = [perturbed_replay.tool_shift_mm('transfer_cube', q, s, np.random.default_rng(0)) for s in (0, 0.01, 0.03)]
+  shifts = [
+    perturbed_replay.tool_shift_mm('transfer_cube', q, s, np.random.default_rng(0)) for s in (0, 0.01, 0.03)
+  ]
   assert shifts[0] == 0.0 and 0 < shifts[1] < shifts[2]
   assert 1 < shifts[1] < 30  # 0.01 rad on ~0.5 m arms: millimetres, not metres
 

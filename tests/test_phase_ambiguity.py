@@ -27,8 +27,9 @@ def test_a_plan_that_always_moves_is_unambiguous():
 def test_a_hold_makes_the_phase_ambiguous_there_only():
   rng = np.random.default_rng(1)
   hold = (100, 200)  # the plan stands still for 100 steps: qpos cannot tell t = 100 from t = 199
-  errs = phase_ambiguity.phase_errors([_demo(rng, hold=hold) for _ in range(5)],
-                                      [_demo(rng, hold=hold) for _ in range(2)])
+  errs = phase_ambiguity.phase_errors(
+    [_demo(rng, hold=hold) for _ in range(5)], [_demo(rng, hold=hold) for _ in range(2)]
+  )
   rows = phase_ambiguity.summarize(errs, window=100)['windows']
   # (t = 200 resumes from the held pose itself, so the first steps after the hold are ambiguous too)
   assert rows[0]['share_above'] == 0.0 and rows[2]['share_above'] < 0.05

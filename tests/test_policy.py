@@ -1,4 +1,5 @@
 """Policy wrapper: normalisation, z = 0 inference, batching, bf16, checkpoint loading and its errors."""
+
 from __future__ import annotations
 
 import os
@@ -32,10 +33,12 @@ H, W = 32, 64
 
 def _stats(seed=0):
   rng = np.random.default_rng(seed)
-  return data_lib.NormStats(qpos_mean=rng.normal(size=14).astype(np.float32),
-                            qpos_std=rng.uniform(0.5, 2.0, 14).astype(np.float32),
-                            action_mean=rng.normal(size=14).astype(np.float32),
-                            action_std=rng.uniform(0.5, 2.0, 14).astype(np.float32))
+  return data_lib.NormStats(
+    qpos_mean=rng.normal(size=14).astype(np.float32),
+    qpos_std=rng.uniform(0.5, 2.0, 14).astype(np.float32),
+    action_mean=rng.normal(size=14).astype(np.float32),
+    action_std=rng.uniform(0.5, 2.0, 14).astype(np.float32),
+  )
 
 
 B = 4  # one batch size for most calls: every distinct shape is another compile of the ResNet
@@ -43,8 +46,10 @@ B = 4  # one batch size for most calls: every distinct shape is another compile 
 
 def _obs(b, seed=1):
   rng = np.random.default_rng(seed)
-  return {'qpos': rng.normal(size=(b, 14)).astype(np.float32),
-          'images': rng.integers(0, 256, size=(b, 1, H, W, 3), dtype=np.uint8)}
+  return {
+    'qpos': rng.normal(size=(b, 14)).astype(np.float32),
+    'images': rng.integers(0, 256, size=(b, 1, H, W, 3), dtype=np.uint8),
+  }
 
 
 def _save_checkpoint(workdir, task='transfer_cube', step=7):
@@ -52,13 +57,20 @@ def _save_checkpoint(workdir, task='transfer_cube', step=7):
   from act_jax import checkpoint as ckpt_lib
   from act_jax import train as train_lib
   from experiments.configs import paper
+
   config = paper.training_config(_tiny_model_config())
   config.data.image_height, config.data.image_width = H, W
   state = train_lib.create_train_state(config, jax.random.PRNGKey(1))
   state = state.replace(step=jnp.int32(step))
   stats = _stats(5)
-  meta = {'norm_stats': stats.to_dict(), 'config': train_lib.config_to_json(config), 'task': task,
-          'step': step, 'val_loss': 1.0, 'best_val_loss': 1.0}
+  meta = {
+    'norm_stats': stats.to_dict(),
+    'config': train_lib.config_to_json(config),
+    'task': task,
+    'step': step,
+    'val_loss': 1.0,
+    'best_val_loss': 1.0,
+  }
   ck = ckpt_lib.Checkpointer(str(workdir), async_save=False)
   ck.save_best(step, state, meta)
   ck.save_latest(step, state, meta)
@@ -89,8 +101,11 @@ def test_act_normalises_and_unnormalises(saved):
   np.testing.assert_array_equal(np.asarray(act(policy_lib.policy_params(variables, stats), obs)), chunk)
   # What act runs: the model without target actions, so the CVAE encoder is skipped (z = 0).
   _, (mu, logvar) = jax.eval_shape(
-      lambda v, q, im: model_lib.ACT(config.model).apply(v, q, im, None, None, train=False),
-      variables, jnp.asarray(qn), jnp.asarray(obs['images'], jnp.float32))
+    lambda v, q, im: model_lib.ACT(config.model).apply(v, q, im, None, None, train=False),
+    variables,
+    jnp.asarray(qn),
+    jnp.asarray(obs['images'], jnp.float32),
+  )
   assert mu is None and logvar is None
 
 
@@ -101,7 +116,7 @@ def test_act_is_batchable_and_accepts_float_images(saved):
   obs = _obs(B, seed=2)
   full = np.asarray(act(params, obs))
   for i in range(B):
-    one = np.asarray(act(params, {k: v[i:i + 1] for k, v in obs.items()}))
+    one = np.asarray(act(params, {k: v[i : i + 1] for k, v in obs.items()}))
     np.testing.assert_allclose(one[0], full[i], rtol=1e-4, atol=1e-4)
   as_float = dict(obs, images=obs['images'].astype(np.float32) / 255.0)
   np.testing.assert_allclose(np.asarray(act(params, as_float)), full, rtol=1e-5, atol=1e-5)
@@ -157,9 +172,12 @@ def test_object_state_policy_reads_the_physics_qpos():
   c.camera_names, c.state_dim = (), 17
   variables = model_lib.init_params(c, jax.random.PRNGKey(0), (H, W))
   rng = np.random.default_rng(3)
-  stats = data_lib.NormStats(qpos_mean=rng.normal(size=17).astype(np.float32),
-                             qpos_std=rng.uniform(0.5, 2.0, 17).astype(np.float32),
-                             action_mean=np.zeros(14, np.float32), action_std=np.ones(14, np.float32))
+  stats = data_lib.NormStats(
+    qpos_mean=rng.normal(size=17).astype(np.float32),
+    qpos_std=rng.uniform(0.5, 2.0, 17).astype(np.float32),
+    action_mean=np.zeros(14, np.float32),
+    action_std=np.ones(14, np.float32),
+  )
   act = policy_lib.make_act_fn(c, object_state=True)
   params = policy_lib.policy_params(variables, stats)
   qpos = rng.normal(size=(2, 14)).astype(np.float32)
@@ -175,16 +193,23 @@ def test_object_state_policy_reads_the_physics_qpos():
 def test_matmul_precision_reaches_every_conv_and_matmul(saved):
   """config.model.matmul_precision is applied to the traced policy and train step (TF32 on GPUs)."""
   from act_jax import train as train_lib
+
   _, config, variables, stats = saved
   params = policy_lib.policy_params(variables, stats)
   obs = _obs(1)
 
   def precisions(jaxpr_text):
-    return {line.split('precision=')[1].split(')')[0] + ')' for line in jaxpr_text.splitlines()
-            if 'precision=' in line}
+    return {
+      line.split('precision=')[1].split(')')[0] + ')'
+      for line in jaxpr_text.splitlines()
+      if 'precision=' in line
+    }
 
-  for name, want in (('tensorfloat32', '(Precision.HIGH, Precision.HIGH)'),
-                     ('float32', '(Precision.HIGHEST, Precision.HIGHEST)'), ('default', 'None)')):
+  for name, want in (
+    ('tensorfloat32', '(Precision.HIGH, Precision.HIGH)'),
+    ('float32', '(Precision.HIGHEST, Precision.HIGHEST)'),
+    ('default', 'None)'),
+  ):
     cfg = config.model.copy_and_resolve_references()
     cfg.matmul_precision = name
     act = policy_lib.make_act_fn(cfg)
@@ -193,11 +218,16 @@ def test_matmul_precision_reaches_every_conv_and_matmul(saved):
   tcfg = config.copy_and_resolve_references()
   assert tcfg.model.matmul_precision == 'tensorfloat32'
   state = train_lib.create_train_state(tcfg, jax.random.PRNGKey(0))
-  batch = {'qpos': np.zeros((2, 14), np.float32), 'actions': np.zeros((2, 6, 14), np.float32),
-           'is_pad': np.zeros((2, 6), bool), 'images': np.zeros((2, 1, H, W, 3), np.uint8)}
+  batch = {
+    'qpos': np.zeros((2, 14), np.float32),
+    'actions': np.zeros((2, 6, 14), np.float32),
+    'is_pad': np.zeros((2, 6), bool),
+    'images': np.zeros((2, 1, H, W, 3), np.uint8),
+  }
   step = train_lib.make_train_step(tcfg)
   assert precisions(str(jax.make_jaxpr(step)(state, batch, jax.random.PRNGKey(0)))) == {
-      '(Precision.HIGH, Precision.HIGH)'}
+    '(Precision.HIGH, Precision.HIGH)'
+  }
   bad = config.model.copy_and_resolve_references()
   bad.matmul_precision = 'fast'
   with pytest.raises(ValueError, match='matmul_precision'):

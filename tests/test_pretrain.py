@@ -19,7 +19,7 @@ def _qpos(n, nq, rng):
   q = rng.normal(size=(n, nq)).astype(np.float32)
   q[:, 16:] = 0.0
   for o in range((nq - 16) // 7):
-    q[:, 16 + 7 * o:16 + 7 * o + 3] = rng.uniform(-1, 1, (n, 3))
+    q[:, 16 + 7 * o : 16 + 7 * o + 3] = rng.uniform(-1, 1, (n, 3))
     q[:, 16 + 7 * o + 3] = 1.0
   return q
 
@@ -35,7 +35,7 @@ def test_move_objects_draws_from_each_objects_start_range(task):
   assert np.all(pos[..., :2].std(0) > 0.2 * (hi - lo)[:, :2])  # spread over the range, not a point
   keep = np.ones(moved.shape[1], bool)
   for o in range(n_obj):
-    keep[16 + 7 * o:16 + 7 * o + 2] = False
+    keep[16 + 7 * o : 16 + 7 * o + 2] = False
   np.testing.assert_array_equal(moved[:, keep], q[:, keep])  # arms, heights, quaternions untouched
   np.testing.assert_array_equal(np.asarray(pretrain.move_objects(q, jax.random.PRNGKey(1), 0.0, lo, hi)), q)
   half = np.asarray(pretrain.move_objects(q, jax.random.PRNGKey(2), 0.5, lo, hi))
@@ -78,16 +78,31 @@ def test_pretraining_learns_the_cube_position_and_loads_into_act(tmp_path):
   from experiments.configs import tiny
 
   m = scene.make_model('transfer_cube')
-  rng = np.random.default_rng(0)
   eps = []
   for i in range(10):
-    q = np.tile(scene.start_qpos(m, np.array([[0.1, 0.5, 0.05, 1, 0, 0, 0]]))[None].astype(np.float32), (6, 1))
+    q = np.tile(
+      scene.start_qpos(m, np.array([[0.1, 0.5, 0.05, 1, 0, 0, 0]]))[None].astype(np.float32), (6, 1)
+    )
     qpos14 = np.zeros((6, 14), np.float32)
-    eps.append({'qpos': qpos14, 'qvel': qpos14, 'action': qpos14, 'physics_qpos': q,
-                'reward': np.zeros(6, np.int32), 'images': {},
-                'metadata': {'task': 'transfer_cube', 'seed': i, 'episode_index': i,
-                             'init_object_poses': q[0, 16:23][None], 'success': True,
-                             'strict_success': True, 'max_reward': 4}})
+    eps.append(
+      {
+        'qpos': qpos14,
+        'qvel': qpos14,
+        'action': qpos14,
+        'physics_qpos': q,
+        'reward': np.zeros(6, np.int32),
+        'images': {},
+        'metadata': {
+          'task': 'transfer_cube',
+          'seed': i,
+          'episode_index': i,
+          'init_object_poses': q[0, 16:23][None],
+          'success': True,
+          'strict_success': True,
+          'max_reward': 4,
+        },
+      }
+    )
   ds_dir = str(tmp_path / 'ds')
   ds_lib.write_dataset(ds_dir, 'transfer_cube', eps)
   config = tiny.get_config()
@@ -111,24 +126,42 @@ def test_pretraining_learns_the_cube_position_and_loads_into_act(tmp_path):
   assert sd['conv1.weight'].shape == (64, 3, 7, 7) and 'layer4.1.bn2.running_var' in sd
   config.backbone_weights = out
   state = train_lib.create_train_state(config, jax.random.PRNGKey(0))
-  np.testing.assert_array_equal(np.asarray(state.params['backbone']['conv1']['kernel']),
-                                sd['conv1.weight'].transpose(2, 3, 1, 0))
-  np.testing.assert_array_equal(np.asarray(state.model_state['frozen_bn']['backbone']['bn1']['mean']),
-                                sd['bn1.running_mean'])
+  np.testing.assert_array_equal(
+    np.asarray(state.params['backbone']['conv1']['kernel']), sd['conv1.weight'].transpose(2, 3, 1, 0)
+  )
+  np.testing.assert_array_equal(
+    np.asarray(state.model_state['frozen_bn']['backbone']['bn1']['mean']), sd['bn1.running_mean']
+  )
   # a second run keeps the file; bad input is a clear error with exit code 2
   before = os.path.getmtime(out)
   assert cli.run(config, cfg, ds_dir, out, log=lines.append) is None and 'kept' in lines[-1]
   assert os.path.getmtime(out) == before
-  r = subprocess.run([sys.executable, '-m', 'experiments.pretrain_backbone', f'--dataset={ds_dir}',
-                      f'--out={tmp_path / "bb.pth"}'], capture_output=True, text=True, timeout=300,
-                     cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+  r = subprocess.run(
+    [
+      sys.executable,
+      '-m',
+      'experiments.pretrain_backbone',
+      f'--dataset={ds_dir}',
+      f'--out={tmp_path / "bb.pth"}',
+    ],
+    capture_output=True,
+    text=True,
+    timeout=300,
+    cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
+  )
   assert r.returncode == 2 and 'must name a .npz file' in r.stderr, r.stderr[-2000:]
 
 
 def test_images_only_dataset_is_refused():
   from act_jax import data as data_lib
-  data = data_lib.EpisodeData(qpos=np.zeros((1, 3, 14)), action=np.zeros((1, 3, 14)), lengths=np.array([3]),
-                              action_pad=np.zeros(14), images=np.zeros((1, 3, 1, 8, 8, 3), np.uint8))
+
+  data = data_lib.EpisodeData(
+    qpos=np.zeros((1, 3, 14)),
+    action=np.zeros((1, 3, 14)),
+    lengths=np.array([3]),
+    action_pad=np.zeros(14),
+    images=np.zeros((1, 3, 1, 8, 8, 3), np.uint8),
+  )
   with pytest.raises(ValueError, match='physics states'):
     pretrain.make_frame_sampler(data, 'transfer_cube', 0.5)
 

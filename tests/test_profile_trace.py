@@ -15,22 +15,22 @@ GPU, HOST = 7, 1
 
 def _trace():
   meta = [
-      dict(ph='M', pid=GPU, name='process_name', args=dict(name='/device:GPU:0')),
-      dict(ph='M', pid=HOST, name='process_name', args=dict(name='/host:CPU')),
-      dict(ph='M', pid=GPU, tid=1, name='thread_name', args=dict(name='Stream #7(Compute)')),
-      dict(ph='M', pid=GPU, tid=2, name='thread_name', args=dict(name='XLA Ops')),
-      dict(ph='M', pid=GPU, tid=3, name='thread_name', args=dict(name='XLA Modules')),
+    dict(ph='M', pid=GPU, name='process_name', args=dict(name='/device:GPU:0')),
+    dict(ph='M', pid=HOST, name='process_name', args=dict(name='/host:CPU')),
+    dict(ph='M', pid=GPU, tid=1, name='thread_name', args=dict(name='Stream #7(Compute)')),
+    dict(ph='M', pid=GPU, tid=2, name='thread_name', args=dict(name='XLA Ops')),
+    dict(ph='M', pid=GPU, tid=3, name='thread_name', args=dict(name='XLA Modules')),
   ]
   k = lambda name, dur, tid=1, pid=GPU: dict(ph='X', pid=pid, tid=tid, ts=0.0, dur=dur, name=name)
   kernels = [
-      k('sm90_xmma_fprop_implicit_gemm_bf16bf16_bf16f32_f32_nhwckrsc_nhwc', 100.0),
-      k('sm90_xmma_fprop_implicit_gemm_bf16bf16_bf16f32_f32_nhwckrsc_nhwc', 100.0),
-      k('sm90_xmma_dgrad_implicit_gemm_bf16bf16', 60.0),
-      k('nvjet_tst_128x256_64x4_1x2_h_bz_coopA_NNT', 50.0),
-      k('loop_add_fusion_3', 30.0),
-      k('input_reduce_fusion', 20.0),
-      k('transpose_2', 15.0),
-      k('some_custom_kernel', 25.0),
+    k('sm90_xmma_fprop_implicit_gemm_bf16bf16_bf16f32_f32_nhwckrsc_nhwc', 100.0),
+    k('sm90_xmma_fprop_implicit_gemm_bf16bf16_bf16f32_f32_nhwckrsc_nhwc', 100.0),
+    k('sm90_xmma_dgrad_implicit_gemm_bf16bf16', 60.0),
+    k('nvjet_tst_128x256_64x4_1x2_h_bz_coopA_NNT', 50.0),
+    k('loop_add_fusion_3', 30.0),
+    k('input_reduce_fusion', 20.0),
+    k('transpose_2', 15.0),
+    k('some_custom_kernel', 25.0),
   ]
   derived = [k('cudnn-conv.1', 200.0, tid=2), k('jit_train_step', 400.0, tid=3)]  # repeats, not kernels
   host = [k('PjitFunction(train_step)', 1000.0, tid=9, pid=HOST)]

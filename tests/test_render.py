@@ -69,6 +69,7 @@ SCENE_XML = """
 def _gl_reference_main(spec_path: str, out_path: str) -> None:
   """Subprocess mode: OpenGL rgb, depth and geom segmentation for every job in spec_path."""
   import mujoco  # pylint: disable=import-outside-toplevel
+
   sys.path.insert(0, REPO)
   spec = np.load(spec_path, allow_pickle=True)["jobs"]
   out, models, renderers = {}, {}, {}
@@ -81,6 +82,7 @@ def _gl_reference_main(spec_path: str, out_path: str) -> None:
         models[key] = mujoco.MjModel.from_xml_string(key)
       else:
         from envs_mjx import scene  # pylint: disable=import-outside-toplevel
+
         models[key] = scene.make_model(key)
     m = models[key]
     d = mujoco.MjData(m)
@@ -113,11 +115,19 @@ def gl_reference(jobs: list[dict]) -> list[dict]:
     spec, out = os.path.join(tmp, "spec.npz"), os.path.join(tmp, "out.npz")
     np.savez(spec, jobs=np.array(jobs, dtype=object))
     env = dict(os.environ, MUJOCO_GL="osmesa", PYOPENGL_PLATFORM="osmesa", JAX_PLATFORMS="cpu")
-    res = subprocess.run([sys.executable, os.path.abspath(__file__), "--gl-reference", spec, out],
-                         env=env, cwd=REPO, capture_output=True, text=True, timeout=300)
+    res = subprocess.run(
+      [sys.executable, os.path.abspath(__file__), "--gl-reference", spec, out],
+      env=env,
+      cwd=REPO,
+      capture_output=True,
+      text=True,
+      timeout=300,
+    )
     if res.returncode != 0:
-      raise RuntimeError("OpenGL reference renderer failed (is libosmesa6 installed? "
-                         f"apt-get install -y libosmesa6):\n{res.stderr[-3000:]}")
+      raise RuntimeError(
+        "OpenGL reference renderer failed (is libosmesa6 installed? "
+        f"apt-get install -y libosmesa6):\n{res.stderr[-3000:]}"
+      )
     z = np.load(out)
     return [{k: z[f"{k}{n}"] for k in ("rgb", "depth", "seg")} for n in range(len(jobs))]
 
@@ -176,9 +186,9 @@ def _own_states(m: mujoco.MjModel) -> list[np.ndarray]:
     q = m.qpos0.copy()
     for b in ("cube", "ball", "egg", "can"):  # move and turn the free bodies
       adr = m.jnt_qposadr[m.body(b).jntadr[0]]
-      q[adr:adr + 2] += rng.uniform(-0.08, 0.08, 2)
+      q[adr : adr + 2] += rng.uniform(-0.08, 0.08, 2)
       quat = rng.normal(size=4)
-      q[adr + 3:adr + 7] = quat / np.linalg.norm(quat)
+      q[adr + 3 : adr + 7] = quat / np.linalg.norm(quat)
     q[-2:] = rng.uniform(-1.0, 1.0, 2)  # waist, elbow
     states.append(q)
   return states
@@ -186,6 +196,7 @@ def _own_states(m: mujoco.MjModel) -> list[np.ndarray]:
 
 def _aloha_states(m: mujoco.MjModel) -> list[np.ndarray]:
   from envs_mjx import constants as c  # pylint: disable=import-outside-toplevel
+
   rng = np.random.default_rng(1)
   reset = m.qpos0.copy()
   reset[:16] = np.r_[c.START_ARM_POSE, c.START_ARM_POSE]
@@ -386,6 +397,7 @@ def test_invisible_and_hidden_groups_are_not_drawn(own):
 
 def dataclasses_replace(obj, **kw):
   import dataclasses  # pylint: disable=import-outside-toplevel
+
   return dataclasses.replace(obj, **kw)
 
 
@@ -419,18 +431,22 @@ def test_render_qpos_runs_mjx_kinematics(own):
   m, mx, _ = own
   q = _own_states(m)[1]
   # (render_qpos itself is exercised by the experiments.render test below.)
-  both = jax.jit(lambda q: (R.kinematics_data(mx, q),
-                            R.render_qpos_cameras(mx, q, ("wrist",), 6, 8, shadows=False)))
+  both = jax.jit(
+    lambda q: (R.kinematics_data(mx, q), R.render_qpos_cameras(mx, q, ("wrist",), 6, 8, shadows=False))
+  )
   got, multi = both(jnp.asarray(q))
   want = _data(m, q)
   for field in ("geom_xpos", "geom_xmat", "cam_xpos", "cam_xmat"):
-    np.testing.assert_allclose(np.asarray(getattr(got, field)), np.asarray(getattr(want, field)),
-                               atol=1e-5, err_msg=field)
+    np.testing.assert_allclose(
+      np.asarray(getattr(got, field)), np.asarray(getattr(want, field)), atol=1e-5, err_msg=field
+    )
   a = _jrender(mx, got, "angle", 60, 80, **STD)
   b = _jrender(mx, want, "angle", 60, 80, **STD)
   assert np.mean(a["segmentation"] == b["segmentation"]) > 0.999
   assert multi.shape == (1, 6, 8, 3)
-  assert np.abs(np.asarray(multi[0]).astype(int) - _jrender(mx, want, "wrist", 6, 8, shadows=False)).max() <= 1
+  assert (
+    np.abs(np.asarray(multi[0]).astype(int) - _jrender(mx, want, "wrist", 6, 8, shadows=False)).max() <= 1
+  )
 
 
 @pytest.mark.parametrize("size", [(240, 320), (480, 640)])
@@ -438,6 +454,7 @@ def test_cube_clearly_visible_from_top(size):
   """The 4 cm red cube of transfer_cube covers the expected area from `top` and stands out."""
   scene = pytest.importorskip("envs_mjx.scene")
   from envs_mjx import constants as c  # pylint: disable=import-outside-toplevel
+
   m = scene.make_model("transfer_cube")
   R.register_model(m)
   mx = mjx.put_model(m)
@@ -450,7 +467,7 @@ def test_cube_clearly_visible_from_top(size):
   # Its top face (4 cm at 0.76 m) alone spans 0.04 * f / 0.76 pixels per side.
   f = (hh / 2) / np.tan(np.deg2rad(78) / 2)
   side = 0.04 * f / 0.76
-  assert cube.sum() >= 0.9 * side ** 2, (cube.sum(), side ** 2)
+  assert cube.sum() >= 0.9 * side**2, (cube.sum(), side**2)
   rgb = out["rgb"].astype(int)
   cube_rgb = rgb[cube].mean(0)
   table_rgb = rgb[out["segmentation"] == m.geom("table").id].mean(0)
@@ -482,6 +499,7 @@ def test_render_cli_writes_mp4_and_rejects_bad_input(own, tmp_path, monkeypatch)
   from envs_mjx import dataset as ds_lib  # pylint: disable=import-outside-toplevel
   from envs_mjx import scene as scene_lib  # pylint: disable=import-outside-toplevel
   from experiments import render as cli  # pylint: disable=import-outside-toplevel
+
   m, _, _ = own
   qs = np.stack(_own_states(m)).astype(np.float32)  # (3, nq): a 3-step "episode"
   eps = [{"physics_qpos": qs, "images": {}, "metadata": {"episode_index": 0}}]
@@ -489,12 +507,25 @@ def test_render_cli_writes_mp4_and_rejects_bad_input(own, tmp_path, monkeypatch)
   monkeypatch.setattr(ds_lib, "read_dataset", lambda path: stub)
   monkeypatch.setattr(scene_lib, "make_model", lambda task, control="joint": m)
   out = str(tmp_path / "ep.mp4")
-  cli.main([f"--dataset={tmp_path}", "--episode=0", "--camera=top", f"--out={out}",
-            "--image_size=24x32", "--batch=2", "--no_shadows"])
+  cli.main(
+    [
+      f"--dataset={tmp_path}",
+      "--episode=0",
+      "--camera=top",
+      f"--out={out}",
+      "--image_size=24x32",
+      "--batch=2",
+      "--no_shadows",
+    ]
+  )
   frames = iio.imread(out)
   assert frames.shape == (3, 24, 32, 3)
-  for bad, msg in ((["--episode=1"], "out of range"), (["--camera=nope"], "unknown camera"),
-                   (["--image_size=24"], "HEIGHTxWIDTH"), (["--compare"], "no images")):
+  for bad, msg in (
+    (["--episode=1"], "out of range"),
+    (["--camera=nope"], "unknown camera"),
+    (["--image_size=24"], "HEIGHTxWIDTH"),
+    (["--compare"], "no images"),
+  ):
     args = [f"--dataset={tmp_path}", "--episode=0", "--camera=top", f"--out={out}"]
     args = [a for a in args if a.split("=")[0] not in {b.split("=")[0] for b in bad}] + bad
     with pytest.raises(SystemExit, match=msg):
@@ -535,6 +566,7 @@ def test_batch_render_fn_images_do_not_depend_on_the_block_size():
   """act_jax.data.make_render_fn with 8192-ray blocks (2 per 96x128 image) equals one block per image."""
   from act_jax import data as data_lib
   from envs_mjx import scene
+
   m = scene.make_model("transfer_cube")
   mx = mjx.put_model(m)
   q = np.tile(m.qpos0[None].astype(np.float32), (3, 1))
@@ -553,6 +585,7 @@ def test_batch_render_fn_passes_the_geom_loop_through(own):
   program has one copy of the per-geom code per geom, and the ALOHA scene's took minutes to compile
   on 2 cores (the loop order does not depend on the scene)."""
   from act_jax import data as data_lib
+
   m, mx, _ = own
   q = np.tile(m.qpos0[None].astype(np.float32), (2, 1))
   q[:, -2:] += 0.3 * np.random.default_rng(1).normal(size=(2, 2))  # the two arm hinges

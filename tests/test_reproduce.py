@@ -29,8 +29,16 @@ def _tiny_config():
 @pytest.mark.slow
 def test_pipeline_end_to_end_and_rerun_skips(tmp_path):
   wd = str(tmp_path / 'cube')
-  kw = dict(num_episodes=4, collect_envs=8, eval_envs=3, eval_group_size=2, eval_episode_len=12,
-            num_videos=1, video_size='32x40', progress=False)
+  kw = dict(
+    num_episodes=4,
+    collect_envs=8,
+    eval_envs=3,
+    eval_group_size=2,
+    eval_episode_len=12,
+    num_videos=1,
+    video_size='32x40',
+    progress=False,
+  )
   # A call capped at 10 training steps stops after training and says so.
   out = reproduce.reproduce(_tiny_config(), 'transfer_cube', wd, max_train_steps=10, **kw)
   assert out['status'] == 'paused' and out['report'] is None
@@ -64,7 +72,9 @@ def test_pipeline_end_to_end_and_rerun_skips(tmp_path):
   # the inference-mode L1 by horizon band reaches the report (chunk 20: all three bands exist)
   lv = report['train']['last_val']
   assert {f'prior_l1_{b}' for b in ('near', 'mid', 'far')} <= set(lv) and lv['prior_l1_far'] > 0
-  assert f"by horizon (near [0, 0.1 K), mid [0.1 K, 0.5 K), far [0.5 K, K)): near {lv['prior_l1_near']:.4f}" in md
+  assert (
+    f"by horizon (near [0, 0.1 K), mid [0.1 K, 0.5 K), far [0.5 K, K)): near {lv['prior_l1_near']:.4f}" in md
+  )
   for mode in ('temporal_agg', 'open_loop'):
     fm = report['failure_map'][mode]
     assert fm['envs'] == 3 and fm['demos'] == 3 and fm['demos_are'] == 'training split'
@@ -77,7 +87,9 @@ def test_pipeline_end_to_end_and_rerun_skips(tmp_path):
   # Both modes ran the same 3 starts: the env-by-env comparison agrees with each mode's own count.
   pm = report['paired']['paper_metric']
   modes = list(report['eval'])
-  assert report['paired']['paired_envs'] == 3 and pm['both'] + pm['a_only'] + pm['b_only'] + pm['neither'] == 3
+  assert (
+    report['paired']['paired_envs'] == 3 and pm['both'] + pm['a_only'] + pm['b_only'] + pm['neither'] == 3
+  )
   assert pm['both'] + pm['a_only'] == report['eval'][modes[0]]['success']['successes']
   assert pm['both'] + pm['b_only'] == report['eval'][modes[1]]['success']['successes']
   assert 'Env by env over the same 3 starts' in md and os.path.exists(os.path.join(wd, 'eval', 'compare.png'))
@@ -92,7 +104,9 @@ def test_pipeline_end_to_end_and_rerun_skips(tmp_path):
 
   # Another ensemble m re-evaluates temporal_agg only; the open-loop results stay.
   te_path = os.path.join(wd, 'eval', 'temporal_agg', 'results.json')
-  out = reproduce.reproduce(_tiny_config(), 'transfer_cube', wd, stages=('eval', 'report'), ensemble_m=0.5, **kw)
+  out = reproduce.reproduce(
+    _tiny_config(), 'transfer_cube', wd, stages=('eval', 'report'), ensemble_m=0.5, **kw
+  )
   assert out['status'] == 'done' and out['report']['eval']['temporal_agg']['ensemble_m'] == 0.5
   assert json.load(open(te_path))['ensemble_m'] == 0.5
   assert os.path.getmtime(os.path.join(wd, 'eval', 'open_loop', 'results.json')) == before
@@ -114,13 +128,29 @@ def test_bad_input_is_a_clear_error(tmp_path):
     reproduce.reproduce(both, 'transfer_cube', str(tmp_path), pretrain_steps=10)
   with pytest.raises(ValueError, match='run the pretrain stage first'):  # train alone, nothing pretrained
     reproduce.reproduce(_tiny_config(), 'transfer_cube', str(tmp_path), stages=('train',), pretrain_steps=10)
-  r = subprocess.run([sys.executable, '-m', 'experiments.reproduce', '--stages=fly',
-                      f'--workdir={tmp_path}/w'], cwd=ROOT, capture_output=True, text=True, timeout=300)
+  r = subprocess.run(
+    [sys.executable, '-m', 'experiments.reproduce', '--stages=fly', f'--workdir={tmp_path}/w'],
+    cwd=ROOT,
+    capture_output=True,
+    text=True,
+    timeout=300,
+  )
   assert r.returncode == 2 and 'unknown stage' in r.stderr
   # the pretraining settings are flags of the pipeline too, checked before any stage runs
-  r = subprocess.run([sys.executable, '-m', 'experiments.reproduce', '--pretrain_steps=5',
-                      '--pretrain.move_prob=1.5', f'--workdir={tmp_path}/w'], cwd=ROOT, capture_output=True,
-                     text=True, timeout=300)
+  r = subprocess.run(
+    [
+      sys.executable,
+      '-m',
+      'experiments.reproduce',
+      '--pretrain_steps=5',
+      '--pretrain.move_prob=1.5',
+      f'--workdir={tmp_path}/w',
+    ],
+    cwd=ROOT,
+    capture_output=True,
+    text=True,
+    timeout=300,
+  )
   assert r.returncode == 2 and 'move_prob must be in [0, 1]' in r.stderr, r.stderr[-2000:]
 
 
@@ -130,16 +160,33 @@ def test_pretrain_stage_feeds_the_training_backbone(tmp_path):
   import numpy as np
   from act_jax import pretrain
   from envs_mjx import dataset as ds_lib, scene
+
   m = scene.make_model('transfer_cube')
   eps = []
   for i in range(5):
-    q = np.tile(scene.start_qpos(m, np.array([[0.05 * (i % 4), 0.45 + 0.03 * i, 0.05, 1, 0, 0, 0]]))[None],
-                (24, 1)).astype(np.float32)
+    q = np.tile(
+      scene.start_qpos(m, np.array([[0.05 * (i % 4), 0.45 + 0.03 * i, 0.05, 1, 0, 0, 0]]))[None], (24, 1)
+    ).astype(np.float32)
     z = np.zeros((24, 14), np.float32)
-    eps.append({'qpos': z, 'qvel': z, 'action': z, 'physics_qpos': q, 'reward': np.zeros(24, np.int32),
-                'images': {}, 'metadata': {'task': 'transfer_cube', 'seed': i, 'episode_index': i,
-                                           'init_object_poses': q[0, 16:23][None], 'success': True,
-                                           'strict_success': True, 'max_reward': 4}})
+    eps.append(
+      {
+        'qpos': z,
+        'qvel': z,
+        'action': z,
+        'physics_qpos': q,
+        'reward': np.zeros(24, np.int32),
+        'images': {},
+        'metadata': {
+          'task': 'transfer_cube',
+          'seed': i,
+          'episode_index': i,
+          'init_object_poses': q[0, 16:23][None],
+          'success': True,
+          'strict_success': True,
+          'max_reward': 4,
+        },
+      }
+    )
   ds_dir = str(tmp_path / 'ds')
   ds_lib.write_dataset(ds_dir, 'transfer_cube', eps)
   wd = str(tmp_path / 'w')
@@ -147,8 +194,16 @@ def test_pretrain_stage_feeds_the_training_backbone(tmp_path):
   config.num_steps = 2
   pcfg = pretrain.default_config()
   pcfg.batch_size, pcfg.eval_every, pcfg.log_every, pcfg.eval_batches, pcfg.calibration_frames = 4, 2, 1, 1, 8
-  run = lambda: reproduce.reproduce(config, 'transfer_cube', wd, stages=('pretrain', 'train', 'report'),
-                                    dataset=ds_dir, pretrain_steps=2, pretrain_config=pcfg, progress=False)
+  run = lambda: reproduce.reproduce(
+    config,
+    'transfer_cube',
+    wd,
+    stages=('pretrain', 'train', 'report'),
+    dataset=ds_dir,
+    pretrain_steps=2,
+    pretrain_config=pcfg,
+    progress=False,
+  )
   assert run()['status'] == 'done'
   npz = os.path.join(wd, 'backbone.npz')
   assert os.path.exists(npz) and os.path.exists(os.path.join(wd, 'backbone.json'))
@@ -185,24 +240,28 @@ def test_backbone_line_names_where_the_backbone_started(tmp_path):
   train_dir.mkdir()
 
   def write_config(weights, cameras=('top',)):
-    (train_dir / 'config.json').write_text(json.dumps(
-        {'backbone_weights': weights, 'model': {'camera_names': list(cameras)}}))
+    (train_dir / 'config.json').write_text(
+      json.dumps({'backbone_weights': weights, 'model': {'camera_names': list(cameras)}})
+    )
 
   write_config('')
   assert reproduce.backbone_line(None, str(train_dir)).startswith('Backbone: random init')
   stage = {'steps': 2, 'object_err_cm': 1.234}
   write_config(str(tmp_path / 'w' / 'backbone.npz'))
   assert reproduce.backbone_line(stage, str(train_dir)).startswith(
-      'Backbone: sim-supervised pretraining (2 steps, held-out object error 1.23 cm')
+    'Backbone: sim-supervised pretraining (2 steps, held-out object error 1.23 cm'
+  )
   shared = tmp_path / 'ab' / 'backbone.npz'
   shared.parent.mkdir()
   write_config(str(shared))
   assert reproduce.backbone_line(None, str(train_dir)) == (
-      f'Backbone: loaded from {shared} (config.backbone_weights).')  # no summary beside it
-  (tmp_path / 'ab' / 'backbone.json').write_text(json.dumps(
-      {'steps': 4000, 'val_at_end': {'object_err_cm': 0.9379, 'arm_err': 0.01}}))
+    f'Backbone: loaded from {shared} (config.backbone_weights).'
+  )  # no summary beside it
+  (tmp_path / 'ab' / 'backbone.json').write_text(
+    json.dumps({'steps': 4000, 'val_at_end': {'object_err_cm': 0.9379, 'arm_err': 0.01}})
+  )
   assert reproduce.backbone_line(None, str(train_dir)).startswith(
-      f'Backbone: sim-supervised pretraining shared from {shared} (4000 steps, held-out object error '
-      '0.94 cm')
+    f'Backbone: sim-supervised pretraining shared from {shared} (4000 steps, held-out object error 0.94 cm'
+  )
   write_config('', cameras=())
   assert reproduce.backbone_line(None, str(train_dir)) is None  # a state-only policy

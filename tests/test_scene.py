@@ -7,7 +7,6 @@ import numpy as np
 import pytest
 
 from envs_mjx import constants as c
-from envs_mjx import env as env_lib
 from envs_mjx import registry
 from envs_mjx import scene
 

@@ -1,4 +1,5 @@
 """Wilson interval against hand-computed values."""
+
 import pytest
 
 from act_jax import stats

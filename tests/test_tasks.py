@@ -8,7 +8,6 @@ from mujoco import mjx
 import numpy as np
 import pytest
 
-from envs_mjx import constants as c
 from envs_mjx import registry
 from envs_mjx import scene
 from envs_mjx import tasks

@@ -25,6 +25,7 @@ HW = (8, 10)
 
 class TinyACT(nn.Module):
   """Stand-in with ACT's interface: a conv 'backbone', a CVAE head, dropout; tests only."""
+
   config: ml_collections.ConfigDict
 
   @nn.compact
@@ -37,10 +38,11 @@ class TinyACT(nn.Module):
     mu = logvar = None
     if cfg.use_cvae and actions is not None:
       keep = (~is_pad)[..., None].astype(actions.dtype)
-      hid = nn.relu(nn.Dense(32, name='cvae_enc')(
-          jnp.concatenate([qpos, (actions * keep).reshape(b, -1)], -1)))
+      hid = nn.relu(
+        nn.Dense(32, name='cvae_enc')(jnp.concatenate([qpos, (actions * keep).reshape(b, -1)], -1))
+      )
       ml = nn.Dense(2 * cfg.latent_dim, name='cvae_out')(hid)
-      mu, logvar = ml[:, :cfg.latent_dim], ml[:, cfg.latent_dim:]
+      mu, logvar = ml[:, : cfg.latent_dim], ml[:, cfg.latent_dim :]
       z = mu + jnp.exp(0.5 * logvar) * jax.random.normal(self.make_rng('latent'), mu.shape)
     else:
       z = jnp.zeros((b, cfg.latent_dim))
@@ -52,14 +54,23 @@ class TinyACT(nn.Module):
 
 def tiny_loss(a_hat, actions, is_pad, mu, logvar, kl_weight):
   l1 = (jnp.abs(a_hat - actions) * (~is_pad)[..., None]).mean()
-  kl = (-0.5 * (1 + logvar - mu ** 2 - jnp.exp(logvar))).sum(-1).mean() if mu is not None else 0.0
+  kl = (-0.5 * (1 + logvar - mu**2 - jnp.exp(logvar))).sum(-1).mean() if mu is not None else 0.0
   return l1 + kl_weight * kl, {'l1': l1, 'kl': kl}
 
 
 def tiny_config(**kw):
-  m = ml_collections.ConfigDict(dict(hidden_dim=32, chunk_size=5, latent_dim=4, dropout=0.1,
-                                     camera_names=('top',), use_cvae=True, kl_weight=1.0,
-                                     dtype='float32'))
+  m = ml_collections.ConfigDict(
+    dict(
+      hidden_dim=32,
+      chunk_size=5,
+      latent_dim=4,
+      dropout=0.1,
+      camera_names=('top',),
+      use_cvae=True,
+      kl_weight=1.0,
+      dtype='float32',
+    )
+  )
   c = paper.training_config(m)
   c.data.image_height, c.data.image_width = HW
   c.batch_size = 8
@@ -78,12 +89,17 @@ def make_episodes(n=6, t_len=20, nq=5, seed=0, cams=('top',)):
   for i in range(n):
     t = np.arange(t_len)[:, None]
     qpos = np.sin(0.2 * t + 0.4 * np.arange(14) + i).astype(np.float32)
-    eps.append({'qpos': qpos, 'qvel': np.zeros_like(qpos),
-                'action': np.roll(qpos, -1, 0) * 0.5 + 0.1,
-                'physics_qpos': rng.normal(size=(t_len, nq)).astype(np.float32),
-                'reward': np.zeros(t_len, np.int32),
-                'images': {c: rng.integers(0, 256, (t_len, *HW, 3), np.uint8) for c in cams},
-                'metadata': {}})
+    eps.append(
+      {
+        'qpos': qpos,
+        'qvel': np.zeros_like(qpos),
+        'action': np.roll(qpos, -1, 0) * 0.5 + 0.1,
+        'physics_qpos': rng.normal(size=(t_len, nq)).astype(np.float32),
+        'reward': np.zeros(t_len, np.int32),
+        'images': {c: rng.integers(0, 256, (t_len, *HW, 3), np.uint8) for c in cams},
+        'metadata': {},
+      }
+    )
   return eps
 
 
@@ -114,8 +130,7 @@ def setup(config=None, eps=None):
   config = config or tiny_config()
   eps = eps or make_episodes()
   stats = data_lib.compute_norm_stats(eps)
-  arr = data_lib.put_replicated(data_lib.stack_episodes(eps, stats, image_source='images',
-                                                        cameras=('top',)))
+  arr = data_lib.put_replicated(data_lib.stack_episodes(eps, stats, image_source='images', cameras=('top',)))
   return config, arr, tiny_state(config)
 
 
@@ -128,8 +143,9 @@ def test_jit_equals_unjitted():
   s_eager, m_eager = step(state, batch, rng)  # op by op, no jit
   s_jit, m_jit = jax.jit(step)(state, batch, rng)
   np.testing.assert_allclose(m_eager['loss'], m_jit['loss'], rtol=1e-5)
-  jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6),
-               s_eager.params, s_jit.params)
+  jax.tree.map(
+    lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6), s_eager.params, s_jit.params
+  )
   assert int(s_jit.step) == 1 and int(s_eager.step) == 1
 
 
@@ -172,8 +188,9 @@ def test_overfits_single_batch_and_backbone_lr():
 
 def test_grad_clip_in_optimizer_and_eval_step():
   config, arr, state = setup(tiny_config(grad_clip_norm=1e-3))
-  g = jax.tree.map(lambda p: 5.0 * jnp.cos(jnp.arange(p.size, dtype=jnp.float32)).reshape(p.shape),
-                   state.params)  # global norm >> 1e-3
+  g = jax.tree.map(
+    lambda p: 5.0 * jnp.cos(jnp.arange(p.size, dtype=jnp.float32)).reshape(p.shape), state.params
+  )  # global norm >> 1e-3
   plain = train_lib.make_optimizer(tiny_config(grad_clip_norm=0.0), state.params)
   clip = optax.clip_by_global_norm(1e-3)
 
@@ -201,16 +218,19 @@ def test_validation_reports_inference_l1_by_horizon(chunk, bands):
   config, arr, state = setup(tiny_config())
   config.model.chunk_size = chunk
   state = train_lib.state_from_variables(
-      config, train_lib.init_variables(config, jax.random.PRNGKey(0), TinyACT(config.model)),
-      TinyACT(config.model))
+    config,
+    train_lib.init_variables(config, jax.random.PRNGKey(0), TinyACT(config.model)),
+    TinyACT(config.model),
+  )
   batch = dict(data_lib.sample_batch(arr, jax.random.PRNGKey(3), 0, 8, chunk))
   # the last steps of sample 0 marked padded (as past an episode end), so leaving them out is exercised
   batch['is_pad'] = jnp.asarray(batch['is_pad']).at[0, -2:].set(True)
   m = jax.jit(train_lib.make_eval_step(config, loss_fn=tiny_loss))(state, batch, jax.random.PRNGKey(5), 0)
   assert sorted(k for k in m if k.startswith('prior_l1_')) == sorted(f'prior_l1_{b}' for b in bands)
   # Reference: the inference forward (z = 0) written out in numpy, padded steps left out.
-  a_hat, _ = state.apply_fn(state.variables(), batch['qpos'], train_lib.unit_images(batch['images']),
-                            train=False)
+  a_hat, _ = state.apply_fn(
+    state.variables(), batch['qpos'], train_lib.unit_images(batch['images']), train=False
+  )
   err = np.abs(np.asarray(batch['actions']) - np.asarray(a_hat)).mean(-1)  # (B, K)
   keep = ~np.asarray(batch['is_pad'])
   np.testing.assert_allclose(float(m['prior_l1']), err[keep].mean(), rtol=1e-5)
@@ -225,8 +245,9 @@ def test_validation_reports_inference_l1_by_horizon(chunk, bands):
 def test_render_path_in_graph():
   config = tiny_config()
   eps = make_episodes(cams=())
-  loaded = data_lib.load_training_data('', cameras=('top',), image_size=HW, chunk_size=5,
-                                       dataset=FakeDataset(eps))
+  loaded = data_lib.load_training_data(
+    '', cameras=('top',), image_size=HW, chunk_size=5, dataset=FakeDataset(eps)
+  )
   assert loaded.image_source == 'render'
   arr = data_lib.put_replicated(loaded.train)
   state = tiny_state(config)
@@ -278,8 +299,7 @@ def test_multi_device_step_equals_single_device():
   here = os.path.dirname(os.path.abspath(__file__))
   script = MULTI_DEVICE_SCRIPT.format(tests=here, root=os.path.dirname(here))
   env = dict(os.environ, XLA_FLAGS='--xla_force_host_platform_device_count=4')
-  r = subprocess.run([sys.executable, '-c', script], capture_output=True, text=True, env=env,
-                     timeout=240)
+  r = subprocess.run([sys.executable, '-c', script], capture_output=True, text=True, env=env, timeout=240)
   assert r.returncode == 0 and 'MULTI_OK' in r.stdout, r.stdout[-2000:] + r.stderr[-4000:]
 
 
@@ -304,7 +324,9 @@ def test_train_and_evaluate_outputs_and_resume(tmp_path):
   # rerunning the finished training trains nothing and still reports the last validation and window
   again = train_lib.train_and_evaluate(tiny_config(), '', wd, **kw)
   assert again['steps_this_call'] == 0 and again['final_step'] == 12
-  assert again['last_val'] == s12['last_val'] and again['last_val']['loss'] == pytest.approx(rows[-1]['val/loss'])
+  assert again['last_val'] == s12['last_val'] and again['last_val']['loss'] == pytest.approx(
+    rows[-1]['val/loss']
+  )
   assert again['last_train'] == s12['last_train'] and again['last_train']
   assert json.load(open(os.path.join(wd, 'summary.json')))['last_val'] == s12['last_val']
   # reference: the same 12 steps without interruption (same init key and rng stream as the loop)
@@ -317,6 +339,7 @@ def test_train_and_evaluate_outputs_and_resume(tmp_path):
   for _ in range(12):
     state, _ = step(state, arr, rng)
   from act_jax import checkpoint as ckpt_lib
+
   resumed = ckpt_lib.load_checkpoint(wd, 'latest')
   assert resumed['step'] == 12
   jax.tree.map(np.testing.assert_array_equal, resumed['params'], jax.device_get(state.params))
@@ -334,8 +357,15 @@ def test_object_state_needs_a_matching_state_dim(tmp_path):
   config = tiny_config(num_steps=2)
   config.data.object_state = True
   with pytest.raises(ValueError, match='state_dim=17'):
-    train_lib.train_and_evaluate(config, '', str(tmp_path / 'wd'), model=TinyACT(config.model),
-                                 loss_fn=tiny_loss, dataset=FakeDataset(eps), progress=False)
+    train_lib.train_and_evaluate(
+      config,
+      '',
+      str(tmp_path / 'wd'),
+      model=TinyACT(config.model),
+      loss_fn=tiny_loss,
+      dataset=FakeDataset(eps),
+      progress=False,
+    )
   assert not os.path.exists(tmp_path / 'wd')
 
 
@@ -351,6 +381,7 @@ def test_max_steps_pauses_and_resumes_bit_identical(tmp_path):
   whole = train_lib.train_and_evaluate(tiny_config(), '', wd_b, **kw)
   assert whole['complete'] and whole['final_step'] == 12
   from act_jax import checkpoint as ckpt_lib
+
   a, b = ckpt_lib.load_checkpoint(wd_a, 'latest'), ckpt_lib.load_checkpoint(wd_b, 'latest')
   jax.tree.map(np.testing.assert_array_equal, a['params'], b['params'])
   # a finished run does nothing more when called again
@@ -362,8 +393,9 @@ def test_early_stopping_after_patience(tmp_path):
   """With lr 0 the validation loss never improves after the first check: stop after `patience` more."""
   ds = FakeDataset(make_episodes())
   kw = dict(model=TinyACT(tiny_config().model), loss_fn=tiny_loss, dataset=ds, progress=False)
-  config = tiny_config(num_steps=40, eval_every=2, checkpoint_every=100, lr=0.0, lr_backbone=0.0,
-                       early_stop_patience=3)
+  config = tiny_config(
+    num_steps=40, eval_every=2, checkpoint_every=100, lr=0.0, lr_backbone=0.0, early_stop_patience=3
+  )
   wd = str(tmp_path / 'wd')
   s = train_lib.train_and_evaluate(config, '', wd, **kw)
   assert s['early_stopped'] and s['complete'] and s['final_step'] == 8  # best at 2; 4, 6, 8 stale
@@ -385,13 +417,15 @@ def test_backbone_bn_calibration_sets_statistics_of_training_frames(tmp_path):
   wd = str(tmp_path / 'wd')
   train_lib.train_and_evaluate(config, '', wd, **kw)
   from act_jax import checkpoint as ckpt_lib
+
   bn = ckpt_lib.load_checkpoint(wd, 'latest')['model_state']['frozen_bn']['backbone_bn']
   # reference: the same frames through the initial conv, statistics in numpy
   loaded = data_lib.load_training_data('', cameras=('top',), image_size=HW, chunk_size=5, dataset=ds)
   rng = jax.random.PRNGKey(config.seed)
   state0 = train_lib.create_train_state(config, jax.random.fold_in(rng, 100), model)
-  batch = data_lib.sample_batch(loaded.train, jax.random.fold_in(rng, train_lib._CALIBRATE), 0, 16, 5,
-                                episode_sampling='uniform')
+  batch = data_lib.sample_batch(
+    loaded.train, jax.random.fold_in(rng, train_lib._CALIBRATE), 0, 16, 5, episode_sampling='uniform'
+  )
   imgs = np.asarray(batch['images'], np.float32).reshape(16, *HW, 3) / 255.0  # as training feeds them
   feat = nn.Conv(4, (3, 3), strides=(2, 2)).apply({'params': state0.params['backbone']}, imgs)
   feat = np.asarray(feat, np.float64)
@@ -412,9 +446,15 @@ def _dataset_episodes(n, t_len, nq, cams=(), hw=(16, 20)):
   rng = np.random.default_rng(1)
   for i, ep in enumerate(eps):
     ep['images'] = {c: rng.integers(0, 256, (t_len, *hw, 3), np.uint8) for c in cams}
-    ep['metadata'] = {'task': 'transfer_cube', 'seed': i, 'episode_index': i,
-                      'init_object_poses': np.zeros((1, 7), np.float32), 'success': False,
-                      'strict_success': False, 'max_reward': 0}
+    ep['metadata'] = {
+      'task': 'transfer_cube',
+      'seed': i,
+      'episode_index': i,
+      'init_object_poses': np.zeros((1, 7), np.float32),
+      'success': False,
+      'strict_success': False,
+      'max_reward': 0,
+    }
   return eps
 
 
@@ -443,17 +483,26 @@ def _run_cli(argv):
 def test_cli_end_to_end_and_rerun_continues(tmp_path, capsys):
   """python -m experiments.train on a dataset written by envs_mjx.dataset (stand-in model)."""
   from envs_mjx import dataset as ds_lib
+
   ds_dir = str(tmp_path / 'ds')
-  ds_lib.write_dataset(ds_dir, 'transfer_cube', _dataset_episodes(5, 24, 7, cams=('top',)),
-                       cameras=('top',))
+  ds_lib.write_dataset(ds_dir, 'transfer_cube', _dataset_episodes(5, 24, 7, cams=('top',)), cameras=('top',))
   wd = str(tmp_path / 'wd')
   here = os.path.dirname(os.path.abspath(__file__))
   cfg = os.path.join(os.path.dirname(here), 'experiments', 'configs', 'tiny.py')
-  common = [f'--dataset={ds_dir}', f'--workdir={wd}', f'--config={cfg}', '--noprogress',
-            '--config.data.image_height=16', '--config.data.image_width=20',
-            '--config.model.chunk_size=5', '--config.model.hidden_dim=16',
-            '--config.eval_every=2', '--config.log_every=2', '--config.checkpoint_every=2',
-            '--config.num_val_batches=1']
+  common = [
+    f'--dataset={ds_dir}',
+    f'--workdir={wd}',
+    f'--config={cfg}',
+    '--noprogress',
+    '--config.data.image_height=16',
+    '--config.data.image_width=20',
+    '--config.model.chunk_size=5',
+    '--config.model.hidden_dim=16',
+    '--config.eval_every=2',
+    '--config.log_every=2',
+    '--config.checkpoint_every=2',
+    '--config.num_val_batches=1',
+  ]
   r1 = _run_cli(common + ['--config.num_steps=2'])
   assert r1.returncode == 0, r1.stderr[-3000:]
   r2 = _run_cli(common + ['--config.num_steps=4'])  # same command, longer: continues from step 2
@@ -469,9 +518,11 @@ def test_cli_end_to_end_and_rerun_continues(tmp_path, capsys):
   # bad input through the CLI (in-process, no overrides needed): exit code 2 and what to do
   from absl import flags
   from experiments import train as cli
+
   try:
-    flags.FLAGS(['experiments.train', f'--dataset={tmp_path / "missing"}', f'--workdir={wd}',
-                 f'--config={cfg}'])
+    flags.FLAGS(
+      ['experiments.train', f'--dataset={tmp_path / "missing"}', f'--workdir={wd}', f'--config={cfg}']
+    )
     with pytest.raises(SystemExit) as exit_info:
       cli.main(['experiments.train'])
     assert exit_info.value.code == 2
@@ -484,14 +535,14 @@ def test_cli_end_to_end_and_rerun_continues(tmp_path, capsys):
 def test_state_only_dataset_renders_scene_in_graph(tmp_path):
   """Real envs_mjx.render.render_qpos inside the jitted step, on a state-only written dataset."""
   from envs_mjx import dataset as ds_lib, scene
+
   m = scene.make_model('transfer_cube')
   eps = _dataset_episodes(3, 10, m.nq)
   for ep in eps:
     ep['physics_qpos'] = np.tile(m.qpos0[None].astype(np.float32), (10, 1))
   ds_lib.write_dataset(str(tmp_path / 'ds'), 'transfer_cube', eps)
   config = tiny_config()
-  loaded = data_lib.load_training_data(str(tmp_path / 'ds'), cameras=('top',), image_size=HW,
-                                       chunk_size=5)
+  loaded = data_lib.load_training_data(str(tmp_path / 'ds'), cameras=('top',), image_size=HW, chunk_size=5)
   assert loaded.image_source == 'render' and loaded.task == 'transfer_cube'
   render = train_lib.make_scene_render_fn(config, loaded.task)
   arr = data_lib.put_replicated(loaded.train)
@@ -553,8 +604,12 @@ def test_backbone_train_from_freezes_the_stages_before_it(clip):
   if clip:
     tx_all = train_lib.make_optimizer(tiny_config(grad_clip_norm=clip, backbone_train_from='stem'), params)
     g_masked = flax.traverse_util.unflatten_dict(
-        {k: (jnp.zeros_like(v) if k in frozen else v)
-         for k, v in flax.traverse_util.flatten_dict(grads, sep='/').items()}, sep='/')
+      {
+        k: (jnp.zeros_like(v) if k in frozen else v)
+        for k, v in flax.traverse_util.flatten_dict(grads, sep='/').items()
+      },
+      sep='/',
+    )
     ref, _ = tx_all.update(g_masked, tx_all.init(params), params)
     ref = flax.traverse_util.flatten_dict(ref, sep='/')
     for k in u:
@@ -563,7 +618,10 @@ def test_backbone_train_from_freezes_the_stages_before_it(clip):
   # Default 'stem': the whole backbone trains, as in ACT.
   assert tiny_config().backbone_train_from == 'stem'
   assert all(np.all(np.abs(np.asarray(v)) > 0) for v in updates().values())
-  assert all(not np.any(np.asarray(v)) for k, v in updates(backbone_train_from='none').items()
-             if k.startswith('backbone/'))
+  assert all(
+    not np.any(np.asarray(v))
+    for k, v in updates(backbone_train_from='none').items()
+    if k.startswith('backbone/')
+  )
   with pytest.raises(ValueError, match='backbone_train_from'):
     updates(backbone_train_from='layer5')

@@ -15,6 +15,7 @@ from experiments.configs import paper
 
 def get_config() -> ml_collections.ConfigDict:
   from act_jax import model as model_lib  # pylint: disable=import-outside-toplevel
+
   m = model_lib.default_config()
   m.hidden_dim = 64
   m.nheads = 4
