@@ -2,7 +2,7 @@
 
 The original fine-tunes torchvision's ImageNet ResNet-18. No such file is reachable on our machines
 (BUILD_NOTES.md), so ACT's backbone otherwise starts from random kernels, and the evaluations show it
-localising the objects poorly between demos (``experiments.failure_map``). This module trains the same
+localising the objects poorly between demos (``experiments.analysis.failure_map``). This module trains the same
 trunk, before ACT training, to read the scene's state out of rendered frames:
 
 * frames: physics states of the *training* demos (uniform episode and time step), each object moved

@@ -83,7 +83,7 @@ def describe(setting: dict, chunk_size: int) -> str:
 
 def summarize(out_dir: str, sweep: Sequence[dict], results: Sequence[dict]) -> dict:
   """Writes OUT/sweep.json, sweep.md and sweep.png from each setting's results dict; returns the table."""
-  from experiments import compare_evals  # pylint: disable=import-outside-toplevel
+  from experiments.analysis import compare_evals  # pylint: disable=import-outside-toplevel
 
   if len(sweep) != len(results) or not results:
     raise ValueError('summarize needs one results dict per setting.')

@@ -16,7 +16,7 @@ Stages, each runnable on its own (--stages) and each skipped when its output alr
            (temporal_agg: query every step + temporal ensemble; open_loop: execute each chunk)
   report   WORKDIR/report.json and report.md: success rates (paper and strict metric, Wilson 95 %
            intervals) beside the original's published number, the "Reward >= r" table, success by
-           distance to the nearest training demo (experiments.failure_map), stage wall times
+           distance to the nearest training demo (experiments.analysis.failure_map), stage wall times
 
 WORKDIR/stages.json keeps every stage's status and accumulated wall time across invocations. The
 command exits 0 when everything asked for is done and 3 when training paused at a limit (rerun it).
@@ -591,12 +591,12 @@ def reproduce(
 
   report = None
   if 'report' in stages:
-    from experiments import failure_map  # pylint: disable=import-outside-toplevel
+    from experiments.analysis import failure_map  # pylint: disable=import-outside-toplevel
 
     maps = {m: failure_map.run(os.path.join(workdir, 'eval', m, 'results.json'), data_dir) for m in evals}
     paired = None
     if len(evals) == 2:  # the same seed and envs in both modes: compare them env by env
-      from experiments import compare_evals  # pylint: disable=import-outside-toplevel
+      from experiments.analysis import compare_evals  # pylint: disable=import-outside-toplevel
 
       paths = [os.path.join(workdir, 'eval', m, 'results.json') for m in evals]
       paired = compare_evals.compare(*paths, out_dir=os.path.join(workdir, 'eval'))

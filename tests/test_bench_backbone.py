@@ -4,7 +4,7 @@ import jax
 import numpy as np
 import pytest
 
-from experiments import bench_backbone
+from experiments.bench import backbone as bench_backbone
 
 
 # (in, out, kernel, stride) of every ResNet-18 convolution, with the output's downsampling factor

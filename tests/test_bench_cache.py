@@ -1,4 +1,4 @@
-"""experiments/bench_cache.py: one command with the compilation cache off, cold and warm."""
+"""experiments/bench/cache.py: one command with the compilation cache off, cold and warm."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import os
 
 import pytest
 
-from experiments import bench_cache
+from experiments.bench import cache as bench_cache
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 

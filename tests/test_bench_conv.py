@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import pytest
 
 from act_jax.backbone import ResNet18
-from experiments import bench_conv
+from experiments.bench import conv as bench_conv
 
 
 def test_listed_convolutions_are_the_networks():

@@ -4,7 +4,7 @@ import jax
 import jax.numpy as jnp
 import pytest
 
-from experiments import bench_train
+from experiments.bench import train as bench_train
 
 
 def _loss(w, x):
@@ -38,7 +38,7 @@ def test_peak_flops_per_arithmetic():
 
 
 def test_device_counts_and_scaling_efficiency():
-  from experiments import bench
+  from experiments.bench import common as bench
 
   assert bench.device_counts(1) == [1]
   assert bench.device_counts(2) == [1, 2]
@@ -50,7 +50,7 @@ def test_device_counts_and_scaling_efficiency():
 
 
 def test_profile_writes_a_trace_per_row(tmp_path, capsys):
-  from experiments import profile_trace
+  from experiments.analysis import profile_trace
 
   bench_train.main(
     [

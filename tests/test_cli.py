@@ -37,9 +37,9 @@ def test_run_main_turns_value_errors_into_exit_2(capsys):
 @pytest.mark.parametrize(
   'module,args,message',
   [
-    ('experiments.phase_ambiguity', ['--dataset=/nonexistent/demos'], 'does not exist'),
-    ('experiments.perturbed_replay', ['--dataset=/nonexistent/demos'], 'does not exist'),
-    ('experiments.compare_evals', ['/nonexistent/a.json', '/nonexistent/b.json'], 'does not exist'),
+    ('experiments.analysis.phase_ambiguity', ['--dataset=/nonexistent/demos'], 'does not exist'),
+    ('experiments.analysis.perturbed_replay', ['--dataset=/nonexistent/demos'], 'does not exist'),
+    ('experiments.analysis.compare_evals', ['/nonexistent/a.json', '/nonexistent/b.json'], 'does not exist'),
     ('experiments.eval', ['--workdir=/nonexistent/run'], 'does not exist'),
   ],
 )

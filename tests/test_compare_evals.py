@@ -8,7 +8,7 @@ from fractions import Fraction
 import numpy as np
 import pytest
 
-from experiments import compare_evals
+from experiments.analysis import compare_evals
 
 RESULTS = os.path.join(
   os.path.dirname(__file__), '..', 'docs', 'results', 'transfer_cube_cal_lrb4_h100_2026-12-13'

@@ -6,7 +6,7 @@ import os
 import numpy as np
 import pytest
 
-from experiments import compare_evals, eval_sweep
+from experiments.analysis import compare_evals, eval_sweep
 
 SWEEP = os.path.join(
   os.path.dirname(__file__), '..', 'docs', 'results', 'transfer_cube_lrb4_h100_2026-12-13', 'sweep'

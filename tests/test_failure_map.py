@@ -1,9 +1,9 @@
-"""experiments.failure_map: outcome vs start position, against hand-made layouts and the env's reset."""
+"""experiments.analysis.failure_map: outcome vs start position, against hand-made layouts and the env's reset."""
 
 import jax
 import numpy as np
 
-from experiments import failure_map
+from experiments.analysis import failure_map
 
 
 def test_analyse_bins_by_nearest_demo_distance():

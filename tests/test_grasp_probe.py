@@ -1,4 +1,4 @@
-"""experiments.grasp_probe: tool-object offsets by MuJoCo kinematics, grouped by outcome; the CLI."""
+"""experiments.analysis.grasp_probe: tool-object offsets by MuJoCo kinematics, grouped by outcome; the CLI."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from envs_mjx import constants
-from experiments import grasp_probe
+from experiments.analysis import grasp_probe
 
 
 @pytest.mark.slow

@@ -1,9 +1,9 @@
-"""experiments.perturbed_replay: demos replayed with arm-joint offsets in MJX and in the C engine."""
+"""experiments.analysis.perturbed_replay: demos replayed with arm-joint offsets in MJX and in the C engine."""
 
 import numpy as np
 import pytest
 
-from experiments import perturbed_replay
+from experiments.analysis import perturbed_replay
 
 
 def test_offsets_touch_only_the_arm_joints_with_the_asked_spread():

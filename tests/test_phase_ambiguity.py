@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from experiments import phase_ambiguity
+from experiments.analysis import phase_ambiguity
 
 
 def _demo(rng, t_len=300, hold=None):

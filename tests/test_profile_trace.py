@@ -8,7 +8,7 @@ import jax
 import jax.numpy as jnp
 import pytest
 
-from experiments import profile_trace
+from experiments.analysis import profile_trace
 
 GPU, HOST = 7, 1
 

@@ -50,7 +50,7 @@ def jax_backbone_pass(
   import jax  # pylint: disable=import-outside-toplevel
   import jax.numpy as jnp  # pylint: disable=import-outside-toplevel
   from act_jax.backbone import ResNet18  # pylint: disable=import-outside-toplevel
-  from experiments.bench_train import FP32_PRECISION, jaxpr_flops  # pylint: disable=import-outside-toplevel
+  from experiments.bench.train import FP32_PRECISION, jaxpr_flops  # pylint: disable=import-outside-toplevel
 
   compute = jnp.bfloat16 if dtype == 'bfloat16' else jnp.float32
   plain = ResNet18(dtype=compute, fold_bn=fold_bn)
@@ -158,8 +158,8 @@ def main(argv: list[str]) -> list[dict]:
   # both frameworks share the GPU: XLA must not take 75 % of its memory up front
   os.environ.setdefault('XLA_PYTHON_CLIENT_PREALLOCATE', 'false')
   import jax  # pylint: disable=import-outside-toplevel
-  from experiments.bench import time_back_to_back  # pylint: disable=import-outside-toplevel
-  from experiments.bench_train import is_out_of_memory, peak_flops  # pylint: disable=import-outside-toplevel
+  from experiments.bench.common import time_back_to_back  # pylint: disable=import-outside-toplevel
+  from experiments.bench.train import is_out_of_memory, peak_flops  # pylint: disable=import-outside-toplevel
 
   why_not = torch_available() if a.torch != 'off' else 'switched off (--torch=off)'
   if a.torch == 'only' and why_not:

@@ -18,7 +18,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from experiments.bench import time_back_to_back
+from experiments.bench.common import time_back_to_back
 
 
 def resnet18_convs(height: int, width: int) -> list[tuple[int, int, int, int, int, int]]:
@@ -61,7 +61,7 @@ def time_backbone(batch: int, height: int, width: int, impl: str, steps: int) ->
   import jax  # pylint: disable=import-outside-toplevel
   import jax.numpy as jnp  # pylint: disable=import-outside-toplevel
   from act_jax.backbone import ResNet18  # pylint: disable=import-outside-toplevel
-  from experiments.bench_backbone import init_backbone  # pylint: disable=import-outside-toplevel
+  from experiments.bench.backbone import init_backbone  # pylint: disable=import-outside-toplevel
 
   net = ResNet18(conv_impl=impl)
   params, frozen, x = init_backbone(net, batch, height, width)

@@ -1,7 +1,7 @@
 """How much action error do the tasks tolerate, and is MJX more fragile than MuJoCo's C engine?
 (a diagnostic for issue 6)
 
-  python -m experiments.perturbed_replay --dataset=DIR [--sigmas=0,0.01,0.02,0.03,0.04]
+  python -m experiments.analysis.perturbed_replay --dataset=DIR [--sigmas=0,0.01,0.02,0.03,0.04]
       [--num_episodes=48] [--seed=0] [--out=FILE.json]
 
 Each demo's recorded joint actions are replayed from its own start state with one constant offset on
@@ -23,7 +23,7 @@ import numpy as np
 
 from experiments import cli
 from experiments.atomic_io import write_json_atomic
-from experiments.compare_evals import paired_table
+from experiments.analysis.compare_evals import paired_table
 
 ARM_JOINTS = np.r_[0:6, 7:13]  # the 14-dim joint action without the two grippers
 
@@ -138,7 +138,7 @@ def run(
 
 def main(argv: Sequence[str] | None = None) -> dict:
   p = argparse.ArgumentParser(
-    prog='python -m experiments.perturbed_replay', description=__doc__.split('\n\n')[0]
+    prog='python -m experiments.analysis.perturbed_replay', description=__doc__.split('\n\n')[0]
   )
   p.add_argument('--dataset', required=True, help='a dataset written by experiments.collect')
   p.add_argument('--sigmas', default='0,0.01,0.02,0.03,0.04', help='comma-separated offset std devs, rad')

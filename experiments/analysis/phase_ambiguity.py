@@ -1,6 +1,6 @@
 """How well does the proprioception alone tell where in the episode a demo is? (a diagnostic for issue 6)
 
-  python -m experiments.phase_ambiguity --dataset=DIR [--window=50] [--out=FILE.json]
+  python -m experiments.analysis.phase_ambiguity --dataset=DIR [--window=50] [--out=FILE.json]
 
 For every step t of every validation demo (the training run's 80/20 split), the nearest qpos among all
 steps of the training demos (per-dimension standardised, std clipped at 0.01 like the policy's
@@ -68,7 +68,7 @@ def summarize(errors: Sequence[np.ndarray], window: int = 50, threshold: int = 1
 
 def main(argv: Sequence[str] | None = None) -> dict:
   p = argparse.ArgumentParser(
-    prog='python -m experiments.phase_ambiguity', description=__doc__.split('\n\n')[0]
+    prog='python -m experiments.analysis.phase_ambiguity', description=__doc__.split('\n\n')[0]
   )
   p.add_argument('--dataset', required=True, help='a dataset written by experiments.collect')
   p.add_argument('--seed', type=int, default=0, help='split seed (the training default: 0)')

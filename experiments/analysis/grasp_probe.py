@@ -1,6 +1,6 @@
 """Where does the policy's gripper close on the object, against where the demos' grippers close?
 
-  python -m experiments.grasp_probe --workdir=TRAIN_WORKDIR --dataset=DEMOS [--num_envs=160]
+  python -m experiments.analysis.grasp_probe --workdir=TRAIN_WORKDIR --dataset=DEMOS [--num_envs=160]
       [--seed=1000] [--temporal_agg] [--times=90,125,150,170] [--out=DIR]
 
 Rolls the checkpoint out on `num_envs` evaluation starts (the same starts as `experiments.eval` with
@@ -175,7 +175,9 @@ def plot(result: dict, path: str) -> None:
 
 
 def _parser() -> argparse.ArgumentParser:
-  p = argparse.ArgumentParser(prog='python -m experiments.grasp_probe', description=__doc__.split('\n\n')[0])
+  p = argparse.ArgumentParser(
+    prog='python -m experiments.analysis.grasp_probe', description=__doc__.split('\n\n')[0]
+  )
   p.add_argument('--workdir', required=True, help='training workdir (holds checkpoints/, config.json)')
   p.add_argument('--dataset', required=True, help='the demos the policy was trained on')
   p.add_argument('--which', default='best', choices=('best', 'latest'), help='checkpoint kind')

@@ -1,7 +1,7 @@
 """Throughput of the JAX ray-cast renderer against MuJoCo's OpenGL renderer on the same states.
 
   python -m experiments.bench render [--sizes=240x320,480x640] [--batches=1,64,512] [--camera=top]
-  python -m experiments.bench_render --sizes=240x320 --batches=1,8        # quick, on CPU
+  python -m experiments.bench.render --sizes=240x320 --batches=1,8        # quick, on CPU
 
 For every image size and batch, the JAX number is images/s of `jit(vmap(render_qpos))` (MJX kinematics
 + ray casting + shading, shadows on unless --no_shadows) on `batch` different states, after a warm-up

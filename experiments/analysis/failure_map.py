@@ -1,6 +1,6 @@
 """Where does a policy fail? Evaluation outcomes against the initial object positions and the demos.
 
-  python -m experiments.failure_map --results=WORKDIR/eval/temporal_agg/results.json \
+  python -m experiments.analysis.failure_map --results=WORKDIR/eval/temporal_agg/results.json \
       --dataset=WORKDIR/data [--out=DIR] [--train_config=TRAIN_WORKDIR/config.json]
 
 Recomputes every evaluated env's initial object poses from the evaluation seed (env i is reset with
@@ -216,7 +216,9 @@ def run(
 
 
 def main(argv: Sequence[str] | None = None) -> dict:
-  p = argparse.ArgumentParser(prog='python -m experiments.failure_map', description=__doc__.split('\n\n')[0])
+  p = argparse.ArgumentParser(
+    prog='python -m experiments.analysis.failure_map', description=__doc__.split('\n\n')[0]
+  )
   p.add_argument('--results', required=True, help='results.json of an evaluation')
   p.add_argument('--dataset', required=True, help='the dataset the policy was trained on')
   p.add_argument('--out', default=None, help='output folder (default: beside results.json)')

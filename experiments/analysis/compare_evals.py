@@ -1,6 +1,6 @@
 """Paired comparison of two evaluations over the same start states (e.g. temporal ensembling vs open loop).
 
-  python -m experiments.compare_evals A/results.json B/results.json [--out=DIR]
+  python -m experiments.analysis.compare_evals A/results.json B/results.json [--out=DIR]
 
 Two evaluations of the same task with the same seed and env ids reset env i to the same initial object
 poses, so their outcomes can be compared env by env instead of as two independent rates. This writes
@@ -177,7 +177,7 @@ def format_table(out: dict) -> str:
 
 def main(argv: Sequence[str] | None = None) -> dict:
   p = argparse.ArgumentParser(
-    prog='python -m experiments.compare_evals', description=__doc__.split('\n\n')[0]
+    prog='python -m experiments.analysis.compare_evals', description=__doc__.split('\n\n')[0]
   )
   p.add_argument('a', help='results.json of evaluation A')
   p.add_argument('b', help='results.json of evaluation B')

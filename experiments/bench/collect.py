@@ -136,7 +136,7 @@ def main(argv: list[str]) -> None:
       flush=True,
     )
 
-  from experiments.bench import device_counts, scaling_efficiency  # pylint: disable=import-outside-toplevel
+  from experiments.bench.common import device_counts, scaling_efficiency  # pylint: disable=import-outside-toplevel
 
   counts = device_counts(a.devices)
   if counts[-1] > jax.device_count():

@@ -272,7 +272,7 @@ def bench_one(
   full_c = full.lower(state, data, key).compile() if parts == 'full' else None
   compile_s = time.perf_counter() - t0
   flops = model_flops(config, state, batch_in, key, mesh)
-  from experiments.bench import time_back_to_back  # pylint: disable=import-outside-toplevel
+  from experiments.bench.common import time_back_to_back  # pylint: disable=import-outside-toplevel
 
   t_model = time_back_to_back(model_c, (state, batch_in, key), steps)
   if parts == 'full':
@@ -281,7 +281,7 @@ def bench_one(
     t_render = time_back_to_back(render_jit, (data, key), steps)
   else:
     t_full, t_render, t_sync = t_model, None, _time(model_c, (state, batch_in, key), steps)
-  if profile_dir:  # trace back-to-back calls of the row's step (see experiments.profile_trace)
+  if profile_dir:  # trace back-to-back calls of the row's step (see experiments.analysis.profile_trace)
     fn, args = (full_c, (state, data, key)) if parts == 'full' else (model_c, (state, batch_in, key))
     with jax.profiler.trace(profile_dir):
       jax.block_until_ready([fn(*args) for _ in range(profile_steps)])
@@ -298,7 +298,7 @@ def bench_one(
 
 def print_profile(folder: str, steps: int) -> None:
   """Where a profiled row's device time went; a trace without a device timeline (CPU) says so."""
-  from experiments import profile_trace  # pylint: disable=import-outside-toplevel
+  from experiments.analysis import profile_trace  # pylint: disable=import-outside-toplevel
 
   try:
     table = profile_trace.format_tables(
@@ -369,7 +369,7 @@ def main(argv: list[str]) -> None:
     default='',
     help='folder: also trace --profile_steps back-to-back steps of each row with jax.profiler '
     'into FOLDER/<row>/ (FOLDER/<variant>_<row>/ with --variants) and print where the '
-    'device time goes (experiments.profile_trace)',
+    'device time goes (experiments.analysis.profile_trace)',
   )
   p.add_argument('--profile_steps', type=int, default=3, help='steps traced per row with --profile')
   p.add_argument('--peak_tflops', type=float, default=0.0, help='peak FLOP/s for MFU on unknown devices')
@@ -445,7 +445,7 @@ def main(argv: list[str]) -> None:
     f'{"render_ms":>9} {"render%":>8} {"GFLOP/step":>11} {"XLA_GFLOP":>9} {"MFU%":>6} {"sync_ms":>8} {"compile_s":>9}',
     flush=True,
   )
-  from experiments.bench import device_counts, scaling_efficiency  # pylint: disable=import-outside-toplevel
+  from experiments.bench.common import device_counts, scaling_efficiency  # pylint: disable=import-outside-toplevel
 
   counts = device_counts(a.devices) if a.devices else [0]
   if counts[-1] > jax.device_count():

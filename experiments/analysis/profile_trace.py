@@ -1,6 +1,6 @@
 """Where the device time of a profiled step goes: kernel and category totals from a JAX trace.
 
-  python -m experiments.profile_trace DIR [--top=20] [--steps=N]
+  python -m experiments.analysis.profile_trace DIR [--top=20] [--steps=N]
 
 DIR is a `jax.profiler.trace(DIR)` log folder (or a `*.trace.json.gz` file in it). The trace's
 device timelines (processes named `/device:...`, one per GPU) hold one event per kernel launch; this
@@ -142,7 +142,7 @@ def format_tables(kernels: list[dict[str, Any]], top: int = 20, steps: int = 1) 
 
 def main(argv: list[str] | None = None) -> None:
   p = argparse.ArgumentParser(
-    prog='python -m experiments.profile_trace',
+    prog='python -m experiments.analysis.profile_trace',
     description=__doc__,
     formatter_class=argparse.RawDescriptionHelpFormatter,
   )

@@ -1,16 +1,6 @@
-"""Benchmarks: `python -m experiments.bench NAME [flags]`, NAME in collect, render, train, infer, precision,
-cache, backbone, conv.
-
-Each benchmark lives in experiments/bench_NAME.py and prints ratios against a baseline measured in the
-same run (the C engine, MuJoCo's OpenGL renderer, the original's formulas, ...).
-"""
+"""Timing helpers shared by the benchmarks under experiments/bench/."""
 
 from __future__ import annotations
-
-import importlib
-import sys
-
-NAMES = ("collect", "render", "train", "infer", "precision", "cache", "backbone", "conv")
 
 
 def time_back_to_back(fn, args, calls: int) -> float:
@@ -40,15 +30,3 @@ def device_counts(n: int) -> list[int]:
 def scaling_efficiency(throughput: float, n: int, one_device_throughput: float) -> float:
   """throughput / (n x one-device throughput)."""
   return throughput / (n * one_device_throughput)
-
-
-def main(argv: list[str]) -> None:
-  if len(argv) < 2 or argv[1] not in NAMES:
-    print(f"usage: python -m experiments.bench {{{','.join(NAMES)}}} [flags]", file=sys.stderr)
-    sys.exit(2)
-  module = importlib.import_module(f"experiments.bench_{argv[1]}")
-  module.main(argv[2:])
-
-
-if __name__ == "__main__":
-  main(sys.argv)

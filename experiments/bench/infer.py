@@ -1,7 +1,7 @@
 """Inference benchmarks: policy query latency, temporal-ensemble step cost, evaluation throughput.
 
   python -m experiments.bench infer [flags]            (dispatcher)
-  python -m experiments.bench_infer [flags]
+  python -m experiments.bench.infer [flags]
 
 1. Single-query latency of ``act`` (batch 1, paper config, 480x640 top camera by default).
 2. Per-step cost of temporal ensembling, measured in the same run for the ring buffer

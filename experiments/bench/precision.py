@@ -22,7 +22,7 @@ def main(argv: list[str]) -> dict:
   a = p.parse_args(argv)
   import jax  # pylint: disable=import-outside-toplevel
   import jax.numpy as jnp  # pylint: disable=import-outside-toplevel
-  from experiments.bench import time_back_to_back  # pylint: disable=import-outside-toplevel
+  from experiments.bench.common import time_back_to_back  # pylint: disable=import-outside-toplevel
 
   n = a.size
   k = jax.random.PRNGKey(0)

@@ -1,0 +1,1 @@
+"""Diagnostics: commands that explain a result (failure maps, paired comparisons, probes, traces)."""
