@@ -6,6 +6,10 @@ same model, actions and contact semantics.
 
 from __future__ import annotations
 
+import functools
+
+import jax
+import jax.numpy as jnp
 import mujoco
 import numpy as np
 
@@ -74,3 +78,61 @@ def rollout(
     rec["reward"].append(r)
     rec["strict"].append(s)
   return {k: np.asarray(v) for k, v in rec.items()}
+
+
+@functools.lru_cache(maxsize=None)
+def _scripted_plan_fn(task: str, noise_scale: float, episode_len: int):
+  """Jitted (key) -> (object poses (n_obj, 7), EE actions (T, 16)): the same draws as collect._episode."""
+
+  def plan(key):
+    pose_key, noise_key = jax.random.split(key)
+    object_poses = tasks.sample_object_poses(task, pose_key)
+    left, right = scripted.waypoints(task, object_poses)
+    if noise_scale > 0:
+      kl, kr = jax.random.split(noise_key)
+      left, right = scripted.add_noise(left, kl, noise_scale), scripted.add_noise(right, kr, noise_scale)
+    ts = jnp.arange(episode_len, dtype=jnp.float32)
+    return object_poses, jax.vmap(lambda t: scripted.ee_action((left, right), t))(ts)
+
+  return jax.jit(plan)
+
+
+def scripted_demo(
+  task: str,
+  key: jax.Array,
+  *,
+  noise_scale: float = 0.0,
+  episode_len: int = c.EPISODE_LEN,
+  models: tuple[mujoco.MjModel, mujoco.MjModel] | None = None,
+) -> dict[str, np.ndarray]:
+  """One scripted demo on the C engine, following collect._episode's recipe step for step.
+
+  The scripted EE policy is rolled out in the EE scene, its observed joint trajectory (grippers replaced
+  by the opening in force, one step behind as in the original's recording) is replayed in the joint
+  scene, and the replay is verified with the strict check. `key` is an episode key of
+  `collect.episode_keys`, so demo i here starts where MJX's demo i starts. `models` = (EE, joint)
+  MjModels, built once by the caller for many demos. Returns the replay's records and the verdicts.
+  """
+  m_ee, m_j = (
+    models if models is not None else (scene.make_model(task, "ee"), scene.make_model(task, "joint"))
+  )
+  object_poses, ee_actions = (
+    np.asarray(x, np.float64) for x in _scripted_plan_fn(task, noise_scale, episode_len)(key)
+  )
+  ee = rollout(task, "ee", object_poses, ee_actions, model=m_ee)
+  grip_in_force = np.concatenate([np.zeros((1, 2)), ee_actions[:-1, [7, 15]]])  # (T, 2)
+  actions = ee["qpos"].copy()  # (T, 14): the EE scene's joints observed at step t
+  actions[:, 6], actions[:, 13] = grip_in_force[:, 0], grip_in_force[:, 1]
+  rep = rollout(task, "joint", object_poses, actions, model=m_j)
+  return dict(
+    action=actions,
+    qpos=rep["qpos"],
+    physics_qpos=rep["physics_qpos"],
+    reward=rep["reward"],
+    init_object_poses=object_poses,
+    success=bool(rep["reward"].max() == 4),
+    strict_success=bool(tasks.strict_success(task, rep["strict"])),
+    ee_success=bool(ee["reward"].max() == 4),
+    ee_tool=ee["tool"],
+    replay_tool=rep["tool"],
+  )

@@ -6,7 +6,8 @@ import os
 import numpy as np
 import pytest
 
-from experiments.analysis import compare_evals, eval_sweep
+from experiments import eval_sweep
+from experiments.analysis import compare_evals
 
 SWEEP = os.path.join(
   os.path.dirname(__file__), '..', 'docs', 'results', 'transfer_cube_lrb4_h100_2026-12-13', 'sweep'
