@@ -28,6 +28,14 @@ def observe_qpos(d: mujoco.MjData) -> np.ndarray:
   return q
 
 
+def observe_qvel(d: mujoco.MjData) -> np.ndarray:
+  """env.observe's qvel: per arm 6 joint velocities + the gripper's in normalised units per second."""
+  v = d.qvel[_QPOS14].copy()
+  scale = c.GRIPPER_POS_OPEN - c.GRIPPER_POS_CLOSE
+  v[6], v[13] = d.qvel[6] / scale, d.qvel[14] / scale
+  return v
+
+
 def reset(m: mujoco.MjModel, d: mujoco.MjData, object_poses: np.ndarray, control: str) -> None:
   mujoco.mj_resetData(m, d)
   d.qpos[:] = scene.start_qpos(m, object_poses)
@@ -56,9 +64,10 @@ def rollout(
   reset(m, d, object_poses, control)
   object_ids = np.array([m.body(b).id for b in tasks.OBJECT_BODIES[task]])
   tcp = np.array([m.site(f"{a}_tcp").id for a in c.ARMS])
-  rec = {k: [] for k in ("qpos", "physics_qpos", "reward", "strict", "tool")}
+  rec = {k: [] for k in ("qpos", "qvel", "physics_qpos", "reward", "strict", "tool")}
   for a in actions:
     rec["qpos"].append(observe_qpos(d))
+    rec["qvel"].append(observe_qvel(d))
     rec["physics_qpos"].append(d.qpos.copy())
     rec["tool"].append(d.site_xpos[tcp].copy())
     if control == "joint":
@@ -127,9 +136,12 @@ def scripted_demo(
   return dict(
     action=actions,
     qpos=rep["qpos"],
+    qvel=rep["qvel"],
     physics_qpos=rep["physics_qpos"],
     reward=rep["reward"],
+    strict_flags=rep["strict"],
     init_object_poses=object_poses,
+    max_reward=int(rep["reward"].max()),
     success=bool(rep["reward"].max() == 4),
     strict_success=bool(tasks.strict_success(task, rep["strict"])),
     ee_success=bool(ee["reward"].max() == 4),

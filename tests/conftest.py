@@ -39,7 +39,21 @@ else:
   os.makedirs(SESSION_CACHE, exist_ok=True)
   os.environ['ACT_JAX_COMPILATION_CACHE'] = SESSION_CACHE
 
-N_DEMOS = 64  # the issue's demo count for the scripted success check
+N_DEMOS = (
+  64  # demos per task of the statistical scripted-success checks (C engine; MJX in the integration tier)
+)
+N_MJX_DEMOS = (
+  2  # demos per task of the default tier's MJX collection (the MJX-vs-C tolerance and recording checks)
+)
+
+# The tests check results, not speed: XLA:CPU compiles the test session's programs at LLVM optimisation
+# level 0, which compiles an MJX step program 4-5x faster and runs it about 3x slower (BUILD_NOTES, "Test
+# tiers"). Compile time is most of a test's time on a 2-core box. The command lines that tests start
+# inherit the flag. ACT_JAX_TEST_XLA_OPT=default compiles as the command lines do outside the tests.
+if os.environ.get('ACT_JAX_TEST_XLA_OPT', '').strip().lower() != 'default':
+  _flag = '--xla_backend_optimization_level=0'
+  if _flag not in os.environ.get('XLA_FLAGS', ''):
+    os.environ['XLA_FLAGS'] = f"{os.environ.get('XLA_FLAGS', '')} {_flag}".strip()
 
 # Every XLA:CPU program compiled in this process stays mapped while JAX's caches hold it. Over the whole
 # suite (an hour on 2 cores) that ran one CI-like run out of memory mappings or memory: LLVM's "Cannot
@@ -82,8 +96,8 @@ def _drop_compiled_programs_when_large():
     gc.collect()
 
 
-def _session_demos(task: str) -> dict:
-  """collect.collect(task, 0, N_DEMOS), run once per test session: the first process to ask collects and
+def _session_demos(task: str, n: int = N_MJX_DEMOS) -> dict:
+  """collect.collect(task, 0, n), run once per test session: the first process to ask collects and
   saves it under DEMOS_DIR (written to a temporary name, then renamed), while the others wait on the
   task's lock and load the file. The loaded arrays are bit-identical to the collected ones."""
   import fcntl  # pylint: disable=import-outside-toplevel
@@ -91,11 +105,11 @@ def _session_demos(task: str) -> dict:
   from envs_mjx import collect  # pylint: disable=import-outside-toplevel
 
   os.makedirs(DEMOS_DIR, exist_ok=True)
-  path = os.path.join(DEMOS_DIR, f'{task}_seed0_{N_DEMOS}.npz')
+  path = os.path.join(DEMOS_DIR, f'{task}_seed0_{n}.npz')
   with open(path + '.lock', 'w') as lock:
     fcntl.flock(lock, fcntl.LOCK_EX)  # released when the file is closed
     if not os.path.exists(path):
-      batch = collect.collect(task, 0, N_DEMOS)
+      batch = collect.collect(task, 0, n)
       tmp = path + '.partial.npz'
       np.savez(tmp, **batch)
       os.replace(tmp, path)
@@ -105,14 +119,36 @@ def _session_demos(task: str) -> dict:
 
 @pytest.fixture(scope="session")
 def demos():
-  """64 verified-or-not scripted demos per task from the batched MJX pipeline (seed 0), collected once
-  per test session (see _session_demos)."""
+  """demos(task, n=N_MJX_DEMOS): n scripted demos (verified or not) of the batched MJX pipeline, seed 0,
+  collected once per test session (see _session_demos). The default tier asks for N_MJX_DEMOS only; the
+  integration tier's statistical MJX check asks for N_DEMOS."""
   cache = {}
 
-  def get(task: str):
-    if task not in cache:
-      cache[task] = _session_demos(task)
-    return cache[task]
+  def get(task: str, n: int = N_MJX_DEMOS):
+    if (task, n) not in cache:
+      cache[task, n] = _session_demos(task, n)
+    return cache[task, n]
+
+  return get
+
+
+@pytest.fixture(scope="session")
+def native_demos():
+  """native_demos(task, n=N_DEMOS): the first n scripted demos of seed 0 on MuJoCo's C engine
+  (envs_mjx.native.scripted_demo, the same episode keys and recipe as the MJX collection), stacked into
+  a batch dict with collect's keys; computed once per process (under a second per demo)."""
+  import numpy as np  # pylint: disable=import-outside-toplevel
+  from envs_mjx import collect, native, scene  # pylint: disable=import-outside-toplevel
+
+  cache: dict = {}
+
+  def get(task: str, n: int = N_DEMOS):
+    have = cache.setdefault(task, [])
+    if len(have) < n:
+      models = (scene.make_model(task, "ee"), scene.make_model(task, "joint"))
+      keys = collect.episode_keys(0, len(have), n - len(have))
+      have += [native.scripted_demo(task, k, models=models) for k in keys]
+    return {k: np.stack([np.asarray(d[k]) for d in have[:n]]) for k in have[0]}
 
   return get
 

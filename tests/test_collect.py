@@ -1,4 +1,14 @@
-"""Batched scripted collection: success rates, determinism, batching, kinematics, C-engine cross-check."""
+"""Batched scripted collection: success rates, determinism, batching, kinematics, C-engine cross-check.
+
+The statistical scripted-success check (64 demos per task, >= 95 % strict) runs the same recipe on
+MuJoCo's C engine (native.scripted_demo); MJX is checked against the C engine demo by demo on a small
+batch. The 64-demo MJX collections and the split over devices are in the integration tier.
+"""
+
+import json
+import os
+import subprocess
+import sys
 
 import jax
 import jax.numpy as jp
@@ -13,30 +23,61 @@ from envs_mjx import registry
 from envs_mjx import scene
 from envs_mjx import scripted
 from envs_mjx import tasks
-from tests.conftest import N_DEMOS
+from tests.conftest import N_DEMOS, N_MJX_DEMOS
 
 
-@pytest.mark.slow
-@pytest.mark.parametrize("task", c.TASKS)
-def test_scripted_policy_passes_the_strict_check(task, demos):
-  d = demos(task)
-  strict, paper, ee = int(d["strict_success"].sum()), int(d["success"].sum()), int(d["ee_success"].sum())
+def _check_scripted_success(task, strict, paper, ee):
   print(
     f"\n{task}: strict {strict}/{N_DEMOS}, paper metric {paper}/{N_DEMOS}, EE rollout stage 4 {ee}/{N_DEMOS}"
   )
   assert strict >= 0.95 * N_DEMOS
   assert paper >= strict  # strict success implies stage 4 was reached
+
+
+@pytest.mark.parametrize("task", c.TASKS)
+def test_scripted_policy_passes_the_strict_check(task, native_demos):
+  """64 demos on the C engine: the recipe (EE rollout, joint replay, strict check) succeeds >= 95 %."""
+  d = native_demos(task)
+  _check_scripted_success(
+    task, int(d["strict_success"].sum()), int(d["success"].sum()), int(d["ee_success"].sum())
+  )
   assert d["action"].shape == (N_DEMOS, c.EPISODE_LEN, 14)
   assert np.all(np.isfinite(d["physics_qpos"]))
 
 
-@pytest.mark.slow
+@pytest.mark.integration
+@pytest.mark.parametrize("task", c.TASKS)
+def test_mjx_scripted_policy_passes_the_strict_check(task, demos):
+  """The same statistical check on 64 demos of the batched MJX pipeline."""
+  d = demos(task, N_DEMOS)
+  _check_scripted_success(
+    task, int(d["strict_success"].sum()), int(d["success"].sum()), int(d["ee_success"].sum())
+  )
+  assert d["action"].shape == (N_DEMOS, c.EPISODE_LEN, 14)
+  assert np.all(np.isfinite(d["physics_qpos"]))
+
+
+@pytest.mark.parametrize("task", c.TASKS)
+def test_mjx_demos_start_where_the_c_engine_demos_start(task, demos, native_demos):
+  """Episode key i gives the same object poses and the same scripted tool path in both pipelines (the
+  EE rollouts, within 5 mm), and both reach the same verdicts on the small MJX batch."""
+  d, r = demos(task), native_demos(task, N_MJX_DEMOS)
+  for i in range(N_MJX_DEMOS):
+    np.testing.assert_allclose(d["init_object_poses"][i], r["init_object_poses"][i], atol=1e-6)
+    err = np.linalg.norm(d["ee_tool"][i] - r["ee_tool"][i], axis=-1)  # (T, 2) per arm
+    print(
+      f"\n{task} demo {i}: EE tool path MJX vs C: mean {1000 * err.mean():.2f} mm, max {1000 * err.max():.2f} mm"
+    )
+    assert err.max() < 0.005
+    assert d["strict_success"][i] == r["strict_success"][i] and d["success"][i] == r["success"][i]
+
+
 @pytest.mark.parametrize("task", c.TASKS)
 def test_gripper_action_is_the_opening_in_force_like_the_original(task, demos):
   """Action t's gripper entries = the opening commanded at step t-1 (0, closed, at t = 0), as the
   original's ctrl read from EE observation t; the arm entries = the EE joint positions at t."""
   d = demos(task)
-  for i in range(2):
+  for i in range(N_MJX_DEMOS):
     left, right = scripted.waypoints(task, jp.asarray(d["init_object_poses"][i]))
     cmd = np.stack(
       [np.asarray(scripted.ee_action((left, right), jp.float32(t)))[[7, 15]] for t in range(c.EPISODE_LEN)]
@@ -45,11 +86,10 @@ def test_gripper_action_is_the_opening_in_force_like_the_original(task, demos):
     np.testing.assert_allclose(d["action"][i][:, [6, 13]], want, atol=1e-6)
 
 
-@pytest.mark.slow
 def test_same_seed_gives_identical_demos(demos):
   """A second run of the same seed reproduces the first run's demos bit for bit."""
   first = demos("transfer_cube")
-  n = collect.CPU_MAX_BATCH
+  n = N_MJX_DEMOS
   again = collect.collect_batch("transfer_cube", collect.episode_keys(0, 0, n))
   for k in ("action", "physics_qpos", "reward", "strict_success"):
     np.testing.assert_array_equal(again[k], first[k][:n])
@@ -74,7 +114,6 @@ def test_batched_step_equals_unbatched():
     assert int(sb.reward[i]) == int(s1[i].reward)
 
 
-@pytest.mark.slow
 @pytest.mark.parametrize("task", c.TASKS)
 def test_ee_and_joint_scenes_share_kinematics(task, demos):
   d = demos(task)
@@ -97,7 +136,6 @@ def test_ee_and_joint_scenes_share_kinematics(task, demos):
   assert err.mean() < 0.01
 
 
-@pytest.mark.slow
 @pytest.mark.parametrize("task", c.TASKS)
 def test_mjx_matches_mujoco_c_engine(task, demos):
   """The same joint actions stepped with mujoco.mj_step: arm joints stay close, same reward stages.
@@ -113,7 +151,7 @@ def test_mjx_matches_mujoco_c_engine(task, demos):
   2) differed by up to 23 steps.
   """
   d = demos(task)
-  for i in range(2):
+  for i in range(N_MJX_DEMOS):
     ref = native.rollout(task, "joint", d["init_object_poses"][i], d["action"][i])
     arm = np.r_[0:6, 7:13]
     dq = np.abs(ref["qpos"][:, arm] - d["qpos"][i][:, arm])
@@ -147,13 +185,9 @@ print(json.dumps(diff))
 """
 
 
+@pytest.mark.integration
 def test_collection_split_over_devices_equals_one_device():
   """Collection sharded over 2 forced host devices gives the single-device demos (float tolerance)."""
-  import json
-  import os
-  import subprocess
-  import sys
-
   env = dict(os.environ, XLA_FLAGS='--xla_force_host_platform_device_count=2')
   root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
   r = subprocess.run(

@@ -140,7 +140,7 @@ def test_session_demos_are_collected_once_and_loaded_bit_identical(tmp_path, mon
   monkeypatch.setattr(conf, 'DEMOS_DIR', str(tmp_path / 'demos'))
   first = conf._session_demos('transfer_cube')  # pylint: disable=protected-access
   again = conf._session_demos('transfer_cube')  # pylint: disable=protected-access
-  assert calls == [('transfer_cube', 0, conf.N_DEMOS)]
+  assert calls == [('transfer_cube', 0, conf.N_MJX_DEMOS)]
   assert set(again) == {'action', 'strict_success'}
   for k, want in made[0].items():
     for got in (first, again):
@@ -148,4 +148,6 @@ def test_session_demos_are_collected_once_and_loaded_bit_identical(tmp_path, mon
       np.testing.assert_array_equal(got[k], want)
   assert not [p for p in os.listdir(tmp_path / 'demos') if 'partial' in p]
   conf._session_demos('insertion')  # pylint: disable=protected-access
-  assert calls[-1] == ('insertion', 0, conf.N_DEMOS)
+  assert calls[-1] == ('insertion', 0, conf.N_MJX_DEMOS)
+  conf._session_demos('insertion', 5)  # pylint: disable=protected-access
+  assert calls[-1] == ('insertion', 0, 5)

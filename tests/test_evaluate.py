@@ -216,7 +216,7 @@ def test_evaluate_bad_inputs():
 
 # ---------------------------------------------------------------------------------------------
 # The MJX scenes: a replay oracle through the evaluation path, and batch independence.
-ORACLE_ENVS, ORACLE_SEED, ORACLE_K = 4, 0, 20  # the session `demos` fixture (conftest) is seed 0
+ORACLE_ENVS, ORACLE_SEED, ORACLE_K = 2, 0, 20  # the session `demos` fixture (conftest): N_MJX_DEMOS, seed 0
 
 
 @pytest.fixture(scope='module')
@@ -259,8 +259,8 @@ def test_oracle_replay_reaches_scripted_success_rate(oracle_run):
   # Same initial object poses as the collected demos, exactly the demo actions executed.
   np.testing.assert_array_equal(res.physics_qpos[:, 0], demo['physics_qpos'][:, 0])
   np.testing.assert_array_equal(res.targets, demo['action'])
-  # The same trajectory up to float rounding: XLA's CPU kernels round differently for a batch of 4
-  # than for collect's batch of 64 (1e-10 after one step), which contact amplifies later on, so
+  # The same trajectory up to float rounding: XLA's CPU kernels round evaluate's program differently
+  # than collect's (1e-10 after one step), which contact amplifies later on, so
   # compare closely before the grasp and by outcome after it.
   np.testing.assert_allclose(res.physics_qpos[:, :120], demo['physics_qpos'][:, :120], atol=1e-4)
   # Per env and in aggregate: the oracle reaches the scripted outcomes (paper and strict metric).
@@ -276,7 +276,7 @@ def test_oracle_replay_reaches_scripted_success_rate(oracle_run):
 def test_mjx_vmapped_equals_separate_evaluations(oracle_run):
   """Each env evaluated on its own (a group of copies of itself) gives what the batch gave it."""
   _, env, pol, params, reset_keys, res = oracle_run
-  for i in (0, 3):
+  for i in range(ORACLE_ENVS):
     one = evaluate.evaluate(
       env,
       pol,

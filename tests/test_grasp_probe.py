@@ -12,9 +12,8 @@ from envs_mjx import constants
 from experiments.analysis import grasp_probe
 
 
-@pytest.mark.slow
-def test_scripted_demos_close_on_the_cube_and_a_moved_cube_shows_up(demos):
-  batch = demos('transfer_cube')
+def test_scripted_demos_close_on_the_cube_and_a_moved_cube_shows_up(native_demos):
+  batch = native_demos('transfer_cube', 14)  # the C engine's demos: the probe reads physics_qpos only
   ok = np.flatnonzero(batch['strict_success'])[:12]
   pq, qpos = np.asarray(batch['physics_qpos'])[ok], np.asarray(batch['qpos'])[ok]
   # Rollouts: the demos themselves, the last four with the cube moved 3 cm along +x at every step.
@@ -65,10 +64,10 @@ def test_tool_point_is_mujocos_site_position():
 
 
 @pytest.mark.slow
-def test_cli_end_to_end(demos, write_tiny_checkpoint, tmp_path):
+def test_cli_end_to_end(native_demos, write_tiny_checkpoint, tmp_path):
   from envs_mjx import collect, dataset
 
-  batch = demos('transfer_cube')
+  batch = native_demos('transfer_cube', 3)
   eps = collect.split_episodes({k: np.asarray(v)[:3] for k, v in batch.items()}, 'transfer_cube', 0, 0)
   data_dir = str(tmp_path / 'demos')
   dataset.write_dataset(data_dir, 'transfer_cube', eps)

@@ -35,14 +35,13 @@ def test_bad_sigmas_are_refused(tmp_path):
     perturbed_replay.main([f'--dataset={tmp_path}', '--sigmas=0.01,-0.02'])
 
 
-@pytest.mark.slow
-def test_clean_replays_succeed_in_both_engines_and_large_offsets_fail_in_both(demos):
-  d = demos('transfer_cube')
+def test_clean_replays_succeed_in_both_engines_and_large_offsets_fail_in_both(native_demos):
+  d = native_demos('transfer_cube', 3)
   ok = np.flatnonzero(np.asarray(d['strict_success']))[:3]  # demos that pass the strict check
   poses, actions = np.asarray(d['init_object_poses'])[ok], np.asarray(d['action'])[ok]
   rows = perturbed_replay.run('transfer_cube', poses, actions, [0.0, 0.3], seed=0, log=lambda _: None)
   clean, far = rows
-  # Unperturbed, both engines reproduce the demos' outcome (the recorded replay is MJX's own).
+  # Unperturbed, both engines reproduce the demos' outcome (the demos are the C engine's own).
   assert clean['mjx_success'] == clean['c_success'] == 1.0 and clean['mjx_strict'] == 1.0
   assert clean['only_mjx'] == clean['only_c'] == 0 and clean['mjx_stages'][4] == 3
   # 0.3 rad on every arm joint (decimetres at the tool) misses the cube in both engines.

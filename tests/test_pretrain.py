@@ -69,7 +69,7 @@ def test_spatial_soft_argmax_finds_a_peak():
   np.testing.assert_allclose(xy, [[1.0, 0.0]], atol=1e-4)
 
 
-@pytest.mark.slow
+@pytest.mark.integration
 def test_pretraining_learns_the_cube_position_and_loads_into_act(tmp_path):
   """On rendered frames the held-out cube error ends well below the constant guess; the .npz loads."""
   from envs_mjx import dataset as ds_lib, scene

@@ -26,7 +26,7 @@ def _tiny_config():
   return c
 
 
-@pytest.mark.slow
+@pytest.mark.integration
 def test_pipeline_end_to_end_and_rerun_skips(tmp_path):
   wd = str(tmp_path / 'cube')
   kw = dict(

@@ -1,5 +1,7 @@
 """Wilson interval against hand-computed values."""
 
+import math
+
 import pytest
 
 from act_jax import stats
@@ -28,3 +30,17 @@ def test_wilson_bad_input():
     stats.wilson_interval(0, 0)
   with pytest.raises(ValueError, match='successes'):
     stats.wilson_interval(11, 10)
+
+
+@pytest.mark.parametrize('b, c', [(0, 0), (1, 5), (5, 1), (3, 3), (0, 9), (20, 45), (114, 42), (700, 400)])
+def test_mcnemar_exact_p_is_the_two_sided_binomial_tail(b, c):
+  """2 P(X <= min(b, c)), X ~ Binomial(b + c, 1/2), capped at 1, summed exactly with integers."""
+  n, k = b + c, min(b, c)
+  want = 1.0 if n == 0 else min(1.0, 2 * sum(math.comb(n, i) for i in range(k + 1)) / 2**n)
+  assert stats.mcnemar_exact_p(b, c) == pytest.approx(want, rel=1e-9, abs=1e-300)
+  assert stats.mcnemar_exact_p(b, c) == stats.mcnemar_exact_p(c, b)
+
+
+def test_mcnemar_bad_input():
+  with pytest.raises(ValueError, match='discordant'):
+    stats.mcnemar_exact_p(-1, 3)
