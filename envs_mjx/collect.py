@@ -76,6 +76,15 @@ def _episode(task: str, rng: jax.Array, noise_scale: float, episode_len: int) ->
   )
 
 
+def resolve_episode_len(task: str, episode_len: int | None) -> int:
+  """`episode_len`, or the env config's when None; >= 1."""
+  if episode_len is None:
+    return int(registry.make(task).config.episode_len)
+  if int(episode_len) < 1:
+    raise ValueError(f"episode_len must be >= 1, got {episode_len}")
+  return int(episode_len)
+
+
 CPU_MAX_BATCH = c.CPU_MAX_BATCH  # the XLA:CPU deadlock workaround; see constants.CPU_MAX_BATCH
 
 
@@ -92,14 +101,22 @@ def episode_keys(seed: int, start: int, count: int) -> jax.Array:
 
 
 def collect_batch(
-  task: str, keys: jax.Array, *, noise_scale: float = 0.0, episode_len: int = c.EPISODE_LEN, devices: int = 1
+  task: str,
+  keys: jax.Array,
+  *,
+  noise_scale: float = 0.0,
+  episode_len: int | None = None,
+  devices: int = 1,
 ) -> dict[str, np.ndarray]:
   """Runs len(keys) demos at once; returns numpy arrays with a leading episode axis.
+
+  `episode_len` defaults to the env config's (`registry.make(task).config.episode_len`, 400).
 
   With devices > 1 the batch is split evenly over the first `devices` local devices (data parallel:
   the keys are sharded along the episode axis and the jitted program follows that sharding).
   """
   c.check_task(task)
+  episode_len = resolve_episode_len(task, episode_len)
   if devices > 1:
     avail = jax.local_devices()
     if devices > len(avail):
@@ -143,7 +160,7 @@ def collect(
   num_envs: int,
   *,
   noise_scale: float = 0.0,
-  episode_len: int = c.EPISODE_LEN,
+  episode_len: int | None = None,
   start: int = 0,
 ) -> dict[str, np.ndarray]:
   """`num_envs` demos with episode indices start..start+num_envs-1 of the run seeded `rng_seed`."""

@@ -14,6 +14,7 @@ import mujoco
 import numpy as np
 
 from envs_mjx import constants as c
+from envs_mjx import env as env_lib
 from envs_mjx import scene
 from envs_mjx import scripted
 from envs_mjx import tasks
@@ -64,6 +65,7 @@ def rollout(
   reset(m, d, object_poses, control)
   object_ids = np.array([m.body(b).id for b in tasks.OBJECT_BODIES[task]])
   tcp = np.array([m.site(f"{a}_tcp").id for a in c.ARMS])
+  n_substeps = int(env_lib.default_config().n_substeps)
   rec = {k: [] for k in ("qpos", "qvel", "physics_qpos", "reward", "strict", "tool")}
   for a in actions:
     rec["qpos"].append(observe_qpos(d))
@@ -81,7 +83,7 @@ def rollout(
       d.mocap_quat[:] = np.stack([a[3:7], a[11:15]])
       g = c.unnormalize_gripper(np.array([a[7], a[15]]))
       d.ctrl[:] = [g[0], -g[0], g[1], -g[1]]
-    for _ in range(c.N_SUBSTEPS):
+    for _ in range(n_substeps):
       mujoco.mj_step(m, d)
     r, s = _stage_and_strict(task, m, d, object_ids)
     rec["reward"].append(r)
@@ -111,7 +113,7 @@ def scripted_demo(
   key: jax.Array,
   *,
   noise_scale: float = 0.0,
-  episode_len: int = c.EPISODE_LEN,
+  episode_len: int | None = None,
   models: tuple[mujoco.MjModel, mujoco.MjModel] | None = None,
 ) -> dict[str, np.ndarray]:
   """One scripted demo on the C engine, following collect._episode's recipe step for step.
@@ -125,6 +127,8 @@ def scripted_demo(
   m_ee, m_j = (
     models if models is not None else (scene.make_model(task, "ee"), scene.make_model(task, "joint"))
   )
+  if episode_len is None:
+    episode_len = int(env_lib.default_config().episode_len)
   object_poses, ee_actions = (
     np.asarray(x, np.float64) for x in _scripted_plan_fn(task, noise_scale, episode_len)(key)
   )
