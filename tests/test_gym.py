@@ -17,6 +17,7 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 from act_jax import evaluate
+from envs_mjx import constants
 from envs_mjx import gym as gym_lib
 from envs_mjx import tasks
 from tests import toy_env
@@ -158,3 +159,46 @@ def test_registration_and_bad_arguments():
     gym_lib.AlohaGymEnv(env=toy_env.ToyEnv())
   with pytest.raises(ValueError, match='seed'):
     gym_lib.AlohaGymEnv(**kw).reset(seed=2**40)
+
+
+# ---------------------------------------------------------------------------------------------
+# The MJX scenes (integration tier: each batch size's step program compiles for minutes on 2 cores).
+MJX_KW = dict(image_size=(48, 64), episode_len=2)
+
+
+@pytest.mark.integration
+def test_mjx_single_env_passes_check_env():
+  env = gymnasium.make('ActJax/TransferCube-v0', render_mode='rgb_array', **MJX_KW)
+  _checked(env.unwrapped)
+  obs, info = env.reset(seed=0)
+  assert obs['pixels']['top'].shape == (48, 64, 3) and obs['pixels']['top'].std() > 5  # a real picture
+  np.testing.assert_allclose(obs['agent_pos'][:6], constants.START_ARM_POSE[:6], atol=1e-5)
+  assert not info['is_success'] and not info['strict_success']
+  lo, hi = env.action_space.low, env.action_space.high
+  assert lo[6] == 0 and hi[6] == 1 and hi[1] == pytest.approx(1.25664, abs=1e-4)  # shoulder range
+
+
+@pytest.mark.integration
+def test_mjx_vector_batch_steps_and_autoresets():
+  vec = gymnasium.make_vec('ActJax/TransferCube-v0', num_envs=2, **MJX_KW)
+  assert isinstance(vec, gym_lib.AlohaVectorEnv)
+  obs, _ = vec.reset(seed=0)
+  assert obs in vec.observation_space
+  single = gym_lib.AlohaGymEnv(**MJX_KW)  # env 0 of seed 0 starts the same (same object poses)
+  one, _ = single.reset(seed=0)
+  np.testing.assert_allclose(one['agent_pos'], obs['agent_pos'][0], atol=1e-6)
+  assert np.abs(one['pixels']['top'].astype(int) - obs['pixels']['top'][0]).mean() < 0.5
+  assert not np.array_equal(obs['pixels']['top'][0], obs['pixels']['top'][1])  # other cube positions
+  hold = np.tile(np.concatenate([constants.START_ARM_POSE[:6], [1.0]] * 2), (2, 1)).astype(np.float32)
+  for t in (1, 2):
+    obs, reward, term, trunc, info = vec.step(hold)
+    assert obs in vec.observation_space and (reward == 0).all() and not term.any()
+    assert trunc.tolist() == [t == 2] * 2 and (info['step'] == t).all()
+    assert not info['is_success'].any() and not info['strict_success'].any()
+  obs, reward, term, trunc, info = vec.step(hold)  # the next-step autoreset
+  assert (info['step'] == 0).all() and not trunc.any() and (reward == 0).all()
+  np.testing.assert_allclose(
+    obs['agent_pos'][:, :6], np.tile(constants.START_ARM_POSE[:6], (2, 1)), atol=1e-5
+  )
+  with pytest.raises(ValueError, match=r"unknown camera\(s\) \['nope'\].*'top'"):
+    gym_lib.AlohaGymEnv(cameras=('top', 'nope'), **MJX_KW)
