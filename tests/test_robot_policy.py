@@ -8,6 +8,8 @@ comparison with a tiny untrained ACT checkpoint (its ResNet compiles take minute
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import ml_collections
@@ -71,14 +73,18 @@ def loaded(tiny_workdir):
   return policy_lib.load_policy(tiny_workdir)
 
 
+@functools.partial(jax.jit, static_argnames=('cam', 'size'))
+def _render(q, cam, size):
+  return toy_env.toy_render(None, toy_env.ToyData(q), cam, *size)
+
+
 def _replay_through_api(robot, res, env_index):
   """Feeds the evaluation's recorded observations of one env to the robot policy, step by step."""
-  h, w = robot.image_size
-  render = jax.jit(lambda q, cam: toy_env.toy_render(None, toy_env.ToyData(q), cam, h, w), static_argnums=1)
+  render = functools.partial(_render, size=tuple(robot.image_size))
   robot.reset()
   actions, queried = [], []
   for t in range(res.episode_len):
-    images = {cam: np.asarray(render(res.physics_qpos[env_index, t], cam)) for cam in robot.cameras}
+    images = {cam: np.asarray(render(res.physics_qpos[env_index, t], cam=cam)) for cam in robot.cameras}
     actions.append(robot.act({'qpos': res.qpos[env_index, t], 'images': images}))
     queried.append(robot.last_step_queried)
   return np.stack(actions), np.asarray(queried)
