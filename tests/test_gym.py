@@ -65,6 +65,9 @@ def test_single_env_passes_check_env():
     'step': 0,
   }
   np.testing.assert_array_equal(env.render(), obs['pixels']['top'])
+
+
+def test_state_only_env_passes_check_env():
   state_only = gym_lib.AlohaGymEnv(**_toy_kw(cameras=()))
   _checked(state_only)
   assert set(state_only.reset(seed=0)[0]) == {'agent_pos'}
