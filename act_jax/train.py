@@ -253,7 +253,7 @@ def create_train_state(config: ml_collections.ConfigDict, rng: jax.Array, model=
 def calibrate_backbone(
   config: ml_collections.ConfigDict,
   state: TrainState,
-  data: 'data_lib.EpisodeData',
+  data: 'data_lib.EpisodeData | Mapping[str, Any]',
   render_fn: Callable | None,
   rng: jax.Array,
 ) -> TrainState:
@@ -269,7 +269,10 @@ def calibrate_backbone(
   n = int(config.backbone_bn_calibration)
   if not config.model.camera_names:
     return state
-  batch = data_lib.sample_batch(data, rng, 0, n, config.model.chunk_size, episode_sampling='uniform')
+  if isinstance(data, data_lib.EpisodeData):
+    batch = data_lib.sample_batch(data, rng, 0, n, config.model.chunk_size, episode_sampling='uniform')
+  else:  # a host batch of n frames (recorded datasets)
+    batch = dict(data)
   images = prepare_images(batch, render_fn)  # (n, N_cam, H, W, 3) uint8
 
   def calibrate(variables, qpos, images_u8):
@@ -534,7 +537,8 @@ def evaluate(eval_step, state, val_data, config, rng) -> dict[str, float]:
   sums: dict[str, float] = {}
   n = config.num_val_batches
   for i in range(n):
-    m = jax.device_get(eval_step(state, val_data, rng, jnp.int32(i)))
+    data_i = val_data[i] if isinstance(val_data, list) else val_data  # host batches or device episodes
+    m = jax.device_get(eval_step(state, data_i, rng, jnp.int32(i)))
     for k, v in m.items():
       sums[k] = sums.get(k, 0.0) + float(v) / n
   return sums
@@ -570,17 +574,40 @@ def train_and_evaluate(
   t_call = time.time()
   patience = int(config.get('early_stop_patience', 0))
   cams = tuple(config.model.camera_names)
-  loaded = data_lib.load_training_data(
-    dataset_dir,
-    cameras=cams,
-    image_size=(config.data.image_height, config.data.image_width),
-    chunk_size=config.model.chunk_size,
-    seed=config.data.split_seed,
-    train_ratio=config.data.train_ratio,
-    need_images=bool(cams),
-    dataset=dataset,
-    object_state=bool(config.data.get('object_state', False)),
-  )
+  recorded = None  # an hdf5 folder or LeRobot root: sampled and read on the host (act_jax.input_pipeline)
+  if dataset is None:
+    from act_jax import datasets as datasets_lib  # pylint: disable=import-outside-toplevel
+
+    if datasets_lib.detect_format(dataset_dir) != 'tfds':
+      recorded = datasets_lib.open_dataset(dataset_dir)
+  if recorded is not None:
+    from act_jax import input_pipeline  # pylint: disable=import-outside-toplevel
+
+    if config.data.get('object_state', False):
+      raise ValueError(
+        f'{dataset_dir}: config.data.object_state needs simulator states, which recorded data lacks.'
+      )
+    loaded = input_pipeline.load_recorded_data(
+      recorded,
+      cameras=cams,
+      image_size=(config.data.image_height, config.data.image_width),
+      chunk_size=config.model.chunk_size,
+      seed=config.data.split_seed,
+      train_ratio=config.data.train_ratio,
+      action_offset=config.data.action_offset,
+    )
+  else:
+    loaded = data_lib.load_training_data(
+      dataset_dir,
+      cameras=cams,
+      image_size=(config.data.image_height, config.data.image_width),
+      chunk_size=config.model.chunk_size,
+      seed=config.data.split_seed,
+      train_ratio=config.data.train_ratio,
+      need_images=bool(cams),
+      dataset=dataset,
+      object_state=bool(config.data.get('object_state', False)),
+    )
   check_state_dim(config, loaded.train.qpos.shape[-1])
   if loaded.image_source == 'render' and render_fn is None:
     render_fn = make_scene_render_fn(config, loaded.task)
@@ -611,16 +638,43 @@ def train_and_evaluate(
         'than --dataset; use the same dataset to resume or a new --workdir.'
       )
   elif int(config.get('backbone_bn_calibration', 0)) > 0 and not config.get('backbone_weights', ''):
-    state = calibrate_backbone(config, state, loaded.train, render_fn, jax.random.fold_in(rng, _CALIBRATE))
+    calib = loaded.train
+    if recorded is not None:
+      calib = input_pipeline.reference_batch(
+        loaded.train,
+        seed=config.seed * 10 + _CALIBRATE,
+        batch_size=int(config.backbone_bn_calibration),
+        chunk_size=config.model.chunk_size,
+        step=0,
+        mode='uniform',
+      )
+    state = calibrate_backbone(config, state, calib, render_fn, jax.random.fold_in(rng, _CALIBRATE))
   start_step = int(state.step)
   loaded.stats.save(os.path.join(workdir, 'norm_stats.json'))
   with open(os.path.join(workdir, 'config.json'), 'w') as f:
     json.dump(config_json, f, indent=1)
 
   state = replicate(state, mesh)
-  train_data = data_lib.put_replicated(loaded.train, NamedSharding(mesh, P()))
-  val_data = data_lib.put_replicated(loaded.val, NamedSharding(mesh, P()))
-  train_step = jit_train_step(make_train_step(config, loss_fn=loss_fn, render_fn=render_fn, mesh=mesh), mesh)
+  if recorded is None:
+    train_data = data_lib.put_replicated(loaded.train, NamedSharding(mesh, P()))
+    val_data = data_lib.put_replicated(loaded.val, NamedSharding(mesh, P()))
+  else:  # fixed validation batches read once; training batches streamed from disk by worker processes
+    train_data = None
+    val_data = [
+      input_pipeline.reference_batch(
+        loaded.val,
+        seed=config.seed * 10 + _VAL,
+        batch_size=config.get('val_batch_size', config.batch_size),
+        chunk_size=config.model.chunk_size,
+        step=i,
+      )
+      for i in range(config.num_val_batches)
+    ]
+  train_step = jit_train_step(
+    make_train_step(config, loss_fn=loss_fn, render_fn=render_fn, mesh=mesh),
+    mesh,
+    batch_input=recorded is not None,
+  )
   eval_cfg = config.copy_and_resolve_references()
   with eval_cfg.unlocked():
     eval_cfg.data.episode_sampling = 'epoch'
@@ -662,6 +716,19 @@ def train_and_evaluate(
   if max_steps is not None:
     end_step = min(end_step, start_step + max_steps)
   saved_at = start_step
+  train_iter = None
+  if recorded is not None:
+    train_iter = input_pipeline.batches(
+      loaded.train,
+      seed=config.seed * 10 + _SAMPLE,
+      batch_size=config.batch_size,
+      chunk_size=config.model.chunk_size,
+      first_step=start_step,
+      last_step=max(end_step, start_step),
+      mode=config.data.episode_sampling,
+      options=input_pipeline.options_from_config(config.data),
+    )
+  wait_s = 0.0  # host time spent waiting for the input pipeline over the logging window
 
   def progress_meta(done: int, **extra) -> dict:  # meta of a save at step `done`
     return dict(
@@ -675,6 +742,10 @@ def train_and_evaluate(
     )
 
   for step in range(start_step, end_step):
+    if train_iter is not None:
+      t_wait = time.time()
+      train_data = next(train_iter)
+      wait_s += time.time() - t_wait
     state, metrics = train_step(state, train_data, rng)
     acc_dev = metrics if acc_dev is None else jax.tree.map(jnp.add, acc_dev, metrics)
     n_acc += 1
@@ -684,6 +755,9 @@ def train_and_evaluate(
       now = time.time()
       row = {f'train/{k}': v for k, v in acc.items()}
       row['train/steps_per_s'] = n_acc / max(now - t_last, 1e-9)
+      if train_iter is not None:
+        row['train/data_wait_frac'] = wait_s / max(now - t_last, 1e-9)
+        wait_s = 0.0
       acc_dev, n_acc, t_last = None, 0, now
       if not np.isfinite(acc['loss']):
         raise FloatingPointError(
