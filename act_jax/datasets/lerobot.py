@@ -344,7 +344,9 @@ def encode_video(path: str, frames: np.ndarray, fps: int, codec: str, crf: int =
     )
     for i in range(t):
       # converted here: left to the encoder, PyAV 18 loses the chroma of rgb24 frames
-      vf = av.VideoFrame.from_ndarray(np.ascontiguousarray(frames[i]), format='rgb24').reformat(format='yuv420p')
+      vf = av.VideoFrame.from_ndarray(np.ascontiguousarray(frames[i]), format='rgb24').reformat(
+        format='yuv420p'
+      )
       vf.pts = i
       for p in s.encode(vf):
         out.mux(p)
