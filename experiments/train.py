@@ -1,4 +1,4 @@
-"""Train ACT on a collected dataset.
+"""Train ACT on a collected dataset, a folder of the original's hdf5 episodes, or a LeRobot dataset.
 
   python -m experiments.train --dataset=DIR --workdir=DIR [--config=experiments/configs/tiny.py] \
       [--config.num_steps=200 --config.batch_size=16 ...]
@@ -20,7 +20,12 @@ from experiments import compile_cache
 
 _CONFIG_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), 'configs')
 
-_DATASET = flags.DEFINE_string('dataset', None, 'dataset directory (envs_mjx.dataset.write_dataset).')
+_DATASET = flags.DEFINE_string(
+  'dataset',
+  None,
+  'dataset directory: one written by python -m experiments.collect, a folder of the original ACT '
+  "episode_<i>.hdf5 files, or a LeRobot dataset root (meta/info.json); the format is detected.",
+)
 _WORKDIR = flags.DEFINE_string('workdir', None, 'output directory; rerun with the same one to resume.')
 _MULTIHOST = flags.DEFINE_bool('multihost', False, 'call jax.distributed.initialize() first.')
 _PROGRESS = flags.DEFINE_bool('progress', True, 'show a tqdm progress bar.')

@@ -427,3 +427,20 @@ def test_train_cli_reports_bad_input_as_one_error_line(tmp_path):
   assert r.returncode == 2
   lines = r.stderr.strip().splitlines()
   assert lines[-1].startswith('error: ') and 'episode_0.hdf5: not a readable HDF5 file' in lines[-1]
+
+
+def test_lerobot_pipeline_with_threads_decodes_the_same_frames(demos, tmp_path):
+  """Several read threads decode videos at once (each thread its own decoder): same batches as reading
+  one sample at a time without grain."""
+  src_dir, _ = demos
+  _export(src_dir, 'lerobot', tmp_path / 'lr')
+  ds = datasets.open_dataset(str(tmp_path / 'lr'))
+  loaded = ip.load_recorded_data(ds, cameras=CAMS, image_size=HW, chunk_size=6, seed=0, train_ratio=0.75)
+  opts = ip.PipelineOptions(workers=0, threads=4, prefetch=4)
+  got = list(
+    ip.batches(loaded.train, seed=2, batch_size=4, chunk_size=6, first_step=0, last_step=4, options=opts)
+  )
+  for step, batch in enumerate(got):
+    ref = ip.reference_batch(loaded.train, seed=2, batch_size=4, chunk_size=6, step=step)
+    for key in ref:
+      assert np.array_equal(batch[key], ref[key]), key

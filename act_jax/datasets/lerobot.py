@@ -31,6 +31,7 @@ import glob
 import io
 import json
 import os
+import threading
 from typing import Iterator, Mapping, Sequence
 
 import av
@@ -58,7 +59,8 @@ def is_lerobot_root(path: str) -> bool:
 
 # --------------------------------------------------------------------------- video decoding
 
-_VIDEOS: dict[tuple[int, str], '_VideoState'] = {}  # (pid, path) -> decoder open in this process
+# (pid, thread, path) -> a decoder of this process and thread (a decoder is not shared between threads)
+_VIDEOS: dict[tuple[int, int, str], '_VideoState'] = {}
 
 
 @dataclasses.dataclass
@@ -70,7 +72,7 @@ class _VideoState:
 
 
 def _video(path: str) -> _VideoState:
-  key = (os.getpid(), path)
+  key = (os.getpid(), threading.get_ident(), path)
   st = _VIDEOS.get(key)
   if st is None:
     c = av.open(path)
