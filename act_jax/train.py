@@ -804,6 +804,8 @@ def train_and_evaluate(
     ckpt.save_latest(done, state, progress_meta(done))
   if bar is not None:
     bar.close()
+  if train_iter is not None:  # stops the input pipeline's worker processes
+    train_iter.close()
   ckpt.wait()
   writer.close()
   summary = {

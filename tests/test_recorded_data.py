@@ -64,7 +64,7 @@ def demo_episodes(lengths=(12, 15, 10, 13), cams=CAMS, hw=HW):
 
 
 @pytest.fixture(scope='module')
-def demos(tmp_path_factory):
+def collected(tmp_path_factory):
   """A collected (TFDS) dataset with two stored cameras, and its episodes as read back."""
   out = str(tmp_path_factory.mktemp('demos'))
   dataset_lib.write_dataset(out, 'transfer_cube', demo_episodes(), cameras=CAMS)
@@ -75,8 +75,8 @@ def _export(demos_dir, fmt, out, **kw):
   return export.run(demos_dir, fmt, CAMS, str(out), image_size=HW, log=lambda *a, **k: None, **kw)
 
 
-def test_demos_to_hdf5_read_back_bit_for_bit(demos, tmp_path):
-  src_dir, src = demos
+def test_demos_to_hdf5_read_back_bit_for_bit(collected, tmp_path):
+  src_dir, src = collected
   _export(src_dir, 'hdf5', tmp_path / 'h5')
   assert datasets.detect_format(str(tmp_path / 'h5')) == 'hdf5'
   ds = datasets.open_dataset(str(tmp_path / 'h5'))
@@ -99,8 +99,8 @@ def test_demos_to_hdf5_read_back_bit_for_bit(demos, tmp_path):
   assert not os.path.exists(tmp_path / 'h5' / hdf5.EXPORT_PROGRESS)
 
 
-def test_export_resumes_and_refuses_a_complete_folder(demos, tmp_path):
-  src_dir, src = demos
+def test_export_resumes_and_refuses_a_complete_folder(collected, tmp_path):
+  src_dir, src = collected
   out = tmp_path / 'h5'
   _export(src_dir, 'hdf5', out)
   # an interrupted export: progress file back, one episode missing, a temporary file left over
@@ -120,8 +120,8 @@ def test_export_resumes_and_refuses_a_complete_folder(demos, tmp_path):
     _export(src_dir, 'hdf5', out)
 
 
-def test_demos_to_lerobot_v3_read_back_within_codec_tolerance(demos, tmp_path):
-  src_dir, src = demos
+def test_demos_to_lerobot_v3_read_back_within_codec_tolerance(collected, tmp_path):
+  src_dir, src = collected
   root = tmp_path / 'lr'
   _export(src_dir, 'lerobot', root)
   assert datasets.detect_format(str(root)) == 'lerobot'
@@ -300,8 +300,8 @@ def _in_memory_reference(episodes, stats, cams, seed, b, k, step):
 
 
 @pytest.mark.parametrize('workers', [0, 1])
-def test_input_pipeline_batches_equal_the_in_memory_reference(demos, tmp_path, workers):
-  src_dir, src = demos
+def test_input_pipeline_batches_equal_the_in_memory_reference(collected, tmp_path, workers):
+  src_dir, src = collected
   _export(src_dir, 'hdf5', tmp_path / 'h5')
   ds = datasets.open_dataset(str(tmp_path / 'h5'))
   loaded = ip.load_recorded_data(ds, cameras=CAMS, image_size=HW, chunk_size=6, seed=0, train_ratio=0.75)
@@ -318,11 +318,11 @@ def test_input_pipeline_batches_equal_the_in_memory_reference(demos, tmp_path, w
       assert np.array_equal(batch[key], ref[key]), key
 
 
-def test_train_from_an_hdf5_folder(demos, tmp_path):
+def test_train_from_an_hdf5_folder(collected, tmp_path):
   from act_jax import train as train_lib
   from tests.test_train import TinyACT, tiny_config, tiny_loss
 
-  src_dir, _ = demos
+  src_dir, _ = collected
   _export(src_dir, 'hdf5', tmp_path / 'h5')
   cfg = tiny_config(num_steps=4)
   with cfg.unlocked():
@@ -385,8 +385,8 @@ def test_bad_hdf5_inputs_name_the_file_and_the_fault(tmp_path):
     datasets.open_dataset(str(d))
 
 
-def test_bad_lerobot_inputs_name_the_file_and_the_fault(demos, tmp_path):
-  src_dir, _ = demos
+def test_bad_lerobot_inputs_name_the_file_and_the_fault(collected, tmp_path):
+  src_dir, _ = collected
   root = tmp_path / 'lr'
   _export(src_dir, 'lerobot', root)
   info_path = root / 'meta' / 'info.json'
@@ -429,10 +429,10 @@ def test_train_cli_reports_bad_input_as_one_error_line(tmp_path):
   assert lines[-1].startswith('error: ') and 'episode_0.hdf5: not a readable HDF5 file' in lines[-1]
 
 
-def test_lerobot_pipeline_with_threads_decodes_the_same_frames(demos, tmp_path):
+def test_lerobot_pipeline_with_threads_decodes_the_same_frames(collected, tmp_path):
   """Several read threads decode videos at once (each thread its own decoder): same batches as reading
   one sample at a time without grain."""
-  src_dir, _ = demos
+  src_dir, _ = collected
   _export(src_dir, 'lerobot', tmp_path / 'lr')
   ds = datasets.open_dataset(str(tmp_path / 'lr'))
   loaded = ip.load_recorded_data(ds, cameras=CAMS, image_size=HW, chunk_size=6, seed=0, train_ratio=0.75)

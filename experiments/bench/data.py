@@ -138,7 +138,9 @@ def time_pipeline(data, cams: int, workers: int, threads: int, batch: int, batch
   next(it)
   t = time.perf_counter()
   n = sum(1 for _ in it)
-  return n * batch / (time.perf_counter() - t)
+  rate = n * batch / (time.perf_counter() - t)
+  it.close()  # stops the worker processes
+  return rate
 
 
 def time_train_step(config, batch: dict, steps: int) -> float:
