@@ -80,3 +80,49 @@ def test_collect_export_hdf5_train_evaluate_three_cameras(tmp_path):
   )
   res = json.load(open(os.path.join(out, 'results.json')))
   assert '"trials": 2' in json.dumps(res)  # both episodes evaluated in MJX
+
+
+@pytest.mark.integration
+def test_export_renders_state_only_demos_as_envs_mjx_render_does(tmp_path):
+  """A dataset without stored images: the exported frames are envs_mjx.render's pictures of its states."""
+  import jax
+  import numpy as np
+
+  from envs_mjx import dataset as dataset_lib
+  from envs_mjx import registry, render
+
+  mx = registry.make('transfer_cube', 'joint').mjx_model
+  rng = np.random.default_rng(0)
+  eps = []
+  for i in range(2):
+    t_len = 6
+    pq = np.repeat(np.asarray(mx.qpos0, np.float32)[None], t_len, 0)
+    pq[:, :6] += rng.normal(0, 0.2, (t_len, 6)).astype(np.float32)  # left arm moves
+    qpos = rng.normal(size=(t_len, 14)).astype(np.float32)
+    eps.append(
+      {
+        'qpos': qpos,
+        'qvel': np.zeros_like(qpos),
+        'physics_qpos': pq,
+        'action': qpos,
+        'reward': np.zeros(t_len, np.int32),
+        'images': {},
+        'metadata': {
+          'task': 'transfer_cube',
+          'seed': 0,
+          'episode_index': i,
+          'init_object_poses': np.zeros((1, 7), np.float32),
+          'success': True,
+          'strict_success': True,
+          'max_reward': 4,
+        },
+      }
+    )
+  demos = str(tmp_path / 'demos')
+  dataset_lib.write_dataset(demos, 'transfer_cube', eps)
+  export.run(demos, 'hdf5', ('top',), str(tmp_path / 'h5'), image_size=(24, 32), log=lambda *a, **k: None)
+  ds = datasets.open_dataset(str(tmp_path / 'h5'))
+  one = jax.jit(lambda q: render.render_qpos(mx, q, 'top', 24, 32))
+  for ep, src in zip(ds.episodes, eps):
+    for t in (0, 5):
+      assert np.array_equal(ep['images']['top'][t], np.asarray(one(src['physics_qpos'][t])))

@@ -185,6 +185,7 @@ def main(argv: Sequence[str]) -> None:
   workers = [int(w) for w in f.workers.split(',') if w]
   cores = len(os.sched_getaffinity(0)) if hasattr(os, 'sched_getaffinity') else os.cpu_count()
   rows = []
+  step_rates: dict[tuple, float] = {}
   try:
     import jax  # pylint: disable=import-outside-toplevel
 
@@ -207,8 +208,8 @@ def main(argv: Sequence[str]) -> None:
         train_ratio=0.5,
       )
       for n_cam in counts:
-        step_rate = float('nan')
-        if f.train_steps > 0:
+        step_rate = step_rates.get((n_cam, ds.image_size), float('nan'))
+        if f.train_steps > 0 and (n_cam, ds.image_size) not in step_rates:
           config = _load_config(f.config)
           with config.unlocked():
             config.model.camera_names = tuple(ds.cameras[:n_cam])
@@ -223,6 +224,7 @@ def main(argv: Sequence[str]) -> None:
             batch = ip.reference_batch(sub, seed=0, batch_size=f.batch_size, chunk_size=chunk, step=0)
             step_s = time_train_step(config, batch, f.train_steps)
             step_rate = f.batch_size / step_s
+          step_rates[(n_cam, ds.image_size)] = step_rate  # the same model and input for every format
         for w in workers:
           rate = time_pipeline(loaded.train, n_cam, w, f.threads, f.batch_size, f.batches, 10)
           label = f'{ds.format} {ds.version}'
