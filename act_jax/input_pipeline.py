@@ -128,9 +128,11 @@ class PipelineOptions:
 
 
 def default_options() -> PipelineOptions:
-  """Workers: every core but the one driving the accelerator, up to 16."""
+  """Workers: every core but the one driving the accelerator, up to 16; none below 4 cores, where
+  the read threads of the training process are faster (bench data on the 2-core CPU box: 1010
+  samples/s in process against 64 with one worker, hdf5, one 480x640 camera)."""
   cores = len(os.sched_getaffinity(0)) if hasattr(os, 'sched_getaffinity') else (os.cpu_count() or 1)
-  return PipelineOptions(workers=max(0, min(16, cores - 1)), threads=2, prefetch=4)
+  return PipelineOptions(workers=0 if cores < 4 else min(16, cores - 1), threads=2, prefetch=4)
 
 
 def options_from_config(data_config) -> PipelineOptions:

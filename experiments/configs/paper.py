@@ -26,8 +26,8 @@ def training_config(model: ml_collections.ConfigDict) -> ml_collections.ConfigDi
   # 14 + 3 per object; with model.camera_names=() the policy is state-only). See BUILD_NOTES issue 6.
   c.data.object_state = False
   # Recorded datasets (hdf5 folders, LeRobot roots) are read on the host by act_jax.input_pipeline:
-  # worker processes (-1: every core but one, up to 16; 0: in the training process), read threads per
-  # worker, batches buffered per worker.
+  # worker processes (-1: every core but one, up to 16, none below 4 cores; 0: in the training
+  # process), read threads per worker, batches buffered per worker.
   c.data.loader_workers = -1
   c.data.loader_threads = 2
   c.data.loader_prefetch = 4
