@@ -194,7 +194,7 @@ def main(argv: Sequence[str]) -> None:
       flush=True,
     )
     print(
-      f'{"format":<26}{"cams":>5}{"HxW":>10}{"workers":>8}{"samples/s":>11}{"step samples/s":>16}{"pipeline/step":>15}'
+      f'{"format":<30}{"cams":>5}{"HxW":>10}{"workers":>8}{"samples/s":>11}{"step samples/s":>16}{"pipeline/step":>15}'
     )
     for path in paths:
       ds = datasets.open_dataset(path)
@@ -230,7 +230,7 @@ def main(argv: Sequence[str]) -> None:
           label = f'{ds.format} {ds.version}'
           hw = f'{ds.image_size[0]}x{ds.image_size[1]}'
           print(
-            f'{label:<26}{n_cam:>5}{hw:>10}{w:>8}{rate:>11.1f}{step_rate:>16.1f}{rate / step_rate:>15.2f}',
+            f'{label:<30}{n_cam:>5}{hw:>10}{w:>8}{rate:>11.1f}{step_rate:>16.3f}{rate / step_rate:>15.2f}',
             flush=True,
           )
           rows.append(
