@@ -444,3 +444,21 @@ def test_lerobot_pipeline_with_threads_decodes_the_same_frames(collected, tmp_pa
     ref = ip.reference_batch(loaded.train, seed=2, batch_size=4, chunk_size=6, step=step)
     for key in ref:
       assert np.array_equal(batch[key], ref[key]), key
+
+
+def test_bench_data_writes_a_row_per_format_cameras_and_workers(tmp_path):
+  from experiments.bench import data as bench_data
+
+  out = str(tmp_path / 'rows.json')
+  bench_data.main(
+    ['--make=hdf5,lerobot', '--episodes=2', '--length=12', '--image_size=16x24', '--cameras=1,2']
+    + ['--workers=0', '--batches=2', '--batch_size=2', '--train_steps=0', f'--out={out}']
+  )
+  rows = json.load(open(out))
+  assert [(r['format'], r['cameras'], r['workers']) for r in rows] == [
+    ('hdf5 act', 1, 0),
+    ('hdf5 act', 2, 0),
+    ('lerobot v3.0', 1, 0),
+    ('lerobot v3.0', 2, 0),
+  ]
+  assert all(r['samples_per_s'] > 0 for r in rows)
