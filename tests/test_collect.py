@@ -25,6 +25,11 @@ from envs_mjx import scripted
 from envs_mjx import tasks
 from tests.conftest import N_DEMOS, N_MJX_DEMOS
 
+# The MJX-vs-C checks on the small batch: transfer_cube in the default tier; insertion (30 contact
+# pairs, the larger MJX program) in the integration tier.
+MJX_TASKS = [c.TASKS[0], pytest.param(c.TASKS[1], marks=pytest.mark.integration)]
+assert c.TASKS[0] == "transfer_cube"
+
 
 def _check_scripted_success(task, strict, paper, ee):
   print(
@@ -57,7 +62,7 @@ def test_mjx_scripted_policy_passes_the_strict_check(task, demos):
   assert np.all(np.isfinite(d["physics_qpos"]))
 
 
-@pytest.mark.parametrize("task", c.TASKS)
+@pytest.mark.parametrize("task", MJX_TASKS)
 def test_mjx_demos_start_where_the_c_engine_demos_start(task, demos, native_demos):
   """Episode key i gives the same object poses and the same scripted tool path in both pipelines (the
   EE rollouts, within 5 mm), and both reach the same verdicts on the small MJX batch."""
@@ -72,7 +77,7 @@ def test_mjx_demos_start_where_the_c_engine_demos_start(task, demos, native_demo
     assert d["strict_success"][i] == r["strict_success"][i] and d["success"][i] == r["success"][i]
 
 
-@pytest.mark.parametrize("task", c.TASKS)
+@pytest.mark.parametrize("task", MJX_TASKS)
 def test_gripper_action_is_the_opening_in_force_like_the_original(task, demos):
   """Action t's gripper entries = the opening commanded at step t-1 (0, closed, at t = 0), as the
   original's ctrl read from EE observation t; the arm entries = the EE joint positions at t."""
@@ -95,7 +100,10 @@ def test_same_seed_gives_identical_demos(demos):
     np.testing.assert_array_equal(again[k], first[k][:n])
 
 
+@pytest.mark.integration
 def test_batched_step_equals_unbatched():
+  """vmap of the env step equals the step of each env alone (the default tier checks batch independence
+  through test_evaluate's vmapped-vs-separate evaluation)."""
   env = registry.make("transfer_cube", "joint")
   keys = jax.random.split(jax.random.PRNGKey(1), 3)
   actions = jax.random.uniform(jax.random.PRNGKey(2), (3, 14), minval=-0.3, maxval=0.3) + jp.asarray(
@@ -114,7 +122,7 @@ def test_batched_step_equals_unbatched():
     assert int(sb.reward[i]) == int(s1[i].reward)
 
 
-@pytest.mark.parametrize("task", c.TASKS)
+@pytest.mark.parametrize("task", MJX_TASKS)
 def test_ee_and_joint_scenes_share_kinematics(task, demos):
   d = demos(task)
   m_j, m_e = scene.make_model(task, "joint"), scene.make_model(task, "ee")
@@ -136,7 +144,7 @@ def test_ee_and_joint_scenes_share_kinematics(task, demos):
   assert err.mean() < 0.01
 
 
-@pytest.mark.parametrize("task", c.TASKS)
+@pytest.mark.parametrize("task", MJX_TASKS)
 def test_mjx_matches_mujoco_c_engine(task, demos):
   """The same joint actions stepped with mujoco.mj_step: arm joints stay close, same reward stages.
 
