@@ -87,9 +87,9 @@ def env_keys(seed: int, num_envs: int, first_env: int = 0) -> jax.Array:
 
 
 def render_physics(
-  mx, data, camera: str, height: int, width: int, block_size: int | None = None
+  mx, data, camera: str, height: int, width: int, block_size: int | None = None, culling: bool = True
 ) -> jax.Array:
-  """Camera image (H, W, 3) uint8 of the current physics qpos.
+  """Camera image (H, W, 3) uint8 of the current physics qpos (culling: `envs_mjx.render.render`'s).
 
   Renders through ``render_qpos`` (kinematics on ``data.qpos``) rather than the kinematics cached in
   ``data``, which after ``mjx.step`` belong to the previous substep: this matches exactly how the
@@ -98,7 +98,7 @@ def render_physics(
   from envs_mjx import render as render_lib  # imported lazily: state-only policies need no renderer
 
   kw = {} if block_size is None else {'block_size': block_size}
-  return render_lib.render_qpos(mx, data.qpos, camera, height, width, **kw)
+  return render_lib.render_qpos(mx, data.qpos, camera, height, width, culling=culling, **kw)
 
 
 def _policy_obs(env, state, t, env_ids, cameras, image_size, render_fn):

@@ -27,6 +27,7 @@ See docs/notes/render.md for measurements and the OpenGL agreement.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import warnings
 from typing import Any, Sequence
 
@@ -559,6 +560,8 @@ def _frame(mx, data, st: _Static, cam, opts: RenderOptions, dr_key, dr: DomainRa
   )  # (G, 22)
   return dict(
     table=table,
+    rbound=_bound_radius(st.types, size) * (1 + _CULL_REL) + _CULL_ABS * extent,
+    extent=extent,
     xpos=xpos,
     xmat=xmat,
     size=size,
@@ -638,50 +641,270 @@ def _intersect(fr, segs, o, d, tmin, tmax, any_hit=False, geom_loop="vectorized"
         best_t = jnp.where(closer, t, best_t)
         best_i = jnp.where(closer, k, best_i)
     return jnp.isfinite(best_t) if any_hit else (best_t, best_i)
-  col = lambda v: v[:, None] if v.ndim == 1 else v
-  tmin, tmax = col(tmin), col(tmax)
-  o = tuple(col(jnp.asarray(v)) for v in o)  # scalars stay scalars, (P,) -> (P, 1)
-  d = tuple(col(jnp.asarray(v)) for v in d)  # (P, 1), or scalars for a shared (light) direction
+  o, d, tmin, tmax = _columns(o, d, tmin, tmax)
   for t_, a, b in segs:
-    R, x, sz = fr["xmat"][a:b], fr["xpos"][a:b], fr["size"][a:b]  # (Gt, 3, 3), (Gt, 3), (Gt, 3)
-    # Elementwise (no dot_general) so XLA can fuse the transform into the intersection and the min;
-    # for the shared camera origin this is a (Gt,) computation done once per frame.
-    rel = [o[j] - x[None, :, j] for j in range(3)]  # (1 or P, Gt)
-    lo = [rel[0] * R[None, :, 0, i] + rel[1] * R[None, :, 1, i] + rel[2] * R[None, :, 2, i] for i in range(3)]
-    ld = [
-      d[0] * R[None, :, 0, i] + d[1] * R[None, :, 1, i] + d[2] * R[None, :, 2, i] for i in range(3)
-    ]  # (P, Gt)
-    t = _HIT[t_](*lo, *ld, sz[None, :, 0], sz[None, :, 1], sz[None, :, 2], tmin, tmax)  # (P, Gt)
-    t = jnp.where(fr["visible"][None, a:b], t, _INF)
-    if any_hit:
-      best_t = jnp.minimum(best_t, jnp.min(t, axis=1))
-      continue
-    tm, im = _min_argmin(t, a)
-    closer = tm < best_t
-    best_t = jnp.where(closer, tm, best_t)
-    best_i = jnp.where(closer, im, best_i)
+    best_t, best_i = _segment_all(fr, t_, a, b, o, d, tmin, tmax, any_hit, best_t, best_i)
   if any_hit:
     return jnp.isfinite(best_t)
   return best_t, best_i
 
 
+def _columns(o, d, tmin, tmax):
+  """Ray arrays as (P, 1) columns for broadcasting against (Gt,) geom rows; scalars stay scalars."""
+  col = lambda v: v[:, None] if jnp.ndim(v) == 1 else jnp.asarray(v)
+  return tuple(col(v) for v in o), tuple(col(v) for v in d), col(tmin), col(tmax)
+
+
+def _segment_all(fr, t_, a, b, o, d, tmin, tmax, any_hit, best_t, best_i):
+  """Rays (columns, see `_columns`) against every geom a..b-1 of type t_ at once, merged into the
+  running (best_t, best_i) (P,): the strict `<` keeps the lower geom index on ties."""
+  R, x, sz = fr["xmat"][a:b], fr["xpos"][a:b], fr["size"][a:b]  # (Gt, 3, 3), (Gt, 3), (Gt, 3)
+  # Elementwise (no dot_general) so XLA can fuse the transform into the intersection and the min;
+  # for the shared camera origin this is a (Gt,) computation done once per frame.
+  rel = [o[j] - x[None, :, j] for j in range(3)]  # (1 or P, Gt)
+  lo = [rel[0] * R[None, :, 0, i] + rel[1] * R[None, :, 1, i] + rel[2] * R[None, :, 2, i] for i in range(3)]
+  ld = [
+    d[0] * R[None, :, 0, i] + d[1] * R[None, :, 1, i] + d[2] * R[None, :, 2, i] for i in range(3)
+  ]  # (P, Gt)
+  t = _HIT[t_](*lo, *ld, sz[None, :, 0], sz[None, :, 1], sz[None, :, 2], tmin, tmax)  # (P, Gt)
+  t = jnp.where(fr["visible"][None, a:b], t, _INF)
+  if any_hit:
+    return jnp.minimum(best_t, jnp.min(t, axis=1)), best_i
+  tm, im = _min_argmin(t, a)
+  closer = tm < best_t
+  return jnp.where(closer, tm, best_t), jnp.where(closer, im, best_i)
+
+
 def _min_argmin(t, offset):
   """(min over axis 1, offset + its index) in one variadic reduction (one pass over t on GPU)."""
-  idx = jax.lax.broadcasted_iota(jnp.int32, t.shape, 1) + offset
+  return _min_argmin_of(t, jax.lax.broadcasted_iota(jnp.int32, t.shape, 1) + offset, 1)
+
+
+def _min_argmin_of(t, idx, axis):
+  """(min of t over `axis`, the smallest idx among the minima) in one variadic reduction."""
 
   def pick(x, y):
     take_y = (y[0] < x[0]) | ((y[0] == x[0]) & (y[1] < x[1]))
     return jnp.where(take_y, y[0], x[0]), jnp.where(take_y, y[1], x[1])
 
   return jax.lax.reduce(
-    (t, idx), (jnp.array(_INF, t.dtype), jnp.array(np.iinfo(np.int32).max, jnp.int32)), pick, (1,)
+    (t, idx), (jnp.array(_INF, t.dtype), jnp.array(np.iinfo(np.int32).max, jnp.int32)), pick, (axis,)
   )
 
 
-def _pixel_dirs(fr, idx, height, width):
-  """World ray directions of flat pixel indices idx as 3 (P,) arrays; camera-frame z is -1."""
-  i = (idx // width).astype(jnp.float32)
-  j = (idx % width).astype(jnp.float32)
+# --------------------------------------------------------------------------------------------------
+# Culling: tiles of pixels, each with fixed-length candidate lists of the geoms its rays can hit
+# --------------------------------------------------------------------------------------------------
+# Pixels are grouped in TILE_SIZE x TILE_SIZE tiles. Once per frame every geom's bounding sphere is
+# projected to the image (the exact x/z and y/z extents of a sphere in front of the camera plane; the
+# whole image for a sphere that reaches behind it), and per tile and primitive type the geoms whose
+# bounds touch the tile are listed in ascending order. A tile's rays are then intersected with its
+# list in passes of TILE_CANDIDATES slots: one pass statically, more in a while loop only when some
+# tile of the block lists more geoms (overflow is never an error and never drops a geom; under vmap
+# the loop runs as many passes as the fullest tile of the block in any image needs). Types with at most
+# TILE_CANDIDATES visible geoms, and planes (unbounded), are intersected in full. Shadow rays of a tile
+# use lists of the same form made per light from the tile's hit points: for a directional light, the
+# geoms whose spheres overlap the points' extent across the light direction and are not wholly behind
+# them; for a point or spot light, those that overlap the box around the points and the light. The
+# per-(ray, geom) arithmetic and the tie order (lowest geom index) are those of the full loop, so the
+# images are the same.
+TILE_SIZE = 16
+TILE_CANDIDATES = 4
+_CULL_REL = 1e-3  # bounding radii are padded by this fraction plus _CULL_ABS x the model extent
+_CULL_ABS = 1e-4
+_CULL_PIXELS = 1.0  # and projected bounds by this many pixels, against rounding in both computations
+
+
+def _bound_radius(types: np.ndarray, size):
+  """Radius (G,) of a sphere about each geom's centre that holds the geom; inf for planes."""
+  s0, s1, s2 = size[:, 0], size[:, 1], size[:, 2]
+  r = jnp.full(s0.shape, _INF, size.dtype)
+  for t, val in (
+    (SPHERE, s0),
+    (CAPSULE, s0 + s1),
+    (ELLIPSOID, jnp.maximum(jnp.maximum(s0, s1), s2)),
+    (CYLINDER, jnp.sqrt(s0 * s0 + s1 * s1)),
+    (BOX, jnp.sqrt(s0 * s0 + s1 * s1 + s2 * s2)),
+  ):
+    r = jnp.where(types == t, val, r)
+  return r
+
+
+def _culled_segments(st: _Static, k: int) -> tuple[bool, ...]:
+  """Per segment of st.segments: True where its geoms are culled per tile (more than k, not planes)."""
+  return tuple(t != PLANE and b - a > k for t, a, b in st.segments)
+
+
+def _candidate_lists(mask):
+  """(T, n) bool 'geom may be hit in tile' -> ((T, n) int32 geom slots, listed ones first in ascending
+  order; (T,) int32 how many are listed)."""
+  order = jnp.argsort(jnp.where(mask, 0, 1).astype(jnp.int32), axis=1, stable=True).astype(jnp.int32)
+  return order, jnp.sum(mask, axis=1, dtype=jnp.int32)
+
+
+def _screen_masks(fr, st, culled, height, width, tile, tile_ids):
+  """Per culled segment, (T, n) bool: the geom's projected bounding sphere touches tile tile_ids (T,)."""
+  ntx = -(-width // tile)
+  r = fr["rbound"]
+  rel = fr["xpos"] - fr["cam_pos"][None, :]  # (G, 3)
+  m = fr["cam_mat"]
+  xc = rel[:, 0] * m[0, 0] + rel[:, 1] * m[1, 0] + rel[:, 2] * m[2, 0]
+  yc = rel[:, 0] * m[0, 1] + rel[:, 1] * m[1, 1] + rel[:, 2] * m[2, 1]
+  zc = -(rel[:, 0] * m[0, 2] + rel[:, 1] * m[1, 2] + rel[:, 2] * m[2, 2])  # depth along the view axis
+  front = zc > r + _CULL_ABS * fr["extent"]  # sphere wholly in front of the camera plane
+  gone = (zc + r < fr["znear"]) | (zc - r > fr["zfar"]) | ~fr["visible"]
+  zs, rs = jnp.where(front, zc, 1.0), jnp.where(front, r, 0.0)
+  den = zs * zs - rs * rs
+
+  def slopes(u):  # extreme u/z over the sphere: the tangents from the eye to its circle in the (u, z) plane
+    q = jnp.sqrt(jnp.maximum(u * u + den, 0.0))
+    return (u * zs - rs * q) / den, (u * zs + rs * q) / den
+
+  th = jnp.tan(jnp.deg2rad(fr["fovy"]) / 2)
+  tw = th * (width / height)
+  xlo, xhi = slopes(xc)
+  ylo, yhi = slopes(yc)
+  # Continuous pixel-centre coordinates (inverse of _pixel_dirs): col + 0.5 = (x / tw + 1) / 2 * W.
+  c_lo = jnp.where(front, (xlo / tw + 1) * 0.5 * width - 0.5 - _CULL_PIXELS, -_INF)
+  c_hi = jnp.where(front, (xhi / tw + 1) * 0.5 * width - 0.5 + _CULL_PIXELS, _INF)
+  r_lo = jnp.where(front, (1 - yhi / th) * 0.5 * height - 0.5 - _CULL_PIXELS, -_INF)
+  r_hi = jnp.where(front, (1 - ylo / th) * 0.5 * height - 0.5 + _CULL_PIXELS, _INF)
+  n_tiles = -(-height // tile) * ntx
+  t0c = ((tile_ids % ntx) * tile).astype(jnp.float32)[:, None]  # first column of each tile
+  t0r = ((tile_ids // ntx) * tile).astype(jnp.float32)[:, None]
+  inside = (tile_ids < n_tiles)[:, None]
+  masks = []
+  for (_, a, b), cull in zip(st.segments, culled):
+    if not cull:
+      masks.append(None)
+      continue
+    sl = slice(a, b)
+    hit = (t0c <= c_hi[None, sl]) & (t0c + (tile - 1) >= c_lo[None, sl])
+    hit &= (t0r <= r_hi[None, sl]) & (t0r + (tile - 1) >= r_lo[None, sl])
+    masks.append(hit & ~gone[None, sl] & inside)
+  return masks
+
+
+def _shadow_masks(fr, st, culled, l, p, valid):
+  """Per culled segment, (Tb, n) bool: the geom may block a shadow ray towards light l from a tile's
+  points p (3 x (Tb, TP)) where valid (Tb, TP)."""
+  r = fr["rbound"] + _CULL_ABS * fr["extent"]
+  c = fr["xpos"]  # (G, 3)
+  ldir = fr["ldir"][l]
+
+  def extent(v):  # (Tb, TP) -> (min, max) over the valid points (inf, -inf for a tile without any)
+    return jnp.min(jnp.where(valid, v, _INF), axis=1), jnp.max(jnp.where(valid, v, -_INF), axis=1)
+
+  def directional():  # along -ldir to infinity: overlap across the direction, not wholly behind
+    L = -ldir
+    # An orthonormal pair across L, built from the world axis least aligned with it.
+    ax = jnp.where(jnp.abs(L[0]) < 0.6, jnp.array([1.0, 0.0, 0.0]), jnp.array([0.0, 1.0, 0.0]))
+    u = _normalize(jnp.cross(L, ax))
+    v = jnp.cross(L, u)
+    ok = None
+    for e, lower_only in ((u, False), (v, False), (L, True)):
+      lo, hi = extent(p[0] * e[0] + p[1] * e[1] + p[2] * e[2])
+      ce = c @ e  # (G,)
+      cond = ce[None, :] + r[None, :] >= lo[:, None]
+      if not lower_only:
+        cond &= ce[None, :] - r[None, :] <= hi[:, None]
+      ok = cond if ok is None else ok & cond
+    return ok
+
+  def positional():  # segments to the light: the box around the points and the light position
+    ok = None
+    for j in range(3):
+      lo, hi = extent(p[j])
+      lo, hi = jnp.minimum(lo, fr["lpos"][l, j]), jnp.maximum(hi, fr["lpos"][l, j])
+      cond = (c[None, :, j] + r[None, :] >= lo[:, None]) & (c[None, :, j] - r[None, :] <= hi[:, None])
+      ok = cond if ok is None else ok & cond
+    return ok
+
+  ltype = st.light_types[l]
+  if ltype == _LIGHT_DIRECTIONAL:
+    ok = directional()
+  elif ltype is not None:
+    ok = positional()
+  else:
+    ok = jnp.where(fr["ltype"][l] == _LIGHT_DIRECTIONAL, directional(), positional())
+  ok &= fr["visible"][None, :]
+  return [ok[:, a:b] if cull else None for (_, a, b), cull in zip(st.segments, culled)]
+
+
+def _segment_listed(fr, t_, a, b, lists, o, d, tmin, tmax, any_hit, best_t, best_i, k):
+  """Rays of a tile block (o, d, tmin, tmax: scalars or (Tb, TP, 1)) against the geoms a + slot of
+  their tile's list (lists: (order (Tb, n), count (Tb,))) in passes of k slots; merged into the
+  running (best_t, best_i) (Tb, TP) as `_segment_all` does."""
+  order, count = lists
+  n = b - a
+  n_pad = -(-n // k) * k
+  order = jnp.pad(order, ((0, 0), (0, n_pad - n)))  # slots past count are masked below
+
+  def one_pass(c0, best):
+    bt, bi = best
+    slot = jax.lax.dynamic_slice_in_dim(order, c0, k, axis=1)  # (Tb, k)
+    g = a + slot
+    listed = (c0 + jnp.arange(k, dtype=jnp.int32))[None, :] < count[:, None]
+    row = lambda v: v[:, None, :]  # (Tb, k) -> (Tb, 1, k)
+    R, x, sz = fr["xmat"][g], fr["xpos"][g], fr["size"][g]  # (Tb, k, 3, 3), (Tb, k, 3), (Tb, k, 3)
+    rel = [o[j] - row(x[..., j]) for j in range(3)]
+    lo = [
+      rel[0] * row(R[..., 0, i]) + rel[1] * row(R[..., 1, i]) + rel[2] * row(R[..., 2, i]) for i in range(3)
+    ]
+    ld = [d[0] * row(R[..., 0, i]) + d[1] * row(R[..., 1, i]) + d[2] * row(R[..., 2, i]) for i in range(3)]
+    t = _HIT[t_](*lo, *ld, row(sz[..., 0]), row(sz[..., 1]), row(sz[..., 2]), tmin, tmax)  # (Tb, TP, k)
+    t = jnp.where(row(listed & fr["visible"][g]), t, _INF)
+    if any_hit:
+      return jnp.minimum(bt, jnp.min(t, axis=2)), bi
+    tm, im = _min_argmin_of(t, jnp.broadcast_to(row(g), t.shape), 2)
+    closer = tm < bt
+    return jnp.where(closer, tm, bt), jnp.where(closer, im, bi)
+
+  # As many passes as the fullest tile of the block needs: none for a block whose tiles list nothing,
+  # more than one where a tile lists more than k geoms (overflow).
+  need = jnp.max(count)
+  _, best = jax.lax.while_loop(
+    lambda s: s[0] < need, lambda s: (s[0] + k, one_pass(s[0], s[1])), (jnp.int32(0), (best_t, best_i))
+  )
+  return best
+
+
+def _tiled_intersect(
+  fr, st, culled, lists, tb, tp, k, o, d, tmin, tmax, any_hit=False, light=None, rays_valid=None
+):
+  """`_intersect` for the rays of a block of tb tiles of tp pixels (P = tb x tp rays, tile-major),
+  with the culled segments cut to their tile lists: the camera lists `lists` for primary rays, lists
+  made here from the points o (where rays_valid) for shadow rays towards `light`."""
+  tmin, tmax = jnp.asarray(tmin), jnp.asarray(tmax)
+  n_rays = tb * tp
+  if light is not None:
+    pts = tuple(jnp.broadcast_to(v, (n_rays,)).reshape(tb, tp) for v in o)
+    valid = jnp.ones((tb, tp), bool) if rays_valid is None else rays_valid.reshape(tb, tp)
+    masks = _shadow_masks(fr, st, culled, light, pts, valid)
+    lists = [None if mk is None else _candidate_lists(mk) for mk in masks]
+  oc, dc, tminc, tmaxc = _columns(o, d, tmin, tmax)  # for the segments intersected in full
+  tile_view = lambda v: v.reshape(tb, tp, 1) if jnp.ndim(v) == 1 else v
+  ot, dt = tuple(tile_view(v) for v in o), tuple(tile_view(v) for v in d)
+  tmint, tmaxt = tile_view(tmin), tile_view(tmax)
+  best_t = jnp.full((n_rays,), _INF)
+  best_i = jnp.full((n_rays,), -1, jnp.int32)
+  for (t_, a, b), cull, lst in zip(st.segments, culled, lists):
+    if not cull:
+      best_t, best_i = _segment_all(fr, t_, a, b, oc, dc, tminc, tmaxc, any_hit, best_t, best_i)
+      continue
+    bt, bi = _segment_listed(
+      fr, t_, a, b, lst, ot, dt, tmint, tmaxt, any_hit, best_t.reshape(tb, tp), best_i.reshape(tb, tp), k
+    )
+    best_t, best_i = bt.reshape(n_rays), bi.reshape(n_rays)
+  if any_hit:
+    return jnp.isfinite(best_t)
+  return best_t, best_i
+
+
+def _pixel_dirs(fr, row, col, height, width):
+  """World ray directions of pixels (row, col) (int arrays) as 3 arrays; camera-frame z is -1."""
+  i = row.astype(jnp.float32)
+  j = col.astype(jnp.float32)
   th = jnp.tan(jnp.deg2rad(fr["fovy"]) / 2)
   tw = th * (width / height)
   x = ((j + 0.5) / width * 2 - 1) * tw
@@ -700,11 +923,15 @@ def _unit(a):
   return tuple(v * inv for v in a)
 
 
-def _render_block(fr, st, idx, height, width, want_rgb, shadows, geom_loop):
-  d = _pixel_dirs(fr, idx, height, width)  # 3 x (P,)
+def _render_block(fr, st, d, want_rgb, shadows, isect, rays_valid=None):
+  """Hit, depth and shaded colour of the camera rays with world directions d (3 x (P,)).
+
+  isect(o, d, tmin, tmax, any_hit=False, light=None, rays_valid=None) is the ray-scene query: the full
+  loop over geoms (`_intersect`) or the culled one of a tile block (`_tiled_intersect`); light: the
+  light index of a shadow query; rays_valid (P,) bool: the rays whose result is used."""
   o = tuple(fr["cam_pos"][j] for j in range(3))
   segs = st.segments
-  t, k = _intersect(fr, segs, o, d, fr["znear"], fr["zfar"], geom_loop=geom_loop)
+  t, k = isect(o, d, fr["znear"], fr["zfar"])
   hit = k >= 0
   ks = jnp.maximum(k, 0)
   out = {"depth": jnp.where(hit, t, fr["zfar"]), "k": k}
@@ -780,7 +1007,8 @@ def _render_block(fr, st, idx, height, width, want_rgb, shadows, geom_loop):
       tmax = jnp.where(directional, fr["zfar"], dist)
     a, ds = light_term(L, fr["lamb"][l], fr["ldif"][l], fr["lspe"][l], atten)
     if shadows and st.casts_shadow[l]:
-      blocked = _intersect(fr, segs, p_off, L, eps, tmax, any_hit=True, geom_loop=geom_loop)
+      valid = hit if rays_valid is None else hit & rays_valid
+      blocked = isect(p_off, L, eps, tmax, any_hit=True, light=l, rays_valid=valid)
       lit = ~(blocked & (fr["lshadow"][l] > 0))
       ds = tuple(jnp.where(lit, v, 0.0) for v in ds)
     a = tuple(v * fr["lact"][l] for v in a)
@@ -822,6 +1050,56 @@ def block_size_for(batch: int, n_pixels: int, rays_per_step: int | None = None) 
   return -(-n_pixels // nb)
 
 
+def _render_tiles(fr, st, height, width, want_rgb, shadows, block_size, tile, k):
+  """`_render_block` over the image in tiles with culled geom lists; per-pixel results (H*W, ...)."""
+  if tile <= 0 or k <= 0:
+    raise ValueError(f"render: tile_size and tile_candidates must be positive, got {tile}, {k}")
+  culled = _culled_segments(st, k)
+  tp = tile * tile
+  nty, ntx = -(-height // tile), -(-width // tile)
+  n_tiles = nty * ntx
+  tb = max(1, min(block_size // tp, n_tiles))  # tiles per lax.map step
+  nb = -(-n_tiles // tb)
+  tile_ids = jnp.arange(nb * tb, dtype=jnp.int32)
+  masks = _screen_masks(fr, st, culled, height, width, tile, tile_ids)
+  lists = [None if mk is None else _candidate_lists(mk) for mk in masks]  # per frame, all tiles
+  # Tiles are cast in the order of their list lengths, so that a block's passes (as many as its
+  # fullest tile needs) run in few blocks: the empty tiles' blocks run none, the busiest ones several.
+  load = sum((c for _, c in (x for x in lists if x is not None)), jnp.zeros(tile_ids.shape, jnp.int32))
+  perm = jnp.argsort(load, stable=True).astype(jnp.int32)  # processing slot -> tile
+  tile_ids = tile_ids[perm]
+  lists = [None if x is None else (x[0][perm], x[1][perm]) for x in lists]
+  local = jnp.arange(tp, dtype=jnp.int32)
+
+  def body(xs):
+    ids, lst = xs  # (tb,), per segment (order (tb, n), count (tb,)) or None
+    rows = ((ids // ntx) * tile)[:, None] + local[None, :] // tile  # (tb, tp)
+    cols = ((ids % ntx) * tile)[:, None] + local[None, :] % tile
+    inside = ((rows < height) & (cols < width)).reshape(-1)
+    d = _pixel_dirs(fr, rows.reshape(-1), cols.reshape(-1), height, width)
+    isect = functools.partial(_tiled_intersect, fr, st, culled, lst, tb, tp, k)
+    return _render_block(fr, st, d, want_rgb, shadows, isect, rays_valid=inside)
+
+  if nb == 1:
+    res = body((tile_ids, lists))
+  else:
+    split = lambda x: None if x is None else x.reshape((nb, tb) + x.shape[1:])
+    res = jax.lax.map(
+      body, (tile_ids.reshape(nb, tb), [None if x is None else jax.tree.map(split, x) for x in lists])
+    )
+
+  inv = jnp.argsort(perm).astype(jnp.int32)  # tile -> processing slot
+
+  def to_image(x):  # (nb, tb * tp, ...) in processing order -> (H * W, ...) row-major
+    x = x.reshape((nb * tb, tile, tile) + x.shape[2 if nb > 1 else 1 :])[inv][:n_tiles]
+    x = x.reshape((nty, ntx, tile, tile) + x.shape[3:]).swapaxes(1, 2)
+    return x.reshape((nty * tile, ntx * tile) + x.shape[4:])[:height, :width].reshape(
+      (height * width,) + x.shape[4:]
+    )
+
+  return jax.tree.map(to_image, res)
+
+
 def render(
   mx: mjx.Model,
   data: mjx.Data,
@@ -835,6 +1113,9 @@ def render(
   shadows: bool = True,
   block_size: int = 8192,
   geom_loop: str = "vectorized",
+  culling: bool = True,
+  tile_size: int = TILE_SIZE,
+  tile_candidates: int = TILE_CANDIDATES,
   options: RenderOptions | None = None,
   dr_key: jax.Array | None = None,
   dr_config: DomainRandomization | None = None,
@@ -851,8 +1132,14 @@ def render(
     rgb, depth, segmentation: which outputs to make.
     shadows: one hard-shadow ray per light with castshadow (costs one extra pass per light).
     block_size: rays per `lax.map` step; memory per step is about block_size x geoms floats.
-    geom_loop: 'vectorized' (geoms of a type as one (rays, n) array) or 'unrolled' (a Python loop
-      over geoms on (rays,) arrays); the same image, different XLA programs (see docs/notes/render.md).
+    geom_loop: loop order of the full intersection (culling=False): 'vectorized' (geoms of a type as
+      one (rays, n) array) or 'unrolled' (a Python loop over geoms on (rays,) arrays); the same image,
+      different XLA programs (see docs/notes/render.md).
+    culling: test the rays of each tile of tile_size x tile_size pixels only against the geoms whose
+      projected bounding spheres touch it (shadow rays: the geoms that can lie between the tile's hit
+      points and the light), in passes of tile_candidates geoms per primitive type; the same image as
+      culling=False, the previous renderer (every ray against every geom), kept as the baseline.
+      block_size then rounds down to whole tiles per lax.map step.
     options: RenderOptions (headlight, clipping planes, geom groups, background, light bodies);
       None: those registered for this model with `register_model(mj_model)`, else MuJoCo's
       defaults. `RenderOptions.from_model(mj_model)` reads them from a model.
@@ -874,16 +1161,30 @@ def render(
   st = _static_info(mx, opts)
   cam = camera_id(mx, camera)
   fr = _frame(mx, data, st, cam, opts, dr_key, dr_config)
-  n_pix = height * width
-  bs = min(block_size, n_pix)
-  nb = -(-n_pix // bs)
-  body = lambda idx: _render_block(fr, st, idx, height, width, rgb, shadows, geom_loop)
-  if nb == 1:
-    res = body(jnp.arange(n_pix, dtype=jnp.int32))
+  if geom_loop not in GEOM_LOOPS:
+    raise ValueError(f"render: geom_loop must be 'vectorized' or 'unrolled', got {geom_loop!r}")
+  if culling:
+    res = _render_tiles(fr, st, height, width, rgb, shadows, block_size, int(tile_size), int(tile_candidates))
   else:
-    idx = jnp.arange(nb * bs, dtype=jnp.int32).reshape(nb, bs)
-    res = jax.lax.map(body, idx)
-    res = jax.tree.map(lambda x: x.reshape((nb * bs,) + x.shape[2:])[:n_pix], res)
+    n_pix = height * width
+    bs = min(block_size, n_pix)
+    nb = -(-n_pix // bs)
+
+    def isect(o, d, tmin, tmax, any_hit=False, light=None, rays_valid=None):
+      del light, rays_valid
+      return _intersect(fr, st.segments, o, d, tmin, tmax, any_hit=any_hit, geom_loop=geom_loop)
+
+    def body(idx):
+      return _render_block(
+        fr, st, _pixel_dirs(fr, idx // width, idx % width, height, width), rgb, shadows, isect
+      )
+
+    if nb == 1:
+      res = body(jnp.arange(n_pix, dtype=jnp.int32))
+    else:
+      idx = jnp.arange(nb * bs, dtype=jnp.int32).reshape(nb, bs)
+      res = jax.lax.map(body, idx)
+      res = jax.tree.map(lambda x: x.reshape((nb * bs,) + x.shape[2:])[:n_pix], res)
   out = {}
   k = res["k"]
   if rgb:

@@ -595,3 +595,95 @@ def test_batch_render_fn_passes_the_geom_loop_through(own):
   np.testing.assert_allclose(np.asarray(vec, np.int32), np.asarray(unr, np.int32), atol=1)
   with pytest.raises(ValueError, match="geom_loop"):
     jax.jit(data_lib.make_render_fn(mx, ("top",), 8, 8, geom_loop="loop"))(q)
+
+
+# --------------------------------------------------------------------------------------------------
+# Culling (tiles with candidate lists) against the full loop over geoms (culling=False).
+# The two compute the same (ray, geom) arithmetic, but XLA fuses and vectorises the two programs
+# differently, which moves the last bits of a ray parameter found by a cancelling quadratic: depth
+# may differ by a few float32 roundings (measured: at most 2.3e-6 m on the ALOHA wrist cameras).
+# Segmentation must be equal; rgb may differ by one level of 255 where a colour sits on a rounding
+# boundary (measured: never).
+DEPTH_TOL = 1e-5  # metres
+CULL_KW = dict(depth=True, segmentation=True)
+
+
+def _all_cameras(mx, qs, h, w, **kw):
+  """Outputs (states, cameras, ...) of every state x camera, one jitted program (cameras vmapped)."""
+  cams = jnp.arange(mx.ncam, dtype=jnp.int32)
+  one = lambda q, c: R.render_qpos(mx, q, c, h, w, **CULL_KW, **kw)
+  fn = jax.jit(jax.vmap(jax.vmap(one, (None, 0)), (0, None)))
+  return jax.tree.map(np.asarray, fn(jnp.asarray(np.asarray(qs, np.float32)), cams))
+
+
+def _assert_same_images(full, culled, what):
+  np.testing.assert_array_equal(culled["segmentation"], full["segmentation"], err_msg=what)
+  rgb = np.abs(culled["rgb"].astype(int) - full["rgb"].astype(int))
+  assert rgb.max() <= 1 and np.mean(rgb > 0) < 1e-3, f"{what}: rgb differs by up to {rgb.max()}"
+  derr = np.abs(culled["depth"] - full["depth"]).max()
+  assert derr <= DEPTH_TOL, f"{what}: depth differs by up to {derr:.2e} m"
+  assert (full["segmentation"] >= 0).mean() > 0.2, f"{what}: the test images hardly show anything"
+
+
+def _tile_counts(mx, q, camera, h, w, tile, k):
+  """Candidates per tile and culled segment of one camera image (the lists the renderer builds)."""
+  opts = R.options_for(mx)
+  st = R._static_info(mx, opts)
+  fr = R._frame(
+    mx, R.kinematics_data(mx, jnp.asarray(q, jnp.float32)), st, R.camera_id(mx, camera), opts, None, None
+  )
+  culled = R._culled_segments(st, k)
+  n_tiles = -(-h // tile) * -(-w // tile)
+  masks = R._screen_masks(fr, st, culled, h, w, tile, jnp.arange(n_tiles))
+  return [np.asarray(mk).sum(1) for mk in masks if mk is not None]
+
+
+def test_culling_matches_the_full_loop_with_overflowing_tiles(own):
+  """Own scene (every primitive type), shadows on, 36x52 images (partial tiles), two states: with one
+  candidate slot per pass every culled type's lists overflow, and the overflow passes must find every
+  geom the full loop finds."""
+  m, mx, _ = own
+  qs = _own_states(m)[1:]
+  counts = np.concatenate(_tile_counts(mx, qs[0], "top", 36, 52, 8, 1))
+  assert counts.max() > 1, "the overflow case is not exercised"
+  d = [_data(m, q) for q in qs]
+  full = renderer(mx, 36, 52, culling=False, **CULL_KW)
+  culled = renderer(mx, 36, 52, culling=True, tile_size=8, tile_candidates=1, **CULL_KW)
+  for n, dn in enumerate(d):
+    _assert_same_images(full(dn, "top"), culled(dn, "top"), f"own scene, state {n}")
+
+
+def test_culling_matches_the_full_loop_with_a_spotlight_shadow():
+  """Shadow rays towards a spot light (the positional-light lists) and material colours."""
+  m = mujoco.MjModel.from_xml_string(MATERIAL_XML)
+  R.register_model(m)
+  mx = mjx.put_model(m)
+  d = _data(m, m.qpos0)
+  full = renderer(mx, 40, 48, culling=False, **CULL_KW)(d, "c")
+  culled = renderer(mx, 40, 48, culling=True, tile_size=8, tile_candidates=1, **CULL_KW)(d, "c")
+  _assert_same_images(full, culled, "material scene")
+
+
+@pytest.mark.integration
+def test_culling_matches_the_full_loop_on_all_cameras_of_the_own_scene(own):
+  """All cameras (vmapped), three states, one and two slots per pass, 8 and 16 pixel tiles."""
+  m, mx, _ = own
+  qs = _own_states(m)
+  full = _all_cameras(mx, qs, 36, 52, culling=False)
+  for kw in (dict(tile_size=8, tile_candidates=1), dict(tile_size=16, tile_candidates=2)):
+    _assert_same_images(full, _all_cameras(mx, qs, 36, 52, culling=True, **kw), f"own scene {kw}")
+
+
+@pytest.mark.integration
+@pytest.mark.parametrize("task", ["transfer_cube", "insertion"])
+def test_culling_matches_the_full_loop_on_aloha(task):
+  """Both tasks, all seven cameras (the wrist cameras see their own grippers up close: spheres that
+  reach behind the camera plane cover every tile), three arm poses, 24x32 with 8x8 tiles."""
+  scene = pytest.importorskip("envs_mjx.scene")
+  m = scene.make_model(task)
+  R.register_model(m)
+  mx = mjx.put_model(m)
+  qs = _aloha_states(m)
+  full = _all_cameras(mx, qs, 24, 32, culling=False)
+  culled = _all_cameras(mx, qs, 24, 32, culling=True, tile_size=8)
+  _assert_same_images(full, culled, task)

@@ -7,8 +7,11 @@
 2. Per-step cost of temporal ensembling, measured in the same run for the ring buffer
    (act_jax.ensemble, O(K^2 A) memory) and the original's growing-array formula (a T x (T+K) x A
    array of every prediction, written here in JAX with fixed shapes), and their ratio.
-3. Closed-loop evaluation throughput (env-steps/s, compile excluded) for each ``--eval_envs``
-   count with the same policy, rendering its camera every step.
+3. Closed-loop evaluation throughput (env-steps/s, compile excluded) and compile time for each
+   ``--eval_envs`` count with the same policy, rendering its camera every step, with the temporal
+   ensemble (query every step) and open loop (query every K steps), each with the previous renderer
+   (``old``: culling=False, every ray against every geom) and the culled one (``new``) in the same
+   run; new/old is the ratio of their env-steps/s.
 
 The defaults are the paper's sizes (for a GPU); shrink them for CPU, e.g.
   --hidden_dim=64 --dim_feedforward=256 --enc_layers=2 --chunk_size=20 --image_size=64x80
@@ -17,36 +20,55 @@ The defaults are the paper's sizes (for a GPU); shrink them for CPU, e.g.
 
 from __future__ import annotations
 
-import argparse
-import json
+import functools
 import time
 from typing import Sequence
 
+from absl import app
+from absl import flags
 import numpy as np
 
 from envs_mjx.constants import parse_image_size
+from experiments import atomic_io
+
+FLAGS = flags.FLAGS
+PROG = 'python -m experiments.bench infer'
 
 
-def _parser() -> argparse.ArgumentParser:
-  p = argparse.ArgumentParser(prog='python -m experiments.bench infer', description=__doc__.split('\n\n')[0])
-  p.add_argument('--hidden_dim', type=int, default=512)
-  p.add_argument('--dim_feedforward', type=int, default=3200)
-  p.add_argument('--nheads', type=int, default=8)
-  p.add_argument('--enc_layers', type=int, default=4)
-  p.add_argument('--dec_layers', type=int, default=1)
-  p.add_argument('--chunk_size', type=int, default=100)
-  p.add_argument('--image_size', default='480x640', help='HxW of the top camera')
-  p.add_argument('--bf16', action='store_true', help='model compute in bfloat16')
-  p.add_argument('--latency_iters', type=int, default=20)
-  p.add_argument('--episode_len', type=int, default=400, help='T of the ensembling comparison')
-  p.add_argument('--ensemble_batch', default='1,64', help='rollout batch sizes for the ensembling comparison')
-  p.add_argument('--eval_envs', default='1,64,1000', help='env counts for the throughput measurement')
-  p.add_argument('--eval_episode_len', type=int, default=400)
-  p.add_argument('--group_size', type=int, default=1000)
-  p.add_argument('--task', default='transfer_cube')
-  p.add_argument('--skip', default='', help='comma list of parts to skip: latency,ensemble,eval')
-  p.add_argument('--json', default=None, help='also write the numbers to this JSON file')
-  return p
+def define_flags() -> None:
+  """The benchmark's flags (defined once, when it runs, so that importing the module defines none)."""
+  if 'eval_envs' in FLAGS:
+    return
+  flags.DEFINE_integer('hidden_dim', 512, 'transformer width')
+  flags.DEFINE_integer('dim_feedforward', 3200, 'feed-forward width')
+  flags.DEFINE_integer('nheads', 8, 'attention heads')
+  flags.DEFINE_integer('enc_layers', 4, 'encoder layers')
+  flags.DEFINE_integer('dec_layers', 1, 'decoder layers (the original runs 1 of its 7)')
+  flags.DEFINE_integer('chunk_size', 100, 'K, actions per query')
+  flags.DEFINE_string('image_size', '480x640', 'HxW of the top camera')
+  flags.DEFINE_bool('bf16', False, 'model compute in bfloat16')
+  flags.DEFINE_integer('latency_iters', 20, 'timed single queries')
+  flags.DEFINE_integer('episode_len', 400, 'T of the ensembling comparison')
+  flags.DEFINE_string('ensemble_batch', '1,64', 'rollout batch sizes for the ensembling comparison')
+  flags.DEFINE_string('eval_envs', '1,64,1000', 'env counts for the throughput measurement')
+  flags.DEFINE_integer('eval_episode_len', 400, 'control steps per evaluation episode')
+  flags.DEFINE_integer('group_size', 1000, 'envs per compiled evaluation scan')
+  flags.DEFINE_string(
+    'renderers', 'old,new', 'renderers of the evaluation: comma list of old (culling=False), new'
+  )
+  flags.DEFINE_string(
+    'modes', 'te,open', 'evaluation modes: comma list of te (temporal ensemble), open (open loop)'
+  )
+  flags.DEFINE_string('task', 'transfer_cube', 'evaluation task')
+  flags.DEFINE_string('skip', '', 'comma list of parts to skip: latency,ensemble,eval')
+  flags.DEFINE_string('json', None, 'also write the numbers to this JSON file')
+
+
+def _choices(text: str, allowed: Sequence[str], flag: str) -> list[str]:
+  vals = [v for v in text.split(',') if v]
+  if not vals or set(vals) - set(allowed):
+    raise ValueError(f'--{flag}={text!r}: give a comma list of {", ".join(allowed)}.')
+  return vals
 
 
 def _ints(s: str) -> list[int]:
@@ -56,12 +78,12 @@ def _ints(s: str) -> list[int]:
   return out
 
 
-def _model_config(args):
+def _model_config():
   from act_jax import model as model_lib  # pylint: disable=import-outside-toplevel
 
   c = model_lib.default_config()
-  c.hidden_dim, c.dim_feedforward, c.nheads = args.hidden_dim, args.dim_feedforward, args.nheads
-  c.enc_layers, c.dec_layers, c.chunk_size = args.enc_layers, args.dec_layers, args.chunk_size
+  c.hidden_dim, c.dim_feedforward, c.nheads = FLAGS.hidden_dim, FLAGS.dim_feedforward, FLAGS.nheads
+  c.enc_layers, c.dec_layers, c.chunk_size = FLAGS.enc_layers, FLAGS.dec_layers, FLAGS.chunk_size
   c.camera_names = ('top',)
   return c
 
@@ -153,23 +175,85 @@ def bench_ensemble(t_len: int, k: int, batches: Sequence[int], a: int = 14) -> l
   return rows
 
 
-def main(argv: Sequence[str]) -> None:
-  args = _parser().parse_args(list(argv))
+def bench_eval(pol, h: int, w: int, chunk_size: int) -> list[dict]:
+  """Closed-loop env-steps/s (compile excluded) and compile seconds per env count x mode x renderer."""
+  from act_jax import evaluate  # pylint: disable=import-outside-toplevel
+  from envs_mjx import registry  # pylint: disable=import-outside-toplevel
+  from envs_mjx import render as render_lib  # pylint: disable=import-outside-toplevel
+
+  renderers = _choices(FLAGS.renderers, ('old', 'new'), 'renderers')
+  modes = _choices(FLAGS.modes, ('te', 'open'), 'modes')
+  env = registry.make(FLAGS.task, 'joint')
+  rows = []
+  print(
+    f"{'envs':>6} {'mode':>5} {'renderer':>8} {'env-steps/s':>12} {'rollout s':>10} {'compile s':>10} "
+    f"{'new/old':>8}",
+    flush=True,
+  )
+  for n in _ints(FLAGS.eval_envs):
+    g = evaluate.group_size_for(min(FLAGS.group_size, n), n)
+    for mode in modes:
+      rates = {}
+      for name in renderers:
+        render_fn = functools.partial(
+          evaluate.render_physics, block_size=render_lib.block_size_for(g, h * w), culling=name == 'new'
+        )
+        kw = dict(
+          chunk_size=chunk_size,
+          num_envs=n,
+          episode_len=FLAGS.eval_episode_len,
+          group_size=g,
+          cameras=pol.cameras,
+          image_size=(h, w),
+          temporal_agg=mode == 'te',
+          render_fn=render_fn,
+          record=False,
+        )
+        first = evaluate.evaluate(env, pol.act, pol.params, **kw)  # compiles; the first run warms up
+        res = evaluate.evaluate(env, pol.act, pol.params, seed=1, **kw)  # cached executable, timed
+        rates[name] = res.env_steps_per_s
+        ratio = rates['new'] / rates['old'] if len(rates) == 2 else None
+        row = {
+          'num_envs': n,
+          'group_size': res.group_size,
+          'mode': mode,
+          'renderer': name,
+          'env_steps_per_s': res.env_steps_per_s,
+          'rollout_s': res.run_s,
+          'compile_s': first.compile_s,
+          'new_over_old': ratio,
+        }
+        rows.append(row)
+        print(
+          f"{n:>6} {mode:>5} {name:>8} {res.env_steps_per_s:12.1f} {res.run_s:10.1f} {first.compile_s:10.1f} "
+          f"{f'{ratio:8.2f}' if ratio else f'{chr(45):>8}'}",
+          flush=True,
+        )
+  return rows
+
+
+def run() -> dict:
+  """Runs the parts of the parsed FLAGS; prints them and returns the numbers."""
   import jax  # pylint: disable=import-outside-toplevel
   import jax.numpy as jnp  # pylint: disable=import-outside-toplevel
-  from act_jax import evaluate, model as model_lib, policy as policy_lib  # pylint: disable=import-outside-toplevel
+  from act_jax import model as model_lib, policy as policy_lib  # pylint: disable=import-outside-toplevel
 
-  skip = {s for s in args.skip.split(',') if s}
+  skip = {s for s in FLAGS.skip.split(',') if s}
   bad = skip - {'latency', 'ensemble', 'eval'}
   if bad:
     raise ValueError(f'--skip takes latency, ensemble, eval; got {sorted(bad)}.')
-  h, w = parse_image_size(args.image_size)
-  cfg = _model_config(args)
-  out = {'device': jax.devices()[0].device_kind, 'config': {k: v for k, v in vars(args).items()}}
+  h, w = parse_image_size(FLAGS.image_size)
+  cfg = _model_config()
+  names = ('hidden_dim', 'dim_feedforward', 'nheads', 'enc_layers', 'dec_layers', 'chunk_size', 'image_size')
+  names += ('bf16', 'episode_len', 'ensemble_batch', 'eval_envs', 'eval_episode_len', 'group_size', 'task')
+  out = {
+    'device': jax.devices()[0].device_kind,
+    'config': {k: FLAGS[k].value for k in names + ('renderers', 'modes')},
+  }
   print(
     f'bench infer on {out["device"]}: hidden {cfg.hidden_dim}, ff {cfg.dim_feedforward}, enc '
     f'{cfg.enc_layers}, dec {cfg.dec_layers}, chunk {cfg.chunk_size}, top camera {h}x{w}, '
-    f'{"bf16" if args.bf16 else "fp32"}',
+    f'{"bf16" if FLAGS.bf16 else "fp32"}',
     flush=True,
   )
 
@@ -178,7 +262,7 @@ def main(argv: Sequence[str]) -> None:
     t0 = time.perf_counter()
     variables = jax.jit(lambda r: model_lib.init_params(cfg, r, (h, w)))(jax.random.PRNGKey(0))
     pol = policy_lib.from_variables(
-      cfg, variables, policy_lib.identity_stats(), image_size=(h, w), bf16=args.bf16
+      cfg, variables, policy_lib.identity_stats(), image_size=(h, w), bf16=FLAGS.bf16
     )
     print(
       f'  init {time.perf_counter() - t0:.1f} s, {model_lib.count_params(variables["params"]):,} params',
@@ -190,7 +274,7 @@ def main(argv: Sequence[str]) -> None:
     t0 = time.perf_counter()
     pol.act(pol.params, obs).block_until_ready()
     compile_s = time.perf_counter() - t0
-    med, best = _timeit(lambda: pol.act(pol.params, obs).block_until_ready(), args.latency_iters)
+    med, best = _timeit(lambda: pol.act(pol.params, obs).block_until_ready(), FLAGS.latency_iters)
     out['latency'] = {'batch': 1, 'median_ms': med * 1e3, 'min_ms': best * 1e3, 'compile_s': compile_s}
     print(
       f'latency   batch 1: median {med * 1e3:.2f} ms, min {best * 1e3:.2f} ms per query '
@@ -199,54 +283,23 @@ def main(argv: Sequence[str]) -> None:
     )
 
   if 'ensemble' not in skip:
-    out['ensemble'] = bench_ensemble(args.episode_len, cfg.chunk_size, _ints(args.ensemble_batch))
+    out['ensemble'] = bench_ensemble(FLAGS.episode_len, cfg.chunk_size, _ints(FLAGS.ensemble_batch))
 
   if 'eval' not in skip:
-    from envs_mjx import registry  # pylint: disable=import-outside-toplevel
+    out['eval'] = bench_eval(pol, h, w, cfg.chunk_size)
 
-    env = registry.make(args.task, 'joint')
-    rows = []
-    base = None
-    for n in _ints(args.eval_envs):
-      kw = dict(
-        chunk_size=cfg.chunk_size,
-        num_envs=n,
-        episode_len=args.eval_episode_len,
-        group_size=min(args.group_size, n),
-        cameras=pol.cameras,
-        image_size=(h, w),
-        temporal_agg=True,
-        record=False,
-      )
-      first = evaluate.evaluate(env, pol.act, pol.params, **kw)  # compiles; first run warms up
-      res = evaluate.evaluate(env, pol.act, pol.params, seed=1, **kw)  # cached executable, timed
-      res.compile_s = first.compile_s
-      sps = res.env_steps_per_s
-      base = sps if base is None else base
-      rows.append(
-        {
-          'num_envs': n,
-          'group_size': res.group_size,
-          'env_steps_per_s': sps,
-          'compile_s': res.compile_s,
-          'rollout_s': res.run_s,
-          'speedup_vs_first': sps / base,
-        }
-      )
-      print(
-        f'eval      {n:5d} envs x {args.eval_episode_len} steps (temporal ensemble, render + query '
-        f'every step): {sps:9.1f} env-steps/s ({sps / base:.1f}x the {_ints(args.eval_envs)[0]}-env '
-        f'rate), rollout {res.run_s:.1f} s, compile {res.compile_s:.1f} s',
-        flush=True,
-      )
-    out['eval'] = rows
+  if FLAGS.json:
+    atomic_io.write_json_atomic(FLAGS.json, out)
+  return out
 
-  if args.json:
-    with open(args.json, 'w') as f:
-      json.dump(out, f, indent=1)
+
+def main(argv: Sequence[str]) -> None:
+  """`python -m experiments.bench infer [flags]`: argv holds the flags only."""
+  define_flags()
+  FLAGS([PROG, *argv])
+  run()
 
 
 if __name__ == '__main__':
-  import sys
-
-  main(sys.argv[1:])
+  define_flags()
+  app.run(lambda argv: run())

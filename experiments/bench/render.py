@@ -1,13 +1,16 @@
-"""Throughput of the JAX ray-cast renderer against MuJoCo's OpenGL renderer on the same states.
+"""Throughput of the JAX ray-cast renderer: culled (tiles with candidate lists) against the full loop
+over geoms (the previous renderer, `culling=False`), and MuJoCo's OpenGL renderer, on the same states.
 
   python -m experiments.bench render [--sizes=240x320,480x640] [--batches=1,64,512] [--camera=top]
-  python -m experiments.bench.render --sizes=240x320 --batches=1,8        # quick, on CPU
+  python -m experiments.bench render --sizes=480x640 --batches=2 --gl_frames=20     # quick, on CPU
 
-For every image size and batch, the JAX number is images/s of `jit(vmap(render_qpos))` (MJX kinematics
-+ ray casting + shading, shadows on unless --no_shadows) on `batch` different states, after a warm-up
-call that compiles. The OpenGL number is frames/s of `mujoco.Renderer` (one frame at a time:
+For every image size and batch, a JAX number is images/s of `jit(vmap(render_qpos))` (MJX kinematics
++ ray casting + shading, shadows on unless --noshadows) on `batch` different states, timed after a
+warm-up call that compiles; `old` renders with culling=False, `new` with culling, in the same run, and
+ratio = new / old. Each row also checks that both give the same image (max |difference| of the uint8
+pixels, printed). The OpenGL number is frames/s of `mujoco.Renderer` (one frame at a time:
 mj_kinematics, mj_camlight, update_scene, render) on the same states; its backend is MUJOCO_GL
-(osmesa unless set; on a GPU host MUJOCO_GL=egl is the fair baseline). Ratio = JAX / OpenGL.
+(osmesa unless set; on a GPU host MUJOCO_GL=egl is the fair baseline).
 """
 
 from __future__ import annotations
@@ -16,10 +19,39 @@ import os
 
 os.environ.setdefault("MUJOCO_GL", "osmesa")  # before mujoco is imported
 
-import argparse  # noqa: E402
 import time  # noqa: E402
+from typing import Sequence  # noqa: E402
 
+from absl import app  # noqa: E402
+from absl import flags  # noqa: E402
 import numpy as np  # noqa: E402
+
+from experiments import atomic_io  # noqa: E402
+
+FLAGS = flags.FLAGS
+PROG = "python -m experiments.bench render"
+
+
+def define_flags() -> None:
+  """The benchmark's flags (defined once, when it runs, so that importing the module defines none)."""
+  if "gl_frames" in FLAGS:
+    return
+  flags.DEFINE_string("task", "transfer_cube", "scene (a task of envs_mjx.constants.TASKS)")
+  flags.DEFINE_string("camera", "top", "camera to render")
+  flags.DEFINE_string("sizes", "240x320,480x640", "comma list of HxW image sizes")
+  flags.DEFINE_string("batches", "1,64,512", "comma list of batch sizes (states rendered per call)")
+  flags.DEFINE_integer("repeats", 3, "timed calls per (size, batch, renderer) after the warm-up")
+  flags.DEFINE_integer("block_size", 0, "rays per lax.map step per image (0: envs_mjx.render.block_size_for)")
+  flags.DEFINE_enum("geom_loop", "vectorized", ["vectorized", "unrolled"], "loop order of the old renderer")
+  flags.DEFINE_integer("tile_size", 16, "culling tile side in pixels (envs_mjx.render.TILE_SIZE)")
+  flags.DEFINE_integer(
+    "tile_candidates", 4, "candidate slots per tile and pass (envs_mjx.render.TILE_CANDIDATES)"
+  )
+  flags.DEFINE_bool("shadows", True, "cast shadow rays")
+  flags.DEFINE_string("renderers", "old,new", "which JAX renderers to time: comma list of old, new")
+  flags.DEFINE_integer("gl_frames", 50, "frames timed for the OpenGL baseline (0: skip it)")
+  flags.DEFINE_integer("seed", 0, "seed of the random states")
+  flags.DEFINE_string("json", None, "also write the rows to this JSON file")
 
 
 def _sizes(text: str) -> list[tuple[int, int]]:
@@ -29,9 +61,12 @@ def _sizes(text: str) -> list[tuple[int, int]]:
 
 
 def _ints(text: str) -> list[int]:
-  vals = [int(s) for s in text.split(",") if s]
+  try:
+    vals = [int(s) for s in text.split(",") if s]
+  except ValueError:
+    vals = []
   if not vals or min(vals) < 1:
-    raise ValueError(f"bad list {text!r}: give positive integers, e.g. 1,64,512")
+    raise ValueError(f"bad list {text!r}: give positive integers, e.g. --batches=1,64,512")
   return vals
 
 
@@ -50,26 +85,27 @@ def make_states(m, n: int, seed: int = 0) -> np.ndarray:
 
 def bench_jax(
   mx, states: np.ndarray, camera: str, height: int, width: int, repeats: int, **kw
-) -> tuple[float, float, float]:
-  """(images/s, compile seconds, process CPU seconds per image) of jit(vmap(render_qpos)) on `states`.
-
-  CPU seconds per image (all threads) is the steadier number on a shared CPU machine."""
+) -> tuple[float, float, float, np.ndarray]:
+  """(images/s, compile seconds, process CPU seconds per image, the images) of
+  jit(vmap(render_qpos)) on `states`. CPU seconds per image (all threads) is the steadier number on a
+  shared CPU machine."""
   import jax  # pylint: disable=import-outside-toplevel
   import jax.numpy as jnp  # pylint: disable=import-outside-toplevel
   from envs_mjx import render as R  # pylint: disable=import-outside-toplevel
 
   cam = R.camera_id(mx, camera)
-  kw.setdefault("block_size", R.block_size_for(states.shape[0], height * width))
+  if not kw.get("block_size"):
+    kw["block_size"] = R.block_size_for(states.shape[0], height * width)
   fn = jax.jit(jax.vmap(lambda q: R.render_qpos(mx, q, cam, height, width, **kw)))
   q = jnp.asarray(states)
   t0 = time.perf_counter()
-  jax.block_until_ready(fn(q))
+  images = np.asarray(jax.block_until_ready(fn(q)))
   compile_s = time.perf_counter() - t0
   t0, c0 = time.perf_counter(), time.process_time()
   for _ in range(repeats):
     jax.block_until_ready(fn(q))
   n = states.shape[0] * repeats
-  return n / (time.perf_counter() - t0), compile_s, (time.process_time() - c0) / n
+  return n / (time.perf_counter() - t0), compile_s, (time.process_time() - c0) / n, images
 
 
 def bench_opengl(m, states: np.ndarray, camera: str, height: int, width: int) -> float:
@@ -96,74 +132,84 @@ def bench_opengl(m, states: np.ndarray, camera: str, height: int, width: int) ->
     r.close()
 
 
-def main(argv: list[str]) -> None:
-  p = argparse.ArgumentParser(prog="python -m experiments.bench render", description=__doc__.split("\n")[0])
-  p.add_argument("--task", default="transfer_cube")
-  p.add_argument("--camera", default="top")
-  p.add_argument("--sizes", default="240x320,480x640")
-  p.add_argument("--batches", default="1,64,512")
-  p.add_argument("--repeats", type=int, default=3, help="timed calls per (size, batch) after the warm-up")
-  p.add_argument(
-    "--block_size",
-    type=int,
-    default=None,
-    help="rays per lax.map step per image (default: envs_mjx.render.block_size_for the batch)",
-  )
-  p.add_argument(
-    "--geom_loop",
-    default="vectorized",
-    choices=("vectorized", "unrolled"),
-    help="loop order over geoms inside a pixel block (see docs/notes/render.md)",
-  )
-  p.add_argument("--no_shadows", action="store_true")
-  p.add_argument(
-    "--gl_frames", type=int, default=50, help="frames timed for the OpenGL baseline (0: skip it)"
-  )
-  p.add_argument("--seed", type=int, default=0)
-  args = p.parse_args(argv)
-  sizes, batches = _sizes(args.sizes), _ints(args.batches)
+def run() -> list[dict]:
+  """Runs the benchmark of the parsed FLAGS; prints the table and returns its rows."""
+  sizes, batches = _sizes(FLAGS.sizes), _ints(FLAGS.batches)
+  which = [s for s in FLAGS.renderers.split(",") if s]
+  if not which or set(which) - {"old", "new"}:
+    raise ValueError(f"--renderers={FLAGS.renderers!r}: give a comma list of old, new")
+  if FLAGS.repeats < 1 or FLAGS.tile_size < 1 or FLAGS.tile_candidates < 1:
+    raise ValueError("--repeats, --tile_size and --tile_candidates must be positive")
 
   import jax  # pylint: disable=import-outside-toplevel
-  import mujoco  # pylint: disable=import-outside-toplevel
   from mujoco import mjx  # pylint: disable=import-outside-toplevel
   from envs_mjx import render as R  # pylint: disable=import-outside-toplevel
   from envs_mjx import scene  # pylint: disable=import-outside-toplevel
 
-  m = scene.make_model(args.task)
+  m = scene.make_model(FLAGS.task)
   R.register_model(m)
   mx = mjx.put_model(m)
-  if args.camera not in R.camera_names(mx):
-    raise SystemExit(f"unknown camera {args.camera!r}: choose from {list(R.camera_names(mx))}")
-  states = make_states(m, max(batches + [args.gl_frames]), args.seed)
-  kw = dict(shadows=not args.no_shadows, geom_loop=args.geom_loop)
-  if args.block_size:
-    kw["block_size"] = args.block_size
+  if FLAGS.camera not in R.camera_names(mx):
+    raise ValueError(f"unknown camera {FLAGS.camera!r}: choose from {list(R.camera_names(mx))}")
+  states = make_states(m, max(batches + [FLAGS.gl_frames]), FLAGS.seed)
+  base = dict(shadows=FLAGS.shadows, block_size=FLAGS.block_size)
+  kws = {
+    "old": dict(base, culling=False, geom_loop=FLAGS.geom_loop),
+    "new": dict(base, culling=True, tile_size=FLAGS.tile_size, tile_candidates=FLAGS.tile_candidates),
+  }
   print(
     f"jax devices: {jax.devices()}; CPU cores: {os.cpu_count()}; MUJOCO_GL={os.environ.get('MUJOCO_GL')}; "
-    f"task {args.task}, camera {args.camera}, {kw}"
+    f"task {FLAGS.task}, camera {FLAGS.camera}, shadows {FLAGS.shadows}, old: geom_loop {FLAGS.geom_loop}, "
+    f"new: tiles {FLAGS.tile_size}x{FLAGS.tile_size}, {FLAGS.tile_candidates} candidates per pass",
+    flush=True,
   )
   gl = {}
   for h, w in sizes:
-    if args.gl_frames > 0:
+    if FLAGS.gl_frames > 0:
       try:
-        gl[(h, w)] = bench_opengl(m, states[: args.gl_frames], args.camera, h, w)
+        gl[(h, w)] = bench_opengl(m, states[: FLAGS.gl_frames], FLAGS.camera, h, w)
       except Exception as e:  # pylint: disable=broad-except
         print(f"OpenGL baseline at {h}x{w} unavailable: {type(e).__name__}: {e}")
-  print(
-    f"{'size':>9} {'batch':>6} {'jax img/s':>11} {'cpu-s/img':>10} {'compile s':>10} {'OpenGL fps':>11} "
-    f"{'ratio':>7}"
-  )
+  cols = ["size", "batch", "old img/s", "new img/s", "new/old", "old comp s", "new comp s", "max|diff|"]
+  cols += ["OpenGL fps", "new/GL"]
+  widths = [9, 6, 10, 10, 8, 10, 10, 9, 10, 7]
+  print(" ".join(f"{c:>{w}}" for c, w in zip(cols, widths)), flush=True)
+  rows = []
+  fmt = lambda v, w, p: f"{v:{w}.{p}f}" if v is not None else f"{'-':>{w}}"
   for h, w in sizes:
     for b in batches:
-      ips, comp, cpu = bench_jax(mx, states[:b], args.camera, h, w, args.repeats, **kw)
+      row = {"height": h, "width": w, "batch": b}
+      images = {}
+      for name in which:
+        ips, comp, cpu, images[name] = bench_jax(
+          mx, states[:b], FLAGS.camera, h, w, FLAGS.repeats, **kws[name]
+        )
+        row.update({f"{name}_img_s": ips, f"{name}_compile_s": comp, f"{name}_cpu_s_per_img": cpu})
+      if len(images) == 2:
+        row["max_abs_diff"] = int(np.abs(images["old"].astype(int) - images["new"].astype(int)).max())
       g = gl.get((h, w))
-      gl_txt = f"{g:11.1f}" if g else f"{'-':>11}"
-      ratio = f"{ips / g:7.2f}" if g else f"{'-':>7}"
-      print(f"{f'{h}x{w}':>9} {b:>6} {ips:11.1f} {cpu:10.3f} {comp:10.1f} {gl_txt} {ratio}", flush=True)
-  del mujoco
+      row["opengl_fps"] = g
+      old, new = row.get("old_img_s"), row.get("new_img_s")
+      ratio = new / old if old and new else None
+      vs_gl = (new or old) / g if g else None
+      row["new_over_old"] = ratio
+      cells = [f"{f'{h}x{w}':>9}", f"{b:>6}", fmt(old, 10, 1), fmt(new, 10, 1), fmt(ratio, 8, 2)]
+      cells += [fmt(row.get("old_compile_s"), 10, 1), fmt(row.get("new_compile_s"), 10, 1)]
+      cells += [f"{row.get('max_abs_diff', '-'):>9}", fmt(g, 10, 1), fmt(vs_gl, 7, 2)]
+      print(" ".join(cells), flush=True)
+      rows.append(row)
+  if FLAGS.json:
+    atomic_io.write_json_atomic(FLAGS.json, rows)
+  return rows
+
+
+def main(argv: Sequence[str]) -> None:
+  """`python -m experiments.bench render [flags]`: argv holds the flags only."""
+  define_flags()
+  FLAGS([PROG, *argv])
+  run()
 
 
 if __name__ == "__main__":
-  import sys
-
-  main(sys.argv[1:])
+  define_flags()
+  app.run(lambda argv: run())
