@@ -709,7 +709,7 @@ def _min_argmin_of(t, idx, axis):
 # per-(ray, geom) arithmetic and the tie order (lowest geom index) are those of the full loop, so the
 # images are the same.
 TILE_SIZE = 16
-TILE_CANDIDATES = 4
+TILE_CANDIDATES = 1
 _CULL_REL = 1e-3  # bounding radii are padded by this fraction plus _CULL_ABS x the model extent
 _CULL_ABS = 1e-4
 _CULL_PIXELS = 1.0  # and projected bounds by this many pixels, against rounding in both computations

@@ -7,7 +7,8 @@ over geoms (the previous renderer, `culling=False`), and MuJoCo's OpenGL rendere
 For every image size and batch, a JAX number is images/s of `jit(vmap(render_qpos))` (MJX kinematics
 + ray casting + shading, shadows on unless --noshadows) on `batch` different states, timed after a
 warm-up call that compiles; `old` renders with culling=False, `new` with culling, in the same run, and
-ratio = new / old. Each row also checks that both give the same image (max |difference| of the uint8
+ratio = new / old; cpu ratio is the ratio of process CPU seconds per image (old / new), the steadier
+number on a shared machine. Each row also checks that both give the same image (max |difference| of the uint8
 pixels, printed). The OpenGL number is frames/s of `mujoco.Renderer` (one frame at a time:
 mj_kinematics, mj_camlight, update_scene, render) on the same states; its backend is MUJOCO_GL
 (osmesa unless set; on a GPU host MUJOCO_GL=egl is the fair baseline).
@@ -45,7 +46,7 @@ def define_flags() -> None:
   flags.DEFINE_enum("geom_loop", "vectorized", ["vectorized", "unrolled"], "loop order of the old renderer")
   flags.DEFINE_integer("tile_size", 16, "culling tile side in pixels (envs_mjx.render.TILE_SIZE)")
   flags.DEFINE_integer(
-    "tile_candidates", 4, "candidate slots per tile and pass (envs_mjx.render.TILE_CANDIDATES)"
+    "tile_candidates", 1, "candidate slots per tile and pass (envs_mjx.render.TILE_CANDIDATES)"
   )
   flags.DEFINE_bool("shadows", True, "cast shadow rays")
   flags.DEFINE_string("renderers", "old,new", "which JAX renderers to time: comma list of old, new")
@@ -170,9 +171,9 @@ def run() -> list[dict]:
         gl[(h, w)] = bench_opengl(m, states[: FLAGS.gl_frames], FLAGS.camera, h, w)
       except Exception as e:  # pylint: disable=broad-except
         print(f"OpenGL baseline at {h}x{w} unavailable: {type(e).__name__}: {e}")
-  cols = ["size", "batch", "old img/s", "new img/s", "new/old", "old comp s", "new comp s", "max|diff|"]
-  cols += ["OpenGL fps", "new/GL"]
-  widths = [9, 6, 10, 10, 8, 10, 10, 9, 10, 7]
+  cols = ["size", "batch", "old img/s", "new img/s", "new/old", "cpu ratio", "old comp s", "new comp s"]
+  cols += ["max|diff|", "OpenGL fps", "new/GL"]
+  widths = [9, 6, 10, 10, 8, 9, 10, 10, 9, 10, 7]
   print(" ".join(f"{c:>{w}}" for c, w in zip(cols, widths)), flush=True)
   rows = []
   fmt = lambda v, w, p: f"{v:{w}.{p}f}" if v is not None else f"{'-':>{w}}"
@@ -193,7 +194,10 @@ def run() -> list[dict]:
       ratio = new / old if old and new else None
       vs_gl = (new or old) / g if g else None
       row["new_over_old"] = ratio
+      oc, nc = row.get("old_cpu_s_per_img"), row.get("new_cpu_s_per_img")
+      row["cpu_ratio"] = cpu_ratio = oc / nc if oc and nc else None
       cells = [f"{f'{h}x{w}':>9}", f"{b:>6}", fmt(old, 10, 1), fmt(new, 10, 1), fmt(ratio, 8, 2)]
+      cells += [fmt(cpu_ratio, 9, 2)]
       cells += [fmt(row.get("old_compile_s"), 10, 1), fmt(row.get("new_compile_s"), 10, 1)]
       cells += [f"{row.get('max_abs_diff', '-'):>9}", fmt(g, 10, 1), fmt(vs_gl, 7, 2)]
       print(" ".join(cells), flush=True)
