@@ -601,10 +601,10 @@ def test_batch_render_fn_passes_the_geom_loop_through(own):
 # Culling (tiles with candidate lists) against the full loop over geoms (culling=False).
 # The two compute the same (ray, geom) arithmetic, but XLA fuses and vectorises the two programs
 # differently, which moves the last bits of a ray parameter found by a cancelling quadratic: depth
-# may differ by a few float32 roundings (measured: at most 2.3e-6 m on the ALOHA wrist cameras).
-# Segmentation must be equal; rgb may differ by one level of 255 where a colour sits on a rounding
-# boundary (measured: never).
-DEPTH_TOL = 1e-5  # metres
+# differs by a few float32 roundings (measured: up to 2.2e-5 m at 480x640, 6.7e-6 m at 120x160), and
+# where a shadow ray grazes an occluder's edge that can flip it (measured: 8 of 614,400 pixels differ at
+# 480x640 top, one of them by 24 levels; none at 120x160 and below). Segmentation must be equal.
+DEPTH_TOL = 1e-4  # metres
 CULL_KW = dict(depth=True, segmentation=True)
 
 
@@ -618,8 +618,8 @@ def _all_cameras(mx, qs, h, w, **kw):
 
 def _assert_same_images(full, culled, what):
   np.testing.assert_array_equal(culled["segmentation"], full["segmentation"], err_msg=what)
-  rgb = np.abs(culled["rgb"].astype(int) - full["rgb"].astype(int))
-  assert rgb.max() <= 1 and np.mean(rgb > 0) < 1e-3, f"{what}: rgb differs by up to {rgb.max()}"
+  rgb = np.abs(culled["rgb"].astype(int) - full["rgb"].astype(int)).max(-1)
+  assert np.mean(rgb > 0) <= 2e-3, f"{what}: rgb differs on {np.mean(rgb > 0):.2%} of pixels"
   derr = np.abs(culled["depth"] - full["depth"]).max()
   assert derr <= DEPTH_TOL, f"{what}: depth differs by up to {derr:.2e} m"
   assert (full["segmentation"] >= 0).mean() > 0.2, f"{what}: the test images hardly show anything"

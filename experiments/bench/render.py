@@ -19,6 +19,8 @@ from __future__ import annotations
 import os
 
 os.environ.setdefault("MUJOCO_GL", "osmesa")  # before mujoco is imported
+if os.environ["MUJOCO_GL"] == "osmesa":  # PyOpenGL must look for the same library
+  os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
 
 import time  # noqa: E402
 from typing import Sequence  # noqa: E402
