@@ -21,6 +21,10 @@ of one primitive type are intersected at once as (block, n_geoms_of_type) elemen
 ending in one min/argmin reduction, so the largest intermediate is block x n_type per env and no
 (envs x pixels x geoms) array is ever built. Per-pixel vectors are kept as tuples of (rays,) arrays
 (structure of arrays), which vectorises well on CPU and keeps XLA away from tiny batched matmuls.
+Culling (the default; `culling=False` is the previous full loop): the image is cast in tiles whose
+rays are tested only against the geoms whose projected bounding spheres touch the tile (shadow rays:
+the geoms that can lie between the tile's hit points and the light), in fixed-size passes over
+per-tile candidate lists; see the "Culling" section below.
 See docs/notes/render.md for measurements and the OpenGL agreement.
 """
 
