@@ -638,6 +638,7 @@ def _tile_counts(mx, q, camera, h, w, tile, k):
   return [np.asarray(mk).sum(1) for mk in masks if mk is not None]
 
 
+@pytest.mark.integration
 def test_culling_matches_the_full_loop_with_overflowing_tiles(own):
   """Own scene (every primitive type), shadows on, 36x52 images (partial tiles), two states: with one
   candidate slot per pass every culled type's lists overflow, and the overflow passes must find every
@@ -653,6 +654,7 @@ def test_culling_matches_the_full_loop_with_overflowing_tiles(own):
     _assert_same_images(full(dn, "top"), culled(dn, "top"), f"own scene, state {n}")
 
 
+@pytest.mark.integration
 def test_culling_matches_the_full_loop_with_a_spotlight_shadow():
   """Shadow rays towards a spot light (the positional-light lists) and material colours."""
   m = mujoco.MjModel.from_xml_string(MATERIAL_XML)
@@ -687,3 +689,37 @@ def test_culling_matches_the_full_loop_on_aloha(task):
   full = _all_cameras(mx, qs, 24, 32, culling=False)
   culled = _all_cameras(mx, qs, 24, 32, culling=True, tile_size=8)
   _assert_same_images(full, culled, task)
+
+
+@pytest.mark.integration
+def test_culled_tiles_equal_the_full_loop_outside_jit(own):
+  """Op by op (no jit around the renderer), the tiled path with one slot per pass (every culled type's
+  lists overflow) gives the same hit geoms as the full loop and depths within a few roundings
+  (measured: 7.7e-7 m; the while loop's body is still compiled on its own),
+  for every tile of a 24x40 image with partial tiles, shadows on, three states and two cameras."""
+  m, mx, opts = own
+  st = R._static_info(mx, opts)
+  h, w, tile = 24, 40, 16  # 2 x 3 tiles, the last column of tiles half outside the image
+  idx = jnp.arange(h * w, dtype=jnp.int32)
+  overflow = False
+  for q in _own_states(m):
+    d = _data(m, q)
+    for cam in ("top", "wrist"):
+      fr = R._frame(mx, d, st, R.camera_id(mx, cam), opts, None, None)
+      full = R._render_block(
+        fr,
+        st,
+        R._pixel_dirs(fr, idx // w, idx % w, h, w),
+        True,
+        True,
+        lambda o, dd, tmin, tmax, any_hit=False, light=None, rays_valid=None: R._intersect(
+          fr, st.segments, o, dd, tmin, tmax, any_hit=any_hit
+        ),
+      )
+      tiled = R._render_tiles(fr, st, h, w, True, True, 1 << 20, tile, 1)
+      np.testing.assert_array_equal(np.asarray(tiled["k"]), np.asarray(full["k"]), err_msg=cam)
+      np.testing.assert_allclose(np.asarray(tiled["depth"]), np.asarray(full["depth"]), atol=DEPTH_TOL)
+      np.testing.assert_allclose(np.asarray(tiled["rgb_f"]), np.asarray(full["rgb_f"]), atol=2e-3)
+      counts = np.concatenate(_tile_counts(mx, q, cam, h, w, tile, 1))
+      overflow |= counts.max() > 1
+  assert overflow, "the overflow case is not exercised"
