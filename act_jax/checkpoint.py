@@ -9,18 +9,33 @@ Layout of a workdir:
 Orbax writes each save into `<step>.orbax-checkpoint-tmp-*` and renames it when complete,
 so a process killed mid-save leaves only a tmp directory that restore ignores; the
 previous checkpoint stays intact.
+
+Each finished step also carries `<step>/act_jax_sha256.json`: the sha256 and size of every file of the
+step, written (atomically) after orbax has finalised the save, the step's last file. Restores verify it,
+so bytes changed on disk afterwards (a bad disk, a partial copy, a stray write) are found instead of
+restored silently: training moves a corrupt step to `checkpoints/corrupt/` and resumes from the
+previous intact one, with a warning; `load_checkpoint` (evaluation) refuses a corrupt step.
 """
 
 from __future__ import annotations
 
+import hashlib
+import json
 import os
+import shutil
+import sys
+import time
 from typing import Any, Mapping
 
 import jax
 import ml_collections
 import orbax.checkpoint as ocp
 
+from act_jax import atomic_io
 from act_jax import data as data_lib
+
+MANIFEST_NAME = 'act_jax_sha256.json'
+_MANIFEST_FORMAT = 'act_jax.checkpoint_sha256/1'
 
 # config fields that must agree for a checkpoint to be resumed with a config
 _COMPAT_KEYS = ('model', 'data.image_height', 'data.image_width')
@@ -63,8 +78,80 @@ def config_differences(saved: Mapping[str, Any], current: Mapping[str, Any]) -> 
   ]
 
 
+class CorruptCheckpointError(ValueError):
+  """A checkpoint step's files do not match its checksum manifest."""
+
+
+def _step_files(step_dir: str) -> list[str]:
+  """Paths (relative to STEP_DIR, '/'-separated, sorted) of the step's files, the manifest (and a
+  temporary manifest left by a kill) excepted."""
+  out = []
+  for root, dirs, files in os.walk(step_dir):
+    dirs.sort()
+    for f in files:
+      rel = os.path.relpath(os.path.join(root, f), step_dir).replace(os.sep, '/')
+      if not rel.startswith('act_jax_sha256'):
+        out.append(rel)
+  return sorted(out)
+
+
+def _sha256(path: str) -> str:
+  h = hashlib.sha256()
+  with open(path, 'rb') as f:
+    for block in iter(lambda: f.read(1 << 20), b''):
+      h.update(block)
+  return h.hexdigest()
+
+
+def write_manifest(step_dir: str) -> dict:
+  """Writes STEP_DIR/act_jax_sha256.json (sha256 and bytes of every file of the step) atomically;
+  returns it. Call it once the step is final (orbax has renamed it from its tmp directory)."""
+  files = {
+    rel: {
+      'sha256': _sha256(os.path.join(step_dir, rel)),
+      'bytes': os.path.getsize(os.path.join(step_dir, rel)),
+    }
+    for rel in _step_files(step_dir)
+  }
+  manifest = {'format': _MANIFEST_FORMAT, 'files': files}
+  atomic_io.write_json_atomic(os.path.join(step_dir, MANIFEST_NAME), manifest, indent=0)
+  return manifest
+
+
+def verify_step(step_dir: str) -> str | None:
+  """None when STEP_DIR matches its manifest, 'unverified' when it has none (saved before manifests
+  were kept, or the process ended between the save and its manifest), else what differs."""
+  path = os.path.join(step_dir, MANIFEST_NAME)
+  if not os.path.exists(path):
+    return 'unverified'
+  try:
+    with open(path) as f:
+      files = json.load(f)['files']
+  except (OSError, ValueError, KeyError, TypeError) as e:
+    return f'its checksum manifest {MANIFEST_NAME} is unreadable ({type(e).__name__})'
+  present = set(_step_files(step_dir))
+  missing = sorted(set(files) - present)
+  if missing:
+    return f'file(s) {", ".join(missing[:3])} missing'
+  extra = sorted(present - set(files))
+  if extra:
+    return f'file(s) {", ".join(extra[:3])} not in its checksum manifest'
+  for rel, want in files.items():
+    full = os.path.join(step_dir, rel)
+    if os.path.getsize(full) != want['bytes']:
+      return f'{rel} has {os.path.getsize(full)} bytes, its manifest says {want["bytes"]}'
+    if _sha256(full) != want['sha256']:
+      return f'{rel} fails its sha256 check'
+  return None
+
+
+def _warn(msg: str) -> None:
+  if jax.process_index() == 0:
+    print(f'warning: {msg}', file=sys.stderr, flush=True)
+
+
 class Checkpointer:
-  """Two orbax CheckpointManagers under `workdir/checkpoints`."""
+  """Two orbax CheckpointManagers under `workdir/checkpoints`, with a checksum manifest per step."""
 
   def __init__(self, workdir: str, *, keep_latest: int = 2, async_save: bool = True):
     self.workdir = os.path.abspath(workdir)
@@ -76,32 +163,105 @@ class Checkpointer:
       )
       return ocp.CheckpointManager(os.path.join(root, name), options=opts, item_names=('state', 'meta'))
 
+    self.root = root
+    self.async_save = async_save
     self.latest = mgr('latest', keep_latest)
     self.best = mgr('best', 1)
+    self._unhashed: dict[str, list[int]] = {'latest': [], 'best': []}  # saved steps without a manifest
+    self._checked: set[str] = set()  # step directories verified (or warned about) by this object
 
   # ------------------------------------------------------------------ save
-  @staticmethod
-  def _save(mgr, step: int, state, meta: Mapping[str, Any]) -> None:
-    mgr.save(
+  def step_dir(self, which: str, step: int) -> str:
+    return os.path.join(self.root, which, str(int(step)))
+
+  def _write_manifests(self, which: str) -> None:
+    """Manifests of `which`'s finished saves (orbax's next save waits for the previous one anyway, so
+    finishing it here costs no extra wait); steps already deleted by max_to_keep are skipped."""
+    mgr = self._mgr(which)
+    mgr.wait_until_finished()
+    for step in self._unhashed[which]:
+      step_dir = self.step_dir(which, step)
+      if jax.process_index() == 0 and os.path.isdir(step_dir):
+        write_manifest(step_dir)
+    self._unhashed[which] = []
+
+  def _save(self, which: str, step: int, state, meta: Mapping[str, Any]) -> None:
+    self._write_manifests(which)
+    self._mgr(which).save(
       int(step),
       args=ocp.args.Composite(
         state=ocp.args.StandardSave(state.checkpoint_tree()), meta=ocp.args.JsonSave(dict(meta))
       ),
     )
+    self._unhashed[which].append(int(step))
+    if not self.async_save:
+      self._write_manifests(which)
 
   def save_latest(self, step: int, state, meta: Mapping[str, Any]) -> None:
-    self._save(self.latest, step, state, meta)
+    self._save('latest', step, state, meta)
 
   def save_best(self, step: int, state, meta: Mapping[str, Any]) -> None:
-    self._save(self.best, step, state, meta)
+    self._save('best', step, state, meta)
 
   def wait(self) -> None:
-    self.latest.wait_until_finished()
-    self.best.wait_until_finished()
+    """Blocks until every save is on disk with its manifest."""
+    self._write_manifests('latest')
+    self._write_manifests('best')
 
   def close(self) -> None:
+    self.wait()
     self.latest.close()
     self.best.close()
+
+  # ------------------------------------------------------------------ verification
+  def _quarantine(self, which: str, step: int) -> str:
+    """Moves a corrupt step out of the manager's folder (so it is neither restored nor in the way of a
+    new save of that step) into checkpoints/corrupt/; returns where."""
+    dst = os.path.join(self.root, 'corrupt', f'{which}-{step}-{time.strftime("%Y%m%d-%H%M%S")}')
+    os.makedirs(os.path.dirname(dst), exist_ok=True)
+    shutil.move(self.step_dir(which, step), dst)
+    self._mgr(which).reload()
+    return dst
+
+  def verify(self, which: str, step: int) -> None:
+    """Raises CorruptCheckpointError when the step's files differ from its manifest (warns once when it
+    has none)."""
+    step_dir = self.step_dir(which, step)
+    if step_dir in self._checked:
+      return
+    problem = verify_step(step_dir)
+    if problem == 'unverified':
+      _warn(
+        f'checkpoint {step_dir} has no checksum manifest (saved before manifests were kept, or the '
+        'process ended right after the save): using it unverified.'
+      )
+    elif problem is not None:
+      raise CorruptCheckpointError(f'checkpoint {step_dir} (step {step}) is corrupt: {problem}.')
+    self._checked.add(step_dir)
+
+  def drop_corrupt_latest(self) -> int | None:
+    """The newest intact `latest` step (None when there is no step); newer corrupt steps are moved to
+    checkpoints/corrupt/ with a warning, so training resumes from the previous good step. Raises
+    CorruptCheckpointError when every step was corrupt (a rerun then starts from step 0)."""
+    mgr = self.latest
+    mgr.reload()
+    quarantined = []
+    for step in sorted(mgr.all_steps(), reverse=True):
+      try:
+        self.verify('latest', step)
+        return step
+      except CorruptCheckpointError as e:
+        dst = self._quarantine('latest', step)
+        quarantined.append(dst)
+        left = [s for s in mgr.all_steps() if s < step]
+        if left:
+          _warn(f'{e} Moved it to {dst}; resuming from step {max(left)}.')
+        else:
+          raise CorruptCheckpointError(
+            f'{e} No intact checkpoint is left (moved the corrupt one(s) to {", ".join(quarantined)}): '
+            'rerun to train from step 0, or put back an intact copy.'
+          ) from None
+    return None
 
   # ------------------------------------------------------------------ restore
   def latest_step(self) -> int | None:
@@ -122,6 +282,7 @@ class Checkpointer:
 
   def check_compatible(self, config_json: Mapping[str, Any]) -> None:
     """Raises ValueError when the workdir's checkpoints were trained with another model config."""
+    self.drop_corrupt_latest()
     meta = self.read_meta('latest')
     if meta is None:
       return
@@ -134,8 +295,9 @@ class Checkpointer:
       )
 
   def restore_latest(self, target_state) -> tuple[Any, dict] | None:
-    """(state, meta) of the latest checkpoint, or None when there is none."""
-    step = self.latest_step()
+    """(state, meta) of the newest intact latest checkpoint (a corrupt newer one is set aside with a
+    warning), or None when there is none."""
+    step = self.drop_corrupt_latest()
     if step is None:
       return None
     return self.restore(target_state, 'latest', step)
@@ -146,6 +308,7 @@ class Checkpointer:
     step = mgr.latest_step() if step is None else step
     if step is None:
       raise ValueError(f'no {which!r} checkpoint in {self.workdir!r}; train first.')
+    self.verify(which, step)
     abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, target_state.checkpoint_tree())
     try:
       out = mgr.restore(
@@ -188,6 +351,15 @@ def load_checkpoint(workdir: str, which: str = 'best', step: int | None = None) 
       raise ValueError(
         f'no {which!r} checkpoint in {workdir!r}; train with `python -m experiments.train` first.'
       )
+    if os.path.isdir(ckpt.step_dir(which, step)):
+      try:
+        ckpt.verify(which, step)
+      except CorruptCheckpointError as e:
+        saved = {w: sorted(ckpt._mgr(w).all_steps()) for w in ('latest', 'best')}  # pylint: disable=protected-access
+        raise CorruptCheckpointError(
+          f'{e} Refusing to use it; pick another checkpoint with --which/--step (latest steps '
+          f'{saved["latest"]}, best steps {saved["best"]}) or train again.'
+        ) from None
     try:
       out = mgr.restore(
         step, args=ocp.args.Composite(state=ocp.args.StandardRestore(), meta=ocp.args.JsonRestore())

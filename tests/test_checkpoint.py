@@ -88,8 +88,16 @@ def test_corrupt_checkpoint_clear_error(tmp_path, trained):
     for f in files:
       with open(os.path.join(root, f), 'wb') as fh:
         fh.write(b'garbage')
-  with pytest.raises(ValueError, match='corrupt or incompatible'):
-    ckpt_lib.Checkpointer(str(tmp_path)).restore_latest(_state()[1])
+  with pytest.raises(ValueError, match='step 3.* is corrupt'):
+    ckpt_lib.load_checkpoint(str(tmp_path), 'latest')  # evaluation refuses it
+  with pytest.raises(ValueError, match='corrupt.*No intact checkpoint'):
+    ckpt_lib.Checkpointer(str(tmp_path)).restore_latest(_state()[1])  # training sets it aside
+  assert os.listdir(tmp_path / 'checkpoints' / 'corrupt') and not step_dir.exists()
+  # A step without a checksum manifest (saved before manifests were kept) that orbax cannot read.
+  ck = ckpt_lib.Checkpointer(str(tmp_path), async_save=False)
+  ck.save_latest(3, state, _meta(cfg))
+  ck.close()
+  os.remove(tmp_path / 'checkpoints' / 'latest' / '3' / ckpt_lib.MANIFEST_NAME)
   shutil.rmtree(step_dir)
   with pytest.raises(ValueError, match='corrupt or incompatible'):
     ckpt_lib.load_checkpoint(str(tmp_path), 'latest')
@@ -103,7 +111,7 @@ def test_incompatible_config_clear_error(tmp_path, trained):
   with pytest.raises(ValueError, match=r'different config.*model.hidden_dim: 32 -> 16'):
     ck.check_compatible(train_lib.config_to_json(other_cfg))
   ck.check_compatible(train_lib.config_to_json(cfg))  # same config passes
-  with pytest.raises(ValueError, match='corrupt or incompatible'):
+  with pytest.raises(ValueError, match='corrupt'):
     ck.restore_latest(other)  # shapes differ even without the config check
   ck.close()
   with pytest.raises(ValueError, match='no checkpoints'):
