@@ -26,6 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from act_jax import atomic_io
 from envs_mjx import constants
 
 STATE_DIM = constants.STATE_DIM  # the 14-dim ALOHA qpos/action
@@ -82,8 +83,7 @@ class NormStats:
     )
 
   def save(self, path: str) -> None:
-    with open(path, 'w') as f:
-      json.dump(self.to_dict(), f, indent=1)
+    atomic_io.write_json_atomic(path, self.to_dict())
 
   @classmethod
   def load(cls, path: str) -> 'NormStats':

@@ -8,6 +8,8 @@ from typing import Mapping
 
 import jax
 
+from act_jax import atomic_io
+
 
 class MetricsWriter:
   """Appends {'step', metrics...} rows to workdir/metrics.jsonl and TB events to workdir/tb.
@@ -23,10 +25,8 @@ class MetricsWriter:
     if not self.enabled:
       return
     rows = read_jsonl(self.path) if os.path.exists(self.path) else []
-    with open(self.path, 'w') as f:
-      for r in rows:
-        if r.get('step', 0) <= resume_step:
-          f.write(json.dumps(r) + '\n')
+    kept = ''.join(json.dumps(r) + '\n' for r in rows if r.get('step', 0) <= resume_step)
+    atomic_io.write_text_atomic(self.path, kept)  # a kill here keeps the old rows, not half of them
     self._f = open(self.path, 'a')
     if tensorboard:
       from tensorboardX import SummaryWriter  # pylint: disable=import-outside-toplevel
@@ -97,6 +97,6 @@ def plot_curves(jsonl_path: str, png_path: str) -> str:
 
   rows = read_jsonl(jsonl_path) if os.path.exists(jsonl_path) else []
   fig = split_curves_figure(rows, [(k, k, f'{k} (train vs validation)') for k in ('loss', 'l1')])
-  fig.savefig(png_path, dpi=100)
+  atomic_io.save_figure_atomic(fig, png_path, dpi=100)
   plt.close(fig)
   return png_path

@@ -16,6 +16,9 @@ from __future__ import annotations
 import json
 import math
 import os
+import signal
+import sys
+import threading
 import time
 from typing import Any, Callable, Mapping
 
@@ -28,8 +31,11 @@ import numpy as np
 import optax
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
+from act_jax import atomic_io
 from act_jax import data as data_lib
+from act_jax import folder_lock
 from act_jax import model as model_lib
+from act_jax import validate
 
 # rng stream tags (fold_in constants), fixed so that a resumed run replays the same stream
 _SAMPLE, _DROPOUT, _LATENT, _AUGMENT, _VAL, _CALIBRATE = 0, 1, 2, 3, 4, 5
@@ -540,6 +546,40 @@ def evaluate(eval_step, state, val_data, config, rng) -> dict[str, float]:
   return sums
 
 
+# Set by the first Ctrl-C (SIGINT) of a training call: the loop stops after the current step and saves.
+_STOP_REQUESTED = threading.Event()
+
+
+class TrainingInterrupted(KeyboardInterrupt):
+  """Ctrl-C ended a training call; the message says which checkpoint a rerun resumes from."""
+
+
+def _last_saved_step(workdir: str) -> int | None:
+  folder = os.path.join(workdir, 'checkpoints', 'latest')
+  steps = [int(n) for n in os.listdir(folder) if n.isdigit()] if os.path.isdir(folder) else []
+  return max(steps) if steps else None
+
+
+def _first_interrupt_stops_the_loop():
+  """SIGINT handler for a training call: the first Ctrl-C asks the loop to stop after its step (it then
+  saves a checkpoint), a second one interrupts at once. Returns the previous handler (None where
+  handlers cannot be set: not the main thread)."""
+  if threading.current_thread() is not threading.main_thread():
+    return None
+
+  def on_sigint(signum, frame):  # pylint: disable=unused-argument
+    if _STOP_REQUESTED.is_set():
+      raise KeyboardInterrupt
+    _STOP_REQUESTED.set()
+    print(
+      '\ninterrupt: stopping after this step and saving a checkpoint (Ctrl-C again to stop at once)',
+      file=sys.stderr,
+      flush=True,
+    )
+
+  return signal.signal(signal.SIGINT, on_sigint)
+
+
 def train_and_evaluate(
   config: ml_collections.ConfigDict,
   dataset_dir: str,
@@ -559,7 +599,70 @@ def train_and_evaluate(
   is saved where it stops, so rerunning continues. `config.early_stop_patience` > 0 ends training
   for good once that many validations in a row did not improve the best validation loss (the best
   checkpoint is kept). The summary's `complete` says whether training is finished.
+
+  The config and `workdir` are checked before anything loads (ValueError); the call holds `workdir`'s
+  lock (act_jax.folder_lock) from its first write, so a second training in the same workdir is refused.
+  Ctrl-C stops after the current step, saves the latest checkpoint and raises TrainingInterrupted, whose
+  message says how to resume (a second Ctrl-C stops at once; the message then names the last checkpoint).
   """
+  validate.train_config(config)
+  validate.output_dir(workdir, '--workdir')
+  held: list[str] = []
+  previous = _first_interrupt_stops_the_loop()
+  try:
+    summary = _train_and_evaluate(
+      config,
+      dataset_dir,
+      workdir,
+      model=model,
+      loss_fn=loss_fn,
+      dataset=dataset,
+      render_fn=render_fn,
+      progress=progress,
+      max_steps=max_steps,
+      time_limit_s=time_limit_s,
+      held=held,
+    )
+  except KeyboardInterrupt:
+    step = _last_saved_step(workdir)
+    where = (
+      f'the last checkpoint is step {step} in {os.path.join(workdir, "checkpoints", "latest")}'
+      if step is not None
+      else 'no checkpoint was saved yet'
+    )
+    raise TrainingInterrupted(
+      f'training interrupted: {where}; rerun the same command (same --workdir) to resume.'
+    ) from None
+  finally:
+    if previous is not None:
+      signal.signal(signal.SIGINT, previous)
+    interrupted = _STOP_REQUESTED.is_set()
+    _STOP_REQUESTED.clear()
+    for path in held:
+      folder_lock.release(path)
+  if interrupted and not summary['complete']:
+    raise TrainingInterrupted(
+      f'training interrupted at step {summary["final_step"]}: saved the latest checkpoint in '
+      f'{os.path.join(workdir, "checkpoints", "latest")}; rerun the same command (same --workdir) to resume.'
+    )
+  return summary
+
+
+def _train_and_evaluate(
+  config: ml_collections.ConfigDict,
+  dataset_dir: str,
+  workdir: str,
+  *,
+  model,
+  loss_fn: Callable | None,
+  dataset: Any,
+  render_fn: Callable | None,
+  progress: bool,
+  max_steps: int | None,
+  time_limit_s: float | None,
+  held: list[str],
+) -> dict:
+  """train_and_evaluate's loop; appends the workdir lock it takes to `held` (released by the caller)."""
   from act_jax import checkpoint as ckpt_lib  # pylint: disable=import-outside-toplevel
   from act_jax import metrics_io  # pylint: disable=import-outside-toplevel
 
@@ -587,7 +690,7 @@ def train_and_evaluate(
 
   mesh = make_mesh()
   check_batch_divisible(config, mesh)
-  os.makedirs(workdir, exist_ok=True)
+  held.append(folder_lock.acquire(workdir, 'training workdir'))  # creates it; the first write
   ckpt = ckpt_lib.Checkpointer(workdir)
   config_json = config_to_json(config)
   ckpt.check_compatible(config_json)  # raises a clear error for a workdir of another config
@@ -614,8 +717,7 @@ def train_and_evaluate(
     state = calibrate_backbone(config, state, loaded.train, render_fn, jax.random.fold_in(rng, _CALIBRATE))
   start_step = int(state.step)
   loaded.stats.save(os.path.join(workdir, 'norm_stats.json'))
-  with open(os.path.join(workdir, 'config.json'), 'w') as f:
-    json.dump(config_json, f, indent=1)
+  atomic_io.write_json_atomic(os.path.join(workdir, 'config.json'), config_json)
 
   state = replicate(state, mesh)
   train_data = data_lib.put_replicated(loaded.train, NamedSharding(mesh, P()))
@@ -722,7 +824,7 @@ def train_and_evaluate(
           flush=True,
         )
       break
-    if time_limit_s is not None and time.time() - t_call > time_limit_s:
+    if (time_limit_s is not None and time.time() - t_call > time_limit_s) or _STOP_REQUESTED.is_set():
       break
   done = int(state.step)
   if done > saved_at and done < config.num_steps and not early_stopped:
@@ -744,7 +846,6 @@ def train_and_evaluate(
   }
   if jax.process_index() == 0:
     metrics_io.plot_curves(os.path.join(workdir, 'metrics.jsonl'), os.path.join(workdir, 'loss_curves.png'))
-    with open(os.path.join(workdir, 'summary.json'), 'w') as f:
-      json.dump(summary, f, indent=1)
+    atomic_io.write_json_atomic(os.path.join(workdir, 'summary.json'), summary)
   ckpt.close()
   return summary

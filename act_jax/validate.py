@@ -85,6 +85,10 @@ _TRAIN_INT_FIELDS = (
   ('num_val_batches', 1),
   ('early_stop_patience', 0),
   ('backbone_bn_calibration', 0),
+  ('model.chunk_size', 1),
+  ('model.hidden_dim', 1),
+  ('model.nheads', 1),
+  ('model.latent_dim', 1),
   ('data.image_height', 1),
   ('data.image_width', 1),
 )
@@ -110,10 +114,6 @@ def train_config(config: ml_collections.ConfigDict) -> ml_collections.ConfigDict
     value = _get(config, field)
     if value is not None and not value >= 0:  # `not >=` also catches NaN
       raise ValueError(f'config.{field} must be >= 0, got {value!r}.')
-  if 'model' in config:
-    from act_jax import model as model_lib  # pylint: disable=import-outside-toplevel  (jax: only here)
-
-    model_lib.validate_config(config.model)
   ratio = _get(config, 'data.train_ratio')
   if ratio is not None and not 0 < ratio < 1:
     raise ValueError(f'config.data.train_ratio must be between 0 and 1 (exclusive), got {ratio!r}.')

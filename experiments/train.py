@@ -74,6 +74,9 @@ def main(argv):
   except ValueError as e:
     print(f'error: {e}', file=sys.stderr)
     sys.exit(2)
+  except KeyboardInterrupt as e:  # act_jax.train.TrainingInterrupted says where a rerun resumes
+    print(f'\n{e or "interrupted"}', file=sys.stderr)
+    sys.exit(130)
   if jax.process_index() == 0:
     state = 'done' if summary['complete'] else 'paused (rerun the same command to continue)'
     print(
