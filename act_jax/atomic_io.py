@@ -1,4 +1,4 @@
-"""Whole-or-nothing writes of outputs people read: text, JSON, figures, arrays, videos.
+"""Whole-or-nothing writes of outputs people read: text, JSON, figures, arrays, videos, whole folders.
 
 Each output goes to a temporary file beside PATH (same folder, so the rename stays on one file system;
 same extension, so writers that pick the format from it still do) and is renamed over PATH once it is
@@ -9,8 +9,11 @@ one; on an error the temporary file is removed.
 from __future__ import annotations
 
 import contextlib
+import ctypes
+import errno
 import json
 import os
+import shutil
 from typing import Any, Iterator
 
 import numpy as np
@@ -58,3 +61,37 @@ def save_npz_atomic(path: str, **arrays: np.ndarray) -> None:
   """np.savez to PATH (which must end in .npz, or numpy appends it) through a temporary file."""
   with atomic_path(path) as tmp:
     np.savez(tmp, **arrays)
+
+
+_RENAME_EXCHANGE = 2  # renameat2 flag (Linux >= 3.15): swap two paths in one step
+
+
+def _renameat2_exchange(a: str, b: str) -> bool:
+  """Swaps paths A and B atomically with Linux's renameat2(RENAME_EXCHANGE); False where it is not
+  available (another OS, an old kernel or C library, a file system without it)."""
+  try:
+    libc = ctypes.CDLL(None, use_errno=True)
+    fn = libc.renameat2
+  except (OSError, AttributeError):
+    return False
+  fn.argtypes = [ctypes.c_int, ctypes.c_char_p, ctypes.c_int, ctypes.c_char_p, ctypes.c_uint]
+  at_fdcwd = -100
+  if fn(at_fdcwd, os.fsencode(a), at_fdcwd, os.fsencode(b), _RENAME_EXCHANGE) == 0:
+    return True
+  err = ctypes.get_errno()
+  if err in (errno.ENOSYS, errno.EINVAL, errno.ENOTSUP):
+    return False
+  raise OSError(err, os.strerror(err), a)
+
+
+def replace_dir(new: str, dst: str, old: str) -> None:
+  """Puts the complete folder NEW at DST and removes what DST held, through OLD (a free path beside
+  DST). DST switches from the old content to the new in one rename where the OS can swap two paths
+  (Linux); elsewhere DST is missing between two renames (OLD still holds the old content then)."""
+  if os.path.exists(dst) and _renameat2_exchange(new, dst):
+    os.rename(new, old)  # NEW's path now holds the old content
+  else:
+    if os.path.exists(dst):
+      os.rename(dst, old)
+    os.rename(new, dst)
+  shutil.rmtree(old, ignore_errors=True)

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 import glob
+import json
 import os
 import shutil
 from typing import Iterable, Sequence
@@ -129,6 +130,71 @@ def _to_example(ep: dict) -> dict:
 
 def dataset_dir(out_dir: str, task: str) -> str:
   return os.path.join(out_dir, BUILDER_NAME, task, VERSION)
+
+
+# What experiments.collect writes in an output folder (besides BUILDER_NAME/<task>/...): the collection's
+# manifest (written last, so its presence means complete), its summary, the per-batch progress of an
+# unfinished run, and the folder's writer lock (act_jax.folder_lock.LOCK_NAME).
+MANIFEST_NAME = ".act_jax_dataset.json"
+PROGRESS_NAME = "_progress"
+SUMMARY_NAME = "collect_summary.json"
+LOCK_NAME = ".act_jax.lock"
+_OWN_FILES = (MANIFEST_NAME, SUMMARY_NAME, LOCK_NAME)
+
+
+def _is_own_temporary(name: str, finals: Sequence[str]) -> bool:
+  """A temporary name of one of FINALS (act_jax.atomic_io writes `<root>.tmp-<pid><ext>`)."""
+  for final in finals:
+    root, ext = os.path.splitext(final)
+    if name.startswith(root + ".tmp-") and name.endswith(ext):
+      return True
+  return False
+
+
+def foreign_entries(out_dir: str) -> list[str]:
+  """Paths (relative to OUT_DIR) of what is in OUT_DIR that this project did not write there as a
+  dataset folder: the files a replacement (`collect --overwrite`) must never delete. [] for a folder
+  that is missing, empty or holds only a collection's files."""
+  if not os.path.isdir(out_dir):
+    return []
+  foreign = []
+  for name in sorted(os.listdir(out_dir)):
+    path = os.path.join(out_dir, name)
+    if name in _OWN_FILES or _is_own_temporary(name, _OWN_FILES):
+      continue
+    if name == PROGRESS_NAME and os.path.isdir(path):
+      continue
+    if name == BUILDER_NAME and os.path.isdir(path):
+      for task in sorted(os.listdir(path)):
+        tpath = os.path.join(path, task)
+        if task not in c.TASKS or not os.path.isdir(tpath):
+          foreign.append(f"{name}/{task}")
+          continue
+        for child in sorted(os.listdir(tpath)):
+          if not (child == VERSION or child.startswith("incomplete.")):
+            foreign.append(f"{name}/{task}/{child}")
+      continue
+    foreign.append(name + ("/" if os.path.isdir(path) else ""))
+  return foreign
+
+
+def read_manifest(out_dir: str) -> dict | None:
+  """The manifest experiments.collect wrote last into OUT_DIR, or None (no complete collection, or one
+  written before manifests were kept)."""
+  path = os.path.join(out_dir, MANIFEST_NAME)
+  if not os.path.exists(path):
+    return None
+  with open(path) as f:
+    return json.load(f)
+
+
+def holds_complete_dataset(out_dir: str) -> bool:
+  """OUT_DIR holds a finished collection: its manifest, or (written before manifests were kept) a
+  complete TFDS dataset with no unfinished run beside it."""
+  if read_manifest(out_dir) is not None:
+    return True
+  has_dataset = bool(glob.glob(os.path.join(out_dir, BUILDER_NAME, "*", VERSION, "dataset_info.json")))
+  return has_dataset and not os.path.isdir(os.path.join(out_dir, PROGRESS_NAME))
 
 
 def write_dataset(

@@ -3,8 +3,13 @@
   python -m experiments.collect --task=transfer_cube --num_envs=512 --num_episodes=50 --out=data/transfer_cube
 
 Demos are generated `num_envs` at a time; each finished batch is saved under OUT/_progress, so an
-interrupted run (Ctrl-C, kill) resumes when the same command is run again (or starts clean with
---overwrite). The dataset appears in OUT only when complete.
+interrupted run (Ctrl-C, kill) resumes when the same command is run again. The dataset appears in OUT
+only when complete; OUT/.act_jax_dataset.json, written last, marks a complete collection.
+
+--overwrite replaces a complete dataset of this command: the new one is collected beside it in
+OUT.act_jax-new (resumable like any collection) and swapped in when complete, so OUT holds the old,
+readable dataset until then. A folder holding anything else is refused, with or without --overwrite.
+The command holds OUT's lock (OUT/.act_jax.lock) while it runs: a second collect there is refused.
 """
 
 from __future__ import annotations
@@ -20,7 +25,9 @@ from absl import app
 from absl import flags
 import numpy as np
 
+from act_jax import atomic_io, folder_lock, validate
 from envs_mjx import constants as c
+from envs_mjx import dataset
 from experiments import compile_cache
 
 FLAGS = flags.FLAGS
@@ -40,15 +47,19 @@ def define_flags() -> None:
     "cameras", "", "comma-separated cameras to render and store (default: none, state only)"
   )
   flags.DEFINE_string("image_size", "480x640", "HxW of stored images when --cameras is given")
-  flags.DEFINE_bool("overwrite", False, "replace an existing dataset or unrelated files in --out")
+  flags.DEFINE_bool(
+    "overwrite",
+    False,
+    "replace a complete dataset of this command in --out (swapped in when the new one is done)",
+  )
   flags.DEFINE_integer("max_batches", 0, "give up after this many batches (0: enough for a 50 % pass rate)")
   compile_cache.define_absl_flag()
 
 
-def _save_atomic(path: str, **arrays) -> None:
-  tmp = path + ".tmp.npz"
-  np.savez(tmp, **arrays)
-  os.replace(tmp, path)
+# A replacement (--overwrite of a complete dataset) is collected in OUT + STAGING_SUFFIX and swapped in
+# when complete; the replaced dataset passes through OUT + OLD_SUFFIX on its way out.
+STAGING_SUFFIX = ".act_jax-new"
+OLD_SUFFIX = ".act_jax-old"
 
 
 def _render_batch(task: str, physics_qpos: np.ndarray, cameras, image_size) -> dict[str, np.ndarray]:
@@ -81,9 +92,6 @@ def run(
   log=print,
 ) -> dict:
   """Collects `num_episodes` verified demos into `out`; returns a summary dict."""
-  from envs_mjx import collect as collect_lib  # pylint: disable=import-outside-toplevel
-  from envs_mjx import dataset  # pylint: disable=import-outside-toplevel
-
   c.check_task(task)
   cameras = c.check_cameras(cameras)
   if num_envs <= 0 or num_episodes <= 0:
@@ -91,7 +99,6 @@ def run(
   if noise < 0:
     raise ValueError(f"--noise must be >= 0, got {noise}")
   batch = min(num_envs, num_episodes)
-  progress = os.path.join(out, "_progress")
   manifest = dict(
     task=task,
     batch=batch,
@@ -102,26 +109,88 @@ def run(
     episode_len=c.EPISODE_LEN,
   )
 
-  final = dataset.dataset_dir(out, task)
-  if os.path.exists(out) and os.listdir(out):
-    if overwrite:
-      shutil.rmtree(out)
-    elif os.path.exists(final):
-      raise FileExistsError(f"{out} already holds a complete {task} dataset: pass --overwrite to replace it")
-    elif not os.path.exists(os.path.join(progress, "manifest.json")):
-      raise FileExistsError(f"{out} exists and is not empty: choose another --out or pass --overwrite")
-    else:
-      with open(os.path.join(progress, "manifest.json")) as f:
-        old = json.load(f)
-      if old != manifest:
-        raise ValueError(
-          f"{out} holds an interrupted collection with other settings {old}: rerun with those "
-          "settings to resume it, or pass --overwrite to start clean"
-        )
+  out = os.path.normpath(out)
+  validate.output_dir(out, "--out")
+  staging, old = out + STAGING_SUFFIX, out + OLD_SUFFIX
+  with folder_lock.hold(out, "dataset folder"):
+    _refuse_foreign(out, "--out")
+    _finish_interrupted_swap(out, staging, old)
+    if not dataset.holds_complete_dataset(out):
+      return _collect_into(out, manifest, num_episodes, max_batches, overwrite, cameras, image_size, log)
+    if not overwrite:
+      raise FileExistsError(
+        f"{out} already holds a complete {task} dataset: pass --overwrite to replace it (the old one "
+        "stays in place, readable, until the new one is complete), or choose another --out"
+      )
+    with folder_lock.hold(staging, "replacement folder"):
+      _refuse_foreign(staging, "the replacement folder")
+      generation = int((dataset.read_manifest(out) or {}).get("generation", 0)) + 1
+      log(f"collecting the replacement in {staging}; {out} stays as it is until it is complete")
+      summary = _collect_into(
+        staging, manifest, num_episodes, max_batches, True, cameras, image_size, log, generation, out
+      )
+      atomic_io.replace_dir(staging, out, old)
+  summary["dataset"] = dataset.dataset_dir(out, task)
+  log(f"replaced the dataset in {out}")
+  return summary
+
+
+def _refuse_foreign(folder: str, what: str) -> None:
+  foreign = dataset.foreign_entries(folder)
+  if foreign:
+    shown = ", ".join(foreign[:5]) + (f" and {len(foreign) - 5} more" if len(foreign) > 5 else "")
+    raise FileExistsError(
+      f"{what} {folder} holds files that are not a dataset written by experiments.collect ({shown}); "
+      "collect never deletes or mixes with them, with or without --overwrite: choose another --out"
+    )
+
+
+def _finish_interrupted_swap(out: str, staging: str, old: str) -> None:
+  """Completes a replacement that was interrupted after its new dataset was complete."""
+  if os.path.isdir(old):
+    shutil.rmtree(old)  # the replaced dataset, set aside for deletion
+  new = dataset.read_manifest(staging) if os.path.isdir(staging) else None
+  if new is None:
+    return
+  cur = dataset.read_manifest(out) or {}
+  if int(new.get("generation", 0)) > int(cur.get("generation", 0)):
+    atomic_io.replace_dir(staging, out, old)  # the new one was complete: put it in place
+  else:
+    shutil.rmtree(staging)  # the old one, left where the new one was before the swap
+
+
+def _collect_into(
+  out: str,
+  manifest: dict,
+  num_episodes: int,
+  max_batches: int,
+  overwrite: bool,
+  cameras,
+  image_size,
+  log,
+  generation: int = 1,
+  replaces: str | None = None,
+) -> dict:
+  """Collects into OUT (which holds no complete dataset), resuming the batches of an interrupted run
+  with the same settings; writes the dataset, its summary and, last, its manifest."""
+  from envs_mjx import collect as collect_lib  # pylint: disable=import-outside-toplevel
+
+  task, batch, seed, noise = manifest["task"], manifest["batch"], manifest["seed"], manifest["noise"]
+  progress = os.path.join(out, dataset.PROGRESS_NAME)
+  if os.path.exists(os.path.join(progress, "manifest.json")):
+    with open(os.path.join(progress, "manifest.json")) as f:
+      old = json.load(f)
+    if old == manifest:
       log(f"resuming the interrupted collection in {progress}")
+    elif overwrite:
+      shutil.rmtree(progress)
+    else:
+      raise ValueError(
+        f"{out} holds an interrupted collection with other settings {old}: rerun with those "
+        "settings to resume it, or pass --overwrite to start clean"
+      )
   os.makedirs(progress, exist_ok=True)
-  with open(os.path.join(progress, "manifest.json"), "w") as f:
-    json.dump(manifest, f)
+  atomic_io.write_json_atomic(os.path.join(progress, "manifest.json"), manifest)
 
   max_batches = max_batches or max(2, math.ceil(2 * num_episodes / batch))
   kept, attempted, n_strict, n_paper = [], 0, 0, 0
@@ -149,7 +218,7 @@ def run(
               for k, v in _render_batch(task, res["physics_qpos"], cameras, image_size).items()
             }
           )
-        _save_atomic(path, **res)
+        atomic_io.save_npz_atomic(path, **res)
         new_time += time.time() - t0
         new_demos += batch
       attempted += batch
@@ -166,10 +235,16 @@ def run(
       )
       b += 1
   except KeyboardInterrupt:
-    log(
-      f"\ninterrupted: {b} finished batch(es) are saved in {progress}; no dataset was written. "
-      f"Rerun the same command to resume, or pass --overwrite to start clean."
-    )
+    if replaces is None:
+      log(
+        f"\ninterrupted: {b} finished batch(es) are saved in {progress}; no dataset was written. "
+        "Rerun the same command to resume."
+      )
+    else:
+      log(
+        f"\ninterrupted: {b} finished batch(es) of the replacement are saved in {progress}; the "
+        f"dataset in {replaces} is unchanged. Rerun the same command (with --overwrite) to resume."
+      )
     raise
 
   # Assemble the first num_episodes verified demos in episode order and write the dataset.
@@ -184,27 +259,40 @@ def run(
         e["images"] = {cam: res[f"images/{cam}"][i] for cam in cameras}
     episodes.extend(eps)
   episodes = episodes[:num_episodes]
-  folder = dataset.write_dataset(out, task, episodes, cameras=cameras, overwrite=overwrite)
-  shutil.rmtree(progress)
+  # A dataset already in OUT is this run's own, written before a kill (OUT held no complete one).
+  folder = dataset.write_dataset(out, task, episodes, cameras=cameras, overwrite=True)
+  final_out = replaces or out
+  final = dataset.dataset_dir(final_out, task)
   summary = dict(
     task=task,
-    dataset=folder,
+    dataset=final,
     episodes=len(episodes),
     attempted=attempted,
     strict_success_rate=n_strict / attempted,
     paper_success_rate=n_paper / attempted,
     wall_s=time.time() - t_start,
   )
-  with open(os.path.join(out, "collect_summary.json"), "w") as f:
-    json.dump(summary, f, indent=2)
+  atomic_io.write_json_atomic(os.path.join(out, dataset.SUMMARY_NAME), summary, indent=2)
+  shutil.rmtree(progress)
+  atomic_io.write_json_atomic(  # last: its presence says the collection is complete
+    os.path.join(out, dataset.MANIFEST_NAME),
+    dict(
+      format="act_jax.dataset/1",
+      generation=generation,
+      settings=manifest,
+      episodes=len(episodes),
+      dataset=os.path.relpath(folder, out),
+      written_at=time.strftime("%Y-%m-%dT%H:%M:%S"),
+    ),
+  )
   log(
     f"scripted success over {attempted} demos: strict {100 * n_strict / attempted:.1f} %, "
     f"paper metric (stage 4 at any step) {100 * n_paper / attempted:.1f} %"
   )
-  log(f"wrote {len(episodes)} verified demos to {folder}")
+  log(f"wrote {len(episodes)} verified demos to {final}")
   log(
-    f"load it with: envs_mjx.dataset.read_dataset({out!r}) or "
-    f"tensorflow_datasets.builder_from_directory({folder!r}).as_data_source()['train']"
+    f"load it with: envs_mjx.dataset.read_dataset({final_out!r}) or "
+    f"tensorflow_datasets.builder_from_directory({final!r}).as_data_source()['train']"
   )
   return summary
 

@@ -141,7 +141,7 @@ def test_interrupted_run_with_other_settings_is_refused(tmp_path, fake_physics):
 
 def test_non_empty_output_folder_is_refused(tmp_path, fake_physics):
   (tmp_path / "notes.txt").write_text("mine")
-  with pytest.raises(FileExistsError, match="not empty"):
+  with pytest.raises(FileExistsError, match="notes.txt.*choose another --out"):
     collect_cli.run("transfer_cube", 4, 4, str(tmp_path), log=print)
   assert (tmp_path / "notes.txt").read_text() == "mine"
 
