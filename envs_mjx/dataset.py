@@ -294,18 +294,25 @@ def _stack_steps(steps: Iterable[dict]) -> dict:
 def read_dataset(path: str) -> Dataset:
   """Loads every episode of a dataset written by `write_dataset` into numpy arrays."""
   folder = find_dataset(path)
-  builder = tfds.builder_from_directory(folder)
-  source = builder.as_data_source()["train"]
-  if len(source) == 0:
+  try:
+    builder = tfds.builder_from_directory(folder)
+    source = builder.as_data_source()["train"]
+    n = len(source)
+    episodes = []
+    for i in range(n):
+      ex = source[i]
+      ep = _stack_steps(ex["steps"])
+      meta = dict(ex["episode_metadata"])
+      meta["task"] = meta["task"].decode() if isinstance(meta["task"], bytes) else meta["task"]
+      ep["metadata"] = meta
+      episodes.append(ep)
+  except (RuntimeError, OSError, KeyError, IndexError, TypeError) as e:  # array_record's reader: RuntimeError
+    raise ValueError(
+      f"the dataset at {folder} cannot be read ({type(e).__name__}{': ' + str(e)[:200] if str(e) else ''}): "
+      "a file of it is truncated or corrupt; collect it again (python -m experiments.collect --overwrite)"
+    ) from e
+  if n == 0:
     raise ValueError(f"the dataset at {folder} holds no episodes")
-  episodes = []
-  for i in range(len(source)):
-    ex = source[i]
-    ep = _stack_steps(ex["steps"])
-    meta = dict(ex["episode_metadata"])
-    meta["task"] = meta["task"].decode() if isinstance(meta["task"], bytes) else meta["task"]
-    ep["metadata"] = meta
-    episodes.append(ep)
   episodes.sort(key=lambda e: int(e["metadata"]["episode_index"]))
   obs_feat = builder.info.features["steps"]["observation"]
   cameras = tuple(obs_feat["images"].keys()) if "images" in obs_feat else ()

@@ -27,6 +27,7 @@ from typing import Any, Sequence
 from absl import app, flags, logging
 from ml_collections import config_flags
 
+from act_jax import folder_lock, validate
 from experiments import compile_cache, reproduce
 from experiments.atomic_io import save_figure_atomic, write_json_atomic, write_text_atomic
 
@@ -210,7 +211,16 @@ def _plot(path: str, task: str, study: str, rows: list[dict], modes: list[str]) 
   plt.close(fig)
 
 
-def ablate(
+def ablate(config, task: str, study: str, workdir: str, **kw) -> dict:
+  """Checks the config and the folder, then runs the study (`_ablate`) as WORKDIR's only writer
+  (act_jax.folder_lock): a second study in the same folder is refused."""
+  validate.train_config(config)
+  validate.output_dir(workdir, '--workdir')
+  with folder_lock.hold(workdir, 'study folder'):
+    return _ablate(config, task, study, workdir, **kw)
+
+
+def _ablate(
   config,
   task: str,
   study: str,

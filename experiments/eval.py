@@ -25,8 +25,9 @@ from typing import Sequence
 import numpy as np
 
 from envs_mjx.constants import parse_image_size
+from act_jax import folder_lock, validate
 from experiments import cli, compile_cache, eval_sweep
-from experiments.atomic_io import write_json_atomic
+from experiments.atomic_io import atomic_path, save_figure_atomic, write_json_atomic
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -172,9 +173,12 @@ def write_video(path: str, frames: np.ndarray, fps: float) -> str:
   import imageio.v2 as imageio  # pylint: disable=import-outside-toplevel
 
   try:
-    with imageio.get_writer(
-      path, fps=fps, codec='libx264', macro_block_size=1, ffmpeg_log_level='error'
-    ) as w:
+    with (
+      atomic_path(path) as tmp,
+      imageio.get_writer(  # a killed writer leaves no partial mp4 at PATH
+        tmp, fps=fps, codec='libx264', macro_block_size=1, ffmpeg_log_level='error'
+      ) as w,
+    ):
       for f in frames:
         w.append_data(f)
     return path
@@ -187,7 +191,8 @@ def write_video(path: str, frames: np.ndarray, fps: float) -> str:
       f'writing {os.path.basename(gif)} instead (pip install imageio-ffmpeg for mp4)',
       file=sys.stderr,
     )
-    imageio.mimsave(gif, list(frames), duration=1000.0 / fps, loop=0)
+    with atomic_path(gif) as tmp:
+      imageio.mimsave(tmp, list(frames), duration=1000.0 / fps, loop=0)
     return gif
 
 
@@ -235,7 +240,7 @@ def plot_joints(
     ax.set_xlabel('control step')
   fig.suptitle(title, fontsize=10)
   fig.tight_layout()
-  fig.savefig(path, dpi=90)
+  save_figure_atomic(fig, path, dpi=90)
   plt.close(fig)
 
 
@@ -320,6 +325,9 @@ def run(args: argparse.Namespace) -> dict:
     raise ValueError(f'--group_size must be >= 1, got {args.group_size}.')
   if args.num_videos < 0:
     raise ValueError(f'--num_videos must be >= 0, got {args.num_videos}.')
+  if args.episode_len is not None:
+    validate.at_least('--episode_len', args.episode_len, 1)
+  validate.output_dir(args.out or os.path.join(args.workdir, 'eval'), '--out' if args.out else '--workdir')
   sweep = eval_sweep.settings(args.temporal_agg, args.ensemble_m, args.query_period)
   video_size = _parse_size(args.video_size) if args.video_size else None
   if args.video_camera is not None:
@@ -330,7 +338,7 @@ def run(args: argparse.Namespace) -> dict:
   task = resolve_task(pol.task, args.task, args.workdir)
   cameras = resolve_cameras(pol.cameras, args.cameras)
   env = registry.make(task, 'joint')
-  episode_len = int(args.episode_len or env.config.episode_len)
+  episode_len = int(env.config.episode_len if args.episode_len is None else args.episode_len)
   load_s = time.perf_counter() - t_start
 
   mode = 'temporal_agg' if args.temporal_agg else 'open_loop'
@@ -365,6 +373,12 @@ def run(args: argparse.Namespace) -> dict:
 
 
 def _run_one(args: argparse.Namespace, ctx: dict, setting: dict, out_dir: str) -> dict:
+  """_run_one_locked as OUT_DIR's only writer (a second evaluation into it is refused)."""
+  with folder_lock.hold(out_dir, 'evaluation folder'):
+    return _run_one_locked(args, ctx, setting, out_dir)
+
+
+def _run_one_locked(args: argparse.Namespace, ctx: dict, setting: dict, out_dir: str) -> dict:
   """One evaluation of the loaded policy with one execution setting; writes OUT_DIR/results.json."""
   from act_jax import evaluate  # pylint: disable=import-outside-toplevel
   from envs_mjx import constants  # pylint: disable=import-outside-toplevel

@@ -16,6 +16,8 @@ import time
 
 import numpy as np
 
+from act_jax import validate
+from act_jax.atomic_io import atomic_path
 from envs_mjx.constants import parse_image_size
 from experiments import compile_cache
 
@@ -46,12 +48,12 @@ def main(argv: list[str] | None = None) -> str:
     height, width = parse_image_size(args.image_size)
     if args.stride < 1 or args.batch < 1 or args.fps <= 0:
       raise ValueError("--stride and --batch must be >= 1 and --fps > 0")
-    if not args.out.lower().endswith(".mp4"):
-      raise ValueError(f"--out={args.out} must end in .mp4")
+    validate.output_file(args.out, "--out", (".mp4",))
     compile_cache.enable(args.compilation_cache)
     return _render_episode(args, height, width)
   except (ValueError, FileNotFoundError) as e:
-    sys.exit(f"experiments.render: {e}")
+    print(f"error: {e}", file=sys.stderr)
+    sys.exit(2)
 
 
 def _render_episode(args, height: int, width: int) -> str:
@@ -97,7 +99,10 @@ def _render_episode(args, height: int, width: int) -> str:
   q_all = np.concatenate([qpos, np.repeat(qpos[-1:], pad, 0)]) if pad else qpos
   os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
   t0 = time.time()
-  with imageio.get_writer(args.out, fps=args.fps, codec="libx264", quality=8, macro_block_size=1) as w:
+  with (
+    atomic_path(args.out) as tmp,  # the mp4 appears at --out only when complete
+    imageio.get_writer(tmp, fps=args.fps, codec="libx264", quality=8, macro_block_size=1) as w,
+  ):
     for s in range(0, q_all.shape[0], args.batch):
       frames = np.asarray(fn(jnp.asarray(q_all[s : s + args.batch])))[: max(0, min(args.batch, n - s))]
       for k, f in enumerate(frames):

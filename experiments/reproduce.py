@@ -33,6 +33,7 @@ from typing import Any
 from absl import app, flags, logging
 from ml_collections import config_flags
 
+from act_jax import folder_lock, validate
 from experiments import compile_cache
 from experiments.atomic_io import write_json_atomic, write_text_atomic
 
@@ -455,7 +456,18 @@ def write_report(
   return report
 
 
-def reproduce(
+def reproduce(config, task: str, workdir: str, **kw) -> dict:
+  """Checks the config and the folder, then runs the pipeline (`_reproduce`) as WORKDIR's only writer
+  (act_jax.folder_lock): a second pipeline in the same folder is refused."""
+  validate.train_config(config)
+  validate.output_dir(workdir, '--workdir')
+  if kw.get('eval_episode_len') is not None:
+    validate.at_least('--eval_episode_len', kw['eval_episode_len'], 1)
+  with folder_lock.hold(workdir, 'pipeline folder'):
+    return _reproduce(config, task, workdir, **kw)
+
+
+def _reproduce(
   config,
   task: str,
   workdir: str,
@@ -650,6 +662,9 @@ def run_or_exit(job, compilation_cache: str | None = None) -> None:
   except (ValueError, FileExistsError, FileNotFoundError, RuntimeError) as e:
     print(f'error: {e}', file=sys.stderr)
     sys.exit(2)
+  except KeyboardInterrupt as e:  # a rerun resumes: every stage keeps its progress
+    print(f'\n{e or "interrupted"}; rerun the same command to resume.', file=sys.stderr)
+    sys.exit(130)
   if out['status'] == 'paused':
     sys.exit(EXIT_PAUSED)
 

@@ -493,7 +493,7 @@ def test_bad_input_raises_clear_errors(own):
     R.render(mjx.put_model(mm), _data(mm, mm.qpos0), "c", 10, 10)
 
 
-def test_render_cli_writes_mp4_and_rejects_bad_input(own, tmp_path, monkeypatch):
+def test_render_cli_writes_mp4_and_rejects_bad_input(own, tmp_path, monkeypatch, capsys):
   """experiments.render on a stub dataset (the reader and the scene are replaced by the own scene)."""
   import imageio.v3 as iio  # pylint: disable=import-outside-toplevel
   from envs_mjx import dataset as ds_lib  # pylint: disable=import-outside-toplevel
@@ -528,11 +528,13 @@ def test_render_cli_writes_mp4_and_rejects_bad_input(own, tmp_path, monkeypatch)
   ):
     args = [f"--dataset={tmp_path}", "--episode=0", "--camera=top", f"--out={out}"]
     args = [a for a in args if a.split("=")[0] not in {b.split("=")[0] for b in bad}] + bad
-    with pytest.raises(SystemExit, match=msg):
+    with pytest.raises(SystemExit) as e:
       cli.main(args)
+    assert e.value.code == 2 and msg in capsys.readouterr().err
   monkeypatch.undo()
-  with pytest.raises(SystemExit, match="no dataset"):
+  with pytest.raises(SystemExit) as e:
     cli.main([f"--dataset={tmp_path / 'missing'}", f"--out={out}"])
+  assert e.value.code == 2 and "no dataset" in capsys.readouterr().err
 
 
 def test_project_scenes_get_their_visual_settings_without_registration():
