@@ -36,21 +36,28 @@ def _probe_writable(folder: str) -> OSError | None:
   return None
 
 
+def _folder_problem(path: str) -> str | None:
+  """Why PATH cannot be used as an output folder (None when it can: it is one, or can be created, and
+  files can be written in it)."""
+  if os.path.exists(path) and not os.path.isdir(path):
+    return f'{path} is a file, not a folder'
+  base = _nearest_existing(path)
+  if not os.path.isdir(base):
+    return f'{base} is a file, so the folder cannot be created there'
+  err = _probe_writable(base)
+  if err is not None:
+    where = base if base == os.path.abspath(path) else f'{base} (where it would be created)'
+    return f'{where} is not writable ({err.strerror})'
+  return None
+
+
 def output_dir(path: str, flag: str = '--out') -> str:
   """PATH can be used as an output folder: it is one (or can be created) and is writable. Returns PATH."""
   if not path:
     raise ValueError(f'{flag} is empty; pass the folder to write to.')
-  if os.path.exists(path) and not os.path.isdir(path):
-    raise ValueError(f'{flag}={path} is a file, not a folder; pass a folder path (new or existing).')
-  base = _nearest_existing(path)
-  if not os.path.isdir(base):
-    raise ValueError(f'{flag}={path}: {base} is a file, so the folder cannot be created; pass another path.')
-  err = _probe_writable(base)
-  if err is not None:
-    where = 'the folder' if base == os.path.abspath(path) else f'{base}, where it would be created,'
-    raise ValueError(
-      f'{flag}={path}: {where} is not writable ({err.strerror}); pass a folder you can write to.'
-    )
+  problem = _folder_problem(path)
+  if problem:
+    raise ValueError(f'{flag}={path}: {problem}; pass a folder you can write to.')
   return path
 
 
@@ -63,7 +70,9 @@ def output_file(path: str, flag: str = '--out', suffixes: tuple[str, ...] = ()) 
     raise ValueError(f'{flag}={path} must end in {" or ".join(suffixes)}.')
   if os.path.isdir(path):
     raise ValueError(f'{flag}={path} is a folder; pass a file path.')
-  output_dir(os.path.dirname(os.path.abspath(path)), f'{flag}={path}: its folder')
+  problem = _folder_problem(os.path.dirname(os.path.abspath(path)))
+  if problem:
+    raise ValueError(f'{flag}={path}: {problem}; pass a path you can write to.')
   return path
 
 

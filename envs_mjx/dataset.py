@@ -167,6 +167,8 @@ def foreign_entries(out_dir: str) -> list[str]:
     if name == BUILDER_NAME and os.path.isdir(path):
       for task in sorted(os.listdir(path)):
         tpath = os.path.join(path, task)
+        if task == ".config":  # TFDS's builder metadata
+          continue
         if task not in c.TASKS or not os.path.isdir(tpath):
           foreign.append(f"{name}/{task}")
           continue
