@@ -153,7 +153,7 @@ def _warn(msg: str) -> None:
 class Checkpointer:
   """Two orbax CheckpointManagers under `workdir/checkpoints`, with a checksum manifest per step."""
 
-  def __init__(self, workdir: str, *, keep_latest: int = 2, async_save: bool = True):
+  def __init__(self, workdir: str, *, keep_latest: int = 2, async_save: bool = True, checksums: bool = True):
     self.workdir = os.path.abspath(workdir)
     root = os.path.join(self.workdir, 'checkpoints')
 
@@ -165,6 +165,7 @@ class Checkpointer:
 
     self.root = root
     self.async_save = async_save
+    self.checksums = checksums  # False only to measure what the manifests cost (experiments.bench checkpoint)
     self.latest = mgr('latest', keep_latest)
     self.best = mgr('best', 1)
     self._unhashed: dict[str, list[int]] = {'latest': [], 'best': []}  # saved steps without a manifest
@@ -181,7 +182,7 @@ class Checkpointer:
     mgr.wait_until_finished()
     for step in self._unhashed[which]:
       step_dir = self.step_dir(which, step)
-      if jax.process_index() == 0 and os.path.isdir(step_dir):
+      if self.checksums and jax.process_index() == 0 and os.path.isdir(step_dir):
         write_manifest(step_dir)
     self._unhashed[which] = []
 

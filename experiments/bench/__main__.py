@@ -5,7 +5,7 @@ from __future__ import annotations
 import importlib
 import sys
 
-NAMES = ("collect", "render", "train", "infer", "precision", "cache", "backbone", "conv")
+NAMES = ("collect", "render", "train", "infer", "precision", "cache", "backbone", "conv", "checkpoint")
 
 
 def main(argv: list[str]) -> None:
