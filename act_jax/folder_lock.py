@@ -14,7 +14,7 @@ import json
 import os
 import sys
 import time
-from typing import Iterator
+from typing import Callable, Iterator
 
 LOCK_NAME = '.act_jax.lock'
 
@@ -81,3 +81,20 @@ def hold(folder: str, what: str = 'output folder') -> Iterator[str]:
     yield path
   finally:
     release(path)
+
+
+@contextlib.contextmanager
+def deferred() -> Iterator[Callable[[str, str], str]]:
+  """`with deferred() as take:` ... `take(FOLDER, what)` where the block first writes to FOLDER (after its
+  input checks, so a refused call creates nothing); every lock taken is released when the block ends."""
+  taken: list[str] = []
+
+  def take(folder: str, what: str = 'output folder') -> str:
+    taken.append(acquire(folder, what))
+    return taken[-1]
+
+  try:
+    yield take
+  finally:
+    for path in reversed(taken):
+      release(path)

@@ -607,22 +607,22 @@ def train_and_evaluate(
   """
   validate.train_config(config)
   validate.output_dir(workdir, '--workdir')
-  held: list[str] = []
   previous = _first_interrupt_stops_the_loop()
   try:
-    summary = _train_and_evaluate(
-      config,
-      dataset_dir,
-      workdir,
-      model=model,
-      loss_fn=loss_fn,
-      dataset=dataset,
-      render_fn=render_fn,
-      progress=progress,
-      max_steps=max_steps,
-      time_limit_s=time_limit_s,
-      held=held,
-    )
+    with folder_lock.deferred() as take_lock:
+      summary = _train_and_evaluate(
+        config,
+        dataset_dir,
+        workdir,
+        model=model,
+        loss_fn=loss_fn,
+        dataset=dataset,
+        render_fn=render_fn,
+        progress=progress,
+        max_steps=max_steps,
+        time_limit_s=time_limit_s,
+        take_lock=take_lock,
+      )
   except KeyboardInterrupt:
     step = _last_saved_step(workdir)
     where = (
@@ -638,8 +638,6 @@ def train_and_evaluate(
       signal.signal(signal.SIGINT, previous)
     interrupted = _STOP_REQUESTED.is_set()
     _STOP_REQUESTED.clear()
-    for path in held:
-      folder_lock.release(path)
   if interrupted and not summary['complete']:
     raise TrainingInterrupted(
       f'training interrupted at step {summary["final_step"]}: saved the latest checkpoint in '
@@ -660,9 +658,9 @@ def _train_and_evaluate(
   progress: bool,
   max_steps: int | None,
   time_limit_s: float | None,
-  held: list[str],
+  take_lock: Callable[[str, str], str],
 ) -> dict:
-  """train_and_evaluate's loop; appends the workdir lock it takes to `held` (released by the caller)."""
+  """train_and_evaluate's loop; takes the workdir's lock with `take_lock` (folder_lock.deferred)."""
   from act_jax import checkpoint as ckpt_lib  # pylint: disable=import-outside-toplevel
   from act_jax import metrics_io  # pylint: disable=import-outside-toplevel
 
@@ -690,7 +688,7 @@ def _train_and_evaluate(
 
   mesh = make_mesh()
   check_batch_divisible(config, mesh)
-  held.append(folder_lock.acquire(workdir, 'training workdir'))  # creates it; the first write
+  take_lock(workdir, 'training workdir')  # creates it: the first write, after the input checks
   ckpt = ckpt_lib.Checkpointer(workdir)
   config_json = config_to_json(config)
   ckpt.check_compatible(config_json)  # raises a clear error for a workdir of another config

@@ -213,14 +213,15 @@ def _plot(path: str, task: str, study: str, rows: list[dict], modes: list[str]) 
 
 def ablate(config, task: str, study: str, workdir: str, **kw) -> dict:
   """Checks the config and the folder, then runs the study (`_ablate`) as WORKDIR's only writer
-  (act_jax.folder_lock): a second study in the same folder is refused."""
+  (act_jax.folder_lock, from its first write): a second study in the same folder is refused."""
   validate.train_config(config)
   validate.output_dir(workdir, '--workdir')
-  with folder_lock.hold(workdir, 'study folder'):
-    return _ablate(config, task, study, workdir, **kw)
+  with folder_lock.deferred() as take_lock:
+    return _ablate(take_lock, config, task, study, workdir, **kw)
 
 
 def _ablate(
+  take_lock,
   config,
   task: str,
   study: str,
@@ -248,7 +249,7 @@ def _ablate(
     raise ValueError(f'no variants given for study {study!r}.')
   pretrain_config = reproduce.pretrain_settings(config, pretrain_steps, pretrain_config)
   t_call = time.time()
-  os.makedirs(workdir, exist_ok=True)
+  take_lock(workdir, 'study folder')  # creates WORKDIR: its first write, after the checks
   if dataset is None:  # one set of demos for every variant
     dataset = os.path.join(workdir, 'data')
     reproduce.run_collect(

@@ -458,16 +458,17 @@ def write_report(
 
 def reproduce(config, task: str, workdir: str, **kw) -> dict:
   """Checks the config and the folder, then runs the pipeline (`_reproduce`) as WORKDIR's only writer
-  (act_jax.folder_lock): a second pipeline in the same folder is refused."""
+  (act_jax.folder_lock, from its first write): a second pipeline in the same folder is refused."""
   validate.train_config(config)
   validate.output_dir(workdir, '--workdir')
   if kw.get('eval_episode_len') is not None:
     validate.at_least('--eval_episode_len', kw['eval_episode_len'], 1)
-  with folder_lock.hold(workdir, 'pipeline folder'):
-    return _reproduce(config, task, workdir, **kw)
+  with folder_lock.deferred() as take_lock:
+    return _reproduce(take_lock, config, task, workdir, **kw)
 
 
 def _reproduce(
+  take_lock,
   config,
   task: str,
   workdir: str,
@@ -505,7 +506,7 @@ def _reproduce(
     raise ValueError(f'--eval_envs must be >= 1, got {eval_envs}.')
   pretrain_config = pretrain_settings(config, pretrain_steps, pretrain_config)
   t_call = time.time()
-  os.makedirs(workdir, exist_ok=True)
+  take_lock(workdir, 'pipeline folder')  # creates WORKDIR: its first write, after the checks
   log = StageLog(workdir)
   data_dir = dataset or os.path.join(workdir, 'data')
   train_dir = os.path.join(workdir, 'train')
@@ -663,7 +664,7 @@ def run_or_exit(job, compilation_cache: str | None = None) -> None:
     print(f'error: {e}', file=sys.stderr)
     sys.exit(2)
   except KeyboardInterrupt as e:  # a rerun resumes: every stage keeps its progress
-    print(f'\n{e or "interrupted"}; rerun the same command to resume.', file=sys.stderr)
+    print(f'\n{e or "interrupted: rerun the same command to resume"}', file=sys.stderr)
     sys.exit(130)
   if out['status'] == 'paused':
     sys.exit(EXIT_PAUSED)
