@@ -688,7 +688,10 @@ def _train_and_evaluate(
 
   mesh = make_mesh()
   check_batch_divisible(config, mesh)
-  take_lock(workdir, 'training workdir')  # creates it: the first write, after the input checks
+  if jax.process_index() == 0:  # one lock per run: the hosts of a multi-host run share the workdir
+    take_lock(workdir, 'training workdir')  # creates it: the first write, after the input checks
+  else:
+    os.makedirs(workdir, exist_ok=True)
   ckpt = ckpt_lib.Checkpointer(workdir)
   config_json = config_to_json(config)
   ckpt.check_compatible(config_json)  # raises a clear error for a workdir of another config

@@ -118,9 +118,14 @@ def run(
     if not dataset.holds_complete_dataset(out):
       return _collect_into(out, manifest, num_episodes, max_batches, overwrite, cameras, image_size, log)
     if not overwrite:
+      pending = (
+        f" (the interrupted replacement in {staging} resumes with --overwrite)"
+        if os.path.isdir(staging)
+        else ""
+      )
       raise FileExistsError(
         f"{out} already holds a complete {task} dataset: pass --overwrite to replace it (the old one "
-        "stays in place, readable, until the new one is complete), or choose another --out"
+        f"stays in place, readable, until the new one is complete), or choose another --out{pending}"
       )
     with folder_lock.hold(staging, "replacement folder"):
       _refuse_foreign(staging, "the replacement folder")

@@ -148,6 +148,8 @@ def test_overwrite_keeps_the_old_dataset_until_the_new_one_is_complete_and_resum
   assert 'is unchanged. Rerun the same command (with --overwrite) to resume' in seen[-1]
   _same(_episodes(out), old)
   assert os.path.isdir(out + collect_cli.STAGING_SUFFIX)
+  with pytest.raises(FileExistsError, match='interrupted replacement .* resumes with --overwrite'):
+    collect_cli.run('transfer_cube', 4, 6, out, seed=1, log=quiet)
   # the same command again resumes it (batch 0 is not simulated again) and swaps the new one in
   del fake_physics[:]
   log = []
