@@ -24,8 +24,8 @@ from typing import Sequence
 
 import numpy as np
 
-from envs_mjx.constants import parse_image_size
 from act_jax import folder_lock, validate
+from envs_mjx.constants import parse_image_size
 from experiments import cli, compile_cache, eval_sweep
 from experiments.atomic_io import atomic_path, save_figure_atomic, write_json_atomic
 
