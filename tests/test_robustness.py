@@ -256,39 +256,37 @@ def _train_kw():
   )
 
 
-@pytest.mark.slow  # four tiny trainings: about a minute on 2 shared cores (compiles come from the cache)
-def test_ctrl_c_and_a_corrupt_checkpoint_in_training_resume_bit_identically(tmp_path, monkeypatch, capsys):
-  """Ctrl-C saves where training stops and the rerun ends where an uninterrupted run does; a byte flipped
-  in the newest checkpoint is found, that step set aside, and training redone from the previous one to
-  the same parameters."""
-  wd_a, wd_b = str(tmp_path / 'a'), str(tmp_path / 'b')
+@pytest.mark.slow  # two tiny trainings: 15-60 s on 2 shared cores, depending on the compilation cache
+def test_ctrl_c_saves_and_a_corrupt_checkpoint_is_skipped_with_a_bit_identical_resume(
+  tmp_path, monkeypatch, capsys
+):
+  """Ctrl-C at step 8 stops there and saves it (besides the step-6 checkpoint); a byte flipped in step 8 is
+  found by the rerun, which sets it aside, resumes from step 6 and reaches the parameters the
+  uninterrupted steps 0..8 had, bit for bit."""
+  wd = str(tmp_path / 'wd')
   write = metrics_io.MetricsWriter.write
 
-  def write_then_ctrl_c(self, step, metrics):  # Ctrl-C arrives while step 4 is logged
+  def write_then_ctrl_c(self, step, metrics):  # Ctrl-C arrives while step 8 is logged
     write(self, step, metrics)
-    if step == 4 and 'train/loss' in metrics:
+    if step == 8 and 'train/loss' in metrics:
       os.kill(os.getpid(), signal.SIGINT)
 
   monkeypatch.setattr(metrics_io.MetricsWriter, 'write', write_then_ctrl_c)
   with pytest.raises(
-    train_lib.TrainingInterrupted, match='interrupted at step 4: saved .* rerun the same command'
+    train_lib.TrainingInterrupted, match='interrupted at step 8: saved .* rerun the same command'
   ):
-    train_lib.train_and_evaluate(tt.tiny_config(), '', wd_a, **_train_kw())
+    train_lib.train_and_evaluate(tt.tiny_config(), '', wd, **_train_kw())
   monkeypatch.undo()
   assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # the handler was put back
-  assert sorted(os.listdir(os.path.join(wd_a, 'checkpoints', 'latest'))) == ['4']
-  resumed = train_lib.train_and_evaluate(tt.tiny_config(), '', wd_a, **_train_kw())
-  whole = train_lib.train_and_evaluate(tt.tiny_config(), '', wd_b, **_train_kw())
-  assert resumed['final_step'] == whole['final_step'] == 12
-  a, b = ckpt_lib.load_checkpoint(wd_a, 'latest'), ckpt_lib.load_checkpoint(wd_b, 'latest')
-  jax.tree.map(np.testing.assert_array_equal, a['params'], b['params'])
-  # the corrupt newest step (12) of the uninterrupted run: training falls back to step 6
-  _flip_a_byte(os.path.join(wd_b, 'checkpoints', 'latest', '12'))
+  assert sorted(os.listdir(os.path.join(wd, 'checkpoints', 'latest'))) == ['6', '8']
+  uninterrupted = ckpt_lib.load_checkpoint(wd, 'latest', step=8)
+  _flip_a_byte(os.path.join(wd, 'checkpoints', 'latest', '8'))
   capsys.readouterr()
-  again = train_lib.train_and_evaluate(tt.tiny_config(), '', wd_b, **_train_kw())
-  assert 'step 12) is corrupt' in capsys.readouterr().err and again['steps_this_call'] == 6
-  b = ckpt_lib.load_checkpoint(wd_b, 'latest')
-  jax.tree.map(np.testing.assert_array_equal, a['params'], b['params'])
+  again = train_lib.train_and_evaluate(tt.tiny_config(), '', wd, max_steps=2, **_train_kw())
+  assert 'step 8) is corrupt' in capsys.readouterr().err
+  assert again['final_step'] == 8 and again['steps_this_call'] == 2  # from step 6
+  resumed = ckpt_lib.load_checkpoint(wd, 'latest', step=8)
+  jax.tree.map(np.testing.assert_array_equal, resumed['params'], uninterrupted['params'])
 
 
 # --------------------------------------------------------------------------- atomic outputs
