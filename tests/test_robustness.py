@@ -256,7 +256,9 @@ def _train_kw():
   )
 
 
-@pytest.mark.slow  # two tiny trainings: 15-60 s on 2 shared cores, depending on the compilation cache
+# Two tiny trainings: 15 s on 2 shared cores after test_train's (its programs come from the session's
+# compilation cache), minutes alone with a cold cache.
+@pytest.mark.slow
 def test_ctrl_c_saves_and_a_corrupt_checkpoint_is_skipped_with_a_bit_identical_resume(
   tmp_path, monkeypatch, capsys
 ):
