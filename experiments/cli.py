@@ -1,21 +1,188 @@
-"""The shared ending of the argparse command lines: bad input is one clear line, never a traceback."""
+"""The shared entry of the command lines under experiments/: absl flags, one error convention.
+
+A command module defines its flags in `define_flags()` (so that importing it defines none and several
+commands can be imported by one process), a `main(argv)` that reads `flags.FLAGS`, and ends with
+
+  if __name__ == '__main__':
+    cli.run(main, define_flags)
+
+`run` gives every command the same behaviour:
+- bad input (a `ValueError`, the project's convention; a flag absl cannot parse; an unknown
+  `--config.FIELD`; a missing `--config` file; unexpected positional arguments) is ONE line
+  `error: ...` on stderr and exit status 2, never a traceback;
+- an `OSError` (a file that cannot be read or written) is `error: <what> <path>: <reason>`, exit 2;
+- Ctrl-C is one line and exit 130 (a command that wants to save its work catches KeyboardInterrupt
+  first);
+- absl's and JAX's INFO logging is off (absl's default verbosity, WARNING); `--verbosity=0` brings it
+  back; `--help` shows the command's module docstring and its flags.
+
+`call(module, argv)` runs a command inside the calling process (tests): same flags and parsing, but
+errors propagate as exceptions.
+"""
 
 from __future__ import annotations
 
 import os
+import re
 import sys
+import types
 from typing import Any, Callable, Sequence
 
+from absl import app, flags
+from ml_collections import config_flags
 
-def run_main(main: Callable[[Sequence[str]], Any], argv: Sequence[str] | None = None) -> None:
-  """Calls main(argv) (default: the process's arguments); a ValueError, which these command lines
-  raise for bad input with a message saying what to pass instead, becomes `error: ...` on stderr
-  and exit status 2."""
+EXIT_BAD_INPUT = 2
+EXIT_INTERRUPTED = 130
+
+Main = Callable[[list[str]], Any]
+
+
+def no_positional(argv: Sequence[str]) -> None:
+  """Bad input unless the command line had no positional arguments (argv[0] is the program)."""
+  if len(argv) > 1:
+    raise ValueError(f'unexpected arguments {list(argv[1:])}; flags take the form --name=value.')
+
+
+def os_error_message(e: OSError) -> str:
+  """`<what> <path>: <reason>` for an OSError, e.g. `cannot open /x/results.json: No such file or
+  directory`."""
+  reason = e.strerror or str(e)
+  if e.filename is not None and e.filename2 is not None:
+    return f'cannot move {e.filename} to {e.filename2}: {reason}'
+  if e.filename is not None:
+    what = {
+      FileNotFoundError: 'no such file or folder',
+      PermissionError: 'permission denied on',
+      IsADirectoryError: 'expected a file, found a folder:',
+      NotADirectoryError: 'expected a folder, found a file in',
+      FileExistsError: 'already exists:',
+    }.get(type(e), 'cannot access')
+    return f'{what} {e.filename}: {reason}'
+  return reason
+
+
+def _fail(message: str) -> None:
+  print(f'error: {message}', file=sys.stderr)
+  sys.exit(EXIT_BAD_INPUT)
+
+
+def _one_line(text: str) -> str:
+  return '; '.join(line.strip() for line in str(text).strip().splitlines() if line.strip())
+
+
+def _config_override_error(e: Exception, argv: Sequence[str]) -> str | None:
+  """The one-line message for an unknown `--NAME.FIELD=...` override (ml_collections raises a KeyError
+  or AttributeError whose text is the field's repr and its "Did you mean" hint), or None when `e` is
+  not one: then it is a bug and propagates."""
+  text = e.args[0] if e.args else ''
+  if isinstance(text, BaseException):  # AttributeError(KeyError(...))
+    text = text.args[0] if text.args else ''
+  key = re.search(r"'([^'\\]+)'", str(text))
+  if key is None:
+    return None
+  field = key.group(1)
+  overrides = [a.split('=', 1)[0].lstrip('-') for a in argv if re.match(r'^--?\w+\.', a)]
+  flag = next((o for o in overrides if field in o.split('.')[1:]), None)
+  if flag is None:
+    return None
+  hint = re.search(r'Did you mean "([^"]+)"', str(text))
+  suffix = f'; did you mean "{hint.group(1)}"?' if hint else '; --helpfull lists the config fields.'
+  return f'--{flag}: the config has no field {field!r}{suffix}'
+
+
+def _check_config_files(fv: flags.FlagValues, argv: Sequence[str]) -> None:
+  """A `--config=FILE` (any ml_collections config-file flag) that does not exist as one ValueError
+  (ml_collections defers the failure to the first use of the config, with a traceback)."""
+  for name in list(fv):
+    flag = fv[name]
+    if not isinstance(getattr(flag, 'parser', None), config_flags.config_flags.ConfigFileFlagParser):
+      continue
+    given = [a.split('=', 1)[1] for a in argv if a.startswith((f'--{name}=', f'-{name}='))]
+    path = (given[-1] if given else flag.default) or ''
+    if isinstance(path, str) and path and not os.path.exists(path.split(':', 1)[0]):
+      raise ValueError(f'--{name}: config file {path.split(":", 1)[0]} does not exist.')
+
+
+def _define_and_parse(define_flags: Callable[[], None] | None, argv: list[str]) -> list[str]:
+  """Defines the command's flags and parses `argv` (argv[0] the program); returns the positional
+  arguments as absl passes them to main. Raises ValueError for bad input."""
+  app.define_help_flags()  # --help, --helpfull (absl defines them only inside app.run otherwise)
   try:
-    main(list(sys.argv[1:] if argv is None else argv))
-  except ValueError as e:
-    print(f'error: {e}', file=sys.stderr)
-    sys.exit(2)
+    if define_flags is not None:
+      define_flags()
+    rest = flags.FLAGS(argv)
+  except flags.Error as e:
+    raise ValueError(_one_line(e)) from e
+  except (KeyError, AttributeError) as e:
+    message = _config_override_error(e, argv)
+    if message is None:
+      raise
+    raise ValueError(message) from e
+  _check_config_files(flags.FLAGS, argv)
+  return rest
+
+
+def _usage_doc(main: Main) -> None:
+  """absl prints `sys.modules['__main__'].__doc__` for --help; the command's own docstring is the one
+  to print (experiments.bench runs a benchmark module from its dispatcher)."""
+  module = sys.modules.get(getattr(main, '__module__', ''), None)
+  if module is not None and module.__doc__ and '__main__' in sys.modules:
+    sys.modules['__main__'].__doc__ = module.__doc__
+
+
+def run(
+  main: Main, define_flags: Callable[[], None] | None = None, argv: Sequence[str] | None = None
+) -> None:
+  """Runs a command line: defines its flags, parses the process's arguments (or `argv`, argv[0] the
+  program), calls main(positional argv) under absl, and applies the error convention of the module
+  docstring. Exits with main's return value when it is an int (absl's convention), else 0."""
+  argv = list(sys.argv if argv is None else argv)
+  _usage_doc(main)
+  saved_argv, sys.argv = sys.argv, argv  # ml_collections reads --config.FIELD overrides from sys.argv
+  try:
+    try:
+      rest = _define_and_parse(define_flags, argv)
+    except ValueError as e:
+      _fail(f'{e} (--help lists the flags)')
+    except OSError as e:
+      _fail(os_error_message(e))
+  finally:
+    sys.argv = saved_argv
+
+  def guarded(args: list[str]) -> Any:
+    try:
+      return main(args)
+    except app.UsageError as e:
+      _fail(f'{e} (--help lists the flags)')
+    except ValueError as e:
+      _fail(str(e))
+    except OSError as e:
+      _fail(os_error_message(e))
+    except KeyboardInterrupt:
+      print('interrupted', file=sys.stderr)
+      sys.exit(EXIT_INTERRUPTED)
+
+  app.run(guarded, argv=argv, flags_parser=lambda _: rest)
+
+
+def call(module: types.ModuleType, argv: Sequence[str] = ()) -> Any:
+  """Runs command `module` (its define_flags and main) in this process with command-line arguments
+  `argv` (without the program name) and returns main's value. Errors propagate (bad input as
+  ValueError); the command's flags are removed afterwards, so that another command can run next."""
+  fv = flags.FLAGS
+  before = set(fv)
+  was_parsed = fv.is_parsed()
+  full = [module.__name__, *argv]
+  saved_argv, sys.argv = sys.argv, full
+  try:
+    rest = _define_and_parse(getattr(module, 'define_flags', None), full)
+    return module.main(rest)
+  finally:
+    sys.argv = saved_argv
+    for name in set(fv) - before:
+      delattr(fv, name)
+    if not was_parsed:
+      fv.unparse_flags()
 
 
 def require_dataset(path: str) -> None:

@@ -16,6 +16,9 @@ from __future__ import annotations
 
 import os
 
+import jax
+from absl import flags
+
 ENV_VAR = 'ACT_JAX_COMPILATION_CACHE'
 DEFAULT_DIR = os.path.join('~', '.cache', 'act_jax', 'xla')
 OFF = ('none', 'off', '')
@@ -35,16 +38,9 @@ def default_dir() -> str:
   return DEFAULT_DIR
 
 
-def define_absl_flag() -> None:
-  """Defines `--compilation_cache` for an absl command line (call once, beside its other flags)."""
-  from absl import flags  # pylint: disable=import-outside-toplevel
-
+def define_flag() -> None:
+  """Defines `--compilation_cache` (every command that compiles calls it in its define_flags)."""
   flags.DEFINE_string('compilation_cache', default_dir(), HELP)
-
-
-def add_argparse_flag(parser) -> None:
-  """Adds `--compilation_cache` to an argparse command line."""
-  parser.add_argument('--compilation_cache', default=default_dir(), help=HELP)
 
 
 def enable(path: str | None) -> str | None:
@@ -54,8 +50,6 @@ def enable(path: str | None) -> str | None:
   Call it before the process compiles anything: JAX decides once, at its first compilation, whether
   the cache is used.
   """
-  import jax  # pylint: disable=import-outside-toplevel
-
   if path is None:
     path = default_dir()
   if path.strip().lower() in OFF:

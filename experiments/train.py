@@ -1,7 +1,10 @@
 """Train ACT on a collected dataset.
 
-  python -m experiments.train --dataset=DIR --workdir=DIR [--config=experiments/configs/tiny.py] \
-      [--config.num_steps=200 --config.batch_size=16 ...]
+  python -m experiments.train [--dataset=data/transfer_cube] [--workdir=runs/transfer_cube]
+      [--config=experiments/configs/tiny.py] [--config.num_steps=200 --config.batch_size=16 ...]
+
+With no flags it trains the paper's config on collect's default output (data/transfer_cube, written by
+`python -m experiments.collect`) into runs/<dataset folder name>.
 
 Any config field can be overridden on the command line. Rerunning the same command
 continues from the latest checkpoint in --workdir (same rng stream). Outputs in --workdir:
@@ -11,76 +14,87 @@ norm_stats.json, summary.json. Multi-host: launch one process per host with --mu
 """
 
 import os
-import sys
 
-from absl import app, flags, logging
+import jax
+from absl import flags
 from ml_collections import config_flags
 
-from experiments import compile_cache
+from act_jax import train as train_lib
+from experiments import cli, compile_cache
 
 _CONFIG_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), 'configs')
 
-_DATASET = flags.DEFINE_string('dataset', None, 'dataset directory (envs_mjx.dataset.write_dataset).')
-_WORKDIR = flags.DEFINE_string('workdir', None, 'output directory; rerun with the same one to resume.')
-_MULTIHOST = flags.DEFINE_bool('multihost', False, 'call jax.distributed.initialize() first.')
-_PROGRESS = flags.DEFINE_bool('progress', True, 'show a tqdm progress bar.')
-_MAX_STEPS = flags.DEFINE_integer(
-  'max_steps',
-  None,
-  'train at most this many steps in this call, then '
-  'save and exit (rerun to continue); for wall-clock-limited jobs.',
-)
-_TIME_LIMIT = flags.DEFINE_float(
-  'time_limit_s',
-  None,
-  'stop this call after about this many seconds, saving the latest checkpoint (rerun to continue).',
-)
-config_flags.DEFINE_config_file(
-  'config',
-  os.path.join(_CONFIG_DIR, 'paper.py'),
-  'training config file (experiments/configs/paper.py or tiny.py).',
-  lock_config=True,
-)
-compile_cache.define_absl_flag()
+DEFAULT_DATASET = os.path.join('data', 'transfer_cube')  # experiments.collect's default --out
+DEFAULT_RUNS = 'runs'
+
+
+def define_flags() -> None:
+  """The command line's flags (defined only when run as a program)."""
+  flags.DEFINE_string(
+    'dataset', DEFAULT_DATASET, 'dataset directory written by python -m experiments.collect.'
+  )
+  flags.DEFINE_string(
+    'workdir', None, f'output directory (default: {DEFAULT_RUNS}/<dataset folder name>); rerun to resume.'
+  )
+  flags.DEFINE_bool('multihost', False, 'call jax.distributed.initialize() first.')
+  flags.DEFINE_bool('progress', True, 'show a tqdm progress bar.')
+  flags.DEFINE_integer(
+    'max_steps',
+    None,
+    'train at most this many steps in this call, then '
+    'save and exit (rerun to continue); for wall-clock-limited jobs.',
+  )
+  flags.DEFINE_float(
+    'time_limit_s',
+    None,
+    'stop this call after about this many seconds, saving the latest checkpoint (rerun to continue).',
+  )
+  config_flags.DEFINE_config_file(
+    'config',
+    os.path.join(_CONFIG_DIR, 'paper.py'),
+    'training config file (experiments/configs/paper.py or tiny.py).',
+    lock_config=True,
+  )
+  compile_cache.define_flag()
+
+
+def default_workdir(dataset: str) -> str:
+  """runs/<the dataset folder's name>: data/transfer_cube trains into runs/transfer_cube."""
+  return os.path.join(DEFAULT_RUNS, os.path.basename(os.path.normpath(dataset)) or 'run')
 
 
 def main(argv):
-  if len(argv) > 1:
-    raise app.UsageError(f'unexpected arguments {argv[1:]}; use --flag=value.')
-  if not _DATASET.value or not _WORKDIR.value:
-    raise app.UsageError('pass both --dataset=DIR and --workdir=DIR.')
-  logging.set_verbosity(logging.WARNING)  # orbax logs every save at INFO
-  import jax  # pylint: disable=import-outside-toplevel
-
-  try:
-    compile_cache.enable(flags.FLAGS.compilation_cache)
-  except ValueError as e:
-    print(f'error: {e}', file=sys.stderr)
-    sys.exit(2)
-  if _MULTIHOST.value:
-    jax.distributed.initialize()
-  from act_jax import train as train_lib  # pylint: disable=import-outside-toplevel
-
-  config = flags.FLAGS.config
-  try:
-    summary = train_lib.train_and_evaluate(
-      config,
-      _DATASET.value,
-      _WORKDIR.value,
-      progress=_PROGRESS.value,
-      max_steps=_MAX_STEPS.value,
-      time_limit_s=_TIME_LIMIT.value,
+  cli.no_positional(argv)
+  FLAGS = flags.FLAGS
+  dataset, workdir = FLAGS.dataset, FLAGS.workdir or default_workdir(FLAGS.dataset)
+  if not os.path.isdir(dataset):
+    if dataset == DEFAULT_DATASET:
+      raise ValueError(
+        f'dataset {dataset} does not exist; run python -m experiments.collect first (it writes there by '
+        'default), or pass --dataset=DIR.'
+      )
+    raise ValueError(
+      f'dataset {dataset} does not exist; pass --dataset=DIR written by python -m experiments.collect.'
     )
-  except ValueError as e:
-    print(f'error: {e}', file=sys.stderr)
-    sys.exit(2)
+  print(f'training on {dataset} into {workdir} (config {FLAGS["config"].config_filename})', flush=True)
+  compile_cache.enable(FLAGS.compilation_cache)
+  if FLAGS.multihost:
+    jax.distributed.initialize()
+  summary = train_lib.train_and_evaluate(
+    FLAGS.config,
+    dataset,
+    workdir,
+    progress=FLAGS.progress,
+    max_steps=FLAGS.max_steps,
+    time_limit_s=FLAGS.time_limit_s,
+  )
   if jax.process_index() == 0:
     state = 'done' if summary['complete'] else 'paused (rerun the same command to continue)'
     print(
       f'{state}: step {summary["final_step"]}, best validation loss '
-      f'{summary["best_val_loss"]:.5f}; outputs in {os.path.abspath(_WORKDIR.value)}'
+      f'{summary["best_val_loss"]:.5f}; outputs in {os.path.abspath(workdir)}'
     )
 
 
 if __name__ == '__main__':
-  app.run(main)
+  cli.run(main, define_flags)

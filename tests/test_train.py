@@ -18,6 +18,7 @@ import pytest
 from act_jax import backbone as backbone_lib
 from act_jax import data as data_lib
 from act_jax import train as train_lib
+from experiments import cli, train
 from experiments.configs import paper
 
 HW = (8, 10)
@@ -466,9 +467,8 @@ CLI_SCRIPT = textwrap.dedent('''
     from act_jax import train as train_lib
     train_lib.default_model = lambda c: T.TinyACT(c.model)  # stand-in model, tests only
     train_lib.default_loss = lambda: T.tiny_loss
-    from absl import app
-    from experiments import train as cli
-    app.run(cli.main)
+    from experiments import cli, train
+    cli.run(train.main, train.define_flags)
 ''')
 
 
@@ -515,20 +515,18 @@ def test_cli_end_to_end_and_rerun_continues(tmp_path, capsys):
   assert os.path.getsize(os.path.join(wd, 'loss_curves.png')) > 1000
   assert any(n.startswith('events.out.tfevents') for n in os.listdir(os.path.join(wd, 'tb')))
   assert json.load(open(os.path.join(wd, 'config.json')))['model']['hidden_dim'] == 16
-  # bad input through the CLI (in-process, no overrides needed): exit code 2 and what to do
-  from absl import flags
-  from experiments import train as cli
+  # bad input through the command (in-process): what was wrong and what to do
+  with pytest.raises(ValueError, match='does not exist'):
+    cli.call(train, [f'--dataset={tmp_path / "missing"}', f'--workdir={wd}', f'--config={cfg}'])
 
-  try:
-    flags.FLAGS(
-      ['experiments.train', f'--dataset={tmp_path / "missing"}', f'--workdir={wd}', f'--config={cfg}']
-    )
-    with pytest.raises(SystemExit) as exit_info:
-      cli.main(['experiments.train'])
-    assert exit_info.value.code == 2
-    assert 'does not exist' in capsys.readouterr().err
-  finally:
-    flags.FLAGS.unparse_flags()
+
+def test_cli_defaults_and_missing_default_dataset(tmp_path, monkeypatch):
+  """No flags: collect's default output data/transfer_cube; missing, one error line says to collect."""
+  assert train.default_workdir(train.DEFAULT_DATASET) == os.path.join('runs', 'transfer_cube')
+  assert train.default_workdir('/x/demos/') == os.path.join('runs', 'demos')
+  monkeypatch.chdir(tmp_path)
+  with pytest.raises(ValueError, match='run python -m experiments.collect first'):
+    cli.call(train, [])
 
 
 @pytest.mark.slow
