@@ -16,74 +16,106 @@ OUT/sweep.json, sweep.md and sweep.png (``experiments.eval_sweep``).
 
 from __future__ import annotations
 
-import argparse
 import os
 import sys
 import time
+import types
 from typing import Sequence
 
+import imageio.v2 as imageio
+import jax
+import matplotlib
+import matplotlib.pyplot as plt
 import numpy as np
+from absl import flags
 
+from act_jax import evaluate, stats
+from act_jax import policy as policy_lib
+from envs_mjx import constants, registry, tasks
+from envs_mjx import render as render_lib
 from envs_mjx.constants import parse_image_size
 from experiments import cli, compile_cache, eval_sweep
 from experiments.atomic_io import write_json_atomic
 
 
-def _parser() -> argparse.ArgumentParser:
-  p = argparse.ArgumentParser(prog='python -m experiments.eval', description=__doc__.split('\n\n')[0])
-  p.add_argument('--workdir', required=True, help='training workdir (holds checkpoints/, config.json)')
-  p.add_argument(
-    '--which',
-    default='best',
-    choices=('best', 'latest'),
-    help="checkpoint kind: 'best' (lowest validation loss, as the original) or 'latest'",
+def define_flags() -> None:
+  """The command line's flags (defined only when run as a program)."""
+  flags.DEFINE_string('workdir', None, 'training workdir (holds checkpoints/, config.json)', required=True)
+  flags.DEFINE_enum(
+    'which',
+    'best',
+    ['best', 'latest'],
+    "checkpoint kind: 'best' (lowest validation loss, as the original) or 'latest'",
   )
-  p.add_argument('--step', type=int, default=None, help='a specific saved step (default: newest)')
-  p.add_argument(
-    '--task',
-    default=None,
-    help="task to evaluate on; must match the checkpoint's dataset (needed when the "
+  flags.DEFINE_integer('step', None, 'a specific saved step (default: newest)')
+  flags.DEFINE_string(
+    'task',
+    None,
+    "task to evaluate on; must match the checkpoint's dataset (needed when the "
     'checkpoint does not record its task)',
   )
-  p.add_argument('--num_envs', type=int, default=50, help='episodes (the original evaluates 50)')
-  p.add_argument('--seed', type=int, default=0, help='env i is reset with fold_in(PRNGKey(seed), i)')
-  p.add_argument(
-    '--temporal_agg',
-    action='store_true',
-    help='temporal ensemble (query every step); default: open loop, query every chunk',
+  flags.DEFINE_integer('num_envs', 50, 'episodes (the original evaluates 50)')
+  flags.DEFINE_integer('seed', 0, 'env i is reset with fold_in(PRNGKey(seed), i)')
+  flags.DEFINE_bool(
+    'temporal_agg', False, 'temporal ensemble (query every step); default: open loop, query every chunk'
   )
-  p.add_argument(
-    '--ensemble_m',
-    default=None,
-    help='temporal-ensemble decay m: weights exp(-m i), i = 0 the oldest prediction (default '
+  flags.DEFINE_string(
+    'ensemble_m',
+    None,
+    'temporal-ensemble decay m: weights exp(-m i), i = 0 the oldest prediction (default '
     '0.01, the original; 0 = plain mean; < 0 favours the newest, a diagnostic). A comma-'
     'separated list runs a sweep: one evaluation per value on the same starts, and a table',
   )
-  p.add_argument(
-    '--query_period',
-    default=None,
-    help='open-loop query period in steps (default: chunk size, as the original); a comma-'
+  flags.DEFINE_string(
+    'query_period',
+    None,
+    'open-loop query period in steps (default: chunk size, as the original); a comma-'
     'separated list runs a sweep',
   )
-  p.add_argument('--episode_len', type=int, default=None, help='control steps (default: the env, 400)')
-  p.add_argument('--group_size', type=int, default=50, help='envs per jitted scan (memory bound)')
-  p.add_argument(
-    '--cameras',
-    default=None,
-    help="comma-separated policy cameras; must be the ones the policy was trained on",
+  flags.DEFINE_integer('episode_len', None, 'control steps (default: the env, 400)')
+  flags.DEFINE_integer('group_size', 50, 'envs per jitted scan (memory bound)')
+  flags.DEFINE_string(
+    'cameras', None, 'comma-separated policy cameras; must be the ones the policy was trained on'
   )
-  p.add_argument('--bf16', action='store_true', help='run the model in bfloat16')
-  p.add_argument('--out', default=None, help='output directory (default: under WORKDIR/eval/)')
-  p.add_argument('--num_videos', type=int, default=2, help='mp4s of this many successes and failures')
-  p.add_argument('--video_camera', default=None, help="camera of the videos (default: the policy's first)")
-  p.add_argument(
-    '--video_size',
-    default=None,
-    help="HxW of the videos, e.g. 240x320 (default: the policy's training image size)",
+  flags.DEFINE_bool('bf16', False, 'run the model in bfloat16')
+  flags.DEFINE_string('out', None, 'output directory (default: under WORKDIR/eval/)')
+  flags.DEFINE_integer('num_videos', 2, 'mp4s of this many successes and failures')
+  flags.DEFINE_string('video_camera', None, "camera of the videos (default: the policy's first)")
+  flags.DEFINE_string(
+    'video_size', None, "HxW of the videos, e.g. 240x320 (default: the policy's training image size)"
   )
-  p.add_argument('--quiet', action='store_true')
-  compile_cache.add_argparse_flag(p)
-  return p
+  flags.DEFINE_bool('quiet', False, 'print nothing but errors')
+  compile_cache.define_flag()
+
+
+# The flags' defaults, for callers that run an evaluation as a library (settings(**overrides)).
+DEFAULTS = dict(
+  which='best',
+  step=None,
+  task=None,
+  num_envs=50,
+  seed=0,
+  temporal_agg=False,
+  ensemble_m=None,
+  query_period=None,
+  episode_len=None,
+  group_size=50,
+  cameras=None,
+  bf16=False,
+  out=None,
+  num_videos=2,
+  video_camera=None,
+  video_size=None,
+  quiet=False,
+)
+
+
+def settings(workdir: str, **overrides) -> types.SimpleNamespace:
+  """The evaluation settings `run` reads, as the command line's flags would give them."""
+  unknown = set(overrides) - set(DEFAULTS)
+  if unknown:
+    raise TypeError(f'unknown evaluation settings {sorted(unknown)}')
+  return types.SimpleNamespace(workdir=workdir, **{**DEFAULTS, **overrides})
 
 
 def _parse_size(s: str) -> tuple[int, int]:
@@ -95,7 +127,6 @@ def _parse_size(s: str) -> tuple[int, int]:
 
 def resolve_task(policy_task: str | None, flag_task: str | None, workdir: str) -> str:
   """The task to evaluate: the checkpoint's, checked against --task when both are known."""
-  from envs_mjx import constants  # pylint: disable=import-outside-toplevel
 
   if flag_task is not None:
     constants.check_task(flag_task)
@@ -115,7 +146,6 @@ def resolve_task(policy_task: str | None, flag_task: str | None, workdir: str) -
 
 def resolve_cameras(policy_cameras: Sequence[str], flag: str | None) -> tuple[str, ...]:
   """The policy's cameras; a --cameras override must name exactly those (same order)."""
-  from envs_mjx import constants  # pylint: disable=import-outside-toplevel
 
   policy_cameras = tuple(policy_cameras)
   if flag is None:
@@ -139,7 +169,6 @@ def render_frames(
   mx, physics_qpos: np.ndarray, camera: str, height: int, width: int, block: int = 50
 ) -> np.ndarray:
   """Frames (T, H, W, 3) uint8 of one rollout from its physics qpos (T, nq), ``block`` at a time."""
-  import jax  # pylint: disable=import-outside-toplevel
 
   t_len = physics_qpos.shape[0]
   block = max(1, min(block, t_len))
@@ -154,8 +183,6 @@ _FRAME_FNS: dict = {}
 
 
 def _frame_fn(mx, camera, height, width):
-  import jax  # pylint: disable=import-outside-toplevel
-  from envs_mjx import render as render_lib  # pylint: disable=import-outside-toplevel
 
   key = (id(mx), camera, height, width)
   if key not in _FRAME_FNS:
@@ -169,7 +196,6 @@ def write_video(path: str, frames: np.ndarray, fps: float) -> str:
   Without a working ffmpeg (imageio-ffmpeg missing, e.g. on a bare GPU image) it writes an animated
   GIF beside it instead (same name, .gif) and says so, rather than losing the evaluation's results.
   """
-  import imageio.v2 as imageio  # pylint: disable=import-outside-toplevel
 
   try:
     with imageio.get_writer(
@@ -203,11 +229,8 @@ def plot_joints(
 
   spread (T, 14), with temporal ensembling: target +- the weighted std of the averaged predictions.
   """
-  import matplotlib  # pylint: disable=import-outside-toplevel
 
   matplotlib.use('Agg')
-  import matplotlib.pyplot as plt  # pylint: disable=import-outside-toplevel
-  from envs_mjx import constants  # pylint: disable=import-outside-toplevel
 
   t = np.arange(targets.shape[0])
   fig, axes = plt.subplots(7, 2, figsize=(12, 14), sharex=True)
@@ -244,7 +267,6 @@ def spread_summary(res) -> dict | None:
   over all steps, for the successful and the failed rollouts; None in open loop."""
   if res.ensemble_spread is None:
     return None
-  from envs_mjx import constants  # pylint: disable=import-outside-toplevel
 
   sp = np.asarray(res.ensemble_spread, np.float64)  # (N, T, 14)
 
@@ -262,7 +284,6 @@ def spread_summary(res) -> dict | None:
 
 def summarize(res, task: str) -> dict:
   """The metrics block of results.json."""
-  from act_jax import stats  # pylint: disable=import-outside-toplevel
 
   n = res.num_envs
   out = {
@@ -278,8 +299,6 @@ def summarize(res, task: str) -> dict:
     'mean_max_reward': float(res.max_reward.mean()),
   }
   if res.strict_success is not None:
-    from envs_mjx import tasks  # pylint: disable=import-outside-toplevel
-
     out['strict_success'] = dict(
       stats.rate_summary(int(res.strict_success.sum()), n),
       metric=f'strict: envs_mjx.tasks.strict_step holds over the last {tasks.STRICT_WINDOW[task]} '
@@ -306,12 +325,9 @@ def format_summary(summary: dict, n: int) -> str:
   return '\n'.join(lines)
 
 
-def run(args: argparse.Namespace) -> dict:
+def run(args: types.SimpleNamespace) -> dict:
   """Evaluates the checkpoint as the flags say; returns results.json's dict (plus 'out_dir'), or for a
   sweep {'sweep': the table, 'runs': each setting's results, 'out_dir': OUT}."""
-  import jax  # pylint: disable=import-outside-toplevel
-  from act_jax import policy as policy_lib  # pylint: disable=import-outside-toplevel
-  from envs_mjx import constants, registry  # pylint: disable=import-outside-toplevel
 
   t_start = time.perf_counter()
   if args.num_envs < 1:
@@ -364,10 +380,8 @@ def run(args: argparse.Namespace) -> dict:
   return {'sweep': table, 'runs': runs, 'out_dir': out_dir}
 
 
-def _run_one(args: argparse.Namespace, ctx: dict, setting: dict, out_dir: str) -> dict:
+def _run_one(args: types.SimpleNamespace, ctx: dict, setting: dict, out_dir: str) -> dict:
   """One evaluation of the loaded policy with one execution setting; writes OUT_DIR/results.json."""
-  from act_jax import evaluate  # pylint: disable=import-outside-toplevel
-  from envs_mjx import constants  # pylint: disable=import-outside-toplevel
 
   t_start = time.perf_counter()
   pol, task, cameras, env = ctx['pol'], ctx['task'], ctx['cameras'], ctx['env']
@@ -483,11 +497,11 @@ def _run_one(args: argparse.Namespace, ctx: dict, setting: dict, out_dir: str) -
   return results
 
 
-def main(argv: Sequence[str] | None = None) -> dict:
-  args = _parser().parse_args(argv)
-  compile_cache.enable(args.compilation_cache)
-  return run(args)
+def main(argv: Sequence[str]) -> dict:
+  cli.no_positional(argv)
+  compile_cache.enable(flags.FLAGS.compilation_cache)
+  return run(settings(flags.FLAGS.workdir, **{k: getattr(flags.FLAGS, k) for k in DEFAULTS}))
 
 
 if __name__ == '__main__':
-  cli.run_main(main)
+  cli.run(main, define_flags)

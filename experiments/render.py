@@ -9,60 +9,53 @@ The frames come from `envs_mjx.render.render_qpos` on the episode's 'physics_qpo
 
 from __future__ import annotations
 
-import argparse
 import os
-import sys
 import time
 
+import imageio
+import jax
+import jax.numpy as jnp
 import numpy as np
+from absl import flags
+from mujoco import mjx
 
+from envs_mjx import dataset as ds_lib
+from envs_mjx import render as R
+from envs_mjx import scene
 from envs_mjx.constants import parse_image_size
-from experiments import compile_cache
+from experiments import cli, compile_cache
 
 
-def _parser() -> argparse.ArgumentParser:
-  p = argparse.ArgumentParser(prog="python -m experiments.render", description=__doc__.split("\n")[0])
-  p.add_argument(
-    "--dataset", required=True, help="dataset folder (a collect --out folder or the versioned folder)"
+def define_flags() -> None:
+  """The command line's flags (defined only when run as a program)."""
+  flags.DEFINE_string(
+    "dataset", None, "dataset folder (a collect --out folder or the versioned folder)", required=True
   )
-  p.add_argument("--episode", type=int, default=0, help="episode index (0-based, in episode_index order)")
-  p.add_argument("--camera", default="top", help="camera name of the scene")
-  p.add_argument("--out", required=True, help="output .mp4 path")
-  p.add_argument("--image_size", default="480x640", help="HEIGHTxWIDTH of the rendered frames")
-  p.add_argument("--fps", type=float, default=50.0, help="frames per second of the video (50 = real time)")
-  p.add_argument("--stride", type=int, default=1, help="render every n-th step")
-  p.add_argument("--batch", type=int, default=16, help="frames rendered per vmapped call")
-  p.add_argument("--no_shadows", action="store_true", help="render without shadow rays")
-  p.add_argument(
-    "--compare", action="store_true", help="put the stored images of --camera next to the renders"
-  )
-  compile_cache.add_argparse_flag(p)
-  return p
+  flags.DEFINE_integer("episode", 0, "episode index (0-based, in episode_index order)")
+  flags.DEFINE_string("camera", "top", "camera name of the scene")
+  flags.DEFINE_string("out", None, "output .mp4 path", required=True)
+  flags.DEFINE_string("image_size", "480x640", "HEIGHTxWIDTH of the rendered frames")
+  flags.DEFINE_float("fps", 50.0, "frames per second of the video (50 = real time)")
+  flags.DEFINE_integer("stride", 1, "render every n-th step")
+  flags.DEFINE_integer("batch", 16, "frames rendered per vmapped call")
+  flags.DEFINE_bool("no_shadows", False, "render without shadow rays")
+  flags.DEFINE_bool("compare", False, "put the stored images of --camera next to the renders")
+  compile_cache.define_flag()
 
 
-def main(argv: list[str] | None = None) -> str:
-  args = _parser().parse_args(argv)
-  try:
-    height, width = parse_image_size(args.image_size)
-    if args.stride < 1 or args.batch < 1 or args.fps <= 0:
-      raise ValueError("--stride and --batch must be >= 1 and --fps > 0")
-    if not args.out.lower().endswith(".mp4"):
-      raise ValueError(f"--out={args.out} must end in .mp4")
-    compile_cache.enable(args.compilation_cache)
-    return _render_episode(args, height, width)
-  except (ValueError, FileNotFoundError) as e:
-    sys.exit(f"experiments.render: {e}")
+def main(argv: list[str]) -> str:
+  cli.no_positional(argv)
+  args = flags.FLAGS
+  height, width = parse_image_size(args.image_size)
+  if args.stride < 1 or args.batch < 1 or args.fps <= 0:
+    raise ValueError("--stride and --batch must be >= 1 and --fps > 0")
+  if not args.out.lower().endswith(".mp4"):
+    raise ValueError(f"--out={args.out} must end in .mp4")
+  compile_cache.enable(args.compilation_cache)
+  return _render_episode(args, height, width)
 
 
 def _render_episode(args, height: int, width: int) -> str:
-  import imageio  # pylint: disable=import-outside-toplevel
-  import jax  # pylint: disable=import-outside-toplevel
-  import jax.numpy as jnp  # pylint: disable=import-outside-toplevel
-  from mujoco import mjx  # pylint: disable=import-outside-toplevel
-
-  from envs_mjx import dataset as ds_lib  # pylint: disable=import-outside-toplevel
-  from envs_mjx import render as R  # pylint: disable=import-outside-toplevel
-  from envs_mjx import scene  # pylint: disable=import-outside-toplevel
 
   ds = ds_lib.read_dataset(args.dataset)
   if not 0 <= args.episode < len(ds.episodes):
@@ -117,4 +110,4 @@ def _render_episode(args, height: int, width: int) -> str:
 
 
 if __name__ == "__main__":
-  main()
+  cli.run(main, define_flags)

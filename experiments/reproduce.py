@@ -242,22 +242,21 @@ def run_eval(
     ):
       print(f'[eval] {mode}: reusing {results_path} (best step {best_step})', flush=True)
       return old, True
-  argv = [
-    f'--workdir={train_dir}',
-    f'--task={task}',
-    f'--num_envs={num_envs}',
-    f'--seed={seed}',
-    f'--group_size={group_size}',
-    f'--out={out}',
-    f'--num_videos={num_videos}',
-    f'--video_size={video_size}',
-    '--which=best',
-  ]
-  if mode == 'temporal_agg':
-    argv += ['--temporal_agg', f'--ensemble_m={ensemble_m!r}']
-  if episode_len is not None:
-    argv.append(f'--episode_len={episode_len}')
-  return eval_cli.run(eval_cli._parser().parse_args(argv)), False  # pylint: disable=protected-access
+  args = eval_cli.settings(
+    train_dir,
+    task=task,
+    num_envs=num_envs,
+    seed=seed,
+    group_size=group_size,
+    out=out,
+    num_videos=num_videos,
+    video_size=video_size,
+    which='best',
+    temporal_agg=mode == 'temporal_agg',
+    ensemble_m=repr(ensemble_m) if mode == 'temporal_agg' else None,
+    episode_len=episode_len,
+  )
+  return eval_cli.run(args), False
 
 
 def _pct(x: float | None) -> str:

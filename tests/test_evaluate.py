@@ -307,10 +307,11 @@ def tiny_workdir(tmp_path_factory, write_tiny_checkpoint):
 def test_cli_end_to_end(tiny_workdir, tmp_path):
   import json
   import os
+  from experiments import cli
   from experiments import eval as eval_cli
 
   out = str(tmp_path / 'ev')
-  res = eval_cli.main(
+  res = cli.call(eval_cli, 
     [
       '--workdir',
       tiny_workdir,
@@ -357,6 +358,7 @@ def test_cli_ensemble_m_sweep(tiny_workdir, tmp_path):
   """A comma-separated --ensemble_m: one evaluation per m on the same starts, each equal to the
   single-m command, and the sweep table over them."""
   import json
+  from experiments import cli
   from experiments import eval as eval_cli
 
   common = [
@@ -376,7 +378,7 @@ def test_cli_ensemble_m_sweep(tiny_workdir, tmp_path):
     '--quiet',
   ]
   out = str(tmp_path / 'sweep')
-  res = eval_cli.main(common + ['--ensemble_m', '0.01,2', '--out', out])
+  res = cli.call(eval_cli, common + ['--ensemble_m', '0.01,2', '--out', out])
   assert res['out_dir'] == out and [r['ensemble_m'] for r in res['runs']] == [0.01, 2.0]
   with open(os.path.join(out, 'sweep.json')) as f:
     table = json.load(f)
@@ -390,38 +392,40 @@ def test_cli_ensemble_m_sweep(tiny_workdir, tmp_path):
   assert os.path.exists(os.path.join(out, 'sweep.md')) and os.path.getsize(os.path.join(out, 'sweep.png')) > 0
   # m changes what is executed: the averaged predictions' spread differs (m = 2 is nearly the oldest alone)
   assert runs[0]['ensemble_spread']['all'] != runs[1]['ensemble_spread']['all']
-  one = eval_cli.main(common + ['--ensemble_m', '2', '--out', str(tmp_path / 'one')])
+  one = cli.call(eval_cli, common + ['--ensemble_m', '2', '--out', str(tmp_path / 'one')])
   assert one['per_env'] == runs[1]['per_env'] and one['ensemble_spread'] == runs[1]['ensemble_spread']
   # A bad period of an open-loop sweep is refused before anything runs (chunk size 5).
   with pytest.raises(ValueError, match='outside'):
-    eval_cli.main(['--workdir', tiny_workdir, '--query_period', '2,6', '--out', str(tmp_path / 'bad')])
+    cli.call(eval_cli, ['--workdir', tiny_workdir, '--query_period', '2,6', '--out', str(tmp_path / 'bad')])
   assert not os.path.exists(tmp_path / 'bad')
 
 
 def test_cli_bad_inputs(tiny_workdir, tmp_path):
+  from experiments import cli
   from experiments import eval as eval_cli
 
   with pytest.raises(ValueError, match='does not exist'):
-    eval_cli.main(['--workdir', str(tmp_path / 'missing')])
+    cli.call(eval_cli, ['--workdir', str(tmp_path / 'missing')])
   with pytest.raises(ValueError, match='no checkpoints'):
-    eval_cli.main(['--workdir', str(tmp_path)])
+    cli.call(eval_cli, ['--workdir', str(tmp_path)])
   with pytest.raises(ValueError, match='trained on a transfer_cube dataset'):
-    eval_cli.main(['--workdir', tiny_workdir, '--task', 'insertion'])
+    cli.call(eval_cli, ['--workdir', tiny_workdir, '--task', 'insertion'])
   with pytest.raises(ValueError, match='unknown task'):
-    eval_cli.main(['--workdir', tiny_workdir, '--task', 'stack_blocks'])
+    cli.call(eval_cli, ['--workdir', tiny_workdir, '--task', 'stack_blocks'])
   with pytest.raises(ValueError, match='not trained on'):
-    eval_cli.main(['--workdir', tiny_workdir, '--cameras', 'angle'])
+    cli.call(eval_cli, ['--workdir', tiny_workdir, '--cameras', 'angle'])
   with pytest.raises(ValueError, match='unknown camera'):
-    eval_cli.main(['--workdir', tiny_workdir, '--cameras', 'ceiling'])
+    cli.call(eval_cli, ['--workdir', tiny_workdir, '--cameras', 'ceiling'])
   with pytest.raises(ValueError, match='step 5'):
-    eval_cli.main(['--workdir', tiny_workdir, '--step', '5'])
+    cli.call(eval_cli, ['--workdir', tiny_workdir, '--step', '5'])
   with pytest.raises(ValueError, match='num_envs'):
-    eval_cli.main(['--workdir', tiny_workdir, '--num_envs', '0'])
+    cli.call(eval_cli, ['--workdir', tiny_workdir, '--num_envs', '0'])
 
 
 def test_write_video_mp4_and_gif_fallback(tmp_path, monkeypatch):
   """mp4 through ffmpeg; without a working ffmpeg a GIF of the same frames instead."""
   import imageio.v2 as imageio
+  from experiments import cli
   from experiments import eval as eval_cli
 
   frames = np.random.default_rng(0).integers(0, 256, (6, 16, 24, 3), dtype=np.uint8)

@@ -498,7 +498,8 @@ def test_render_cli_writes_mp4_and_rejects_bad_input(own, tmp_path, monkeypatch)
   import imageio.v3 as iio  # pylint: disable=import-outside-toplevel
   from envs_mjx import dataset as ds_lib  # pylint: disable=import-outside-toplevel
   from envs_mjx import scene as scene_lib  # pylint: disable=import-outside-toplevel
-  from experiments import render as cli  # pylint: disable=import-outside-toplevel
+  from experiments import cli  # pylint: disable=import-outside-toplevel
+  from experiments import render as render_cli  # pylint: disable=import-outside-toplevel
 
   m, _, _ = own
   qs = np.stack(_own_states(m)).astype(np.float32)  # (3, nq): a 3-step "episode"
@@ -507,7 +508,8 @@ def test_render_cli_writes_mp4_and_rejects_bad_input(own, tmp_path, monkeypatch)
   monkeypatch.setattr(ds_lib, "read_dataset", lambda path: stub)
   monkeypatch.setattr(scene_lib, "make_model", lambda task, control="joint": m)
   out = str(tmp_path / "ep.mp4")
-  cli.main(
+  cli.call(
+    render_cli,
     [
       f"--dataset={tmp_path}",
       "--episode=0",
@@ -516,7 +518,7 @@ def test_render_cli_writes_mp4_and_rejects_bad_input(own, tmp_path, monkeypatch)
       "--image_size=24x32",
       "--batch=2",
       "--no_shadows",
-    ]
+    ],
   )
   frames = iio.imread(out)
   assert frames.shape == (3, 24, 32, 3)
@@ -528,11 +530,11 @@ def test_render_cli_writes_mp4_and_rejects_bad_input(own, tmp_path, monkeypatch)
   ):
     args = [f"--dataset={tmp_path}", "--episode=0", "--camera=top", f"--out={out}"]
     args = [a for a in args if a.split("=")[0] not in {b.split("=")[0] for b in bad}] + bad
-    with pytest.raises(SystemExit, match=msg):
-      cli.main(args)
+    with pytest.raises(ValueError, match=msg):
+      cli.call(render_cli, args)
   monkeypatch.undo()
-  with pytest.raises(SystemExit, match="no dataset"):
-    cli.main([f"--dataset={tmp_path / 'missing'}", f"--out={out}"])
+  with pytest.raises(OSError, match="no dataset"):
+    cli.call(render_cli, [f"--dataset={tmp_path / 'missing'}", f"--out={out}"])
 
 
 def test_project_scenes_get_their_visual_settings_without_registration():

@@ -15,13 +15,15 @@ both modes say nothing about which mode is better, and they are what makes two i
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import os
 from typing import Sequence
 
+import matplotlib
+import matplotlib.pyplot as plt
 import numpy as np
+from absl import flags
 
 from experiments import cli
 from experiments.atomic_io import save_figure_atomic, write_json_atomic
@@ -135,10 +137,8 @@ def compare(path_a: str, path_b: str, out_dir: str | None = None) -> dict:
 
 
 def _plot(path: str, out: dict) -> None:
-  import matplotlib  # pylint: disable=import-outside-toplevel
 
   matplotlib.use('Agg')
-  import matplotlib.pyplot as plt  # pylint: disable=import-outside-toplevel
 
   tab = np.asarray(out['stage_crosstab'])
   fig, ax = plt.subplots(figsize=(5.2, 4.6))
@@ -175,18 +175,18 @@ def format_table(out: dict) -> str:
   return '\n'.join(lines)
 
 
-def main(argv: Sequence[str] | None = None) -> dict:
-  p = argparse.ArgumentParser(
-    prog='python -m experiments.analysis.compare_evals', description=__doc__.split('\n\n')[0]
-  )
-  p.add_argument('a', help='results.json of evaluation A')
-  p.add_argument('b', help='results.json of evaluation B')
-  p.add_argument('--out', default=None, help='output folder (default: beside A)')
-  args = p.parse_args(argv)
-  out = compare(args.a, args.b, args.out)
+def define_flags() -> None:
+  """The command line's flags (defined only when run as a program): A and B are positional."""
+  flags.DEFINE_string('out', None, 'output folder (default: beside A)')
+
+
+def main(argv: Sequence[str]) -> dict:
+  if len(argv) != 3:
+    raise ValueError('pass two results.json files: python -m experiments.analysis.compare_evals A B.')
+  out = compare(argv[1], argv[2], flags.FLAGS.out)
   print(format_table(out))
   return out
 
 
 if __name__ == '__main__':
-  cli.run_main(main)
+  cli.run(main, define_flags)

@@ -14,21 +14,25 @@ demo instead of locating the object succeeds near demos and fails between them.
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 from typing import Sequence
 
+import jax
+import matplotlib
+import matplotlib.pyplot as plt
 import numpy as np
+from absl import flags
 
+from act_jax import checkpoint as ckpt_lib
+from act_jax import data as data_lib
+from act_jax import evaluate
+from envs_mjx import constants, dataset, tasks
 from experiments import cli
 
 
 def eval_object_xy(task: str, seed: int, env_ids: np.ndarray) -> np.ndarray:
   """(N, n_obj, 2) initial object xy of the evaluated envs (the same draw as the evaluation's reset)."""
-  import jax  # pylint: disable=import-outside-toplevel
-  from act_jax import evaluate  # pylint: disable=import-outside-toplevel
-  from envs_mjx import tasks  # pylint: disable=import-outside-toplevel
 
   keys = evaluate.env_keys(seed, int(env_ids.max()) + 1)[np.asarray(env_ids)]
   poses = jax.vmap(lambda k: tasks.sample_object_poses(task, k))(keys)  # (N, n_obj, 7)
@@ -122,10 +126,8 @@ def _thirds(xy: np.ndarray, success: np.ndarray, start_range, demo_xy: np.ndarra
 
 
 def plot(path: str, eval_xy: np.ndarray, max_reward: np.ndarray, demo_xy: np.ndarray, title: str) -> None:
-  import matplotlib  # pylint: disable=import-outside-toplevel
 
   matplotlib.use('Agg')
-  import matplotlib.pyplot as plt  # pylint: disable=import-outside-toplevel
 
   n_obj = eval_xy.shape[1]
   fig, axes = plt.subplots(1, n_obj, figsize=(6.5 * n_obj, 5.2), squeeze=False)
@@ -147,7 +149,6 @@ def _train_episode_ids(workdir: str | None) -> list[int] | None:
   """The training split recorded in the checkpoint metadata, when the training workdir is at hand."""
   if not workdir or not os.path.isdir(os.path.join(workdir, 'checkpoints')):
     return None
-  from act_jax import checkpoint as ckpt_lib  # pylint: disable=import-outside-toplevel
 
   ckpt = ckpt_lib.Checkpointer(workdir)
   meta = ckpt.read_meta('best') or {}
@@ -157,7 +158,6 @@ def _train_episode_ids(workdir: str | None) -> list[int] | None:
 
 def _split_from_config(config_path: str, num_episodes: int) -> list[int]:
   """The training split a run's config.json implies (act_jax.data.split_episodes of its data fields)."""
-  from act_jax import data as data_lib  # pylint: disable=import-outside-toplevel
 
   if not os.path.isfile(config_path):
     raise ValueError(
@@ -175,7 +175,6 @@ def _split_from_config(config_path: str, num_episodes: int) -> list[int]:
 def run(
   results_path: str, dataset_dir: str, out_dir: str | None = None, train_config: str | None = None
 ) -> dict:
-  from envs_mjx import constants, dataset  # pylint: disable=import-outside-toplevel
 
   if not os.path.exists(results_path):
     raise ValueError(f'{results_path} does not exist; pass the results.json of python -m experiments.eval.')
@@ -215,20 +214,22 @@ def run(
   return summary
 
 
-def main(argv: Sequence[str] | None = None) -> dict:
-  p = argparse.ArgumentParser(
-    prog='python -m experiments.analysis.failure_map', description=__doc__.split('\n\n')[0]
-  )
-  p.add_argument('--results', required=True, help='results.json of an evaluation')
-  p.add_argument('--dataset', required=True, help='the dataset the policy was trained on')
-  p.add_argument('--out', default=None, help='output folder (default: beside results.json)')
-  p.add_argument(
-    '--train_config',
-    default=None,
-    help="the training run's config.json, for the training split when the results' "
+def define_flags() -> None:
+  """The command line's flags (defined only when run as a program)."""
+  flags.DEFINE_string('results', None, 'results.json of an evaluation', required=True)
+  flags.DEFINE_string('dataset', None, 'the dataset the policy was trained on', required=True)
+  flags.DEFINE_string('out', None, 'output folder (default: beside results.json)')
+  flags.DEFINE_string(
+    'train_config',
+    None,
+    "the training run's config.json, for the training split when the results' "
     'checkpoint is not on this machine (default: all episodes of the dataset)',
   )
-  a = p.parse_args(argv)
+
+
+def main(argv: Sequence[str]) -> dict:
+  cli.no_positional(argv)
+  a = flags.FLAGS
   s = run(a.results, a.dataset, a.out, a.train_config)
 
   def rate(x):  # a bin without envs has no rate
@@ -254,4 +255,4 @@ def main(argv: Sequence[str] | None = None) -> dict:
 
 
 if __name__ == '__main__':
-  cli.run_main(main)
+  cli.run(main, define_flags)

@@ -14,15 +14,23 @@ below the demos'), or a grasp that is only late. Writes DIR/grasp_probe.json and
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import os
 import time
 from typing import Sequence
 
+import matplotlib
+import matplotlib.pyplot as plt
+import mujoco
 import numpy as np
+from absl import flags
 
-from experiments import atomic_io, cli
+from act_jax import data as data_lib
+from act_jax import evaluate
+from act_jax import policy as policy_lib
+from envs_mjx import dataset as dataset_lib
+from envs_mjx import registry, scene
+from experiments import atomic_io, cli, compile_cache
 
 
 @dataclasses.dataclass(frozen=True)
@@ -46,9 +54,6 @@ GRIPPER_QPOS = {'left': 6, 'right': 13}  # the arm's gripper in the 14-dim qpos 
 
 def tool_minus_object(task: str, physics_qpos: np.ndarray, probe: Probe) -> np.ndarray:
   """(N, T, nq) physics qpos -> (N, T, 3) world-frame tool point minus object position, in metres."""
-  import mujoco  # pylint: disable=import-outside-toplevel
-  from act_jax import data as data_lib  # pylint: disable=import-outside-toplevel
-  from envs_mjx import scene  # pylint: disable=import-outside-toplevel
 
   model = scene.make_model(task, 'joint')
   pq = np.asarray(physics_qpos, np.float64)
@@ -142,10 +147,8 @@ def format_table(result: dict) -> str:
 
 def plot(result: dict, path: str) -> None:
   """Per probe: x-z offsets at the probe time when the tool should be at the object, and openings."""
-  import matplotlib  # pylint: disable=import-outside-toplevel
 
   matplotlib.use('Agg')
-  import matplotlib.pyplot as plt  # pylint: disable=import-outside-toplevel
 
   probes = result['probes']
   fig, axes = plt.subplots(len(probes), 2, figsize=(10, 4 * len(probes)), squeeze=False)
@@ -174,35 +177,30 @@ def plot(result: dict, path: str) -> None:
   plt.close(fig)
 
 
-def _parser() -> argparse.ArgumentParser:
-  p = argparse.ArgumentParser(
-    prog='python -m experiments.analysis.grasp_probe', description=__doc__.split('\n\n')[0]
+def define_flags() -> None:
+  """The command line's flags (defined only when run as a program)."""
+  flags.DEFINE_string('workdir', None, 'training workdir (holds checkpoints/, config.json)', required=True)
+  flags.DEFINE_string('dataset', None, 'the demos the policy was trained on', required=True)
+  flags.DEFINE_enum('which', 'best', ['best', 'latest'], 'checkpoint kind')
+  flags.DEFINE_integer('step', None, 'a specific saved step (default: newest)')
+  flags.DEFINE_integer('num_envs', 160, 'evaluation rollouts to probe')
+  flags.DEFINE_integer('seed', 1000, 'evaluation reset seed (as experiments.eval)')
+  flags.DEFINE_bool('temporal_agg', False, 'temporal ensemble (default: open loop)')
+  flags.DEFINE_integer('group_size', 50, 'envs per jitted scan')
+  flags.DEFINE_integer(
+    'episode_len', None, 'control steps per rollout (default: the env, 400; must pass the probe times)'
   )
-  p.add_argument('--workdir', required=True, help='training workdir (holds checkpoints/, config.json)')
-  p.add_argument('--dataset', required=True, help='the demos the policy was trained on')
-  p.add_argument('--which', default='best', choices=('best', 'latest'), help='checkpoint kind')
-  p.add_argument('--step', type=int, default=None, help='a specific saved step (default: newest)')
-  p.add_argument('--num_envs', type=int, default=160, help='evaluation rollouts to probe')
-  p.add_argument('--seed', type=int, default=1000, help='evaluation reset seed (as experiments.eval)')
-  p.add_argument('--temporal_agg', action='store_true', help='temporal ensemble (default: open loop)')
-  p.add_argument('--group_size', type=int, default=50, help='envs per jitted scan')
-  p.add_argument(
-    '--episode_len',
-    type=int,
-    default=None,
-    help='control steps per rollout (default: the env, 400; must pass the probe times)',
-  )
-  p.add_argument('--out', default=None, help='output folder (default: WORKDIR/grasp_probe)')
-  return p
+  flags.DEFINE_string('out', None, 'output folder (default: WORKDIR/grasp_probe)')
+  compile_cache.define_flag()
 
 
-def main(argv: Sequence[str] | None = None) -> dict:
-  args = _parser().parse_args(argv)
+def main(argv: Sequence[str]) -> dict:
+  cli.no_positional(argv)
+  args = flags.FLAGS
+  compile_cache.enable(args.compilation_cache)
   if args.num_envs < 1:
     raise ValueError(f'--num_envs must be >= 1, got {args.num_envs}.')
   cli.require_dataset(args.dataset)
-  from act_jax import evaluate, policy as policy_lib  # pylint: disable=import-outside-toplevel
-  from envs_mjx import dataset as dataset_lib, registry  # pylint: disable=import-outside-toplevel
 
   dataset = dataset_lib.read_dataset(args.dataset)
   t0 = time.perf_counter()
@@ -259,4 +257,4 @@ def main(argv: Sequence[str] | None = None) -> dict:
 
 
 if __name__ == '__main__':
-  cli.run_main(main)
+  cli.run(main, define_flags)

@@ -15,15 +15,21 @@ keeps, i.e. part of a policy's failures would be the simulator's.
 
 from __future__ import annotations
 
-import argparse
 import time
 from typing import Sequence
 
+import jax
+import jax.numpy as jp
+import mujoco
 import numpy as np
+from absl import flags
 
-from experiments import cli
-from experiments.atomic_io import write_json_atomic
+from envs_mjx import collect, native, registry, scene, tasks
+from envs_mjx import constants as c
+from envs_mjx import dataset as dataset_lib
+from experiments import cli, compile_cache
 from experiments.analysis.compare_evals import paired_table
+from experiments.atomic_io import write_json_atomic
 
 ARM_JOINTS = np.r_[0:6, 7:13]  # the 14-dim joint action without the two grippers
 
@@ -40,9 +46,6 @@ def arm_offsets(num_episodes: int, sigma: float, rng: np.random.Generator) -> np
 def tool_shift_mm(task: str, physics_qpos: np.ndarray, sigma: float, rng: np.random.Generator) -> float:
   """Median distance (mm) each tool centre point moves when N(0, sigma) offsets are added to the arm
   joints of the given physics states (S, nq), by forward kinematics: what an offset means at the tool."""
-  import mujoco  # pylint: disable=import-outside-toplevel
-  from envs_mjx import constants as c  # pylint: disable=import-outside-toplevel
-  from envs_mjx import scene  # pylint: disable=import-outside-toplevel
 
   m = scene.make_model(task, 'joint')
   d = mujoco.MjData(m)
@@ -60,9 +63,6 @@ def tool_shift_mm(task: str, physics_qpos: np.ndarray, sigma: float, rng: np.ran
 
 
 def _mjx_replay_fn(task: str):
-  import jax  # pylint: disable=import-outside-toplevel
-  import jax.numpy as jp  # pylint: disable=import-outside-toplevel
-  from envs_mjx import registry, tasks  # pylint: disable=import-outside-toplevel
 
   env = registry.make(task, 'joint')
 
@@ -79,7 +79,6 @@ def _mjx_replay_fn(task: str):
 
 def replay_both(task: str, poses: np.ndarray, actions: np.ndarray, mjx_fn=None) -> dict[str, np.ndarray]:
   """Highest stage and strict success of each episode in MJX and in C: poses (E, n_obj, 7), actions (E, T, 14)."""
-  from envs_mjx import collect, native, scene, tasks  # pylint: disable=import-outside-toplevel
 
   mjx_fn = mjx_fn or _mjx_replay_fn(task)
   stage, strict = collect.map_in_cpu_chunks(
@@ -136,16 +135,20 @@ def run(
   return rows
 
 
-def main(argv: Sequence[str] | None = None) -> dict:
-  p = argparse.ArgumentParser(
-    prog='python -m experiments.analysis.perturbed_replay', description=__doc__.split('\n\n')[0]
-  )
-  p.add_argument('--dataset', required=True, help='a dataset written by experiments.collect')
-  p.add_argument('--sigmas', default='0,0.01,0.02,0.03,0.04', help='comma-separated offset std devs, rad')
-  p.add_argument('--num_episodes', type=int, default=48, help='the first N demos of the dataset')
-  p.add_argument('--seed', type=int, default=0, help='offset seed')
-  p.add_argument('--out', default=None, help='write the table as JSON here')
-  args = p.parse_args(argv)
+def define_flags() -> None:
+  """The command line's flags (defined only when run as a program)."""
+  flags.DEFINE_string('dataset', None, 'a dataset written by experiments.collect', required=True)
+  flags.DEFINE_string('sigmas', '0,0.01,0.02,0.03,0.04', 'comma-separated offset std devs, rad')
+  flags.DEFINE_integer('num_episodes', 48, 'the first N demos of the dataset')
+  flags.DEFINE_integer('seed', 0, 'offset seed')
+  flags.DEFINE_string('out', None, 'write the table as JSON here')
+  compile_cache.define_flag()
+
+
+def main(argv: Sequence[str]) -> dict:
+  cli.no_positional(argv)
+  args = flags.FLAGS
+  compile_cache.enable(args.compilation_cache)
   cli.require_dataset(args.dataset)
   try:
     sigmas = [float(s) for s in args.sigmas.split(',') if s.strip()]
@@ -155,9 +158,6 @@ def main(argv: Sequence[str] | None = None) -> dict:
     raise ValueError(f'--sigmas needs at least one value, each >= 0 rad, got {args.sigmas!r}.')
   if args.num_episodes < 1:
     raise ValueError(f'--num_episodes must be >= 1, got {args.num_episodes}.')
-  from envs_mjx import constants as c  # pylint: disable=import-outside-toplevel
-  from envs_mjx import dataset as dataset_lib  # pylint: disable=import-outside-toplevel
-  from envs_mjx import scene  # pylint: disable=import-outside-toplevel
 
   ds = dataset_lib.read_dataset(args.dataset)
   episodes = list(ds.episodes)[: args.num_episodes]
@@ -185,4 +185,4 @@ def main(argv: Sequence[str] | None = None) -> dict:
 
 
 if __name__ == '__main__':
-  cli.run_main(main)
+  cli.run(main, define_flags)

@@ -12,11 +12,13 @@ median phase error and the share above 10 steps per window of the episode.
 
 from __future__ import annotations
 
-import argparse
 from typing import Sequence
 
 import numpy as np
+from absl import flags
 
+from act_jax import data as data_lib
+from envs_mjx import dataset as dataset_lib
 from experiments import cli
 from experiments.atomic_io import write_json_atomic
 
@@ -66,18 +68,18 @@ def summarize(errors: Sequence[np.ndarray], window: int = 50, threshold: int = 1
   }
 
 
-def main(argv: Sequence[str] | None = None) -> dict:
-  p = argparse.ArgumentParser(
-    prog='python -m experiments.analysis.phase_ambiguity', description=__doc__.split('\n\n')[0]
-  )
-  p.add_argument('--dataset', required=True, help='a dataset written by experiments.collect')
-  p.add_argument('--seed', type=int, default=0, help='split seed (the training default: 0)')
-  p.add_argument('--window', type=int, default=50, help='steps per row of the table')
-  p.add_argument('--out', default=None, help='write the table as JSON here')
-  args = p.parse_args(argv)
+def define_flags() -> None:
+  """The command line's flags (defined only when run as a program)."""
+  flags.DEFINE_string('dataset', None, 'a dataset written by experiments.collect', required=True)
+  flags.DEFINE_integer('seed', 0, 'split seed (the training default: 0)')
+  flags.DEFINE_integer('window', 50, 'steps per row of the table')
+  flags.DEFINE_string('out', None, 'write the table as JSON here')
+
+
+def main(argv: Sequence[str]) -> dict:
+  cli.no_positional(argv)
+  args = flags.FLAGS
   cli.require_dataset(args.dataset)
-  from act_jax import data as data_lib  # pylint: disable=import-outside-toplevel
-  from envs_mjx import dataset as dataset_lib  # pylint: disable=import-outside-toplevel
 
   ds = dataset_lib.read_dataset(args.dataset)
   episodes = list(ds.episodes)
@@ -107,4 +109,4 @@ def main(argv: Sequence[str] | None = None) -> dict:
 
 
 if __name__ == '__main__':
-  cli.run_main(main)
+  cli.run(main, define_flags)

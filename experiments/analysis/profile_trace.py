@@ -11,13 +11,16 @@ writes such folders and prints this table for each row.
 
 from __future__ import annotations
 
-import argparse
 import glob
 import gzip
 import json
 import os
 import re
-from typing import Any
+from typing import Any, Sequence
+
+from absl import flags
+
+from experiments import cli
 
 # First match wins. Kernel names are cuDNN/cuBLAS/CUTLASS/XLA symbols; the patterns cover the
 # families these libraries use on Ampere/Hopper.
@@ -140,23 +143,19 @@ def format_tables(kernels: list[dict[str, Any]], top: int = 20, steps: int = 1) 
   return '\n'.join(lines)
 
 
-def main(argv: list[str] | None = None) -> None:
-  p = argparse.ArgumentParser(
-    prog='python -m experiments.analysis.profile_trace',
-    description=__doc__,
-    formatter_class=argparse.RawDescriptionHelpFormatter,
-  )
-  p.add_argument('trace', help='jax.profiler log folder or *.trace.json.gz file')
-  p.add_argument('--top', type=int, default=20, help='how many kernels to list')
-  p.add_argument('--steps', type=int, default=1, help='steps the trace holds (for per-step times)')
-  a = p.parse_args(argv)
-  if a.steps < 1:
-    raise SystemExit(f'error: --steps must be >= 1, got {a.steps}')
-  try:
-    print(format_tables(kernel_table(load_events(a.trace)), a.top, a.steps))
-  except (FileNotFoundError, ValueError) as e:
-    raise SystemExit(f'error: {e}') from None
+def define_flags() -> None:
+  """The command line's flags (defined only when run as a program): TRACE is positional."""
+  flags.DEFINE_integer('top', 20, 'how many kernels to list')
+  flags.DEFINE_integer('steps', 1, 'steps the trace holds (for per-step times)')
+
+
+def main(argv: Sequence[str]) -> None:
+  if len(argv) != 2:
+    raise ValueError('pass one trace: python -m experiments.analysis.profile_trace LOGDIR_OR_TRACE_JSON_GZ.')
+  if flags.FLAGS.steps < 1:
+    raise ValueError(f'--steps must be >= 1, got {flags.FLAGS.steps}')
+  print(format_tables(kernel_table(load_events(argv[1])), flags.FLAGS.top, flags.FLAGS.steps))
 
 
 if __name__ == '__main__':
-  main()
+  cli.run(main, define_flags)
