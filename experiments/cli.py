@@ -123,11 +123,11 @@ def _define_and_parse(define_flags: Callable[[], None] | None, argv: list[str]) 
 
 
 def _usage_doc(main: Main) -> None:
-  """absl prints `sys.modules['__main__'].__doc__` for --help; the command's own docstring is the one
-  to print (experiments.bench runs a benchmark module from its dispatcher)."""
-  module = sys.modules.get(getattr(main, '__module__', ''), None)
-  if module is not None and module.__doc__ and '__main__' in sys.modules:
-    sys.modules['__main__'].__doc__ = module.__doc__
+  """absl prints `sys.modules['__main__'].__doc__` for --help; the command's own module docstring is the
+  one to print (experiments.bench runs a benchmark module from its dispatcher)."""
+  doc = getattr(main, '__globals__', {}).get('__doc__')
+  if doc and '__main__' in sys.modules:
+    sys.modules['__main__'].__doc__ = doc
 
 
 def run(

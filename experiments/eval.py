@@ -183,7 +183,6 @@ _FRAME_FNS: dict = {}
 
 
 def _frame_fn(mx, camera, height, width):
-
   key = (id(mx), camera, height, width)
   if key not in _FRAME_FNS:
     _FRAME_FNS[key] = jax.jit(jax.vmap(lambda q: render_lib.render_qpos(mx, q, camera, height, width)))

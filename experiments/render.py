@@ -56,7 +56,6 @@ def main(argv: list[str]) -> str:
 
 
 def _render_episode(args, height: int, width: int) -> str:
-
   ds = ds_lib.read_dataset(args.dataset)
   if not 0 <= args.episode < len(ds.episodes):
     raise ValueError(

@@ -8,6 +8,7 @@ import jax
 import jax.numpy as jnp
 import pytest
 
+from experiments import cli, trace_reader
 from experiments.analysis import profile_trace
 
 GPU, HOST = 7, 1
@@ -38,7 +39,7 @@ def _trace():
 
 
 def test_kernel_table_sums_stream_kernels_only():
-  rows = profile_trace.kernel_table(_trace())
+  rows = trace_reader.kernel_table(_trace())
   by = {r['name']: r for r in rows}
   assert len(rows) == 7  # derived lines and host events left out
   fprop = by['sm90_xmma_fprop_implicit_gemm_bf16bf16_bf16f32_f32_nhwckrsc_nhwc']
@@ -52,12 +53,12 @@ def test_kernel_table_sums_stream_kernels_only():
 
 
 def test_category_table_shares_and_per_step_format():
-  cats = {c['category']: c for c in profile_trace.category_table(profile_trace.kernel_table(_trace()))}
+  cats = {c['category']: c for c in trace_reader.category_table(trace_reader.kernel_table(_trace()))}
   total = 400.0
   assert cats['convolution']['total_us'] == 260.0
   assert cats['convolution']['share'] == pytest.approx(260.0 / total)
   assert sum(c['share'] for c in cats.values()) == pytest.approx(1.0)
-  text = profile_trace.format_tables(profile_trace.kernel_table(_trace()), top=3, steps=2)
+  text = trace_reader.format_tables(trace_reader.kernel_table(_trace()), top=3, steps=2)
   assert 'device kernel time 0.20 ms per step (2 step(s) traced)' in text
   assert 'convolution' in text and '65.0%' in text  # 260 of 400 us
   assert 'some_custom_kernel' not in text  # only the top 3 kernels are listed
@@ -68,11 +69,13 @@ def test_find_trace_and_cli(tmp_path, capsys):
   run.mkdir(parents=True)
   with gzip.open(run / 'host.trace.json.gz', 'wt') as f:
     json.dump(_trace(), f)
-  assert profile_trace.find_trace(str(tmp_path)) == str(run / 'host.trace.json.gz')
-  profile_trace.main([str(tmp_path), '--top=2'])
+  assert trace_reader.find_trace(str(tmp_path)) == str(run / 'host.trace.json.gz')
+  cli.call(profile_trace, [str(tmp_path), '--top=2'])
   assert 'convolution' in capsys.readouterr().out
-  with pytest.raises(SystemExit, match='no \\*.trace.json.gz'):
-    profile_trace.main([str(tmp_path / 'nothing')])
+  with pytest.raises(FileNotFoundError, match='no \\*.trace.json.gz'):
+    cli.call(profile_trace, [str(tmp_path / 'nothing')])
+  with pytest.raises(ValueError, match='--steps must be >= 1'):
+    cli.call(profile_trace, [str(tmp_path), '--steps=0'])
 
 
 def test_cpu_trace_has_no_device_timeline(tmp_path):
@@ -81,8 +84,8 @@ def test_cpu_trace_has_no_device_timeline(tmp_path):
   f(x).block_until_ready()
   with jax.profiler.trace(str(tmp_path)):
     f(x).block_until_ready()
-  trace = profile_trace.load_events(str(tmp_path))
+  trace = trace_reader.load_events(str(tmp_path))
   assert any(e.get('ph') == 'X' for e in trace['traceEvents'])
   with pytest.raises(ValueError, match='no device timeline.*Profile on an accelerator'):
-    profile_trace.kernel_table(trace)
-  assert os.path.isfile(profile_trace.find_trace(str(tmp_path)))
+    trace_reader.kernel_table(trace)
+  assert os.path.isfile(trace_reader.find_trace(str(tmp_path)))

@@ -137,7 +137,6 @@ def compare(path_a: str, path_b: str, out_dir: str | None = None) -> dict:
 
 
 def _plot(path: str, out: dict) -> None:
-
   matplotlib.use('Agg')
 
   tab = np.asarray(out['stage_crosstab'])

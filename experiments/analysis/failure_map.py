@@ -126,7 +126,6 @@ def _thirds(xy: np.ndarray, success: np.ndarray, start_range, demo_xy: np.ndarra
 
 
 def plot(path: str, eval_xy: np.ndarray, max_reward: np.ndarray, demo_xy: np.ndarray, title: str) -> None:
-
   matplotlib.use('Agg')
 
   n_obj = eval_xy.shape[1]
@@ -175,7 +174,6 @@ def _split_from_config(config_path: str, num_episodes: int) -> list[int]:
 def run(
   results_path: str, dataset_dir: str, out_dir: str | None = None, train_config: str | None = None
 ) -> dict:
-
   if not os.path.exists(results_path):
     raise ValueError(f'{results_path} does not exist; pass the results.json of python -m experiments.eval.')
   with open(results_path) as f:

@@ -63,7 +63,6 @@ def tool_shift_mm(task: str, physics_qpos: np.ndarray, sigma: float, rng: np.ran
 
 
 def _mjx_replay_fn(task: str):
-
   env = registry.make(task, 'joint')
 
   def replay(poses, actions):  # (n_obj, 7), (T, 14) -> highest stage, strict success

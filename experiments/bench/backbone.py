@@ -17,28 +17,25 @@ torchvision rows are skipped and said so.
 
 from __future__ import annotations
 
-import argparse
 import os
 import time
-from typing import TYPE_CHECKING
 
-if TYPE_CHECKING:
-  import flax
-  import jax
+import jax
+import jax.numpy as jnp
+from absl import flags
+
+from act_jax.backbone import ResNet18
+from experiments import cli
+from experiments.bench.common import (
+  FP32_PRECISION,
+  init_backbone,
+  is_out_of_memory,
+  jaxpr_flops,
+  peak_flops,
+  time_back_to_back,
+)
 
 TORCH_MODES = ('auto', 'off', 'only')
-
-
-def init_backbone(
-  net: "flax.linen.Module", batch: int, height: int, width: int
-) -> tuple[dict, dict, "jax.Array"]:
-  """(params, frozen collections, input) of a ResNet18 module on a fixed random float32 batch."""
-  import jax  # pylint: disable=import-outside-toplevel
-  import jax.numpy as jnp  # pylint: disable=import-outside-toplevel
-
-  x = jax.random.normal(jax.random.PRNGKey(0), (batch, height, width, 3), jnp.float32)  # (B, H, W, 3)
-  variables = net.init(jax.random.PRNGKey(1), x[:1])
-  return variables['params'], {k: v for k, v in variables.items() if k != 'params'}, x
 
 
 def jax_backbone_pass(
@@ -47,10 +44,6 @@ def jax_backbone_pass(
   """(jitted fn, args, FLOPs) of ResNet18's forward + backward w.r.t. its kernels; ``fast_stem`` computes
   the stem with the space-to-depth conv and the separable pool, the fastest pool on an H100 (the same
   function; FLOPs are still the 7x7 stem's)."""
-  import jax  # pylint: disable=import-outside-toplevel
-  import jax.numpy as jnp  # pylint: disable=import-outside-toplevel
-  from act_jax.backbone import ResNet18  # pylint: disable=import-outside-toplevel
-  from experiments.bench.train import FP32_PRECISION, jaxpr_flops  # pylint: disable=import-outside-toplevel
 
   compute = jnp.bfloat16 if dtype == 'bfloat16' else jnp.float32
   plain = ResNet18(dtype=compute, fold_bn=fold_bn)
@@ -75,9 +68,9 @@ def jax_backbone_pass(
 
 def time_torch(batch: int, height: int, width: int, dtype: str, steps: int) -> float:
   """Seconds per forward + backward of torchvision's ResNet-18 trunk, back to back (CUDA synced)."""
-  import torch  # pylint: disable=import-outside-toplevel
-  import torchvision  # pylint: disable=import-outside-toplevel
-  from torchvision.ops.misc import FrozenBatchNorm2d  # pylint: disable=import-outside-toplevel
+  import torch  # optional dependency, imported where used
+  import torchvision  # optional dependency, imported where used
+  from torchvision.ops.misc import FrozenBatchNorm2d  # optional dependency, imported where used
 
   if not torch.cuda.is_available():
     raise RuntimeError('PyTorch sees no CUDA device')
@@ -112,8 +105,8 @@ def time_torch(batch: int, height: int, width: int, dtype: str, steps: int) -> f
 def torch_available() -> str | None:
   """None if PyTorch + torchvision with CUDA can run the reference, else why not."""
   try:
-    import torch  # pylint: disable=import-outside-toplevel
-    import torchvision  # noqa: F401  pylint: disable=import-outside-toplevel,unused-import
+    import torch  # optional dependency, imported where used
+    import torchvision  # noqa: F401  optional dependency, imported where used
   except ImportError as e:
     return f'PyTorch/torchvision not importable ({e})'
   if not torch.cuda.is_available():
@@ -121,49 +114,45 @@ def torch_available() -> str | None:
   return None
 
 
+def define_flags() -> None:
+  """The command line's flags (defined only when run as a program)."""
+  flags.DEFINE_string('batches', '8,64,128', 'comma-separated')
+  flags.DEFINE_string('dtypes', 'float32,bfloat16', 'float32 (TF32) and/or bfloat16')
+  flags.DEFINE_integer('height', 480, 'image height')
+  flags.DEFINE_integer('width', 640, 'image width')
+  flags.DEFINE_integer('steps', 10, 'timed passes per row')
+  flags.DEFINE_bool('fold_bn', False, 'fold the frozen BNs into their convolutions')
+  flags.DEFINE_bool(
+    'fast_stem',
+    False,
+    'space-to-depth stem conv and separable stem pool (model.stem_space_to_depth, model.maxpool_impl=separable)',
+  )
+  flags.DEFINE_enum(
+    'torch',
+    'auto',
+    list(TORCH_MODES),
+    'auto: torchvision rows where PyTorch with CUDA is importable; off; only',
+  )
+  flags.DEFINE_float('peak_tflops', 0.0, 'peak FLOP/s for MFU on unknown devices')
+
+
 def main(argv: list[str]) -> list[dict]:
-  p = argparse.ArgumentParser(
-    prog='python -m experiments.bench backbone',
-    description=__doc__,
-    formatter_class=argparse.RawDescriptionHelpFormatter,
-  )
-  p.add_argument('--batches', default='8,64,128', help='comma-separated')
-  p.add_argument('--dtypes', default='float32,bfloat16', help='float32 (TF32) and/or bfloat16')
-  p.add_argument('--height', type=int, default=480)
-  p.add_argument('--width', type=int, default=640)
-  p.add_argument('--steps', type=int, default=10, help='timed passes per row')
-  p.add_argument('--fold_bn', action='store_true', help='fold the frozen BNs into their convolutions')
-  p.add_argument(
-    '--fast_stem',
-    action='store_true',
-    help='space-to-depth stem conv and separable stem pool (model.stem_space_to_depth, '
-    'model.maxpool_impl=separable)',
-  )
-  p.add_argument(
-    '--torch',
-    default='auto',
-    choices=TORCH_MODES,
-    help='auto: torchvision rows where PyTorch with CUDA is importable; off; only',
-  )
-  p.add_argument('--peak_tflops', type=float, default=0.0, help='peak FLOP/s for MFU on unknown devices')
-  a = p.parse_args(argv)
+  cli.no_positional(argv)
+  a = flags.FLAGS
   batches = [int(b) for b in a.batches.split(',') if b]
   dtypes = [d for d in a.dtypes.split(',') if d]
   bad = [d for d in dtypes if d not in ('float32', 'bfloat16')]
   if bad or not dtypes or not batches or min(batches) < 1 or a.steps < 1:
-    raise SystemExit(
-      f'error: --dtypes takes float32 and/or bfloat16 (got {a.dtypes!r}); --batches '
+    raise ValueError(
+      f'--dtypes takes float32 and/or bfloat16 (got {a.dtypes!r}); --batches '
       f'positive integers (got {a.batches!r}); --steps >= 1 (got {a.steps}).'
     )
   # both frameworks share the GPU: XLA must not take 75 % of its memory up front
   os.environ.setdefault('XLA_PYTHON_CLIENT_PREALLOCATE', 'false')
-  import jax  # pylint: disable=import-outside-toplevel
-  from experiments.bench.common import time_back_to_back  # pylint: disable=import-outside-toplevel
-  from experiments.bench.train import is_out_of_memory, peak_flops  # pylint: disable=import-outside-toplevel
 
   why_not = torch_available() if a.torch != 'off' else 'switched off (--torch=off)'
   if a.torch == 'only' and why_not:
-    raise SystemExit(f'error: --torch=only but {why_not}.')
+    raise ValueError(f'--torch=only but {why_not}.')
   kind = jax.devices()[0].device_kind
   print(
     f'bench_backbone: ResNet-18 trunk forward+backward, {a.height}x{a.width}, {kind} '
@@ -174,8 +163,8 @@ def main(argv: list[str]) -> list[dict]:
   if why_not:
     print(f'torchvision reference skipped: {why_not}', flush=True)
   else:
-    import torch  # pylint: disable=import-outside-toplevel
-    import torchvision  # pylint: disable=import-outside-toplevel
+    import torch  # optional dependency, imported where used
+    import torchvision  # optional dependency, imported where used
 
     print(
       f'torchvision reference: torch {torch.__version__} (CUDA {torch.version.cuda}, cuDNN '
@@ -220,6 +209,4 @@ def main(argv: list[str]) -> list[dict]:
 
 
 if __name__ == '__main__':
-  import sys
-
-  main(sys.argv[1:])
+  cli.run(main, define_flags)

@@ -17,7 +17,6 @@ its run folder or --out (experiments.eval), with each run's ratio to the baselin
 
 from __future__ import annotations
 
-import argparse
 import glob
 import json
 import os
@@ -26,6 +25,11 @@ import subprocess
 import sys
 import tempfile
 import time
+
+from absl import flags
+
+from experiments import cli
+from experiments.atomic_io import write_json_atomic
 
 MODES = ('off', 'cold', 'warm')
 
@@ -92,30 +96,32 @@ def format_table(rows: list[dict]) -> str:
   return '\n'.join(lines)
 
 
-def main(argv: list[str] | None = None) -> list[dict]:
-  p = argparse.ArgumentParser(prog='python -m experiments.bench cache', description=__doc__.split('\n\n')[0])
-  p.add_argument(
-    '--cmd', required=True, help="module and flags to run with python -m; {run} = a fresh folder per run"
+def define_flags() -> None:
+  """The command line's flags (defined only when run as a program)."""
+  flags.DEFINE_string(
+    'cmd', None, 'module and flags to run with python -m; {run} = a fresh folder per run', required=True
   )
-  p.add_argument('--work', default=None, help='folder for the runs and the cache (default: a temp dir)')
-  p.add_argument('--json', default=None, help='also write the rows to this JSON file')
-  args = p.parse_args(argv)
+  flags.DEFINE_string('work', None, 'folder for the runs and the cache (default: a temp dir)')
+  flags.DEFINE_string('json', None, 'also write the rows to this JSON file')
+
+
+def main(argv: list[str]) -> list[dict]:
+  cli.no_positional(argv)
+  args = flags.FLAGS
   if not args.cmd.strip() or args.cmd.strip().startswith('-'):
-    raise SystemExit('bench cache: --cmd needs a module first, e.g. --cmd="experiments.eval --workdir=W"')
+    raise ValueError('--cmd needs a module first, e.g. --cmd="experiments.eval --workdir=W"')
   work = args.work or tempfile.mkdtemp(prefix='bench_cache_')
   if os.path.isdir(work) and os.listdir(work):
-    raise SystemExit(
-      f'bench cache: {work} is not empty (a cache or runs of an earlier bench); pass an '
-      'empty or new --work folder'
+    raise ValueError(
+      f'{work} is not empty (a cache or runs of an earlier bench); pass an empty or new --work folder'
     )
   rows = run_modes(args.cmd, work)
   print(f'python -m {args.cmd}')
   print(format_table(rows))
   if args.json:
-    with open(args.json, 'w') as f:
-      json.dump({'cmd': args.cmd, 'rows': rows}, f, indent=1)
+    write_json_atomic(args.json, {'cmd': args.cmd, 'rows': rows})
   return rows
 
 
 if __name__ == '__main__':
-  main()
+  cli.run(main, define_flags)

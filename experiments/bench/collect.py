@@ -9,26 +9,32 @@ one process per CPU core. Prints physics steps/s, demos/s and verified demos/s a
 
 from __future__ import annotations
 
-import argparse
 import json
 import multiprocessing as mp
 import os
 import platform
 import time
 
+import jax
+import jax.numpy as jp
 import numpy as np
+from absl import flags
 
-PHYSICS_STEPS_PER_DEMO = None  # set in main from constants
+from envs_mjx import collect, native, scripted, tasks
+from envs_mjx import constants as c
+from experiments import cli
+from experiments.bench.common import device_counts, scaling_efficiency
+
+PHYSICS_STEPS_PER_DEMO = 2 * c.EPISODE_LEN * c.N_SUBSTEPS  # EE rollout + joint replay
 
 
 def _worker_init():
-  os.environ["JAX_PLATFORMS"] = "cpu"  # native workers never touch the accelerator
+  # native workers never touch the accelerator (JAX starts its backend lazily, after this)
+  os.environ["JAX_PLATFORMS"] = "cpu"
 
 
 def _native_worker(args):
   task, poses, ee_actions = args
-  from envs_mjx import native, tasks  # pylint: disable=import-outside-toplevel
-
   r = native.rollout(task, "ee", poses, ee_actions)
   joint = r["qpos"].copy()
   joint[:, 6], joint[:, 13] = ee_actions[:, 7], ee_actions[:, 15]
@@ -37,10 +43,6 @@ def _native_worker(args):
 
 
 def _native_inputs(task, n, seed):
-  import jax  # pylint: disable=import-outside-toplevel
-  import jax.numpy as jp  # pylint: disable=import-outside-toplevel
-  from envs_mjx import collect, scripted, tasks  # pylint: disable=import-outside-toplevel
-
   keys = collect.episode_keys(seed, 0, n)
   pose_keys = jax.vmap(lambda k: jax.random.split(k)[0])(keys)
   poses = jax.vmap(lambda k: tasks.sample_object_poses(task, k))(pose_keys)
@@ -70,9 +72,6 @@ def bench_native(task: str, n: int, procs: int, seed: int = 0) -> dict:
 
 
 def bench_mjx(task: str, n: int, devices: int, seed: int = 0) -> dict:
-  import jax  # pylint: disable=import-outside-toplevel
-  from envs_mjx import collect  # pylint: disable=import-outside-toplevel
-
   keys = collect.episode_keys(seed, 0, n)
   t0 = time.perf_counter()
   collect.collect_batch(task, keys, devices=devices)  # compile + first run
@@ -94,29 +93,25 @@ def bench_mjx(task: str, n: int, devices: int, seed: int = 0) -> dict:
   )
 
 
-def main(argv: list[str]) -> None:
-  global PHYSICS_STEPS_PER_DEMO
-  from envs_mjx import constants as c  # pylint: disable=import-outside-toplevel
-
-  PHYSICS_STEPS_PER_DEMO = 2 * c.EPISODE_LEN * c.N_SUBSTEPS
-  p = argparse.ArgumentParser(prog="python -m experiments.bench collect")
-  p.add_argument("--task", default="transfer_cube", choices=c.TASKS)
-  p.add_argument("--batches", default="64,512", help="comma-separated MJX batch sizes")
-  p.add_argument("--native_demos", type=int, default=0, help="demos for the native baseline (0: 4 per core)")
-  p.add_argument(
-    "--procs", type=int, default=os.cpu_count(), help="native worker processes (default: all cores)"
-  )
-  p.add_argument(
-    "--devices",
-    type=int,
-    default=1,
-    help="measure on 1, 2, 4, ... and this many devices: each batch in --batches is then per "
+def define_flags() -> None:
+  """The command line's flags (defined only when run as a program)."""
+  flags.DEFINE_enum("task", "transfer_cube", list(c.TASKS), "task of the demos")
+  flags.DEFINE_string("batches", "64,512", "comma-separated MJX batch sizes")
+  flags.DEFINE_integer("native_demos", 0, "demos for the native baseline (0: 4 per core)")
+  flags.DEFINE_integer("procs", os.cpu_count(), "native worker processes (default: all cores)")
+  flags.DEFINE_integer(
+    "devices",
+    1,
+    "measure on 1, 2, 4, ... and this many devices: each batch in --batches is then per "
     "device (global batch = batch x devices), with the scaling efficiency against 1 device",
   )
-  p.add_argument("--out", default="", help="optional JSON file for the results")
-  a = p.parse_args(argv)
+  flags.DEFINE_string("out", "", "optional JSON file for the results")
+
+
+def main(argv: list[str]) -> None:
+  cli.no_positional(argv)
+  a = flags.FLAGS
   batches = [int(b) for b in a.batches.split(",") if b]
-  import jax  # pylint: disable=import-outside-toplevel
 
   print(
     f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
@@ -136,11 +131,9 @@ def main(argv: list[str]) -> None:
       flush=True,
     )
 
-  from experiments.bench.common import device_counts, scaling_efficiency  # pylint: disable=import-outside-toplevel
-
   counts = device_counts(a.devices)
   if counts[-1] > jax.device_count():
-    raise SystemExit(f"error: --devices={a.devices} but only {jax.device_count()} devices are visible")
+    raise ValueError(f"--devices={a.devices} but only {jax.device_count()} devices are visible")
   show(rows[0])
   for n in batches:
     one = None
@@ -159,3 +152,7 @@ def main(argv: list[str]) -> None:
   if a.out:
     with open(a.out, "w") as f:
       json.dump(rows, f, indent=2)
+
+
+if __name__ == "__main__":
+  cli.run(main, define_flags)

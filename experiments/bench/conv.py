@@ -15,15 +15,19 @@ as evidence that it computes the same function.
 
 from __future__ import annotations
 
-import argparse
-import sys
+import jax
+import jax.numpy as jnp
+import numpy as np
+from absl import flags
 
-from experiments.bench.common import time_back_to_back
+from act_jax.backbone import CONV_IMPLS, RESNET18_STAGES, ResNet18, conv2d
+from experiments import cli
+from experiments.atomic_io import write_json_atomic
+from experiments.bench.common import init_backbone, time_back_to_back
 
 
 def resnet18_convs(height: int, width: int) -> list[tuple[int, int, int, int, int, int]]:
   """Distinct (H, W, C_in, C_out, kernel, stride) of ResNet-18's convolutions on an H x W image."""
-  from act_jax.backbone import RESNET18_STAGES  # pylint: disable=import-outside-toplevel
 
   out_size = lambda n, k, s: (n + 2 * (k // 2) - k) // s + 1
   convs = [(height, width, 3, 64, 7, 2)]
@@ -40,9 +44,6 @@ def resnet18_convs(height: int, width: int) -> list[tuple[int, int, int, int, in
 
 def time_conv(shape, batch: int, impl: str, steps: int) -> dict:
   """Forward and forward + backward milliseconds of one convolution, and its output."""
-  import jax  # pylint: disable=import-outside-toplevel
-  import jax.numpy as jnp  # pylint: disable=import-outside-toplevel
-  from act_jax.backbone import conv2d  # pylint: disable=import-outside-toplevel
 
   h, w, c, o, k, s = shape
   x = jax.random.normal(jax.random.PRNGKey(0), (batch, h, w, c), jnp.float32)
@@ -58,10 +59,6 @@ def time_conv(shape, batch: int, impl: str, steps: int) -> dict:
 
 def time_backbone(batch: int, height: int, width: int, impl: str, steps: int) -> dict:
   """Milliseconds of one ResNet-18 forward and forward + backward (kernel gradients), and the features."""
-  import jax  # pylint: disable=import-outside-toplevel
-  import jax.numpy as jnp  # pylint: disable=import-outside-toplevel
-  from act_jax.backbone import ResNet18  # pylint: disable=import-outside-toplevel
-  from experiments.bench.backbone import init_backbone  # pylint: disable=import-outside-toplevel
 
   net = ResNet18(conv_impl=impl)
   params, frozen, x = init_backbone(net, batch, height, width)
@@ -76,38 +73,30 @@ def time_backbone(batch: int, height: int, width: int, impl: str, steps: int) ->
 
 
 def _rel_err(out, ref) -> float:
-  import numpy as np  # pylint: disable=import-outside-toplevel
-
   out, ref = np.asarray(out, np.float64), np.asarray(ref, np.float64)
   return float(np.abs(out - ref).max() / max(np.abs(ref).max(), 1e-30))
 
 
-def main(argv: list[str]) -> list[dict]:
-  p = argparse.ArgumentParser(
-    prog='python -m experiments.bench conv',
-    description=__doc__,
-    formatter_class=argparse.RawDescriptionHelpFormatter,
-  )
-  p.add_argument('--batch', type=int, default=16)
-  p.add_argument('--height', type=int, default=64)
-  p.add_argument('--width', type=int, default=80)
-  p.add_argument('--impls', default='xla,patches', help='comma-separated; the first is the baseline')
-  p.add_argument('--steps', type=int, default=5, help='timed calls per row')
-  p.add_argument('--layers', choices=('on', 'off'), default='on', help='time each distinct convolution too')
-  p.add_argument('--json', default=None, help='also write the rows to this JSON file')
-  args = p.parse_args(argv)
-  from act_jax.backbone import CONV_IMPLS  # pylint: disable=import-outside-toplevel
+def define_flags() -> None:
+  """The command line's flags (defined only when run as a program)."""
+  flags.DEFINE_integer('batch', 16, 'images per call')
+  flags.DEFINE_integer('height', 64, 'image height')
+  flags.DEFINE_integer('width', 80, 'image width')
+  flags.DEFINE_string('impls', 'xla,patches', 'comma-separated; the first is the baseline')
+  flags.DEFINE_integer('steps', 5, 'timed calls per row')
+  flags.DEFINE_enum('layers', 'on', ['on', 'off'], 'time each distinct convolution too')
+  flags.DEFINE_string('json', None, 'also write the rows to this JSON file')
 
+
+def main(argv: list[str]) -> list[dict]:
+  cli.no_positional(argv)
+  args = flags.FLAGS
   impls = [i for i in args.impls.split(',') if i]
   bad = [i for i in impls if i not in CONV_IMPLS]
   if bad or not impls:
-    print(f'--impls: unknown {bad or "(none)"}; choose from {CONV_IMPLS}', file=sys.stderr)
-    sys.exit(2)
+    raise ValueError(f'--impls: unknown {bad or "(none)"}; choose from {CONV_IMPLS}')
   if min(args.batch, args.height, args.width, args.steps) < 1:
-    print('--batch, --height, --width and --steps must be positive', file=sys.stderr)
-    sys.exit(2)
-  import jax  # pylint: disable=import-outside-toplevel
-
+    raise ValueError('--batch, --height, --width and --steps must be positive')
   print(
     f'device: {jax.devices()[0].device_kind} ({jax.default_backend()}), batch {args.batch}, '
     f'{args.height}x{args.width}, baseline {impls[0]}',
@@ -142,11 +131,10 @@ def main(argv: list[str]) -> list[dict]:
       ratio = ' '.join(f'{k} {row[k]:6.2f}x' for k in ('speedup_fwd', 'speedup_fwd_bwd') if k in row)
       print(f'{name:32s} {impl:8s} {times}  {ratio}  rel err {row["rel_err_vs_baseline"]:.1e}', flush=True)
   if args.json:
-    from experiments.atomic_io import write_json_atomic  # pylint: disable=import-outside-toplevel
-
-    write_json_atomic(args.json, {'args': vars(args), 'rows': rows})
+    settings = {k: getattr(args, k) for k in ('batch', 'height', 'width', 'impls', 'steps', 'layers', 'json')}
+    write_json_atomic(args.json, {'args': settings, 'rows': rows})
   return rows
 
 
 if __name__ == '__main__':
-  main(sys.argv[1:])
+  cli.run(main, define_flags)

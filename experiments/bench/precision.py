@@ -10,20 +10,23 @@ tensor cores a default close to the tensorfloat32 row means XLA already uses TF3
 
 from __future__ import annotations
 
-import argparse
+import jax
+import jax.numpy as jnp
+from absl import flags
+
+from experiments import cli
+from experiments.bench.common import time_back_to_back
+
+
+def define_flags() -> None:
+  """The command line's flags (defined only when run as a program)."""
+  flags.DEFINE_integer('size', 8192, 'N of the N x N x N matmul')
+  flags.DEFINE_integer('repeats', 20, 'timed calls of the matmul (the convolution: 5 x as many)')
 
 
 def main(argv: list[str]) -> dict:
-  p = argparse.ArgumentParser(
-    prog='python -m experiments.bench precision', description=__doc__.split('\n\n')[0]
-  )
-  p.add_argument('--size', type=int, default=8192, help='N of the N x N x N matmul')
-  p.add_argument('--repeats', type=int, default=20)
-  a = p.parse_args(argv)
-  import jax  # pylint: disable=import-outside-toplevel
-  import jax.numpy as jnp  # pylint: disable=import-outside-toplevel
-  from experiments.bench.common import time_back_to_back  # pylint: disable=import-outside-toplevel
-
+  cli.no_positional(argv)
+  a = flags.FLAGS
   n = a.size
   k = jax.random.PRNGKey(0)
   mat = jax.random.normal(k, (n, n), jnp.float32)
@@ -52,6 +55,4 @@ def main(argv: list[str]) -> dict:
 
 
 if __name__ == '__main__':
-  import sys
-
-  main(sys.argv[1:])
+  cli.run(main, define_flags)

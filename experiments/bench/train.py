@@ -33,43 +33,37 @@ anything else a string; KEY must be an existing config field.
 
 from __future__ import annotations
 
-import argparse
+import ast
+import importlib.util
 import os
 import time
 
-# peak dense FLOP/s by device kind (substring match, first hit wins): (bf16, tf32, fp32)
-PEAK_FLOPS = (
-  ('H100', (989e12, 494e12, 67e12)),  # H100 SXM, dense (no sparsity)
-  ('H200', (989e12, 494e12, 67e12)),  # same GH100 compute as H100 SXM
-  ('A100', (312e12, 156e12, 19.5e12)),
-  ('V100', (125e12, 15.7e12, 15.7e12)),
-  ('L4', (121e12, 60e12, 30.3e12)),
+import jax
+import jax.numpy as jnp
+import numpy as np
+from absl import flags
+from mujoco import mjx
+
+from act_jax import data as data_lib
+from act_jax import train as train_lib
+from envs_mjx import render as render_lib
+from envs_mjx import scene
+from experiments import cli, trace_reader
+from experiments.bench.common import (
+  FP32_PRECISION,
+  device_counts,
+  is_out_of_memory,
+  jaxpr_flops,
+  peak_flops,
+  scaling_efficiency,
+  time_back_to_back,
 )
-# --dtypes names -> float32 matmul/conv arithmetic (config.model.matmul_precision)
-FP32_PRECISION = {'float32': 'tensorfloat32', 'float32-full': 'float32'}
-
-
-def is_out_of_memory(e: BaseException) -> bool:
-  """Whether an exception is the device running out of memory (XLA's or PyTorch's wording)."""
-  msg = str(e)
-  return 'RESOURCE_EXHAUSTED' in msg or 'out of memory' in msg.lower()
-
-
-def peak_flops(device_kind: str, dtype: str, override_tflops: float | None) -> float | None:
-  if override_tflops:
-    return override_tflops * 1e12
-  for key, (bf16, tf32, fp32) in PEAK_FLOPS:
-    if key.lower() in device_kind.lower():
-      return {'bfloat16': bf16, 'float32': tf32}.get(dtype, fp32)
-  return None  # unknown device (e.g. CPU): MFU not reported unless --peak_tflops is given
 
 
 def load_config(name: str):
-  import importlib.util  # pylint: disable=import-outside-toplevel
-
   path = name
   if not os.path.exists(path):
-    path = os.path.join(os.path.dirname(os.path.abspath(__file__)), 'configs', f'{name}.py')
+    path = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), 'configs', f'{name}.py')
   if not os.path.exists(path):
     raise ValueError(f'config {name!r} is neither a file nor a preset in experiments/configs/.')
   spec = importlib.util.spec_from_file_location('bench_config', path)
@@ -80,7 +74,6 @@ def load_config(name: str):
 
 def parse_overrides(items) -> list[tuple[str, object]]:
   """['model.x=True', ...] -> [('model.x', True), ...] (values as in the module docstring)."""
-  import ast  # pylint: disable=import-outside-toplevel
 
   out = []
   for item in items:
@@ -128,7 +121,6 @@ def parse_variants(spec: str) -> list[tuple[str, list[tuple[str, object]]]]:
 
 def _time(fn, args, steps: int) -> float:
   """Median seconds per call after one warm-up call (args fixed; outputs discarded)."""
-  import jax  # pylint: disable=import-outside-toplevel
 
   jax.block_until_ready(fn(*args))
   times = []
@@ -148,29 +140,6 @@ def _flops(compiled) -> float | None:
   return float(f) if f and f > 0 else None
 
 
-def _eqn_flops(eqn) -> float:
-  """2 x multiply-adds of one dot_general / conv_general_dilated equation (0 for anything else)."""
-  import numpy as np  # pylint: disable=import-outside-toplevel
-
-  name = eqn.primitive.name
-  if name == 'dot_general':
-    (lc, _), (lb, _) = eqn.params['dimension_numbers']
-    lhs = eqn.invars[0].aval.shape
-    contract = int(np.prod([lhs[d] for d in lc])) if lc else 1
-    out = int(np.prod(eqn.outvars[0].aval.shape))
-    return 2.0 * out * contract
-  if name == 'conv_general_dilated':
-    rhs = eqn.invars[1].aval.shape
-    dn = eqn.params['dimension_numbers']
-    out_feat = rhs[dn.rhs_spec[0]]
-    per_out = int(np.prod(rhs)) // out_feat  # kernel window x input features / groups
-    # a strided conv's input gradient dilates its input with zeros: only 1 / prod(dilation) of the
-    # window's products touch real entries
-    dil = float(np.prod(eqn.params.get('lhs_dilation') or (1,)))
-    return 2.0 * int(np.prod(eqn.outvars[0].aval.shape)) * per_out / dil
-  return 0.0
-
-
 # Switches that compute the same function with extra arithmetic: the space-to-depth stem convolves
 # 8x8 taps of which 15 are zeros where the model has a 7x7 kernel. MFU counts the model's FLOPs, so
 # they are counted with these set as here (see model_flops).
@@ -180,8 +149,6 @@ SAME_FUNCTION_FLOP_SETTINGS = {'stem_space_to_depth': False}
 def model_flops(config, state, batch, key, mesh) -> float:
   """FLOPs of one train step of the model as defined (jaxpr count), whatever implementation switches
   of SAME_FUNCTION_FLOP_SETTINGS the row uses."""
-  import jax  # pylint: disable=import-outside-toplevel
-  from act_jax import train as train_lib  # pylint: disable=import-outside-toplevel
 
   flop_config = config.copy_and_resolve_references()
   with flop_config.unlocked():
@@ -189,23 +156,6 @@ def model_flops(config, state, batch, key, mesh) -> float:
       flop_config.model[k] = v
   state = state.replace(apply_fn=train_lib.default_model(flop_config).apply)
   return jaxpr_flops(jax.make_jaxpr(train_lib.make_train_step(flop_config, mesh=mesh))(state, batch, key))
-
-
-def jaxpr_flops(jaxpr) -> float:
-  """Matmul + convolution FLOPs of a (closed) jaxpr, recursing into sub-jaxprs (scan bodies times
-  their length)."""
-  from jax.extend import core as jax_core  # pylint: disable=import-outside-toplevel
-
-  total = 0.0
-  for eqn in getattr(jaxpr, 'jaxpr', jaxpr).eqns:
-    total += _eqn_flops(eqn)
-    mult = eqn.params.get('length', 1) if eqn.primitive.name == 'scan' else 1
-    for v in eqn.params.values():
-      subs = v if isinstance(v, (list, tuple)) else (v,)
-      for sub in subs:
-        if isinstance(sub, (jax_core.Jaxpr, jax_core.ClosedJaxpr)):
-          total += mult * jaxpr_flops(sub)
-  return total
 
 
 def bench_one(
@@ -221,11 +171,6 @@ def bench_one(
   profile_dir: str | None = None,
   profile_steps: int = 3,
 ):
-  import jax  # pylint: disable=import-outside-toplevel
-  import jax.numpy as jnp  # pylint: disable=import-outside-toplevel
-  import numpy as np  # pylint: disable=import-outside-toplevel
-  from act_jax import data as data_lib, train as train_lib  # pylint: disable=import-outside-toplevel
-
   config = config.copy_and_resolve_references()
   with config.unlocked():
     config.batch_size = batch
@@ -272,7 +217,6 @@ def bench_one(
   full_c = full.lower(state, data, key).compile() if parts == 'full' else None
   compile_s = time.perf_counter() - t0
   flops = model_flops(config, state, batch_in, key, mesh)
-  from experiments.bench.common import time_back_to_back  # pylint: disable=import-outside-toplevel
 
   t_model = time_back_to_back(model_c, (state, batch_in, key), steps)
   if parts == 'full':
@@ -298,97 +242,85 @@ def bench_one(
 
 def print_profile(folder: str, steps: int) -> None:
   """Where a profiled row's device time went; a trace without a device timeline (CPU) says so."""
-  from experiments.analysis import profile_trace  # pylint: disable=import-outside-toplevel
-
   try:
-    table = profile_trace.format_tables(
-      profile_trace.kernel_table(profile_trace.load_events(folder)), top=15, steps=steps
+    table = trace_reader.format_tables(
+      trace_reader.kernel_table(trace_reader.load_events(folder)), top=15, steps=steps
     )
   except ValueError as e:
     table = f'no kernel table: {e}'
   print(f'profile ({folder}):\n' + '\n'.join('  ' + l for l in table.splitlines()), flush=True)
 
 
-def main(argv: list[str]) -> None:
-  p = argparse.ArgumentParser(
-    prog='python -m experiments.bench train',
-    description=__doc__,
-    formatter_class=argparse.RawDescriptionHelpFormatter,
+def define_flags() -> None:
+  """The command line's flags (defined only when run as a program)."""
+  flags.DEFINE_string('config', 'paper', 'preset name (paper, tiny) or config file')
+  flags.DEFINE_string('batches', '8,16,32,64,128', 'comma-separated, increasing')
+  flags.DEFINE_string(
+    'dtypes',
+    'float32,bfloat16',
+    'float32 (TF32 tensor cores, the paper config), float32-full (no TF32), bfloat16',
   )
-  p.add_argument('--config', default='paper', help='preset name (paper, tiny) or config file')
-  p.add_argument('--batches', default='8,16,32,64,128', help='comma-separated, increasing')
-  p.add_argument(
-    '--dtypes',
-    default='float32,bfloat16',
-    help='float32 (TF32 tensor cores, the paper config), float32-full (no TF32), bfloat16',
-  )
-  p.add_argument(
-    '--parts',
-    default='full',
-    choices=('full', 'model'),
-    help='full: also time the step with in-graph rendering and rendering alone; '
+  flags.DEFINE_enum(
+    'parts',
+    'full',
+    ['full', 'model'],
+    'full: also time the step with in-graph rendering and rendering alone; '
     'model: only the step on a pre-rendered batch (faster to compile)',
   )
-  p.add_argument(
-    '--rays_per_step',
-    default='',
-    help='comma-separated renderer rays per step over the batch, one row each (default: the '
+  flags.DEFINE_string(
+    'rays_per_step',
+    '',
+    'comma-separated renderer rays per step over the batch, one row each (default: the '
     "backend's, see envs_mjx.render.block_size_for; 0: fixed 8192-ray blocks per image, "
     'the earlier behaviour)',
   )
-  p.add_argument(
-    '--geom_loop',
-    default='',
-    help='comma-separated renderer loop orders over geoms (vectorized, unrolled), one row each '
+  flags.DEFINE_string(
+    'geom_loop',
+    '',
+    'comma-separated renderer loop orders over geoms (vectorized, unrolled), one row each '
     "(default: the config's data.geom_loop, what training uses)",
   )
-  p.add_argument(
-    '--fold_bn',
-    action='store_true',
-    help='fold the frozen batch norms into their convolutions (config.model.fold_frozen_bn)',
+  flags.DEFINE_bool(
+    'fold_bn', False, 'fold the frozen batch norms into their convolutions (config.model.fold_frozen_bn)'
   )
-  p.add_argument(
-    '--set',
-    dest='overrides',
-    action='append',
-    default=[],
-    metavar='KEY=VALUE',
-    help='config override for every row (repeatable), e.g. --set model.stem_space_to_depth=True '
-    '--set dropout_rng_impl=rbg',
+  flags.DEFINE_multi_string(
+    'set',
+    [],
+    'KEY=VALUE config override for every row (repeatable), e.g. --set=model.stem_space_to_depth=True '
+    '--set=dropout_rng_impl=rbg',
   )
-  p.add_argument(
-    '--variants',
-    default='',
-    help="';'-separated config variants, one row group each: 'base' or KEY=VALUE[,KEY=VALUE...] (see above)",
+  flags.DEFINE_string(
+    'variants',
+    '',
+    "';'-separated config variants, one row group each: 'base' or KEY=VALUE[,KEY=VALUE...] (see above)",
   )
-  p.add_argument('--steps', type=int, default=10, help='timed calls per function (median)')
-  p.add_argument('--height', type=int, default=0, help='override image height')
-  p.add_argument('--width', type=int, default=0, help='override image width')
-  p.add_argument(
-    '--profile',
-    default='',
-    help='folder: also trace --profile_steps back-to-back steps of each row with jax.profiler '
+  flags.DEFINE_integer('steps', 10, 'timed calls per function (median)')
+  flags.DEFINE_integer('height', 0, 'override image height')
+  flags.DEFINE_integer('width', 0, 'override image width')
+  flags.DEFINE_string(
+    'profile',
+    '',
+    'folder: also trace --profile_steps back-to-back steps of each row with jax.profiler '
     'into FOLDER/<row>/ (FOLDER/<variant>_<row>/ with --variants) and print where the '
     'device time goes (experiments.analysis.profile_trace)',
   )
-  p.add_argument('--profile_steps', type=int, default=3, help='steps traced per row with --profile')
-  p.add_argument('--peak_tflops', type=float, default=0.0, help='peak FLOP/s for MFU on unknown devices')
-  p.add_argument(
-    '--devices',
-    type=int,
-    default=0,
-    help='data-parallel scaling: measure on 1, 2, 4, ... and this many devices, each batch in '
+  flags.DEFINE_integer('profile_steps', 3, 'steps traced per row with --profile')
+  flags.DEFINE_float('peak_tflops', 0.0, 'peak FLOP/s for MFU on unknown devices')
+  flags.DEFINE_integer(
+    'devices',
+    0,
+    'data-parallel scaling: measure on 1, 2, 4, ... and this many devices, each batch in '
     '--batches per device (global batch = batch x devices), with the scaling efficiency '
     'against 1 device (default: one run over all devices)',
   )
-  a = p.parse_args(argv)
+
+
+def main(argv: list[str]) -> None:
+  cli.no_positional(argv)
+  a = flags.FLAGS
+  overrides = list(a.set)
   if a.profile_steps < 1:
-    raise SystemExit(f'error: --profile_steps must be >= 1, got {a.profile_steps}')
-  import jax  # pylint: disable=import-outside-toplevel
-  from mujoco import mjx  # pylint: disable=import-outside-toplevel
-  from envs_mjx import scene  # pylint: disable=import-outside-toplevel
-  from envs_mjx import render as render_lib  # pylint: disable=import-outside-toplevel
-  from act_jax import data as data_lib  # pylint: disable=import-outside-toplevel
+    raise ValueError(f'--profile_steps must be >= 1, got {a.profile_steps}')
 
   config = load_config(a.config)
   if a.fold_bn:
@@ -397,24 +329,19 @@ def main(argv: list[str]) -> None:
     config.data.image_height = a.height
   if a.width:
     config.data.image_width = a.width
-  try:
-    apply_overrides(config, parse_overrides(a.overrides))
-    variant_configs = []
-    for label, overrides in parse_variants(a.variants):
-      vc = config.copy_and_resolve_references()
-      apply_overrides(vc, overrides)
-      variant_configs.append((label, overrides, vc))
-  except ValueError as e:
-    raise SystemExit(f'error: {e}') from e
+  apply_overrides(config, parse_overrides(overrides))
+  variant_configs = []
+  for label, overrides in parse_variants(a.variants):
+    vc = config.copy_and_resolve_references()
+    apply_overrides(vc, overrides)
+    variant_configs.append((label, overrides, vc))
   batches = [int(b) for b in a.batches.split(',') if b]
   dtypes = [d for d in a.dtypes.split(',') if d]
   m = scene.make_model('transfer_cube')
   rays = [int(r) for r in a.rays_per_step.split(',') if r] or [None]
   loops = [g for g in a.geom_loop.split(',') if g] or [config.data.get('geom_loop', 'vectorized')]
   if any(g not in render_lib.GEOM_LOOPS for g in loops):
-    raise SystemExit(
-      f'error: --geom_loop takes {" and/or ".join(render_lib.GEOM_LOOPS)}, got {a.geom_loop!r}'
-    )
+    raise ValueError(f'--geom_loop takes {" and/or ".join(render_lib.GEOM_LOOPS)}, got {a.geom_loop!r}')
   variants = [(r, g) for r in rays for g in loops]
   mx = mjx.put_model(m)
   renders = {}
@@ -433,8 +360,8 @@ def main(argv: list[str]) -> None:
     f'{jax.device_count()} x {kind} ({jax.default_backend()})',
     flush=True,
   )
-  if a.overrides:
-    print(f'config overrides (every row): {", ".join(a.overrides)}', flush=True)
+  if overrides:
+    print(f'config overrides (every row): {", ".join(overrides)}', flush=True)
   if a.variants:
     for label, overrides, _ in variant_configs:
       print(
@@ -445,11 +372,10 @@ def main(argv: list[str]) -> None:
     f'{"render_ms":>9} {"render%":>8} {"GFLOP/step":>11} {"XLA_GFLOP":>9} {"MFU%":>6} {"sync_ms":>8} {"compile_s":>9}',
     flush=True,
   )
-  from experiments.bench.common import device_counts, scaling_efficiency  # pylint: disable=import-outside-toplevel
 
   counts = device_counts(a.devices) if a.devices else [0]
   if counts[-1] > jax.device_count():
-    raise SystemExit(f'error: --devices={a.devices} but only {jax.device_count()} devices are visible')
+    raise ValueError(f'--devices={a.devices} but only {jax.device_count()} devices are visible')
   base = None
   for (label, _, vconfig), dtype in ((v, dt) for v in variant_configs for dt in dtypes):
     for (r_step, loop), b_dev, d in ((v, b, d) for v in variants for b in batches for d in counts):
@@ -507,6 +433,4 @@ def main(argv: list[str]) -> None:
 
 
 if __name__ == '__main__':
-  import sys
-
-  main(sys.argv[1:])
+  cli.run(main, define_flags)
