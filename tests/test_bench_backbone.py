@@ -4,6 +4,7 @@ import jax
 import numpy as np
 import pytest
 
+from experiments import cli
 from experiments.bench import backbone as bench_backbone
 
 
@@ -44,7 +45,8 @@ def test_flops_are_three_passes_of_every_conv_but_the_stems_input_grad():
 
 
 def test_cli_rows_and_bad_flags(capsys):
-  rows = bench_backbone.main(
+  rows = cli.call(
+    bench_backbone,
     [
       '--batches=1',
       '--dtypes=bfloat16',
@@ -55,22 +57,22 @@ def test_cli_rows_and_bad_flags(capsys):
       '--peak_tflops=1',
       '--fold_bn',
       '--fast_stem',
-    ]
+    ],
   )
   out = capsys.readouterr().out
   assert 'frozen BN folded' in out and 'stem space-to-depth + separable max' in out
   assert 'torchvision reference skipped: switched off' in out
   assert [(r['impl'], r['dtype'], r['batch']) for r in rows] == [('act_jax', 'bfloat16', 1)]
   assert rows[0]['step_s'] > 0 and rows[0]['flops'] > 0
-  with pytest.raises(SystemExit, match='--dtypes takes float32 and/or bfloat16'):
-    bench_backbone.main(['--dtypes=float16'])
-  with pytest.raises(SystemExit, match='--batches'):
-    bench_backbone.main(['--batches=0'])
+  with pytest.raises(ValueError, match='--dtypes takes float32 and/or bfloat16'):
+    cli.call(bench_backbone, ['--dtypes=float16'])
+  with pytest.raises(ValueError, match='--batches'):
+    cli.call(bench_backbone, ['--batches=0'])
 
 
 def test_torch_only_without_torch_is_a_clear_error():
   why = bench_backbone.torch_available()
   if why is None:
     pytest.skip('PyTorch with CUDA is available here')
-  with pytest.raises(SystemExit, match='--torch=only but'):
-    bench_backbone.main(['--torch=only', '--batches=1', '--height=32', '--width=32'])
+  with pytest.raises(ValueError, match='--torch=only but'):
+    cli.call(bench_backbone, ['--torch=only', '--batches=1', '--height=32', '--width=32'])

@@ -7,6 +7,7 @@ import os
 
 import pytest
 
+from experiments import cli
 from experiments.bench import cache as bench_cache
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -33,8 +34,9 @@ def test_off_cold_warm(tmp_path, monkeypatch, capsys):
   monkeypatch.setenv('PYTHONPATH', os.pathsep.join([str(tmp_path / 'mods'), ROOT]))
   monkeypatch.setenv('JAX_PLATFORMS', 'cpu')
   work = tmp_path / 'work'
-  rows = bench_cache.main(
-    ['--cmd', 'cache_probe --out={run}/o', '--work', str(work), '--json', str(tmp_path / 'b.json')]
+  rows = cli.call(
+    bench_cache,
+    ['--cmd', 'cache_probe --out={run}/o', '--work', str(work), '--json', str(tmp_path / 'b.json')],
   )
   assert [r['mode'] for r in rows] == ['off', 'cold', 'warm']
   off, cold, warm = rows
@@ -49,14 +51,15 @@ def test_off_cold_warm(tmp_path, monkeypatch, capsys):
 
 
 def test_bad_input(tmp_path):
-  with pytest.raises(SystemExit, match='module first'):
-    bench_cache.main(['--cmd=--workdir=x'])
+  with pytest.raises(ValueError, match='module first'):
+    cli.call(bench_cache, ['--cmd=--workdir=x'])
   (tmp_path / 'xla_cache').mkdir()
-  with pytest.raises(SystemExit, match='is not empty'):
-    bench_cache.main(['--cmd', 'experiments.eval', '--work', str(tmp_path)])
+  with pytest.raises(ValueError, match='is not empty'):
+    cli.call(bench_cache, ['--cmd', 'experiments.eval', '--work', str(tmp_path)])
   with pytest.raises(RuntimeError, match='exited'):
-    bench_cache.main(
-      ['--cmd', 'experiments.eval --workdir=' + str(tmp_path / 'missing'), '--work', str(tmp_path / 'w')]
+    cli.call(
+      bench_cache,
+      ['--cmd', 'experiments.eval --workdir=' + str(tmp_path / 'missing'), '--work', str(tmp_path / 'w')],
     )
 
 

@@ -7,6 +7,7 @@ import jax.numpy as jnp
 import pytest
 
 from act_jax.backbone import ResNet18
+from experiments import cli
 from experiments.bench import conv as bench_conv
 
 
@@ -29,8 +30,8 @@ def test_listed_convolutions_are_the_networks():
 
 def test_cli_rows_ratios_and_json(tmp_path, capsys):
   out = tmp_path / 'conv.json'
-  rows = bench_conv.main(
-    ['--batch=1', '--height=32', '--width=32', '--steps=1', '--layers=off', f'--json={out}']
+  rows = cli.call(
+    bench_conv, ['--batch=1', '--height=32', '--width=32', '--steps=1', '--layers=off', f'--json={out}']
   )
   assert [(r['case'], r['impl']) for r in rows] == [('resnet18', 'xla'), ('resnet18', 'patches')]
   assert rows[0]['speedup_fwd_bwd'] == 1.0 and rows[0]['rel_err_vs_baseline'] == 0.0
@@ -39,7 +40,6 @@ def test_cli_rows_ratios_and_json(tmp_path, capsys):
   assert 'baseline xla' in capsys.readouterr().out
 
 
-def test_cli_refuses_unknown_impl(capsys):
-  with pytest.raises(SystemExit) as e:
-    bench_conv.main(['--impls=xla,cudnn'])
-  assert e.value.code == 2 and 'cudnn' in capsys.readouterr().err
+def test_cli_refuses_unknown_impl():
+  with pytest.raises(ValueError, match="unknown \\['cudnn'\\]"):
+    cli.call(bench_conv, ['--impls=xla,cudnn'])

@@ -4,6 +4,8 @@ import jax
 import jax.numpy as jnp
 import pytest
 
+from experiments import cli, trace_reader
+from experiments.bench import common
 from experiments.bench import train as bench_train
 
 
@@ -20,39 +22,38 @@ def test_jaxpr_flops_matches_hand_count_and_xla():
   conv = 2 * 4 * 16 * 16 * 32 * 9 * 16
   dense = 2 * 4 * 8192 * 10
   square = 2 * 4 * 10 * 10
-  assert bench_train.jaxpr_flops(jax.make_jaxpr(_loss)(w, x)) == pytest.approx(conv + dense + 3 * square)
+  assert common.jaxpr_flops(jax.make_jaxpr(_loss)(w, x)) == pytest.approx(conv + dense + 3 * square)
   # forward + backward (weights and input): every product counted three times
   grad = jax.grad(_loss, argnums=(0, 1))
-  ours = bench_train.jaxpr_flops(jax.make_jaxpr(grad)(w, x))
+  ours = common.jaxpr_flops(jax.make_jaxpr(grad)(w, x))
   assert ours == pytest.approx(3 * (conv + dense + 3 * square), rel=0.01)
   xla = bench_train._flops(jax.jit(grad).lower(w, x).compile())  # pylint: disable=protected-access
   assert ours == pytest.approx(xla, rel=0.06)  # XLA also counts elementwise ops and drops padding
 
 
 def test_peak_flops_per_arithmetic():
-  assert bench_train.peak_flops('NVIDIA H100 80GB HBM3', 'bfloat16', None) == 989e12
-  assert bench_train.peak_flops('NVIDIA H100 80GB HBM3', 'float32', None) == 494e12
-  assert bench_train.peak_flops('NVIDIA H100 80GB HBM3', 'float32-full', None) == 67e12
-  assert bench_train.peak_flops('cpu', 'float32', None) is None
-  assert bench_train.peak_flops('cpu', 'float32', 2.0) == 2e12
+  assert common.peak_flops('NVIDIA H100 80GB HBM3', 'bfloat16', None) == 989e12
+  assert common.peak_flops('NVIDIA H100 80GB HBM3', 'float32', None) == 494e12
+  assert common.peak_flops('NVIDIA H100 80GB HBM3', 'float32-full', None) == 67e12
+  assert common.peak_flops('cpu', 'float32', None) is None
+  assert common.peak_flops('cpu', 'float32', 2.0) == 2e12
 
 
 def test_device_counts_and_scaling_efficiency():
-  from experiments.bench import common as bench
 
-  assert bench.device_counts(1) == [1]
-  assert bench.device_counts(2) == [1, 2]
-  assert bench.device_counts(6) == [1, 2, 4, 6]
-  assert bench.device_counts(8) == [1, 2, 4, 8]
-  assert bench.scaling_efficiency(340.0, 4, 100.0) == pytest.approx(0.85)
+  assert common.device_counts(1) == [1]
+  assert common.device_counts(2) == [1, 2]
+  assert common.device_counts(6) == [1, 2, 4, 6]
+  assert common.device_counts(8) == [1, 2, 4, 8]
+  assert common.scaling_efficiency(340.0, 4, 100.0) == pytest.approx(0.85)
   with pytest.raises(ValueError, match='devices'):
-    bench.device_counts(0)
+    common.device_counts(0)
 
 
 def test_profile_writes_a_trace_per_row(tmp_path, capsys):
-  from experiments.analysis import profile_trace
 
-  bench_train.main(
+  cli.call(
+    bench_train,
     [
       '--config=tiny',
       '--batches=2',
@@ -62,20 +63,21 @@ def test_profile_writes_a_trace_per_row(tmp_path, capsys):
       f'--profile={tmp_path}',
       '--profile_steps=1',
       '--fold_bn',
-    ]
+    ],
   )
   out = capsys.readouterr().out
   assert 'frozen BN folded' in out
   row = tmp_path / 'float32_b2_default'
-  assert profile_trace.find_trace(str(row)).endswith('.trace.json.gz')
+  assert trace_reader.find_trace(str(row)).endswith('.trace.json.gz')
   # the CPU trace has no device timeline: the bench says so instead of printing an empty table
   assert f'profile ({row})' in out and 'no kernel table: the trace has no device timeline' in out
-  with pytest.raises(SystemExit, match='--profile_steps must be >= 1'):
-    bench_train.main(['--profile_steps=0'])
+  with pytest.raises(ValueError, match='--profile_steps must be >= 1'):
+    cli.call(bench_train, ['--profile_steps=0'])
 
 
 def test_variants_run_as_labelled_row_groups_with_their_own_traces(tmp_path, capsys):
-  bench_train.main(
+  cli.call(
+    bench_train,
     [
       '--config=tiny',
       '--batches=2',
@@ -87,7 +89,7 @@ def test_variants_run_as_labelled_row_groups_with_their_own_traces(tmp_path, cap
       '--set',
       'dropout_rng_impl=rbg',
       '--variants=base;model.stem_space_to_depth=True,model.maxpool_impl=strided_max',
-    ]
+    ],
   )
   out = capsys.readouterr().out
   assert 'config overrides (every row): dropout_rng_impl=rbg' in out
@@ -114,12 +116,12 @@ def test_config_overrides_parse_and_refuse_unknown_keys():
   assert config.model.stem_space_to_depth and config.dropout_rng_impl == 'rbg'
   with pytest.raises(ValueError, match="cannot take 'yes'"):
     bench_train.apply_overrides(config, [('model.fold_frozen_bn', 'yes')])
-  with pytest.raises(SystemExit, match="unknown config key 'model.no_such_field'"):
-    bench_train.main(['--config=tiny', '--set', 'model.no_such_field=1'])
-  with pytest.raises(SystemExit, match="unknown config key 'nope.x'"):
-    bench_train.main(['--config=tiny', '--variants=base;nope.x=1'])
-  with pytest.raises(SystemExit, match='is not KEY=VALUE'):
-    bench_train.main(['--config=tiny', '--set', 'model.dropout'])
+  with pytest.raises(ValueError, match="unknown config key 'model.no_such_field'"):
+    cli.call(bench_train, ['--config=tiny', '--set=model.no_such_field=1'])
+  with pytest.raises(ValueError, match="unknown config key 'nope.x'"):
+    cli.call(bench_train, ['--config=tiny', '--variants=base;nope.x=1'])
+  with pytest.raises(ValueError, match='is not KEY=VALUE'):
+    cli.call(bench_train, ['--config=tiny', '--set=model.dropout'])
 
 
 def test_model_flops_do_not_count_the_space_to_depth_stems_zero_taps():
@@ -137,7 +139,7 @@ def test_model_flops_do_not_count_the_space_to_depth_stems_zero_taps():
     with c.unlocked():
       c.model.update(model_overrides)
     state = train_lib.create_train_state(c, key)
-    naive = bench_train.jaxpr_flops(jax.make_jaxpr(train_lib.make_train_step(c))(state, batch, key))
+    naive = common.jaxpr_flops(jax.make_jaxpr(train_lib.make_train_step(c))(state, batch, key))
     return naive, bench_train.model_flops(c, state, batch, key, None)
 
   base_naive, base = counts()
