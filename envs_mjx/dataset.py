@@ -88,6 +88,14 @@ class _Builder(tfds.core.GeneratorBasedBuilder):
   def _split_generators(self, dl_manager):
     return {"train": self._generate_examples()}
 
+  # TFDS prints "Downloading and preparing dataset Unknown size ..." and "... downloaded and prepared"
+  # around every write; nothing is downloaded here (the episodes are in memory), so say nothing.
+  def _log_download_bytes(self) -> None:
+    pass
+
+  def _log_download_done(self) -> None:
+    pass
+
   def _generate_examples(self):
     for ep in self._episodes:
       yield int(ep["metadata"]["episode_index"]), _to_example(ep)

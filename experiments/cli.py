@@ -44,20 +44,14 @@ def no_positional(argv: Sequence[str]) -> None:
 
 
 def os_error_message(e: OSError) -> str:
-  """`<what> <path>: <reason>` for an OSError, e.g. `cannot open /x/results.json: No such file or
-  directory`."""
+  """`<what> <path>: <reason>` for an OSError, e.g. `cannot access /x/results.json: No such file or
+  directory`; an error without a path (or with its own message, as `FileNotFoundError('no dataset at
+  ...')`) is its message."""
   reason = e.strerror or str(e)
   if e.filename is not None and e.filename2 is not None:
     return f'cannot move {e.filename} to {e.filename2}: {reason}'
   if e.filename is not None:
-    what = {
-      FileNotFoundError: 'no such file or folder',
-      PermissionError: 'permission denied on',
-      IsADirectoryError: 'expected a file, found a folder:',
-      NotADirectoryError: 'expected a folder, found a file in',
-      FileExistsError: 'already exists:',
-    }.get(type(e), 'cannot access')
-    return f'{what} {e.filename}: {reason}'
+    return f'cannot access {e.filename}: {reason}'
   return reason
 
 

@@ -15,8 +15,12 @@ from __future__ import annotations
 import os
 from typing import Sequence
 
+import matplotlib
+import matplotlib.pyplot as plt
 import numpy as np
 
+from act_jax import compare
+from act_jax.ensemble import DEFAULT_M
 from experiments.atomic_io import save_figure_atomic, write_json_atomic, write_text_atomic
 
 MAX_STAGE = 4
@@ -44,7 +48,6 @@ def settings(temporal_agg: bool, ensemble_m: str | None, query_period: str | Non
 
   ensemble_m / query_period: the raw flag text (one value or a comma-separated list) or None.
   """
-  from act_jax.ensemble import DEFAULT_M  # pylint: disable=import-outside-toplevel
 
   if temporal_agg:
     if query_period is not None:
@@ -83,7 +86,6 @@ def describe(setting: dict, chunk_size: int) -> str:
 
 def summarize(out_dir: str, sweep: Sequence[dict], results: Sequence[dict]) -> dict:
   """Writes OUT/sweep.json, sweep.md and sweep.png from each setting's results dict; returns the table."""
-  from experiments.analysis import compare_evals  # pylint: disable=import-outside-toplevel
 
   if len(sweep) != len(results) or not results:
     raise ValueError('summarize needs one results dict per setting.')
@@ -108,11 +110,11 @@ def summarize(out_dir: str, sweep: Sequence[dict], results: Sequence[dict]) -> d
       'mean_return': r['mean_return'],
       'rollout_s': r['timing']['rollout_s'],
       'compile_s': r['timing']['compile_s'],
-      'vs_first': compare_evals.paired_table(ok, base_ok),
+      'vs_first': compare.paired_table(ok, base_ok),
     }
     strict = r['per_env'].get('strict_success')
     if strict is not None and base_strict is not None:
-      row['vs_first_strict'] = compare_evals.paired_table(strict, base_strict)
+      row['vs_first_strict'] = compare.paired_table(strict, base_strict)
     rows.append(row)
   table = {
     'task': first['task'],
@@ -163,10 +165,7 @@ def format_table(table: dict) -> str:
 
 
 def _plot(path: str, table: dict) -> None:
-  import matplotlib  # pylint: disable=import-outside-toplevel
-
   matplotlib.use('Agg')
-  import matplotlib.pyplot as plt  # pylint: disable=import-outside-toplevel
 
   rows = table['rows']
   x = np.arange(len(rows))

@@ -33,6 +33,7 @@ from typing import Any
 from absl import app, flags, logging
 from ml_collections import config_flags
 
+from act_jax import compare
 from experiments import compile_cache
 from experiments.atomic_io import write_json_atomic, write_text_atomic
 
@@ -595,10 +596,8 @@ def reproduce(
     maps = {m: failure_map.run(os.path.join(workdir, 'eval', m, 'results.json'), data_dir) for m in evals}
     paired = None
     if len(evals) == 2:  # the same seed and envs in both modes: compare them env by env
-      from experiments.analysis import compare_evals  # pylint: disable=import-outside-toplevel
-
       paths = [os.path.join(workdir, 'eval', m, 'results.json') for m in evals]
-      paired = compare_evals.compare(*paths, out_dir=os.path.join(workdir, 'eval'))
+      paired = compare.compare(*paths, out_dir=os.path.join(workdir, 'eval'))
     report = write_report(workdir, task, log, train_dir, evals, maps, paired)
     with open(os.path.join(workdir, 'report.md')) as f:
       print(f.read(), flush=True)

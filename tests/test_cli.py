@@ -1,49 +1,160 @@
-"""The shared command-line ending: bad input is `error: ...` on stderr and exit 2, other errors propagate."""
+"""The shared command-line entry (experiments/cli.py): one `error:` line and exit 2 for bad input, 130
+for Ctrl-C, quiet logging, --help from the module docstring; and cli.call for in-process runs."""
 
 import os
 import subprocess
 import sys
+import textwrap
 
 import pytest
+from absl import flags
 
 from experiments import cli
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
+TOY = textwrap.dedent('''
+    """Toy command: prints what --mode asks for (a test of experiments/cli.py)."""
+    import os
+    from absl import flags, logging
+    from ml_collections import config_flags
+    from experiments import cli
 
-def test_run_main_turns_value_errors_into_exit_2(capsys):
-  seen = []
 
-  def ok(argv):
-    seen.append(argv)
+    def define_flags():
+      flags.DEFINE_string('mode', 'ok', 'what main does')
+      flags.DEFINE_integer('n', 1, 'a number')
+      config_flags.DEFINE_config_file('config', os.path.join(os.path.dirname(__file__), 'toy_config.py'), 'a config')
 
-  cli.run_main(ok, ['--a=1'])
-  assert seen == [['--a=1']]
 
-  def bad(argv):
-    raise ValueError('--a must be positive; pass --a=1')
+    def main(argv):
+      cli.no_positional(argv)
+      logging.info('an info line')
+      mode = flags.FLAGS.mode
+      if mode == 'value':
+        raise ValueError('--n must be positive; pass --n=1.')
+      if mode == 'os':
+        open('/nonexistent/folder/results.json')
+      if mode == 'interrupt':
+        raise KeyboardInterrupt
+      if mode == 'bug':
+        raise KeyError('a bug, not bad input')
+      print(f'ran with batch_size {flags.FLAGS.config.batch_size}')
 
-  with pytest.raises(SystemExit) as e:
-    cli.run_main(bad, [])
-  assert e.value.code == 2 and capsys.readouterr().err == 'error: --a must be positive; pass --a=1\n'
 
-  def broken(argv):
-    raise KeyError('a bug, not bad input')
+    if __name__ == '__main__':
+      cli.run(main, define_flags)
+''')
+TOY_CONFIG = textwrap.dedent('''
+    import ml_collections
 
-  with pytest.raises(KeyError):
-    cli.run_main(broken, [])
+
+    def get_config():
+      c = ml_collections.ConfigDict()
+      c.batch_size = 8
+      c.num_steps = 10
+      return c
+''')
+
+
+@pytest.fixture(scope='module')
+def toy(tmp_path_factory):
+  d = tmp_path_factory.mktemp('toy')
+  (d / 'toy_cmd.py').write_text(TOY)
+  (d / 'toy_config.py').write_text(TOY_CONFIG)
+
+  def run(*args):
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([ROOT, str(d)]))
+    return subprocess.run(
+      [sys.executable, str(d / 'toy_cmd.py'), *args], capture_output=True, text=True, timeout=120, env=env
+    )
+
+  return run
+
+
+def _one_error_line(r, code=2):
+  assert r.returncode == code, r.stderr
+  lines = r.stderr.strip().splitlines()
+  assert len(lines) == 1 and 'Traceback' not in r.stderr, r.stderr
+  return lines[0]
+
+
+def test_runs_and_keeps_info_logging_off(toy):
+  r = toy('--config.batch_size=4')
+  assert r.returncode == 0 and r.stdout == 'ran with batch_size 4\n', r.stderr
+  assert 'an info line' not in r.stderr
+  assert 'an info line' in toy('--verbosity=0').stderr  # absl's own flag brings INFO back
+
+
+def test_bad_input_is_one_error_line_and_exit_2(toy):
+  assert _one_error_line(toy('--mode=value')) == 'error: --n must be positive; pass --n=1.'
+  line = _one_error_line(toy('--mode=os'))
+  assert line == 'error: cannot access /nonexistent/folder/results.json: No such file or directory'
+  assert _one_error_line(toy('--n=abc')).startswith("error: flag --n=abc: invalid literal for int()")
+  assert _one_error_line(toy('--nope=1')).startswith("error: Unknown command line flag 'nope'")
+  assert _one_error_line(toy('stray')).startswith("error: unexpected arguments ['stray']")
+
+
+def test_unknown_config_field_and_missing_config_file(toy):
+  line = _one_error_line(toy('--config.batch_sise=8'))
+  assert line.startswith("error: --config.batch_sise: the config has no field 'batch_sise'")
+  assert 'did you mean "batch_size"?' in line
+  line = _one_error_line(toy('--config=/nonexistent/config.py'))
+  assert line.startswith('error: --config: config file /nonexistent/config.py does not exist')
+
+
+def test_interrupt_is_exit_130_and_bugs_keep_their_traceback(toy):
+  assert _one_error_line(toy('--mode=interrupt'), code=130) == 'interrupted'
+  r = toy('--mode=bug')
+  assert r.returncode == 1 and 'Traceback' in r.stderr and 'KeyError' in r.stderr
+
+
+def test_help_shows_the_module_docstring(toy):
+  r = toy('--help')
+  assert 'Toy command: prints what --mode asks for' in r.stdout and '--mode' in r.stdout
+
+
+class _Toy:
+  """A command module's shape (define_flags, main) for cli.call."""
+
+  __name__ = 'toy'
+
+  @staticmethod
+  def define_flags():
+    flags.DEFINE_integer('toy_n', 1, 'a number')
+
+  @staticmethod
+  def main(argv):
+    return argv, flags.FLAGS.toy_n
+
+
+def test_call_runs_in_process_and_removes_its_flags():
+  assert cli.call(_Toy, ['--toy_n=3', 'pos']) == (['toy', 'pos'], 3)
+  assert 'toy_n' not in flags.FLAGS
+  assert cli.call(_Toy, []) == (['toy'], 1)  # defined again: the defaults, nothing left from the last call
+  with pytest.raises(ValueError, match='toy_n'):
+    cli.call(_Toy, ['--toy_n=x'])
+  assert 'toy_n' not in flags.FLAGS
+
+
+def test_os_error_message():
+  assert cli.os_error_message(PermissionError(13, 'Permission denied', '/out/a.json')) == (
+    'cannot access /out/a.json: Permission denied'
+  )
+  assert cli.os_error_message(FileNotFoundError('no dataset at d: run collect first')) == (
+    'no dataset at d: run collect first'
+  )
 
 
 @pytest.mark.parametrize(
   'module,args,message',
   [
-    ('experiments.analysis.phase_ambiguity', ['--dataset=/nonexistent/demos'], 'does not exist'),
-    ('experiments.analysis.perturbed_replay', ['--dataset=/nonexistent/demos'], 'does not exist'),
     ('experiments.analysis.compare_evals', ['/nonexistent/a.json', '/nonexistent/b.json'], 'does not exist'),
     ('experiments.eval', ['--workdir=/nonexistent/run'], 'does not exist'),
+    ('experiments.bench', ['precision', '--size=x'], 'invalid literal'),
   ],
 )
-def test_command_lines_exit_2_on_bad_input(module, args, message):
+def test_project_commands_exit_2_on_bad_input(module, args, message):
   r = subprocess.run(
     [sys.executable, '-m', module, *args], cwd=ROOT, capture_output=True, text=True, timeout=300
   )

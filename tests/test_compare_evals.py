@@ -8,6 +8,8 @@ from fractions import Fraction
 import numpy as np
 import pytest
 
+from act_jax import compare
+from experiments import cli
 from experiments.analysis import compare_evals
 
 RESULTS = os.path.join(
@@ -23,21 +25,21 @@ def _exact_p(b, c):
 
 @pytest.mark.parametrize('b,c', [(1, 5), (0, 7), (4, 4), (12, 3), (350, 17), (600, 560), (2, 0)])
 def test_mcnemar_exact_p_equals_the_binomial_tail(b, c):
-  assert compare_evals.mcnemar_exact_p(b, c) == pytest.approx(float(_exact_p(b, c)), rel=1e-9, abs=1e-300)
-  assert compare_evals.mcnemar_exact_p(b, c) == compare_evals.mcnemar_exact_p(c, b)
+  assert compare.mcnemar_exact_p(b, c) == pytest.approx(float(_exact_p(b, c)), rel=1e-9, abs=1e-300)
+  assert compare.mcnemar_exact_p(b, c) == compare.mcnemar_exact_p(c, b)
 
 
 def test_mcnemar_textbook_value_and_edge_cases():
-  assert compare_evals.mcnemar_exact_p(1, 5) == pytest.approx(0.21875)  # 2 * (1 + 6) / 64
-  assert compare_evals.mcnemar_exact_p(0, 0) == 1.0
+  assert compare.mcnemar_exact_p(1, 5) == pytest.approx(0.21875)  # 2 * (1 + 6) / 64
+  assert compare.mcnemar_exact_p(0, 0) == 1.0
   with pytest.raises(ValueError, match='>= 0'):
-    compare_evals.mcnemar_exact_p(-1, 3)
+    compare.mcnemar_exact_p(-1, 3)
 
 
 def test_paired_table_counts():
   a = np.array([1, 1, 0, 0, 1, 0], bool)
   b = np.array([1, 0, 1, 0, 0, 0], bool)
-  t = compare_evals.paired_table(a, b)
+  t = compare.paired_table(a, b)
   assert (t['both'], t['a_only'], t['b_only'], t['neither']) == (1, 2, 1, 2)
   assert t['a_rate'] == pytest.approx(0.5) and t['b_rate'] == pytest.approx(2 / 6)
 
@@ -70,7 +72,7 @@ def test_compare_pairs_envs_by_id_and_refuses_different_starts(tmp_path):
     [True, False, True, False, True],
     mode='temporal_agg',
   )
-  out = compare_evals.compare(a, b, str(tmp_path / 'cmp'))
+  out = compare.compare(a, b, str(tmp_path / 'cmp'))
   pm = out['paper_metric']
   assert out['paired_envs'] == 4
   assert (pm['both'], pm['a_only'], pm['b_only'], pm['neither']) == (
@@ -87,19 +89,20 @@ def test_compare_pairs_envs_by_id_and_refuses_different_starts(tmp_path):
     assert json.load(f)['paper_metric'] == pm
   other_seed = _write(str(tmp_path / 'c' / 'results.json'), 4, [0, 1], [4, 4], [True, True])
   with pytest.raises(ValueError, match='seed'):
-    compare_evals.compare(a, other_seed)
+    compare.compare(a, other_seed)
   with pytest.raises(ValueError, match='does not exist'):
-    compare_evals.compare(str(tmp_path / 'missing.json'), a)
+    compare.compare(str(tmp_path / 'missing.json'), a)
 
 
 def test_cli_on_the_session_3_h100_evaluations(tmp_path, capsys):
   """The committed 1000-rollout GPU results: open loop vs temporal ensembling over the same 1000 starts."""
-  out = compare_evals.main(
+  out = cli.call(
+    compare_evals,
     [
       os.path.join(RESULTS, 'eval_open_loop', 'results.json'),
       os.path.join(RESULTS, 'eval_temporal_agg', 'results.json'),
       f'--out={tmp_path}',
-    ]
+    ],
   )
   pm = out['paper_metric']
   assert out['paired_envs'] == 1000

@@ -1,5 +1,6 @@
 """Dataset round trip through TFDS and the collect command's bad-input and interruption handling."""
 
+import json
 import os
 import subprocess
 import sys
@@ -10,7 +11,7 @@ import tensorflow_datasets as tfds
 
 from envs_mjx import collect
 from envs_mjx import dataset
-from experiments import collect as collect_cli
+from envs_mjx import collection
 
 
 def _fake_batch(n, t=6, nq=23, start=0, fail_every=0):
@@ -97,7 +98,7 @@ def fake_physics(monkeypatch):
 
 def test_collect_keeps_only_verified_demos(tmp_path, fake_physics):
   out = str(tmp_path / "d")
-  summary = collect_cli.run("transfer_cube", num_envs=4, num_episodes=5, out=out, log=lambda *_: None)
+  summary = collection.run("transfer_cube", num_envs=4, num_episodes=5, out=out, log=lambda *_: None)
   assert summary["episodes"] == 5 and summary["attempted"] == 8  # 3 of every 4 pass
   assert summary["strict_success_rate"] == pytest.approx(6 / 8)
   ds = dataset.read_dataset(out)
@@ -116,33 +117,81 @@ def test_interrupted_collection_resumes(tmp_path, fake_physics):
       raise KeyboardInterrupt
 
   with pytest.raises(KeyboardInterrupt):
-    collect_cli.run("transfer_cube", 4, 6, out, log=interrupt_after_first_batch)
+    collection.run("transfer_cube", 4, 6, out, log=interrupt_after_first_batch)
   with pytest.raises(FileNotFoundError, match="interrupted"):
     dataset.read_dataset(out)  # nothing that looks complete
   assert fake_physics == [0]
   log = []
-  collect_cli.run("transfer_cube", 4, 6, out, log=log.append)
+  collection.run("transfer_cube", 4, 6, out, log=log.append)
   assert any("resuming" in m for m in log)
   assert fake_physics == [0, 4]  # batch 0 was not simulated again
   assert len(dataset.read_dataset(out)) == 6
   # Different settings on top of an interrupted run are refused.
   with pytest.raises(FileExistsError, match="overwrite"):
-    collect_cli.run("transfer_cube", 4, 6, out, log=log.append)
+    collection.run("transfer_cube", 4, 6, out, log=log.append)
 
 
 def test_interrupted_run_with_other_settings_is_refused(tmp_path, fake_physics):
   out = str(tmp_path / "d")
   with pytest.raises(KeyboardInterrupt):
-    collect_cli.run("transfer_cube", 4, 6, out, log=lambda m: (_ for _ in ()).throw(KeyboardInterrupt))
+    collection.run("transfer_cube", 4, 6, out, log=lambda m: (_ for _ in ()).throw(KeyboardInterrupt))
   with pytest.raises(ValueError, match="other settings"):
-    collect_cli.run("transfer_cube", 4, 6, out, seed=1, log=print)
-  collect_cli.run("transfer_cube", 4, 6, out, seed=1, overwrite=True, log=print)
+    collection.run("transfer_cube", 4, 6, out, seed=1, log=print)
+  collection.run("transfer_cube", 4, 6, out, seed=1, overwrite=True, log=print)
+
+
+def test_batch_size_follows_what_is_missing_and_the_cpu_cap():
+  assert collection.batch_size_for(50, 512, "cpu") == 8  # CPU cap (envs_mjx/constants.py)
+  assert collection.batch_size_for(50, 512, "gpu") == 64  # 50 / 0.8 = 63, whole 8-env chunks
+  assert collection.batch_size_for(50, 32, "gpu") == 32
+  assert collection.batch_size_for(3, 512, "gpu") == 8
+  assert collection.batch_size_for(1, 2, "cpu") == 2
+
+
+def test_many_envs_stop_once_enough_demos_passed(tmp_path, fake_physics):
+  """--num_envs=512 for 10 demos on the CPU backend: 8-env batches until 10 passed, not 512 envs."""
+  summary = collection.run("transfer_cube", 512, 10, str(tmp_path / "d"), log=lambda *_: None)
+  assert fake_physics == [0, 8] and summary["attempted"] == 16 and summary["episodes"] == 10
+
+
+def test_progress_lines_and_wall_time_across_an_interruption(tmp_path, fake_physics):
+  out = str(tmp_path / "d")
+  lines = []
+
+  def interrupt_after_first_batch(msg):
+    lines.append(msg)
+    if msg.startswith("batch 0"):
+      raise KeyboardInterrupt
+
+  with pytest.raises(KeyboardInterrupt):
+    collection.run("transfer_cube", 4, 6, out, log=interrupt_after_first_batch)
+  assert lines[0].startswith("collecting 6 more verified transfer_cube demos in batches of 4 envs")
+  assert "compiles the MJX collection program" in lines[0]
+  assert "first batch" in lines[1] and "incl. compiling" in lines[1] and "ETA" in lines[1]
+  # The earlier run's batch took 100 s (say): the summary's wall time covers it.
+  (path,) = [
+    os.path.join(out, "_progress", n)
+    for n in os.listdir(os.path.join(out, "_progress"))
+    if n.endswith(".npz")
+  ]
+  with np.load(path) as f:
+    saved = {k: f[k] for k in f.files}
+  assert saved["wall_s"] >= 0
+  np.savez(path, **dict(saved, wall_s=np.float64(100.0)))
+  lines.clear()
+  summary = collection.run("transfer_cube", 4, 6, out, log=lines.append)
+  assert "100 s so far" in lines[0] and summary["wall_s"] >= 100.0 > summary["wall_s_this_run"]
+  batch_lines = [m for m in lines if m.startswith("batch ")]
+  assert batch_lines[0].startswith("batch 1:")  # numbered across runs
+  assert not any("nan" in m or " 0.0 demos/s" in m for m in lines)
+  with open(os.path.join(out, "collect_summary.json")) as f:
+    assert json.load(f)["wall_s"] == summary["wall_s"]
 
 
 def test_non_empty_output_folder_is_refused(tmp_path, fake_physics):
   (tmp_path / "notes.txt").write_text("mine")
   with pytest.raises(FileExistsError, match="not empty"):
-    collect_cli.run("transfer_cube", 4, 4, str(tmp_path), log=print)
+    collection.run("transfer_cube", 4, 4, str(tmp_path), log=print)
   assert (tmp_path / "notes.txt").read_text() == "mine"
 
 

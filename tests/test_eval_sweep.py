@@ -6,7 +6,8 @@ import os
 import numpy as np
 import pytest
 
-from experiments.analysis import compare_evals, eval_sweep
+from act_jax import compare
+from experiments import eval_sweep
 
 SWEEP = os.path.join(
   os.path.dirname(__file__), '..', 'docs', 'results', 'transfer_cube_lrb4_h100_2026-12-13', 'sweep'
@@ -64,7 +65,7 @@ def test_summarize_the_session7_sweep(tmp_path):
   assert [r['label'] for r in table['rows']] == ['m0.1', 'm0.5'] and table['baseline'] == 'm0.1'
   assert table['num_envs'] == 500 and table['seed'] == 0
   assert table['rows'][1]['success']['successes'] == 324 and table['rows'][0]['success']['successes'] == 290
-  ref = compare_evals.compare(
+  ref = compare.compare(
     os.path.join(SWEEP, 'temporal_agg_m0.5.json'),
     os.path.join(SWEEP, 'temporal_agg_m0.1.json'),
     str(tmp_path / 'cmp'),

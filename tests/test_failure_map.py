@@ -3,6 +3,7 @@
 import jax
 import numpy as np
 
+from experiments import cli
 from experiments.analysis import failure_map
 
 
@@ -96,7 +97,7 @@ def test_cli_prints_the_cells_it_writes(monkeypatch, capsys):
   ev = np.array([[[0.05, 0.45]], [[0.05, 0.46]], [[0.25, 0.65]]])  # (3, 1, 2)
   summary = failure_map.analyse(ev, np.array([4, 1, 0]), np.array([[[0.01, 0.41]]]), start_range=rng)
   monkeypatch.setattr(failure_map, 'run', lambda *a, **k: summary)
-  failure_map.main(['--results=r.json', '--dataset=d'])
+  cli.call(failure_map, ['--results=r.json', '--dataset=d'])
   out = capsys.readouterr().out
   assert 'object 0 cell x1 y1: 50.0 % (2 envs, 1 demos)' in out
   assert 'object 0 cell x3 y3: 0.0 % (1 envs, 0 demos)' in out

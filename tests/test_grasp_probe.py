@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from envs_mjx import constants
+from experiments import cli
 from experiments.analysis import grasp_probe
 
 
@@ -75,7 +76,8 @@ def test_cli_end_to_end(demos, write_tiny_checkpoint, tmp_path):
   wd = tmp_path / 'run'
   write_tiny_checkpoint(wd, camera_names=())  # state only: no rendering in the rollout
   out = str(tmp_path / 'probe')
-  res = grasp_probe.main(
+  res = cli.call(
+    grasp_probe,
     [
       '--workdir',
       str(wd),
@@ -89,7 +91,7 @@ def test_cli_end_to_end(demos, write_tiny_checkpoint, tmp_path):
       '200',
       '--out',
       out,
-    ]
+    ],
   )
   with open(os.path.join(out, 'grasp_probe.json')) as f:
     saved = json.load(f)
@@ -101,6 +103,6 @@ def test_cli_end_to_end(demos, write_tiny_checkpoint, tmp_path):
   assert os.path.getsize(os.path.join(out, 'grasp_probe.png')) > 0
   assert res['success_rate'] == 0.0
   with pytest.raises(ValueError, match='ends before the last probe step'):
-    grasp_probe.main(['--workdir', str(wd), '--dataset', data_dir, '--episode_len', '150'])
+    cli.call(grasp_probe, ['--workdir', str(wd), '--dataset', data_dir, '--episode_len', '150'])
   with pytest.raises(ValueError, match='does not exist'):
-    grasp_probe.main(['--workdir', str(wd), '--dataset', str(tmp_path / 'nope')])
+    cli.call(grasp_probe, ['--workdir', str(wd), '--dataset', str(tmp_path / 'nope')])

@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 
+from experiments import cli
 from experiments.analysis import perturbed_replay
 
 
@@ -30,9 +31,9 @@ def test_tool_shift_is_zero_without_offsets_and_grows_with_sigma():
 
 def test_bad_sigmas_are_refused(tmp_path):
   with pytest.raises(ValueError, match='comma-separated numbers'):
-    perturbed_replay.main([f'--dataset={tmp_path}', '--sigmas=a,b'])
+    cli.call(perturbed_replay, [f'--dataset={tmp_path}', '--sigmas=a,b'])
   with pytest.raises(ValueError, match='>= 0 rad'):
-    perturbed_replay.main([f'--dataset={tmp_path}', '--sigmas=0.01,-0.02'])
+    cli.call(perturbed_replay, [f'--dataset={tmp_path}', '--sigmas=0.01,-0.02'])
 
 
 @pytest.mark.slow

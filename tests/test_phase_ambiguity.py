@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 
+from experiments import cli
 from experiments.analysis import phase_ambiguity
 
 
@@ -42,4 +43,4 @@ def test_bad_input():
   with pytest.raises(ValueError, match='window'):
     phase_ambiguity.summarize([np.zeros(3, int)], window=0)
   with pytest.raises(ValueError, match='does not exist'):
-    phase_ambiguity.main(['--dataset', '/nonexistent/demos'])
+    cli.call(phase_ambiguity, ['--dataset', '/nonexistent/demos'])

@@ -1,0 +1,263 @@
+"""Resumable collection of verified scripted demos into a dataset folder (`python -m experiments.collect`).
+
+Demos are simulated in batches of episode indices start..start+n-1 (episode i always uses
+fold_in(PRNGKey(seed), i), whatever the batching); each finished batch is saved under OUT/_progress
+with the seconds it took, so an interrupted run (Ctrl-C, kill) resumes when the same command runs
+again, and the final summary's wall time covers every run of the collection. The dataset (the first
+`num_episodes` verified demos in episode order) appears in OUT only when complete.
+
+Batch size: enough envs for the demos still missing at PASS_RATE_PRIOR, the assumed strict pass
+rate (a 25 % margin for failed demos), at most `num_envs`, rounded up to whole CPU chunks; on the CPU
+backend at most CPU_MAX_BATCH (envs_mjx/constants.py: larger CPU programs deadlock, so a large CPU
+batch would run as consecutive 8-env calls anyway, and small batches let the run stop as soon as
+enough demos passed).
+"""
+
+from __future__ import annotations
+
+import glob
+import json
+import math
+import os
+import re
+import shutil
+import time
+from typing import Callable
+
+import jax
+import numpy as np
+
+from envs_mjx import collect as collect_lib
+from envs_mjx import constants as c
+from envs_mjx import dataset, registry, render
+
+PASS_RATE_PRIOR = 0.8  # scripted demos pass the strict check ~90 % of the time; plan for 80 %
+_BATCH_FILE = re.compile(r'^episodes_(\d{7})_(\d{6})\.npz$')
+
+
+def batch_size_for(missing: int, num_envs: int, backend: str) -> int:
+  """Envs per batch for `missing` verified demos: missing / PASS_RATE_PRIOR, at most `num_envs`,
+  rounded up to a multiple of CPU_MAX_BATCH (an 8-env chunk costs the same as fewer envs on CPU);
+  at most CPU_MAX_BATCH on the CPU backend."""
+  want = math.ceil(missing / PASS_RATE_PRIOR)
+  want = c.CPU_MAX_BATCH * math.ceil(want / c.CPU_MAX_BATCH)
+  cap = min(num_envs, c.CPU_MAX_BATCH) if backend == 'cpu' else num_envs
+  return max(1, min(want, cap))
+
+
+def _save_atomic(path: str, **arrays) -> None:
+  tmp = path + '.tmp.npz'
+  np.savez(tmp, **arrays)
+  os.replace(tmp, path)
+
+
+def _render_batch(task: str, physics_qpos: np.ndarray, cameras, image_size) -> dict[str, np.ndarray]:
+  """Renders (N, T) stored physics states for every camera with the in-graph renderer."""
+  mx = registry.make(task, 'joint').mjx_model
+  h, w = image_size
+  out = {}
+  for cam in cameras:
+    fn = jax.jit(jax.vmap(lambda q, cam=cam: render.render_qpos(mx, q, cam, h, w)))
+    frames = [np.asarray(fn(physics_qpos[i])) for i in range(physics_qpos.shape[0])]
+    out[cam] = np.stack(frames)
+  return out
+
+
+def _saved_batches(progress: str) -> list[tuple[int, int, str]]:
+  """(start, n, path) of the contiguous saved batches from episode 0, in order."""
+  found = []
+  for path in glob.glob(os.path.join(progress, 'episodes_*.npz')):
+    m = _BATCH_FILE.match(os.path.basename(path))
+    if m:
+      found.append((int(m.group(1)), int(m.group(2)), path))
+  found.sort()
+  out, nxt = [], 0
+  for start, n, path in found:
+    if start != nxt:
+      break  # a gap: nothing after it is used
+    out.append((start, n, path))
+    nxt = start + n
+  return out
+
+
+def _fmt_s(s: float) -> str:
+  return f'{s:.0f} s' if s < 120 else f'{s / 60:.1f} min'
+
+
+def run(
+  task: str,
+  num_envs: int,
+  num_episodes: int,
+  out: str,
+  seed: int = 0,
+  noise: float = 0.0,
+  cameras: tuple[str, ...] = (),
+  image_size: tuple[int, int] = (480, 640),
+  overwrite: bool = False,
+  max_batches: int = 0,
+  log: Callable[[str], None] = print,
+) -> dict:
+  """Collects `num_episodes` verified demos into `out`; returns a summary dict (also written as
+  OUT/collect_summary.json). `max_batches`: give up after simulating this many batches' worth of
+  demos (0: twice `num_episodes`, a 50 % pass rate)."""
+  c.check_task(task)
+  cameras = c.check_cameras(cameras)
+  if num_envs <= 0 or num_episodes <= 0:
+    raise ValueError(f'--num_envs and --num_episodes must be positive (got {num_envs} and {num_episodes})')
+  if noise < 0:
+    raise ValueError(f'--noise must be >= 0, got {noise}')
+  progress = os.path.join(out, '_progress')
+  manifest = dict(
+    task=task,
+    seed=seed,
+    noise=noise,
+    cameras=list(cameras),
+    image_size=list(image_size) if cameras else None,
+    episode_len=c.EPISODE_LEN,
+  )
+
+  final = dataset.dataset_dir(out, task)
+  resumed = False
+  if os.path.exists(out) and os.listdir(out):
+    if overwrite:
+      shutil.rmtree(out)
+    elif os.path.exists(final):
+      raise FileExistsError(f'{out} already holds a complete {task} dataset: pass --overwrite to replace it')
+    elif not os.path.exists(os.path.join(progress, 'manifest.json')):
+      raise FileExistsError(f'{out} exists and is not empty: choose another --out or pass --overwrite')
+    else:
+      with open(os.path.join(progress, 'manifest.json')) as f:
+        old = json.load(f)
+      if old != manifest:
+        raise ValueError(
+          f'{out} holds an interrupted collection with other settings {old}: rerun with those '
+          'settings to resume it, or pass --overwrite to start clean'
+        )
+      resumed = True
+  os.makedirs(progress, exist_ok=True)
+  with open(os.path.join(progress, 'manifest.json'), 'w') as f:
+    json.dump(manifest, f)
+
+  # Batches of earlier (interrupted) runs: their demos and the seconds they took.
+  attempted = n_strict = n_paper = 0
+  kept = 0
+  earlier_s = 0.0
+  saved = _saved_batches(progress)
+  for _, n, path in saved:
+    with np.load(path) as f:
+      attempted += n
+      n_strict += int(f['strict_success'].sum())
+      n_paper += int(f['success'].sum())
+      earlier_s += float(f['wall_s']) if 'wall_s' in f.files else 0.0
+  kept = n_strict
+  if resumed:
+    log(
+      f'resuming the interrupted collection in {progress}: {len(saved)} batch(es), {attempted} demos '
+      f'simulated, {min(kept, num_episodes)} verified, {_fmt_s(earlier_s)} so far'
+    )
+
+  backend = jax.default_backend()
+  batch = batch_size_for(max(1, num_episodes - kept), num_envs, backend)
+  budget = (max_batches * batch) if max_batches else max(2 * batch, 2 * num_episodes)
+  if kept < num_episodes:
+    why = (
+      f'CPU cap {c.CPU_MAX_BATCH}, see envs_mjx/constants.py'
+      if backend == 'cpu'
+      else f'--num_envs={num_envs}'
+    )
+    log(
+      f'collecting {num_episodes - kept} more verified {task} demos in batches of {batch} envs on '
+      f'{backend} (the demos still missing / {PASS_RATE_PRIOR:.0%} assumed pass rate, at most {why}); '
+      'the first batch compiles the MJX collection program first (minutes on a CPU, about a minute '
+      'on a GPU; later runs load it from the compilation cache)'
+    )
+  t_run = t_last = time.time()
+  this_run = []  # seconds of each batch simulated by this run (the first includes compiling)
+  start = attempted
+  try:
+    while kept < num_episodes:
+      if attempted >= budget:
+        raise RuntimeError(
+          f'only {kept} of {attempted} scripted demos passed the strict check; the scripted policy '
+          'is failing (see BUILD_NOTES.md)'
+        )
+      res = collect_lib.collect(task, seed, batch, noise_scale=noise, start=start)
+      res = {k: v for k, v in res.items() if k not in ('ee_tool', 'replay_tool', 'strict_flags')}
+      if cameras:
+        res.update(
+          {f'images/{k}': v for k, v in _render_batch(task, res['physics_qpos'], cameras, image_size).items()}
+        )
+      now = time.time()
+      res['wall_s'] = np.float64(now - t_last)
+      _save_atomic(os.path.join(progress, f'episodes_{start:07d}_{batch:06d}.npz'), **res)
+      this_run.append(now - t_last)
+      t_last = now
+      start += batch
+      attempted += batch
+      n_strict += int(res['strict_success'].sum())
+      n_paper += int(res['success'].sum())
+      kept = n_strict
+      missing = max(0, num_episodes - kept)
+      # This run's rate: after the first batch (which includes compiling) from the later ones.
+      timed = this_run[1:] or this_run
+      per_batch = max(sum(timed) / len(timed), 1e-6)
+      batches_left = math.ceil(missing / max(n_strict / attempted, 0.05) / batch) if missing else 0
+      eta = f', ETA {_fmt_s(batches_left * per_batch)}' if missing else ''
+      rate = (
+        f'{batch / per_batch:.1f} demos/s'
+        if len(this_run) > 1
+        else f'first batch {_fmt_s(this_run[0])} incl. compiling'
+      )
+      log(
+        f'batch {len(saved) + len(this_run) - 1}: {attempted} demos simulated ({rate}), strict {n_strict}/{attempted}, '
+        f'paper {n_paper}/{attempted}, kept {min(kept, num_episodes)}/{num_episodes}{eta}'
+      )
+  except KeyboardInterrupt:
+    log(
+      f'\ninterrupted: {len(this_run)} batch(es) of this run are saved in {progress}; no dataset was '
+      'written. Rerun the same command to resume, or pass --overwrite to start clean.'
+    )
+    raise
+
+  # Assemble the first num_episodes verified demos in episode order and write the dataset.
+  log(f'writing the dataset ({num_episodes} demos) to {out}')
+  episodes = []
+  for b_start, _, path in _saved_batches(progress):
+    if len(episodes) >= num_episodes:
+      break
+    with np.load(path) as f:
+      res = {k: f[k] for k in f.files}
+    keep = res['strict_success'].astype(bool)
+    eps = collect_lib.split_episodes(res, task, seed, b_start, keep=keep)
+    for e in eps:
+      if cameras:
+        i = int(e['metadata']['episode_index']) - b_start
+        e['images'] = {cam: res[f'images/{cam}'][i] for cam in cameras}
+    episodes.extend(eps)
+  episodes = episodes[:num_episodes]
+  folder = dataset.write_dataset(out, task, episodes, cameras=cameras, overwrite=overwrite)
+  shutil.rmtree(progress)
+  summary = dict(
+    task=task,
+    dataset=folder,
+    episodes=len(episodes),
+    attempted=attempted,
+    strict_success_rate=n_strict / attempted,
+    paper_success_rate=n_paper / attempted,
+    wall_s=earlier_s + time.time() - t_run,  # every run of this collection, writing included
+    wall_s_this_run=time.time() - t_run,
+  )
+  tmp = os.path.join(out, 'collect_summary.json.tmp')
+  with open(tmp, 'w') as f:
+    json.dump(summary, f, indent=2)
+  os.replace(tmp, os.path.join(out, 'collect_summary.json'))
+  log(
+    f'scripted success over {attempted} demos: strict {100 * n_strict / attempted:.1f} %, '
+    f'paper metric (stage 4 at any step) {100 * n_paper / attempted:.1f} %'
+  )
+  log(f'wrote {len(episodes)} verified demos to {folder} in {_fmt_s(summary["wall_s"])}')
+  log(
+    f'load it with: envs_mjx.dataset.read_dataset({out!r}) or '
+    f'tensorflow_datasets.builder_from_directory({folder!r}).as_data_source()["train"]'
+  )
+  return summary

@@ -1,0 +1,69 @@
+"""The layout: no command module under experiments/ imports another command module.
+
+A command is a module that runs as a program (it has `if __name__ == '__main__':`); code two
+commands share lives in a library module (act_jax/, envs_mjx/, or a helper under experiments/ that is
+no command), so that the dependency graph shows the architecture and a command stays thin.
+"""
+
+import ast
+import os
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+EXPERIMENTS = os.path.join(ROOT, 'experiments')
+
+
+def _modules() -> dict[str, str]:
+  """Dotted module name -> path, for every module under experiments/ except experiments/configs."""
+  out = {}
+  for folder, dirs, files in os.walk(EXPERIMENTS):
+    dirs[:] = [d for d in dirs if d not in ('configs', '__pycache__')]
+    for f in files:
+      if f.endswith('.py'):
+        rel = os.path.relpath(os.path.join(folder, f), ROOT)[: -len('.py')]
+        name = rel.replace(os.sep, '.')
+        out[name[: -len('.__init__')] if name.endswith('.__init__') else name] = os.path.join(folder, f)
+  return out
+
+
+def _is_command(tree: ast.Module) -> bool:
+  for node in tree.body:
+    if isinstance(node, ast.If) and isinstance(node.test, ast.Compare):
+      names = [n.id for n in ast.walk(node.test) if isinstance(n, ast.Name)]
+      consts = [n.value for n in ast.walk(node.test) if isinstance(n, ast.Constant)]
+      if '__name__' in names and '__main__' in consts:
+        return True
+  return False
+
+
+def _imported(tree: ast.Module, module: str) -> set[str]:
+  """Every module name this module imports (also inside functions): `import a.b`, `from a import b`
+  (a.b where b is a module), relative imports resolved."""
+  package = module.rsplit('.', 1)[0]
+  out = set()
+  for node in ast.walk(tree):
+    if isinstance(node, ast.Import):
+      out.update(a.name for a in node.names)
+    elif isinstance(node, ast.ImportFrom):
+      base = node.module or ''
+      if node.level:
+        parts = package.split('.')
+        base = '.'.join(parts[: len(parts) - node.level + 1] + ([node.module] if node.module else []))
+      out.add(base)
+      out.update(f'{base}.{a.name}' for a in node.names)
+  return out
+
+
+def test_no_command_imports_another_command():
+  modules = _modules()
+  trees = {name: ast.parse(open(path).read(), path) for name, path in modules.items()}
+  commands = {name for name, tree in trees.items() if _is_command(tree)}
+  assert {'experiments.collect', 'experiments.train', 'experiments.eval'} <= commands  # the check sees them
+  bad = sorted(
+    f'{name} imports {other}'
+    for name, tree in trees.items()
+    for other in _imported(tree, name) & commands
+    if other != name
+  )
+  assert not bad, 'commands importing commands (move the shared code into a library module):\n' + '\n'.join(
+    bad
+  )
