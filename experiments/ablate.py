@@ -1,17 +1,20 @@
 """The paper's ablations on one task: every variant is a whole `experiments.reproduce` pipeline on one
 shared set of demos, and the study ends with one table and one plot.
 
-  python -m experiments.ablate --task=transfer_cube --study=chunk_size [--values=1,10,50,100]
-  python -m experiments.ablate --task=transfer_cube --study=cvae          # CVAE on, CVAE off (z = 0)
-      [--workdir=runs/ablate/<task>] [--dataset=DIR] [--eval_envs=500] [--time_limit_s=540]
-      [--pretrain_steps=4000 [--pretrain.move_prob=...]]   # one sim-pretrained backbone for all variants
+  python -m experiments.ablate --study=chunk_size [--values=1,10,50,100]
+  python -m experiments.ablate --study=cvae          # CVAE on, CVAE off (z = 0)
+      [--pipeline.task=transfer_cube] [--pipeline.workdir=runs/ablate/<task>] [--pipeline.dataset=DIR]
+      [--pipeline.eval_envs=500] [--pipeline.time_limit_s=540]
+      [--pipeline.pretrain_steps=4000 [--pipeline.pretrain.move_prob=...]]   # one backbone for all variants
       [--config=experiments/configs/paper.py --config.num_steps=... ...]
+
+The pipeline settings are experiments/configs/pipeline.py, shared with experiments.reproduce.
 
 Every variant is evaluated with temporal ensembling and open loop on the same start states, so the
 paper's third ablation (temporal ensembling on / off) is a column of every study. Variant V of study S
 lives in WORKDIR/S/V (its own stages.json, training workdir, evaluations and report); the demos are
-collected once into WORKDIR/data unless --dataset is given. Rerunning the same command skips what is
-done and resumes training where it stopped. With --time_limit_s each variant's training gets what is
+collected once into WORKDIR/data unless --pipeline.dataset is given. Rerunning the same command skips what is
+done and resumes training where it stopped. With --pipeline.time_limit_s each variant's training gets what is
 left of the call's budget; the command exits 3 when a variant paused (rerun it) and 0 when every
 variant has its report. WORKDIR/S.json, S.md and S.png hold the study's table: success (paper metric
 and strict, Wilson 95 % intervals) per variant and mode, beside the paper's finding.
@@ -24,10 +27,13 @@ import os
 import time
 from typing import Any, Sequence
 
-from absl import app, flags, logging
+import matplotlib
+import matplotlib.pyplot as plt
+import numpy as np
+from absl import flags
 from ml_collections import config_flags
 
-from experiments import compile_cache, reproduce
+from experiments import cli, compile_cache, pipeline
 from experiments.atomic_io import save_figure_atomic, write_json_atomic, write_text_atomic
 
 _CONFIG_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), 'configs')
@@ -120,7 +126,7 @@ def write_summary(workdir: str, task: str, study: str, rows: list[dict]) -> dict
     'variants': rows,
   }
   write_json_atomic(os.path.join(workdir, f'{study}.json'), summary)
-  modes = [m for m in reproduce.EVAL_MODES if any(m in r.get('eval', {}) for r in rows)]
+  modes = [m for m in pipeline.EVAL_MODES if any(m in r.get('eval', {}) for r in rows)]
   lines = [
     f'# act-jax ablation on {task}: {study} (`config.{info["field"]}`)',
     '',
@@ -142,8 +148,8 @@ def write_summary(workdir: str, task: str, study: str, rows: list[dict]) -> dict
         ['n/a', 'n/a']
         if e is None
         else [
-          reproduce._rate_cell(e['success']),  # pylint: disable=protected-access
-          'n/a' if e['strict_success'] is None else reproduce._rate_cell(e['strict_success']),
+          pipeline._rate_cell(e['success']),  # pylint: disable=protected-access
+          'n/a' if e['strict_success'] is None else pipeline._rate_cell(e['strict_success']),
         ]
       )  # pylint: disable=protected-access
     t = r['train']
@@ -168,11 +174,7 @@ def write_summary(workdir: str, task: str, study: str, rows: list[dict]) -> dict
 
 
 def _plot(path: str, task: str, study: str, rows: list[dict], modes: list[str]) -> None:
-  import matplotlib  # pylint: disable=import-outside-toplevel
-
   matplotlib.use('Agg')
-  import matplotlib.pyplot as plt  # pylint: disable=import-outside-toplevel
-  import numpy as np  # pylint: disable=import-outside-toplevel
 
   fig, ax = plt.subplots(figsize=(1.6 + 1.3 * len(rows), 3.8))
   x = np.arange(len(rows))
@@ -226,7 +228,7 @@ def ablate(
   """Runs (or resumes) every variant of `study`, then writes the summary.
 
   Returns {'status': 'done'|'paused', 'summary': ...}; 'paused' when a variant's training stopped at
-  the time limit or there was no time left to start one. `pipeline_kw` goes to `reproduce.reproduce`
+  the time limit or there was no time left to start one. `pipeline_kw` goes to `pipeline.reproduce`
   (num_episodes, eval_envs, eval_group_size, ...), the same for every variant. With
   `pretrain_steps` > 0 the backbone is pretrained once into WORKDIR/backbone.npz (the studied fields
   are not the backbone's) and every variant starts from it, so they differ in the studied field only.
@@ -236,12 +238,12 @@ def ablate(
   values = STUDIES[study]['values'] if values is None else tuple(values)
   if not values:
     raise ValueError(f'no variants given for study {study!r}.')
-  pretrain_config = reproduce.pretrain_settings(config, pretrain_steps, pretrain_config)
+  pretrain_config = pipeline.pretrain_settings(config, pretrain_steps, pretrain_config)
   t_call = time.time()
   os.makedirs(workdir, exist_ok=True)
   if dataset is None:  # one set of demos for every variant
     dataset = os.path.join(workdir, 'data')
-    reproduce.run_collect(
+    pipeline.run_collect(
       task,
       dataset,
       pipeline_kw.get('num_episodes', 50),
@@ -250,13 +252,13 @@ def ablate(
     )
   elif not os.path.isdir(dataset):
     raise FileNotFoundError(
-      f'--dataset={dataset!r} is not a folder; collect demos first '
-      '(python -m experiments.collect) or leave --dataset out.'
+      f'--pipeline.dataset={dataset!r} is not a folder; collect demos first '
+      '(python -m experiments.collect) or leave --pipeline.dataset out.'
     )
   if pretrain_config is not None:  # one pretrained backbone for every variant
     backbone_file = os.path.join(workdir, 'backbone.npz')
-    reproduce.run_pretrain(config, dataset, backbone_file, pretrain_config)
-    config = reproduce.with_backbone(config, backbone_file)
+    pipeline.run_pretrain(config, dataset, backbone_file, pretrain_config)
+    config = pipeline.with_backbone(config, backbone_file)
   rows, status = [], 'done'
   for v in values:
     name = variant_name(study, v)
@@ -264,12 +266,12 @@ def ablate(
     left = None if time_limit_s is None else time_limit_s - (time.time() - t_call)
     report_path = os.path.join(vdir, 'report.json')
     if left is not None and left < MIN_CALL_S and not os.path.exists(report_path):
-      print(f'[ablate] {name}: not started, {left:.0f} s left of --time_limit_s (rerun)', flush=True)
+      print(f'[ablate] {name}: not started, {left:.0f} s left of --pipeline.time_limit_s (rerun)', flush=True)
       rows.append(_summary_row(name, v, None, 'pending'))
       status = 'paused'
       continue
     print(f'[ablate] {study} = {v!r}: {vdir}', flush=True)
-    out = reproduce.reproduce(
+    out = pipeline.reproduce(
       variant_config(config, study, v), task, vdir, dataset=dataset, time_limit_s=left, **pipeline_kw
     )
     if out['status'] == 'paused':
@@ -283,69 +285,32 @@ def ablate(
 
 def define_flags() -> None:
   """The command line's flags (defined only when run as a program)."""
-  flags.DEFINE_string('task', 'transfer_cube', 'transfer_cube or insertion')
   flags.DEFINE_enum('study', 'chunk_size', list(STUDIES), 'which ablation')
   flags.DEFINE_string('values', None, "comma-separated variants (default: the paper's)")
-  flags.DEFINE_string('workdir', None, 'study folder (default: runs/ablate/<task>)')
-  flags.DEFINE_string(
-    'dataset', None, 'collected demos shared by the variants (default: collect into WORKDIR/data)'
+  config_flags.DEFINE_config_file(
+    'pipeline',
+    os.path.join(_CONFIG_DIR, 'pipeline.py'),
+    'pipeline settings of every variant (demos, training limits, evaluation; workdir default '
+    'runs/ablate/<task>)',
   )
-  flags.DEFINE_integer('num_episodes', 50, 'scripted demos to collect (the paper: 50)')
-  flags.DEFINE_integer('collect_envs', 64, 'demos simulated at once')
-  flags.DEFINE_integer('seed', 0, 'demo seed')
-  flags.DEFINE_float(
-    'time_limit_s',
-    None,
-    'stop after about this many seconds of this call (training is checkpointed; exit 3 = rerun)',
-  )
-  flags.DEFINE_integer('eval_envs', 500, 'rollouts per evaluation mode and variant')
-  flags.DEFINE_integer('eval_group_size', 250, 'envs per jitted evaluation scan (memory bound)')
-  flags.DEFINE_float(
-    'ensemble_m', 0.01, 'temporal-ensemble decay m of the temporal_agg evaluations (the original: 0.01)'
-  )
-  flags.DEFINE_integer('eval_episode_len', None, 'control steps per rollout (default: 400)')
-  flags.DEFINE_integer('num_videos', 2, 'mp4s of this many successes and failures per evaluation')
-  flags.DEFINE_bool('progress', True, 'tqdm progress bar while training')
-  reproduce.define_pretrain_flags()
   config_flags.DEFINE_config_file(
     'config',
     os.path.join(_CONFIG_DIR, 'paper.py'),
     'training config file (the study field is set per variant)',
     lock_config=True,
   )
-  compile_cache.define_absl_flag()
+  compile_cache.define_flag()
 
 
-def main(argv) -> None:
-  if len(argv) > 1:
-    raise app.UsageError(f'unexpected arguments {argv[1:]}; use --flag=value.')
-  logging.set_verbosity(logging.WARNING)
+def main(argv) -> int:
+  cli.no_positional(argv)
   f = flags.FLAGS
-  reproduce.run_or_exit(
-    lambda: ablate(
-      f.config,
-      f.task,
-      f.study,
-      f.workdir or os.path.join('runs', 'ablate', f.task),
-      values=parse_values(f.study, f.values),
-      dataset=f.dataset,
-      time_limit_s=f.time_limit_s,
-      num_episodes=f.num_episodes,
-      collect_envs=f.collect_envs,
-      seed=f.seed,
-      eval_envs=f.eval_envs,
-      eval_group_size=f.eval_group_size,
-      eval_episode_len=f.eval_episode_len,
-      num_videos=f.num_videos,
-      progress=f.progress,
-      ensemble_m=f.ensemble_m,
-      pretrain_steps=f.pretrain_steps,
-      pretrain_config=f.pretrain,
-    ),
-    compilation_cache=f.compilation_cache,
-  )
+  values = parse_values(f.study, f.values)
+  task, workdir, kw = pipeline.settings_from_config(f.pipeline, 'ablate')
+  compile_cache.enable(f.compilation_cache)
+  out = ablate(f.config, task, f.study, workdir, values=values, **kw)
+  return pipeline.EXIT_PAUSED if out['status'] == 'paused' else 0
 
 
 if __name__ == '__main__':
-  define_flags()
-  app.run(main)
+  cli.run(main, define_flags)

@@ -7,7 +7,7 @@ import os
 
 import pytest
 
-from experiments import ablate, reproduce
+from experiments import ablate, pipeline
 from experiments.configs import tiny
 
 
@@ -17,7 +17,7 @@ def _rate(successes: int, trials: int) -> dict:
 
 
 class FakePipeline:
-  """Stands in for reproduce.reproduce / run_collect: records each call, writes a report like the real one."""
+  """Stands in for pipeline.reproduce / run_collect: records each call, writes a report like the real one."""
 
   def __init__(self, pause_first_call_of=()):
     self.calls, self.collects = [], []
@@ -73,8 +73,8 @@ class FakePipeline:
 @pytest.fixture
 def fake(monkeypatch):
   fp = FakePipeline(pause_first_call_of=('chunk_10',))
-  monkeypatch.setattr(reproduce, 'reproduce', fp.reproduce)
-  monkeypatch.setattr(reproduce, 'run_collect', fp.collect)
+  monkeypatch.setattr(pipeline, 'reproduce', fp.reproduce)
+  monkeypatch.setattr(pipeline, 'run_collect', fp.collect)
   return fp
 
 
@@ -167,7 +167,14 @@ def test_command_line_refuses_bad_values_before_any_work(tmp_path):
   root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
   wd = tmp_path / 'ab'
   p = subprocess.run(
-    [sys.executable, '-m', 'experiments.ablate', '--study=chunk_size', '--values=0,10', f'--workdir={wd}'],
+    [
+      sys.executable,
+      '-m',
+      'experiments.ablate',
+      '--study=chunk_size',
+      '--values=0,10',
+      f'--pipeline.workdir={wd}',
+    ],
     cwd=root,
     capture_output=True,
     text=True,
@@ -185,7 +192,7 @@ def test_pretraining_runs_once_and_every_variant_starts_from_its_backbone(tmp_pa
     pretrains.append((dataset_dir, out, int(pretrain_config.steps)))
     return None
 
-  monkeypatch.setattr(reproduce, 'run_pretrain', run_pretrain)
+  monkeypatch.setattr(pipeline, 'run_pretrain', run_pretrain)
   wd = str(tmp_path / 'ab')
   cfg = tiny.get_config()
   ablate.ablate(cfg, 'transfer_cube', 'cvae', wd, pretrain_steps=7, num_episodes=4)

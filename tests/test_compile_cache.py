@@ -78,9 +78,9 @@ def test_unwritable_dir_is_a_clear_error(tmp_path):
     ('experiments.eval', ['--workdir', 'unused'], 2),
     ('experiments.train', ['--dataset=unused', '--workdir=unused'], 2),
     ('experiments.collect', ['--num_episodes=1', '--out=unused'], 2),
-    ('experiments.reproduce', ['--workdir=unused'], 2),
-    ('experiments.ablate', ['--workdir=unused'], 2),
-    ('experiments.render', ['--dataset=unused', '--out=unused.mp4'], 1),  # render's errors exit 1
+    ('experiments.reproduce', ['--pipeline.workdir=unused'], 2),
+    ('experiments.ablate', ['--pipeline.workdir=unused'], 2),
+    ('experiments.render', ['--dataset=unused', '--out=unused.mp4'], 2),
   ],
 )
 def test_command_lines_take_the_flag(tmp_path, cli, args, code):

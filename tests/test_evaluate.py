@@ -311,7 +311,8 @@ def test_cli_end_to_end(tiny_workdir, tmp_path):
   from experiments import eval as eval_cli
 
   out = str(tmp_path / 'ev')
-  res = cli.call(eval_cli, 
+  res = cli.call(
+    eval_cli,
     [
       '--workdir',
       tiny_workdir,
@@ -329,7 +330,7 @@ def test_cli_end_to_end(tiny_workdir, tmp_path):
       '--num_videos',
       '1',
       '--quiet',
-    ]
+    ],
   )
   with open(os.path.join(out, 'results.json')) as f:
     saved = json.load(f)
@@ -425,18 +426,17 @@ def test_cli_bad_inputs(tiny_workdir, tmp_path):
 def test_write_video_mp4_and_gif_fallback(tmp_path, monkeypatch):
   """mp4 through ffmpeg; without a working ffmpeg a GIF of the same frames instead."""
   import imageio.v2 as imageio
-  from experiments import cli
-  from experiments import eval as eval_cli
+  from experiments import checkpoint_eval
 
   frames = np.random.default_rng(0).integers(0, 256, (6, 16, 24, 3), dtype=np.uint8)
-  mp4 = eval_cli.write_video(str(tmp_path / 'a.mp4'), frames, fps=50.0)
+  mp4 = checkpoint_eval.write_video(str(tmp_path / 'a.mp4'), frames, fps=50.0)
   assert mp4.endswith('a.mp4') and len(imageio.mimread(mp4)) == 6
 
   def no_ffmpeg(*args, **kwargs):
     raise RuntimeError('ffmpeg not found')
 
   monkeypatch.setattr(imageio, 'get_writer', no_ffmpeg)
-  gif = eval_cli.write_video(str(tmp_path / 'b.mp4'), frames, fps=50.0)
+  gif = checkpoint_eval.write_video(str(tmp_path / 'b.mp4'), frames, fps=50.0)
   assert gif.endswith('b.gif') and not os.path.exists(tmp_path / 'b.mp4')
   back = np.asarray(imageio.mimread(gif))
   assert back.shape[:3] == (6, 16, 24)

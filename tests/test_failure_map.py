@@ -4,7 +4,7 @@ import jax
 import numpy as np
 
 from experiments import cli
-from experiments.analysis import failure_map
+from experiments.analysis import failure_analysis, failure_map
 
 
 def test_analyse_bins_by_nearest_demo_distance():
@@ -13,7 +13,7 @@ def test_analyse_bins_by_nearest_demo_distance():
   ev = np.array([[[0.01 * k, 0.5]] for k in range(1, 9)])
   ev[:, 0, 0] = [0.01, 0.02, 0.03, 0.04, 0.05, 0.06, 0.07, 0.08]
   stages = np.array([4, 4, 4, 4, 2, 1, 0, 3])
-  out = failure_map.analyse(
+  out = failure_analysis.analyse(
     ev, stages, demo, start_range=(np.array([0.0, 0.4, 0.05]), np.array([0.2, 0.6, 0.05]))
   )
   assert out['success'] == 0.5 and out['envs'] == 8
@@ -31,7 +31,7 @@ def test_cells_count_envs_success_and_demos():
   ev = np.array([[[0.05, 0.45]], [[0.05, 0.46]], [[0.15, 0.65]], [[0.08, 0.48]], [[0.3, 0.7]]])  # (5, 1, 2)
   stages = np.array([4, 1, 4, 4, 0])
   demo = np.array([[[0.01, 0.41]], [[0.25, 0.65]], [[0.26, 0.69]]])  # cells (0, 0), (2, 2), (2, 2)
-  cells = failure_map.analyse(ev, stages, demo, start_range=rng)['by_object'][0]['by_cell']
+  cells = failure_analysis.analyse(ev, stages, demo, start_range=rng)['by_object'][0]['by_cell']
   got = {(c['x_third'], c['y_third']): (c['envs'], c['success'], c['demos']) for c in cells}
   assert len(got) == 9
   assert got[(0, 0)] == (3, 2 / 3, 1)
@@ -49,7 +49,7 @@ def test_eval_positions_are_the_evaluation_reset():
   ids = np.array([0, 3, 7])
   keys = evaluate.env_keys(5, 8)
   want = np.asarray(jax.jit(jax.vmap(env.reset))(keys[ids]).info['object_poses'])[..., :2]
-  np.testing.assert_allclose(failure_map.eval_object_xy('transfer_cube', 5, ids), want, atol=1e-7)
+  np.testing.assert_allclose(failure_analysis.eval_object_xy('transfer_cube', 5, ids), want, atol=1e-7)
 
 
 def test_analyse_splits_every_object_by_its_own_range():
@@ -62,7 +62,7 @@ def test_analyse_splits_every_object_by_its_own_range():
   ev = np.stack([np.stack([np.full(8, 0.15), peg_y], -1), np.stack([np.full(8, -0.15), socket_y], -1)], 1)
   stages = np.where(socket_y < 0.4 + 0.2 / 3, 4, 1)
   demo = ev[:2]
-  out = failure_map.analyse(ev, stages, demo, start_range=[peg_range, socket_range])
+  out = failure_analysis.analyse(ev, stages, demo, start_range=[peg_range, socket_range])
   assert [o['object'] for o in out['by_object']] == [0, 1]
   sock = out['by_object'][1]['by_y_third']
   assert [r['envs'] for r in sock] == [3, 2, 3] and [r['success'] for r in sock] == [1.0, 0.0, 0.0]
@@ -80,14 +80,14 @@ def test_training_split_from_a_config_json(tmp_path):
 
   cfg = tmp_path / 'config.json'
   cfg.write_text(json.dumps({'data': {'split_seed': 3, 'train_ratio': 0.8}}))
-  ids = failure_map._split_from_config(str(cfg), 50)  # pylint: disable=protected-access
+  ids = failure_analysis._split_from_config(str(cfg), 50)  # pylint: disable=protected-access
   assert ids == data_lib.split_episodes(50, 3, 0.8)[0].tolist() and len(ids) == 40
   assert ids != data_lib.split_episodes(50, 0, 0.8)[0].tolist()  # the seed is read, not assumed
   (tmp_path / 'bad.json').write_text(json.dumps({'model': {}}))
   with pytest.raises(ValueError, match='no data.split_seed'):
-    failure_map._split_from_config(str(tmp_path / 'bad.json'), 50)  # pylint: disable=protected-access
+    failure_analysis._split_from_config(str(tmp_path / 'bad.json'), 50)  # pylint: disable=protected-access
   with pytest.raises(ValueError, match='does not exist'):
-    failure_map._split_from_config(str(tmp_path / 'none.json'), 50)  # pylint: disable=protected-access
+    failure_analysis._split_from_config(str(tmp_path / 'none.json'), 50)  # pylint: disable=protected-access
 
 
 def test_cli_prints_the_cells_it_writes(monkeypatch, capsys):
@@ -95,8 +95,8 @@ def test_cli_prints_the_cells_it_writes(monkeypatch, capsys):
   prints '-' for a bin without envs (3 envs leave one distance quartile empty)."""
   rng = (np.array([0.0, 0.4, 0.05]), np.array([0.3, 0.7, 0.05]))
   ev = np.array([[[0.05, 0.45]], [[0.05, 0.46]], [[0.25, 0.65]]])  # (3, 1, 2)
-  summary = failure_map.analyse(ev, np.array([4, 1, 0]), np.array([[[0.01, 0.41]]]), start_range=rng)
-  monkeypatch.setattr(failure_map, 'run', lambda *a, **k: summary)
+  summary = failure_analysis.analyse(ev, np.array([4, 1, 0]), np.array([[[0.01, 0.41]]]), start_range=rng)
+  monkeypatch.setattr(failure_analysis, 'run', lambda *a, **k: summary)
   cli.call(failure_map, ['--results=r.json', '--dataset=d'])
   out = capsys.readouterr().out
   assert 'object 0 cell x1 y1: 50.0 % (2 envs, 1 demos)' in out

@@ -73,7 +73,7 @@ def test_spatial_soft_argmax_finds_a_peak():
 def test_pretraining_learns_the_cube_position_and_loads_into_act(tmp_path):
   """On rendered frames the held-out cube error ends well below the constant guess; the .npz loads."""
   from envs_mjx import dataset as ds_lib, scene
-  from experiments import pretrain_backbone as cli
+  from experiments import backbone_pretraining
   from act_jax import train as train_lib
   from experiments.configs import tiny
 
@@ -112,7 +112,7 @@ def test_pretraining_learns_the_cube_position_and_loads_into_act(tmp_path):
   cfg.move_prob, cfg.eval_every, cfg.log_every, cfg.eval_batches = 1.0, 150, 50, 2
   out = str(tmp_path / 'bb.npz')
   lines = []
-  result = cli.run(config, cfg, ds_dir, out, log=lines.append)
+  result = backbone_pretraining.run(config, cfg, ds_dir, out, log=lines.append)
   # every frame's cube is uniform over the 20 x 20 cm start square: guessing its centre is 7.65 cm off
   # on average (an untrained head starts further off); the images must bring it well below that
   assert result['val_at_start']['object_err_cm'] > 6.0
@@ -134,7 +134,7 @@ def test_pretraining_learns_the_cube_position_and_loads_into_act(tmp_path):
   )
   # a second run keeps the file; bad input is a clear error with exit code 2
   before = os.path.getmtime(out)
-  assert cli.run(config, cfg, ds_dir, out, log=lines.append) is None and 'kept' in lines[-1]
+  assert backbone_pretraining.run(config, cfg, ds_dir, out, log=lines.append) is None and 'kept' in lines[-1]
   assert os.path.getmtime(out) == before
   r = subprocess.run(
     [

@@ -9,7 +9,7 @@ import sys
 
 import pytest
 
-from experiments import reproduce
+from experiments import pipeline
 from experiments.configs import tiny
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -40,13 +40,13 @@ def test_pipeline_end_to_end_and_rerun_skips(tmp_path):
     progress=False,
   )
   # A call capped at 10 training steps stops after training and says so.
-  out = reproduce.reproduce(_tiny_config(), 'transfer_cube', wd, max_train_steps=10, **kw)
+  out = pipeline.reproduce(_tiny_config(), 'transfer_cube', wd, max_train_steps=10, **kw)
   assert out['status'] == 'paused' and out['report'] is None
   stages = json.load(open(os.path.join(wd, 'stages.json')))
   assert stages['collect']['status'] == 'done' and stages['train']['status'] == 'paused'
   assert stages['train']['final_step'] == 10 and not os.path.exists(os.path.join(wd, 'eval'))
 
-  out = reproduce.reproduce(_tiny_config(), 'transfer_cube', wd, **kw)
+  out = pipeline.reproduce(_tiny_config(), 'transfer_cube', wd, **kw)
   assert out['status'] == 'done'
   report = json.load(open(os.path.join(wd, 'report.json')))
   assert report['task'] == 'transfer_cube' and report['published_success'] == 0.90
@@ -96,7 +96,7 @@ def test_pipeline_end_to_end_and_rerun_skips(tmp_path):
 
   # Rerunning the finished pipeline trains no further and reuses the evaluations.
   before = os.path.getmtime(os.path.join(wd, 'eval', 'open_loop', 'results.json'))
-  out = reproduce.reproduce(_tiny_config(), 'transfer_cube', wd, **kw)
+  out = pipeline.reproduce(_tiny_config(), 'transfer_cube', wd, **kw)
   assert out['status'] == 'done' and out['report']['train']['final_step'] == 20
   assert os.path.getmtime(os.path.join(wd, 'eval', 'open_loop', 'results.json')) == before
   assert json.load(open(os.path.join(wd, 'stages.json')))['collect']['invocations'] == 1
@@ -104,7 +104,7 @@ def test_pipeline_end_to_end_and_rerun_skips(tmp_path):
 
   # Another ensemble m re-evaluates temporal_agg only; the open-loop results stay.
   te_path = os.path.join(wd, 'eval', 'temporal_agg', 'results.json')
-  out = reproduce.reproduce(
+  out = pipeline.reproduce(
     _tiny_config(), 'transfer_cube', wd, stages=('eval', 'report'), ensemble_m=0.5, **kw
   )
   assert out['status'] == 'done' and out['report']['eval']['temporal_agg']['ensemble_m'] == 0.5
@@ -115,21 +115,27 @@ def test_pipeline_end_to_end_and_rerun_skips(tmp_path):
 
 def test_bad_input_is_a_clear_error(tmp_path):
   with pytest.raises(ValueError, match='unknown stage'):
-    reproduce.reproduce(_tiny_config(), 'transfer_cube', str(tmp_path), stages=('collect', 'fly'))
+    pipeline.reproduce(_tiny_config(), 'transfer_cube', str(tmp_path), stages=('collect', 'fly'))
   with pytest.raises(ValueError, match='unknown eval mode'):
-    reproduce.reproduce(_tiny_config(), 'transfer_cube', str(tmp_path), eval_modes=('sometimes',))
+    pipeline.reproduce(_tiny_config(), 'transfer_cube', str(tmp_path), eval_modes=('sometimes',))
   with pytest.raises(ValueError, match='task'):
-    reproduce.reproduce(_tiny_config(), 'juggling', str(tmp_path))
+    pipeline.reproduce(_tiny_config(), 'juggling', str(tmp_path))
   with pytest.raises(ValueError, match='pretrain_steps must be'):
-    reproduce.reproduce(_tiny_config(), 'transfer_cube', str(tmp_path), pretrain_steps=-1)
+    pipeline.reproduce(_tiny_config(), 'transfer_cube', str(tmp_path), pretrain_steps=-1)
   both = _tiny_config()
   both.backbone_weights = str(tmp_path / 'imagenet.pth')
   with pytest.raises(ValueError, match='both choose the starting backbone'):
-    reproduce.reproduce(both, 'transfer_cube', str(tmp_path), pretrain_steps=10)
+    pipeline.reproduce(both, 'transfer_cube', str(tmp_path), pretrain_steps=10)
   with pytest.raises(ValueError, match='run the pretrain stage first'):  # train alone, nothing pretrained
-    reproduce.reproduce(_tiny_config(), 'transfer_cube', str(tmp_path), stages=('train',), pretrain_steps=10)
+    pipeline.reproduce(_tiny_config(), 'transfer_cube', str(tmp_path), stages=('train',), pretrain_steps=10)
   r = subprocess.run(
-    [sys.executable, '-m', 'experiments.reproduce', '--stages=fly', f'--workdir={tmp_path}/w'],
+    [
+      sys.executable,
+      '-m',
+      'experiments.reproduce',
+      '--pipeline.stages=fly',
+      f'--pipeline.workdir={tmp_path}/w',
+    ],
     cwd=ROOT,
     capture_output=True,
     text=True,
@@ -142,9 +148,9 @@ def test_bad_input_is_a_clear_error(tmp_path):
       sys.executable,
       '-m',
       'experiments.reproduce',
-      '--pretrain_steps=5',
-      '--pretrain.move_prob=1.5',
-      f'--workdir={tmp_path}/w',
+      '--pipeline.pretrain_steps=5',
+      '--pipeline.pretrain.move_prob=1.5',
+      f'--pipeline.workdir={tmp_path}/w',
     ],
     cwd=ROOT,
     capture_output=True,
@@ -194,7 +200,7 @@ def test_pretrain_stage_feeds_the_training_backbone(tmp_path):
   config.num_steps = 2
   pcfg = pretrain.default_config()
   pcfg.batch_size, pcfg.eval_every, pcfg.log_every, pcfg.eval_batches, pcfg.calibration_frames = 4, 2, 1, 1, 8
-  run = lambda: reproduce.reproduce(
+  run = lambda: pipeline.reproduce(
     config,
     'transfer_cube',
     wd,
@@ -221,8 +227,8 @@ def test_pretrain_stage_feeds_the_training_backbone(tmp_path):
 def test_stage_logs_of_side_by_side_invocations_keep_each_others_stages(tmp_path):
   """Two invocations on one workdir (the two evaluation modes run at once) each open stages.json
   before the other writes; neither record may drop the other's stage."""
-  first = reproduce.StageLog(str(tmp_path))
-  second = reproduce.StageLog(str(tmp_path))
+  first = pipeline.StageLog(str(tmp_path))
+  second = pipeline.StageLog(str(tmp_path))
   first.record('eval_open_loop', 'done', 70.0)
   second.record('eval_temporal_agg', 'done', 300.0)
   second.record('eval_temporal_agg', 'done', 5.0)
@@ -230,7 +236,7 @@ def test_stage_logs_of_side_by_side_invocations_keep_each_others_stages(tmp_path
     data = json.load(f)
   assert data['eval_open_loop'] == {'wall_s': 70.0, 'invocations': 1, 'status': 'done'}
   assert data['eval_temporal_agg'] == {'wall_s': 305.0, 'invocations': 2, 'status': 'done'}
-  assert reproduce.StageLog(str(tmp_path)).status('eval_open_loop') == 'done'
+  assert pipeline.StageLog(str(tmp_path)).status('eval_open_loop') == 'done'
 
 
 def test_backbone_line_names_where_the_backbone_started(tmp_path):
@@ -245,23 +251,23 @@ def test_backbone_line_names_where_the_backbone_started(tmp_path):
     )
 
   write_config('')
-  assert reproduce.backbone_line(None, str(train_dir)).startswith('Backbone: random init')
+  assert pipeline.backbone_line(None, str(train_dir)).startswith('Backbone: random init')
   stage = {'steps': 2, 'object_err_cm': 1.234}
   write_config(str(tmp_path / 'w' / 'backbone.npz'))
-  assert reproduce.backbone_line(stage, str(train_dir)).startswith(
+  assert pipeline.backbone_line(stage, str(train_dir)).startswith(
     'Backbone: sim-supervised pretraining (2 steps, held-out object error 1.23 cm'
   )
   shared = tmp_path / 'ab' / 'backbone.npz'
   shared.parent.mkdir()
   write_config(str(shared))
-  assert reproduce.backbone_line(None, str(train_dir)) == (
+  assert pipeline.backbone_line(None, str(train_dir)) == (
     f'Backbone: loaded from {shared} (config.backbone_weights).'
   )  # no summary beside it
   (tmp_path / 'ab' / 'backbone.json').write_text(
     json.dumps({'steps': 4000, 'val_at_end': {'object_err_cm': 0.9379, 'arm_err': 0.01}})
   )
-  assert reproduce.backbone_line(None, str(train_dir)).startswith(
+  assert pipeline.backbone_line(None, str(train_dir)).startswith(
     f'Backbone: sim-supervised pretraining shared from {shared} (4000 steps, held-out object error 0.94 cm'
   )
   write_config('', cameras=())
-  assert reproduce.backbone_line(None, str(train_dir)) is None  # a state-only policy
+  assert pipeline.backbone_line(None, str(train_dir)) is None  # a state-only policy

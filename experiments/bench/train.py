@@ -318,7 +318,7 @@ def define_flags() -> None:
 def main(argv: list[str]) -> None:
   cli.no_positional(argv)
   a = flags.FLAGS
-  overrides = list(a.set)
+  set_overrides = list(a.set)
   if a.profile_steps < 1:
     raise ValueError(f'--profile_steps must be >= 1, got {a.profile_steps}')
 
@@ -329,7 +329,7 @@ def main(argv: list[str]) -> None:
     config.data.image_height = a.height
   if a.width:
     config.data.image_width = a.width
-  apply_overrides(config, parse_overrides(overrides))
+  apply_overrides(config, parse_overrides(set_overrides))
   variant_configs = []
   for label, overrides in parse_variants(a.variants):
     vc = config.copy_and_resolve_references()
@@ -360,8 +360,8 @@ def main(argv: list[str]) -> None:
     f'{jax.device_count()} x {kind} ({jax.default_backend()})',
     flush=True,
   )
-  if overrides:
-    print(f'config overrides (every row): {", ".join(overrides)}', flush=True)
+  if set_overrides:
+    print(f'config overrides (every row): {", ".join(set_overrides)}', flush=True)
   if a.variants:
     for label, overrides, _ in variant_configs:
       print(
