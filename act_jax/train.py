@@ -638,6 +638,12 @@ def train_and_evaluate(
       f'devices: {mesh.devices.size} x {jax.devices()[0].device_kind}, start step {start_step}',
       flush=True,
     )
+    if start_step < config.num_steps:
+      print(
+        'compiling the train step first (on a CPU minutes, on a GPU about a minute; a rerun loads it '
+        'from the compilation cache); the step rate and ETA count this call\'s steps only',
+        flush=True,
+      )
   bar = None
   if progress and jax.process_index() == 0:
     import tqdm  # pylint: disable=import-outside-toplevel
@@ -693,7 +699,9 @@ def train_and_evaluate(
       writer.write(done, row)
       if bar is not None:
         bar.set_postfix(
-          loss=f'{acc["loss"]:.4f}', val=f'{last_val.get("loss", float("nan")):.4f}', refresh=False
+          loss=f'{acc["loss"]:.4f}',
+          val=f'{last_val["loss"]:.4f}' if 'loss' in last_val else '-',  # '-' until the first validation
+          refresh=False,
         )
     if done % config.eval_every == 0 or done == config.num_steps:
       last_val = evaluate(eval_step, state, val_data, eval_cfg, val_rng)

@@ -113,6 +113,10 @@ def _define_and_parse(define_flags: Callable[[], None] | None, argv: list[str]) 
       raise
     raise ValueError(message) from e
   _check_config_files(flags.FLAGS, argv)
+  if flags.FLAGS['verbosity'].using_default_value:
+    # app.run raises absl's default to INFO: JAX's backend probing, MuJoCo's device lines, orbax's
+    # saves. WARNING unless --verbosity says otherwise (--verbosity=0: INFO).
+    flags.FLAGS.verbosity = -1
   return rest
 
 
