@@ -172,11 +172,16 @@ def write_dataset(
     image_size=image_size,
   )
   builder = _Builder(episodes=episodes, spec=spec, config=task, data_dir=out_dir, file_format="array_record")
-  builder.download_and_prepare(
-    download_config=tfds.download.DownloadConfig(
-      download_mode=tfds.download.GenerateMode.REUSE_DATASET_IF_EXISTS
+  was_shown = tfds.core.utils.tqdm_utils._active  # pylint: disable=protected-access
+  tfds.display_progress_bar(False)  # TFDS's split/shuffle bars for an in-memory write of seconds
+  try:
+    builder.download_and_prepare(
+      download_config=tfds.download.DownloadConfig(
+        download_mode=tfds.download.GenerateMode.REUSE_DATASET_IF_EXISTS
+      )
     )
-  )
+  finally:
+    tfds.display_progress_bar(was_shown)
   shutil.rmtree(os.path.join(out_dir, "downloads"), ignore_errors=True)
   return final
 

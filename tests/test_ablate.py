@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 import os
+import subprocess
+import sys
 
 import pytest
 
@@ -161,9 +163,6 @@ def test_bad_input_is_refused_with_a_clear_message(tmp_path):
 
 
 def test_command_line_refuses_bad_values_before_any_work(tmp_path):
-  import subprocess  # pylint: disable=import-outside-toplevel
-  import sys  # pylint: disable=import-outside-toplevel
-
   root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
   wd = tmp_path / 'ab'
   p = subprocess.run(

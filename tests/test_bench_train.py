@@ -4,6 +4,7 @@ import jax
 import jax.numpy as jnp
 import pytest
 
+from act_jax import train as train_lib
 from experiments import cli, trace_reader
 from experiments.bench import common
 from experiments.bench import train as bench_train
@@ -40,7 +41,6 @@ def test_peak_flops_per_arithmetic():
 
 
 def test_device_counts_and_scaling_efficiency():
-
   assert common.device_counts(1) == [1]
   assert common.device_counts(2) == [1, 2]
   assert common.device_counts(6) == [1, 2, 4, 6]
@@ -51,7 +51,6 @@ def test_device_counts_and_scaling_efficiency():
 
 
 def test_profile_writes_a_trace_per_row(tmp_path, capsys):
-
   cli.call(
     bench_train,
     [
@@ -125,10 +124,6 @@ def test_config_overrides_parse_and_refuse_unknown_keys():
 
 
 def test_model_flops_do_not_count_the_space_to_depth_stems_zero_taps():
-  import jax
-  import jax.numpy as jnp
-  from act_jax import train as train_lib
-
   config = bench_train.load_config('tiny')
   qpos, images, actions, is_pad = train_lib.dummy_inputs(config, batch_size=2)
   batch = dict(qpos=qpos, actions=actions, is_pad=is_pad, images=images.astype(jnp.uint8))

@@ -5,6 +5,7 @@ import os
 import subprocess
 import sys
 import textwrap
+import types
 
 import pytest
 from absl import flags
@@ -114,18 +115,16 @@ def test_help_shows_the_module_docstring(toy):
   assert 'Toy command: prints what --mode asks for' in r.stdout and '--mode' in r.stdout
 
 
-class _Toy:
-  """A command module's shape (define_flags, main) for cli.call."""
+def _toy_define_flags():
+  flags.DEFINE_integer('toy_n', 1, 'a number')
 
-  __name__ = 'toy'
 
-  @staticmethod
-  def define_flags():
-    flags.DEFINE_integer('toy_n', 1, 'a number')
+def _toy_main(argv):
+  return argv, flags.FLAGS.toy_n
 
-  @staticmethod
-  def main(argv):
-    return argv, flags.FLAGS.toy_n
+
+_Toy = types.ModuleType('toy')  # a command module's shape (define_flags, main) for cli.call
+_Toy.define_flags, _Toy.main = _toy_define_flags, _toy_main
 
 
 def test_call_runs_in_process_and_removes_its_flags():

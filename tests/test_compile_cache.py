@@ -6,8 +6,11 @@ import os
 import subprocess
 import sys
 
+import jax
+import numpy as np
 import pytest
 
+from envs_mjx import collect
 from experiments import compile_cache
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -104,8 +107,7 @@ def test_command_lines_take_the_flag(tmp_path, cli, args, code):
 def test_the_suite_shares_one_session_cache():
   """The test process and the command lines it starts use one cache folder, also after this conftest
   is executed a second time as tests.conftest (tests/test_collect.py imports it)."""
-  import jax  # pylint: disable=import-outside-toplevel
-  import tests.conftest as second  # pylint: disable=import-outside-toplevel
+  import tests.conftest as second  # here: executes conftest a second time, what this test is about
 
   if second.SESSION_CACHE is None:  # ACT_JAX_TEST_COMPILATION_CACHE=none
     assert os.environ[compile_cache.ENV_VAR] == 'none' and not jax.config.jax_enable_compilation_cache
@@ -122,9 +124,7 @@ def test_the_suite_shares_one_session_cache():
 def test_session_demos_are_collected_once_and_loaded_bit_identical(tmp_path, monkeypatch):
   """conftest's `demos` store: the first call collects and saves, later calls (other workers) load
   the same arrays from the file without collecting again."""
-  import numpy as np  # pylint: disable=import-outside-toplevel
-  import tests.conftest as conf  # pylint: disable=import-outside-toplevel
-  from envs_mjx import collect  # pylint: disable=import-outside-toplevel
+  import tests.conftest as conf  # here: conftest executed as a module of its own (see above)
 
   calls, made = [], []
 

@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import json
 import os
 
+import imageio.v2 as imageio
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -11,7 +13,9 @@ import pytest
 from flax import struct
 
 from act_jax import evaluate
-from envs_mjx import constants
+from envs_mjx import collect, constants, registry
+from experiments import checkpoint_eval, cli
+from experiments import eval as eval_cli
 
 
 # ---------------------------------------------------------------------------------------------
@@ -226,7 +230,6 @@ def oracle_run(demos):
   A handful of the collected episodes: the failed ones first (if the scripted policy failed any),
   then successes, so the replay has to reproduce both outcomes.
   """
-  from envs_mjx import collect, constants, registry
 
   batch = demos('transfer_cube')
   order = np.concatenate(
@@ -305,11 +308,6 @@ def tiny_workdir(tmp_path_factory, write_tiny_checkpoint):
 
 @pytest.mark.slow
 def test_cli_end_to_end(tiny_workdir, tmp_path):
-  import json
-  import os
-  from experiments import cli
-  from experiments import eval as eval_cli
-
   out = str(tmp_path / 'ev')
   res = cli.call(
     eval_cli,
@@ -343,7 +341,6 @@ def test_cli_end_to_end(tiny_workdir, tmp_path):
   assert saved['timing']['env_steps_per_s'] > 0
   vids = [v['path'] for v in saved['videos']]
   assert vids and all(os.path.getsize(p) > 0 and p.endswith('.mp4') for p in vids)
-  import imageio.v2 as imageio
 
   frames = imageio.mimread(vids[0])
   assert len(frames) == 12 and frames[0].shape == (32, 64, 3)
@@ -358,9 +355,6 @@ def test_cli_end_to_end(tiny_workdir, tmp_path):
 def test_cli_ensemble_m_sweep(tiny_workdir, tmp_path):
   """A comma-separated --ensemble_m: one evaluation per m on the same starts, each equal to the
   single-m command, and the sweep table over them."""
-  import json
-  from experiments import cli
-  from experiments import eval as eval_cli
 
   common = [
     '--workdir',
@@ -402,9 +396,6 @@ def test_cli_ensemble_m_sweep(tiny_workdir, tmp_path):
 
 
 def test_cli_bad_inputs(tiny_workdir, tmp_path):
-  from experiments import cli
-  from experiments import eval as eval_cli
-
   with pytest.raises(ValueError, match='does not exist'):
     cli.call(eval_cli, ['--workdir', str(tmp_path / 'missing')])
   with pytest.raises(ValueError, match='no checkpoints'):
@@ -425,8 +416,6 @@ def test_cli_bad_inputs(tiny_workdir, tmp_path):
 
 def test_write_video_mp4_and_gif_fallback(tmp_path, monkeypatch):
   """mp4 through ffmpeg; without a working ffmpeg a GIF of the same frames instead."""
-  import imageio.v2 as imageio
-  from experiments import checkpoint_eval
 
   frames = np.random.default_rng(0).integers(0, 256, (6, 16, 24, 3), dtype=np.uint8)
   mp4 = checkpoint_eval.write_video(str(tmp_path / 'a.mp4'), frames, fps=50.0)

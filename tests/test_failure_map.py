@@ -1,8 +1,14 @@
 """experiments.analysis.failure_map: outcome vs start position, against hand-made layouts and the env's reset."""
 
+import json
+
 import jax
 import numpy as np
+import pytest
 
+from act_jax import data as data_lib
+from act_jax import evaluate
+from envs_mjx import registry
 from experiments import cli
 from experiments.analysis import failure_analysis, failure_map
 
@@ -42,9 +48,6 @@ def test_cells_count_envs_success_and_demos():
 
 
 def test_eval_positions_are_the_evaluation_reset():
-  from act_jax import evaluate
-  from envs_mjx import registry
-
   env = registry.make('transfer_cube', 'joint')
   ids = np.array([0, 3, 7])
   keys = evaluate.env_keys(5, 8)
@@ -74,10 +77,6 @@ def test_analyse_splits_every_object_by_its_own_range():
 
 
 def test_training_split_from_a_config_json(tmp_path):
-  import json
-  import pytest
-  from act_jax import data as data_lib
-
   cfg = tmp_path / 'config.json'
   cfg.write_text(json.dumps({'data': {'split_seed': 3, 'train_ratio': 0.8}}))
   ids = failure_analysis._split_from_config(str(cfg), 50)  # pylint: disable=protected-access

@@ -5,10 +5,11 @@ from __future__ import annotations
 import json
 import os
 
+import mujoco
 import numpy as np
 import pytest
 
-from envs_mjx import constants
+from envs_mjx import collect, constants, dataset, scene
 from experiments import cli
 from experiments.analysis import grasp_probe
 
@@ -50,8 +51,6 @@ def test_scripted_demos_close_on_the_cube_and_a_moved_cube_shows_up(demos):
 
 def test_tool_point_is_mujocos_site_position():
   # Independent of our code: at the start pose MuJoCo places the right tool site where mj_forward does.
-  import mujoco
-  from envs_mjx import scene
 
   model = scene.make_model('transfer_cube', 'joint')
   d = mujoco.MjData(model)
@@ -67,8 +66,6 @@ def test_tool_point_is_mujocos_site_position():
 
 @pytest.mark.slow
 def test_cli_end_to_end(demos, write_tiny_checkpoint, tmp_path):
-  from envs_mjx import collect, dataset
-
   batch = demos('transfer_cube')
   eps = collect.split_episodes({k: np.asarray(v)[:3] for k, v in batch.items()}, 'transfer_cube', 0, 0)
   data_dir = str(tmp_path / 'demos')

@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 
+from envs_mjx import scene
 from experiments import cli
 from experiments.analysis import perturbed_replay
 
@@ -18,8 +19,6 @@ def test_offsets_touch_only_the_arm_joints_with_the_asked_spread():
 
 
 def test_tool_shift_is_zero_without_offsets_and_grows_with_sigma():
-  from envs_mjx import scene
-
   m = scene.make_model('transfer_cube', 'joint')
   q = np.tile(scene.start_qpos(m, np.array([[0.1, 0.5, 0.05, 1, 0, 0, 0]])), (4, 1))  # (4, nq)
   shifts = [

@@ -12,7 +12,13 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from act_jax import data as data_lib
 from act_jax import pretrain
+from act_jax import train as train_lib
+from envs_mjx import dataset as ds_lib
+from envs_mjx import scene
+from experiments import backbone_pretraining
+from experiments.configs import tiny
 
 
 def _qpos(n, nq, rng):
@@ -72,10 +78,6 @@ def test_spatial_soft_argmax_finds_a_peak():
 @pytest.mark.slow
 def test_pretraining_learns_the_cube_position_and_loads_into_act(tmp_path):
   """On rendered frames the held-out cube error ends well below the constant guess; the .npz loads."""
-  from envs_mjx import dataset as ds_lib, scene
-  from experiments import backbone_pretraining
-  from act_jax import train as train_lib
-  from experiments.configs import tiny
 
   m = scene.make_model('transfer_cube')
   eps = []
@@ -153,8 +155,6 @@ def test_pretraining_learns_the_cube_position_and_loads_into_act(tmp_path):
 
 
 def test_images_only_dataset_is_refused():
-  from act_jax import data as data_lib
-
   data = data_lib.EpisodeData(
     qpos=np.zeros((1, 3, 14)),
     action=np.zeros((1, 3, 14)),

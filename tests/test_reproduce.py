@@ -7,8 +7,12 @@ import os
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
+from act_jax import pretrain
+from envs_mjx import dataset as ds_lib
+from envs_mjx import scene
 from experiments import pipeline
 from experiments.configs import tiny
 
@@ -163,9 +167,6 @@ def test_bad_input_is_a_clear_error(tmp_path):
 @pytest.mark.slow
 def test_pretrain_stage_feeds_the_training_backbone(tmp_path):
   """--pretrain_steps: WORKDIR/backbone.npz is made once and the train stage starts from it."""
-  import numpy as np
-  from act_jax import pretrain
-  from envs_mjx import dataset as ds_lib, scene
 
   m = scene.make_model('transfer_cube')
   eps = []

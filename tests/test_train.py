@@ -16,8 +16,11 @@ import optax
 import pytest
 
 from act_jax import backbone as backbone_lib
+from act_jax import checkpoint as ckpt_lib
 from act_jax import data as data_lib
 from act_jax import train as train_lib
+from envs_mjx import dataset as ds_lib
+from envs_mjx import scene
 from experiments import cli, train
 from experiments.configs import paper
 
@@ -339,7 +342,6 @@ def test_train_and_evaluate_outputs_and_resume(tmp_path):
   step = jax.jit(train_lib.make_train_step(config, loss_fn=tiny_loss))
   for _ in range(12):
     state, _ = step(state, arr, rng)
-  from act_jax import checkpoint as ckpt_lib
 
   resumed = ckpt_lib.load_checkpoint(wd, 'latest')
   assert resumed['step'] == 12
@@ -381,7 +383,6 @@ def test_max_steps_pauses_and_resumes_bit_identical(tmp_path):
   assert [p['steps_this_call'] for p in parts] == [5, 5, 2]
   whole = train_lib.train_and_evaluate(tiny_config(), '', wd_b, **kw)
   assert whole['complete'] and whole['final_step'] == 12
-  from act_jax import checkpoint as ckpt_lib
 
   a, b = ckpt_lib.load_checkpoint(wd_a, 'latest'), ckpt_lib.load_checkpoint(wd_b, 'latest')
   jax.tree.map(np.testing.assert_array_equal, a['params'], b['params'])
@@ -417,7 +418,6 @@ def test_backbone_bn_calibration_sets_statistics_of_training_frames(tmp_path):
   config = tiny_config(num_steps=2, eval_every=2, checkpoint_every=2, backbone_bn_calibration=16)
   wd = str(tmp_path / 'wd')
   train_lib.train_and_evaluate(config, '', wd, **kw)
-  from act_jax import checkpoint as ckpt_lib
 
   bn = ckpt_lib.load_checkpoint(wd, 'latest')['model_state']['frozen_bn']['backbone_bn']
   # reference: the same frames through the initial conv, statistics in numpy
@@ -482,7 +482,6 @@ def _run_cli(argv):
 @pytest.mark.slow
 def test_cli_end_to_end_and_rerun_continues(tmp_path, capsys):
   """python -m experiments.train on a dataset written by envs_mjx.dataset (stand-in model)."""
-  from envs_mjx import dataset as ds_lib
 
   ds_dir = str(tmp_path / 'ds')
   ds_lib.write_dataset(ds_dir, 'transfer_cube', _dataset_episodes(5, 24, 7, cams=('top',)), cameras=('top',))
@@ -532,7 +531,6 @@ def test_cli_defaults_and_missing_default_dataset(tmp_path, monkeypatch):
 @pytest.mark.slow
 def test_state_only_dataset_renders_scene_in_graph(tmp_path):
   """Real envs_mjx.render.render_qpos inside the jitted step, on a state-only written dataset."""
-  from envs_mjx import dataset as ds_lib, scene
 
   m = scene.make_model('transfer_cube')
   eps = _dataset_episodes(3, 10, m.nq)
