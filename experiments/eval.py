@@ -25,52 +25,57 @@ from experiments import checkpoint_eval, cli, compile_cache
 
 
 def define_flags() -> None:
-  """The command line's flags (defined only when run as a program)."""
+  """The command line's flags (defined only when run as a program); defaults: checkpoint_eval.DEFAULTS."""
+  D = checkpoint_eval.DEFAULTS
   flags.DEFINE_string('workdir', None, 'training workdir (holds checkpoints/, config.json)', required=True)
   flags.DEFINE_enum(
     'which',
-    'best',
+    D['which'],
     ['best', 'latest'],
     "checkpoint kind: 'best' (lowest validation loss, as the original) or 'latest'",
   )
-  flags.DEFINE_integer('step', None, 'a specific saved step (default: newest)')
+  flags.DEFINE_integer('step', D['step'], 'a specific saved step (default: newest)')
   flags.DEFINE_string(
     'task',
-    None,
+    D['task'],
     "task to evaluate on; must match the checkpoint's dataset (needed when the "
     'checkpoint does not record its task)',
   )
-  flags.DEFINE_integer('num_envs', 50, 'episodes (the original evaluates 50)')
-  flags.DEFINE_integer('seed', 0, 'env i is reset with fold_in(PRNGKey(seed), i)')
+  flags.DEFINE_integer('num_envs', D['num_envs'], 'episodes (the original evaluates 50)')
+  flags.DEFINE_integer('seed', D['seed'], 'env i is reset with fold_in(PRNGKey(seed), i)')
   flags.DEFINE_bool(
-    'temporal_agg', False, 'temporal ensemble (query every step); default: open loop, query every chunk'
+    'temporal_agg',
+    D['temporal_agg'],
+    'temporal ensemble (query every step); default: open loop, query every chunk',
   )
   flags.DEFINE_string(
     'ensemble_m',
-    None,
+    D['ensemble_m'],
     'temporal-ensemble decay m: weights exp(-m i), i = 0 the oldest prediction (default '
     '0.01, the original; 0 = plain mean; < 0 favours the newest, a diagnostic). A comma-'
     'separated list runs a sweep: one evaluation per value on the same starts, and a table',
   )
   flags.DEFINE_string(
     'query_period',
-    None,
+    D['query_period'],
     'open-loop query period in steps (default: chunk size, as the original); a comma-'
     'separated list runs a sweep',
   )
-  flags.DEFINE_integer('episode_len', None, 'control steps (default: the env, 400)')
-  flags.DEFINE_integer('group_size', 50, 'envs per jitted scan (memory bound)')
+  flags.DEFINE_integer('episode_len', D['episode_len'], 'control steps (default: the env, 400)')
+  flags.DEFINE_integer('group_size', D['group_size'], 'envs per jitted scan (memory bound)')
   flags.DEFINE_string(
-    'cameras', None, 'comma-separated policy cameras; must be the ones the policy was trained on'
+    'cameras', D['cameras'], 'comma-separated policy cameras; must be the ones the policy was trained on'
   )
-  flags.DEFINE_bool('bf16', False, 'run the model in bfloat16')
-  flags.DEFINE_string('out', None, 'output directory (default: under WORKDIR/eval/)')
-  flags.DEFINE_integer('num_videos', 2, 'mp4s of this many successes and failures')
-  flags.DEFINE_string('video_camera', None, "camera of the videos (default: the policy's first)")
+  flags.DEFINE_bool('bf16', D['bf16'], 'run the model in bfloat16')
+  flags.DEFINE_string('out', D['out'], 'output directory (default: under WORKDIR/eval/)')
+  flags.DEFINE_integer('num_videos', D['num_videos'], 'mp4s of this many successes and failures')
+  flags.DEFINE_string('video_camera', D['video_camera'], "camera of the videos (default: the policy's first)")
   flags.DEFINE_string(
-    'video_size', None, "HxW of the videos, e.g. 240x320 (default: the policy's training image size)"
+    'video_size',
+    D['video_size'],
+    "HxW of the videos, e.g. 240x320 (default: the policy's training image size)",
   )
-  flags.DEFINE_bool('quiet', False, 'print nothing but errors')
+  flags.DEFINE_bool('quiet', D['quiet'], 'print nothing but errors')
   compile_cache.define_flag()
 
 
