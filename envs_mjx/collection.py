@@ -160,16 +160,14 @@ def run(
   batch = batch_size_for(max(1, num_episodes - kept), num_envs, backend)
   budget = (max_batches * batch) if max_batches else max(2 * batch, 2 * num_episodes)
   if kept < num_episodes:
-    why = (
-      f'CPU cap {c.CPU_MAX_BATCH}, see envs_mjx/constants.py'
-      if backend == 'cpu'
-      else f'--num_envs={num_envs}'
+    cap = f'--num_envs={num_envs}' + (f' and {c.CPU_MAX_BATCH} on a CPU' if backend == 'cpu' else '')
+    log(
+      f'collecting {num_episodes - kept} more verified {task} demos in batches of {batch} envs on {backend} '
+      f'(missing demos / {PASS_RATE_PRIOR:.0%} assumed pass rate, at most {cap}; see envs_mjx/collection.py)'
     )
     log(
-      f'collecting {num_episodes - kept} more verified {task} demos in batches of {batch} envs on '
-      f'{backend} (the demos still missing / {PASS_RATE_PRIOR:.0%} assumed pass rate, at most {why}); '
-      'the first batch compiles the MJX collection program first (minutes on a CPU, about a minute '
-      'on a GPU; later runs load it from the compilation cache)'
+      'compiling the MJX collection program for the first batch (minutes on a CPU, about a minute on '
+      'a GPU; a rerun loads it from the compilation cache) ...'
     )
   t_run = t_last = time.time()
   this_run = []  # seconds of each batch simulated by this run (the first includes compiling)

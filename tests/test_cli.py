@@ -10,6 +10,7 @@ import types
 import pytest
 from absl import flags
 
+import experiments
 from experiments import cli
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -19,7 +20,8 @@ TOY = textwrap.dedent('''
     import os
     from absl import flags, logging
     from ml_collections import config_flags
-    from experiments import cli
+    import experiments
+from experiments import cli
 
 
     def define_flags():
@@ -160,3 +162,13 @@ def test_project_commands_exit_2_on_bad_input(module, args, message):
   assert r.returncode == 2, r.stderr
   assert r.stderr.strip().splitlines()[-1].startswith('error: ') and message in r.stderr
   assert 'Traceback' not in r.stderr
+
+
+def test_mjx_import_is_quiet_without_hiding_other_output():
+  """MuJoCo MJX prints "Failed to import warp: No module named 'warp'" when the optional Warp backend
+  is absent; importing it through the experiments package drops exactly those lines."""
+  code = 'import experiments, mujoco.mjx; print("after")'
+  r = subprocess.run([sys.executable, '-c', code], cwd=ROOT, capture_output=True, text=True, timeout=300)
+  assert r.returncode == 0 and r.stdout == 'after\n', (r.stdout, r.stderr)
+  assert experiments._ABSENT_WARP.match("Failed to import warp: No module named 'warp'")
+  assert not experiments._ABSENT_WARP.match('Failed to import warp: CUDA driver too old')  # a real error

@@ -34,10 +34,13 @@ def _fake_batch(n, t=6, nq=23, start=0, fail_every=0):
   }
 
 
-def test_round_trip_through_tfds(tmp_path):
+def test_round_trip_through_tfds(tmp_path, capfd):
   batch = _fake_batch(3)
   eps = collect.split_episodes(batch, "transfer_cube", seed=7, start=10)
   folder = dataset.write_dataset(str(tmp_path), "transfer_cube", eps)
+  out, err = capfd.readouterr()  # nothing is downloaded: no TFDS "Downloading and preparing" line
+  assert "Downloading" not in out + err and "downloaded and prepared" not in out + err
+  assert "Generating splits" not in out + err  # nor its progress bars for an in-memory write
   # Load with TFDS itself (no TensorFlow needed: array_record data source).
   src = tfds.builder_from_directory(folder).as_data_source()["train"]
   assert len(src) == 3
@@ -166,8 +169,8 @@ def test_progress_lines_and_wall_time_across_an_interruption(tmp_path, fake_phys
   with pytest.raises(KeyboardInterrupt):
     collection.run("transfer_cube", 4, 6, out, log=interrupt_after_first_batch)
   assert lines[0].startswith("collecting 6 more verified transfer_cube demos in batches of 4 envs")
-  assert "compiles the MJX collection program" in lines[0]
-  assert "first batch" in lines[1] and "incl. compiling" in lines[1] and "ETA" in lines[1]
+  assert lines[1].startswith("compiling the MJX collection program")
+  assert "first batch" in lines[2] and "incl. compiling" in lines[2] and "ETA" in lines[2]
   # The earlier run's batch took 100 s (say): the summary's wall time covers it.
   (path,) = [
     os.path.join(out, "_progress", n)
