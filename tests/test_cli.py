@@ -20,8 +20,7 @@ TOY = textwrap.dedent('''
     import os
     from absl import flags, logging
     from ml_collections import config_flags
-    import experiments
-from experiments import cli
+    from experiments import cli
 
 
     def define_flags():
