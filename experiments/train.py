@@ -66,6 +66,7 @@ def default_workdir(dataset: str) -> str:
 def main(argv):
   cli.no_positional(argv)
   FLAGS = flags.FLAGS
+  compile_cache.enable(FLAGS.compilation_cache)  # its bad value is an error before any work
   dataset, workdir = FLAGS.dataset, FLAGS.workdir or default_workdir(FLAGS.dataset)
   if not os.path.isdir(dataset):
     if dataset == DEFAULT_DATASET:
@@ -77,7 +78,6 @@ def main(argv):
       f'dataset {dataset} does not exist; pass --dataset=DIR written by python -m experiments.collect.'
     )
   print(f'training on {dataset} into {workdir} (config {FLAGS["config"].config_filename})', flush=True)
-  compile_cache.enable(FLAGS.compilation_cache)
   if FLAGS.multihost:
     jax.distributed.initialize()
   summary = train_lib.train_and_evaluate(
