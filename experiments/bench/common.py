@@ -103,9 +103,7 @@ def jaxpr_flops(jaxpr) -> float:
   return total
 
 
-def init_backbone(
-  net: nn.Module, batch: int, height: int, width: int
-) -> tuple[dict, dict, jax.Array]:
+def init_backbone(net: nn.Module, batch: int, height: int, width: int) -> tuple[dict, dict, jax.Array]:
   """(params, frozen collections, input) of a ResNet18 module on a fixed random float32 batch."""
 
   x = jax.random.normal(jax.random.PRNGKey(0), (batch, height, width, 3), jnp.float32)  # (B, H, W, 3)
