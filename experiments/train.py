@@ -1,4 +1,4 @@
-"""Train ACT on a collected dataset.
+"""Train ACT on a collected dataset, a folder of the original's hdf5 episodes, or a LeRobot dataset.
 
   python -m experiments.train [--dataset=data/transfer_cube] [--workdir=runs/transfer_cube]
       [--config=experiments/configs/tiny.py] [--config.num_steps=200 --config.batch_size=16 ...]
@@ -31,7 +31,10 @@ DEFAULT_RUNS = 'runs'
 def define_flags() -> None:
   """The command line's flags (defined only when run as a program)."""
   flags.DEFINE_string(
-    'dataset', DEFAULT_DATASET, 'dataset directory written by python -m experiments.collect.'
+    'dataset',
+    DEFAULT_DATASET,
+    'dataset directory: one written by python -m experiments.collect, a folder of the original ACT '
+    "episode_<i>.hdf5 files, or a LeRobot dataset root (meta/info.json); the format is detected.",
   )
   flags.DEFINE_string(
     'workdir', None, f'output directory (default: {DEFAULT_RUNS}/<dataset folder name>); rerun to resume.'
