@@ -1,9 +1,10 @@
 """Resumable collection of verified scripted demos into a dataset folder (`python -m experiments.collect`).
 
-Demos are simulated in batches of episode indices start..start+n-1 (episode i always uses
-fold_in(PRNGKey(seed), i), whatever the batching); each finished batch is saved under OUT/_progress
-with the seconds it took, so an interrupted run (Ctrl-C, kill) resumes when the same command runs
-again, and the final summary's wall time covers every run of the collection. The dataset (the first
+Demos are simulated in batches of episode indices start..start+n-1 (episode i uses
+fold_in(PRNGKey(seed), i)); each finished batch is saved under OUT/_progress with the seconds it took,
+so an interrupted run (Ctrl-C, kill) resumes when the same command runs again, with the same batch
+size (a seed's demos depend on the batch size at float rounding level, see envs_mjx/constants.py),
+and the final summary's wall time covers every run of the collection. The dataset (the first
 `num_episodes` verified demos in episode order) appears in OUT only when complete.
 
 Batch size: enough envs for the demos still missing at PASS_RATE_PRIOR, the assumed strict pass
@@ -157,7 +158,10 @@ def run(
     )
 
   backend = jax.default_backend()
-  batch = batch_size_for(max(1, num_episodes - kept), num_envs, backend)
+  # A resumed run keeps the batch size of the saved batches: the demos of a seed depend on the
+  # program's batch size at float rounding level (envs_mjx/constants.py), so an interrupted collection
+  # gives the same demos as an uninterrupted one.
+  batch = saved[0][1] if saved else batch_size_for(num_episodes, num_envs, backend)
   budget = (max_batches * batch) if max_batches else max(2 * batch, 2 * num_episodes)
   if kept < num_episodes:
     cap = f'--num_envs={num_envs}' + (f' and {c.CPU_MAX_BATCH} on a CPU' if backend == 'cpu' else '')
