@@ -20,10 +20,15 @@ import os
 import shutil
 import time
 
-from absl import flags
+import jax
 import numpy as np
+from absl import flags
 
+from act_jax import data as data_lib
+from act_jax.datasets import hdf5, lerobot
 from envs_mjx import constants as c
+from envs_mjx import dataset as dataset_lib
+from envs_mjx import registry
 from experiments import cli, compile_cache
 
 FLAGS = flags.FLAGS
@@ -49,10 +54,6 @@ def define_flags() -> None:
 
 def _renderer(task: str, cameras, image_size):
   """(T, nq) physics qpos -> {camera: (T, H, W, 3) uint8}, rendered in MJX in blocks of steps."""
-  import jax  # pylint: disable=import-outside-toplevel
-
-  from act_jax import data as data_lib  # pylint: disable=import-outside-toplevel
-  from envs_mjx import registry  # pylint: disable=import-outside-toplevel
 
   mx = registry.make(task, 'joint').mjx_model
   fn = jax.jit(data_lib.make_render_fn(mx, cameras, *image_size))
@@ -110,8 +111,6 @@ def _merge_image_stats(parts: list[dict], cameras) -> dict[str, dict]:
 
 
 def _manifest_path(out: str, fmt: str) -> str:
-  from act_jax.datasets import hdf5  # pylint: disable=import-outside-toplevel
-
   return os.path.join(out, hdf5.EXPORT_MANIFEST) if fmt == 'hdf5' else os.path.join(out, 'meta', 'info.json')
 
 
@@ -130,8 +129,6 @@ def run(
   log=print,
 ) -> dict:
   """Exports every episode of `dataset` to `out`; returns a summary dict."""
-  from act_jax.datasets import hdf5, lerobot  # pylint: disable=import-outside-toplevel
-  from envs_mjx import dataset as dataset_lib  # pylint: disable=import-outside-toplevel
 
   if fmt not in FORMATS:
     raise ValueError(f'--format must be one of {", ".join(FORMATS)}, got {fmt!r}')

@@ -24,8 +24,15 @@ import tempfile
 import time
 from typing import Sequence
 
-from absl import flags
+import jax
 import numpy as np
+from absl import flags
+
+from act_jax import datasets
+from act_jax import input_pipeline as ip
+from act_jax import train as train_lib
+from act_jax.datasets import hdf5, lerobot
+from envs_mjx import constants
 
 _FLAGS = flags.FlagValues()
 flags.DEFINE_string(
@@ -65,7 +72,6 @@ def _load_config(name: str):
 
 def make_synthetic(root: str, fmts: Sequence[str], episodes: int, length: int, n_cam: int, hw) -> list[str]:
   """Writes synthetic recorded datasets (smooth moving pictures, random states); returns their paths."""
-  from act_jax.datasets import hdf5, lerobot  # pylint: disable=import-outside-toplevel
 
   rng = np.random.default_rng(0)
   cams = _CAM_NAMES[:n_cam]
@@ -123,7 +129,6 @@ def make_synthetic(root: str, fmts: Sequence[str], episodes: int, length: int, n
 
 def time_pipeline(data, cams: int, workers: int, threads: int, batch: int, batches: int, chunk: int) -> float:
   """samples/s of the pipeline over `batches` batches after the first."""
-  from act_jax import input_pipeline as ip  # pylint: disable=import-outside-toplevel
 
   sub = ip.HostEpisodes(**{**data.__dict__, 'frames': [f[:cams] for f in data.frames]})
   it = ip.batches(
@@ -145,9 +150,6 @@ def time_pipeline(data, cams: int, workers: int, threads: int, batch: int, batch
 
 def time_train_step(config, batch: dict, steps: int) -> float:
   """Seconds per train step on a host batch (copied to the device each call), back to back."""
-  import jax  # pylint: disable=import-outside-toplevel
-
-  from act_jax import train as train_lib  # pylint: disable=import-outside-toplevel
 
   mesh = train_lib.make_mesh()
   state = train_lib.replicate(train_lib.create_train_state(config, jax.random.PRNGKey(0)), mesh)
@@ -164,8 +166,6 @@ def time_train_step(config, batch: dict, steps: int) -> float:
 
 def main(argv: Sequence[str]) -> None:
   _FLAGS(['bench data'] + list(argv))
-  from act_jax import datasets, input_pipeline as ip  # pylint: disable=import-outside-toplevel
-  from envs_mjx import constants  # pylint: disable=import-outside-toplevel
 
   f = _FLAGS
   tmp = None
@@ -187,8 +187,6 @@ def main(argv: Sequence[str]) -> None:
   rows = []
   step_rates: dict[tuple, float] = {}
   try:
-    import jax  # pylint: disable=import-outside-toplevel
-
     print(
       f'bench data: {cores} CPU cores, accelerator {jax.devices()[0].device_kind}, batch {f.batch_size}',
       flush=True,

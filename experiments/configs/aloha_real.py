@@ -14,14 +14,13 @@ files carry no sim flag). Evaluation in MJX needs our scene's cameras, so this c
 
 import ml_collections
 
+from act_jax import model as model_lib
 from experiments.configs import paper
 
 CAMERAS = ('cam_high', 'cam_low', 'cam_left_wrist', 'cam_right_wrist')
 
 
 def get_config() -> ml_collections.ConfigDict:
-  from act_jax import model as model_lib  # pylint: disable=import-outside-toplevel
-
   m = model_lib.default_config()  # hidden 512, ff 3200, chunk 100, KL 10, 4 encoder layers
   m.camera_names = CAMERAS
   c = paper.training_config(m)

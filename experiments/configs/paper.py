@@ -8,6 +8,8 @@ steps) and validates every epoch; here validation runs every `eval_every` steps.
 
 import ml_collections
 
+from act_jax import model as model_lib
+
 
 def training_config(model: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
   """Everything but the model, at the paper's values, around the given model config."""
@@ -67,8 +69,6 @@ def training_config(model: ml_collections.ConfigDict) -> ml_collections.ConfigDi
 
 
 def get_config() -> ml_collections.ConfigDict:
-  from act_jax import model as model_lib  # pylint: disable=import-outside-toplevel
-
   c = training_config(model_lib.default_config())
   # The training step's rendering at 480x640: the unrolled geom loop gives the same images in 1.7-1.8 ms
   # instead of 2.8 ms for 8 frames on an H100 (10.7 % of a 16.6 ms step; BUILD_NOTES, sessions 10 and 15).

@@ -10,12 +10,11 @@ batch 8, 300 steps at a 10x larger learning rate than the paper's.
 
 import ml_collections
 
+from act_jax import model as model_lib
 from experiments.configs import paper
 
 
 def get_config() -> ml_collections.ConfigDict:
-  from act_jax import model as model_lib  # pylint: disable=import-outside-toplevel
-
   m = model_lib.default_config()
   m.hidden_dim = 64
   m.nheads = 4
