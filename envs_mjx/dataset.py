@@ -89,6 +89,14 @@ class _Builder(tfds.core.GeneratorBasedBuilder):
   def _split_generators(self, dl_manager):
     return {"train": self._generate_examples()}
 
+  # TFDS prints "Downloading and preparing dataset Unknown size ..." and "... downloaded and prepared"
+  # around every write; nothing is downloaded here (the episodes are in memory), so say nothing.
+  def _log_download_bytes(self) -> None:
+    pass
+
+  def _log_download_done(self) -> None:
+    pass
+
   def _generate_examples(self):
     for ep in self._episodes:
       yield int(ep["metadata"]["episode_index"]), _to_example(ep)
@@ -232,11 +240,16 @@ def write_dataset(
     image_size=image_size,
   )
   builder = _Builder(episodes=episodes, spec=spec, config=task, data_dir=out_dir, file_format="array_record")
-  builder.download_and_prepare(
-    download_config=tfds.download.DownloadConfig(
-      download_mode=tfds.download.GenerateMode.REUSE_DATASET_IF_EXISTS
+  was_shown = tfds.core.utils.tqdm_utils._active  # pylint: disable=protected-access
+  tfds.display_progress_bar(False)  # TFDS's split/shuffle bars for an in-memory write of seconds
+  try:
+    builder.download_and_prepare(
+      download_config=tfds.download.DownloadConfig(
+        download_mode=tfds.download.GenerateMode.REUSE_DATASET_IF_EXISTS
+      )
     )
-  )
+  finally:
+    tfds.display_progress_bar(was_shown)
   shutil.rmtree(os.path.join(out_dir, "downloads"), ignore_errors=True)
   return final
 

@@ -18,15 +18,18 @@ from __future__ import annotations
 import json
 import os
 import shutil
-import sys
 import time
 
-from absl import app
-from absl import flags
+import jax
 import numpy as np
+from absl import flags
 
+from act_jax import data as data_lib
+from act_jax.datasets import hdf5, lerobot
 from envs_mjx import constants as c
-from experiments import compile_cache
+from envs_mjx import dataset as dataset_lib
+from envs_mjx import registry
+from experiments import cli, compile_cache
 
 FLAGS = flags.FLAGS
 FORMATS = ('hdf5', 'lerobot')
@@ -46,15 +49,11 @@ def define_flags() -> None:
   )
   flags.DEFINE_integer('crf', 30, 'LeRobot video quality (constant rate factor; lerobot writes 30)')
   flags.DEFINE_integer('compress_quality', 0, 'hdf5: JPEG quality of act-plus-plus compressed rows (0: raw)')
-  compile_cache.define_absl_flag()
+  compile_cache.define_flag()
 
 
 def _renderer(task: str, cameras, image_size):
   """(T, nq) physics qpos -> {camera: (T, H, W, 3) uint8}, rendered in MJX in blocks of steps."""
-  import jax  # pylint: disable=import-outside-toplevel
-
-  from act_jax import data as data_lib  # pylint: disable=import-outside-toplevel
-  from envs_mjx import registry  # pylint: disable=import-outside-toplevel
 
   mx = registry.make(task, 'joint').mjx_model
   fn = jax.jit(data_lib.make_render_fn(mx, cameras, *image_size))
@@ -112,8 +111,6 @@ def _merge_image_stats(parts: list[dict], cameras) -> dict[str, dict]:
 
 
 def _manifest_path(out: str, fmt: str) -> str:
-  from act_jax.datasets import hdf5  # pylint: disable=import-outside-toplevel
-
   return os.path.join(out, hdf5.EXPORT_MANIFEST) if fmt == 'hdf5' else os.path.join(out, 'meta', 'info.json')
 
 
@@ -132,8 +129,6 @@ def run(
   log=print,
 ) -> dict:
   """Exports every episode of `dataset` to `out`; returns a summary dict."""
-  from act_jax.datasets import hdf5, lerobot  # pylint: disable=import-outside-toplevel
-  from envs_mjx import dataset as dataset_lib  # pylint: disable=import-outside-toplevel
 
   if fmt not in FORMATS:
     raise ValueError(f'--format must be one of {", ".join(FORMATS)}, got {fmt!r}')
@@ -266,29 +261,21 @@ def run(
 
 
 def main(argv) -> None:
-  if len(argv) > 1:
-    raise app.UsageError(f'unexpected arguments {argv[1:]}; use --flag=value.')
-  try:
-    compile_cache.enable(FLAGS.compilation_cache)
-    run(
-      FLAGS.dataset,
-      FLAGS.format,
-      c.check_cameras(FLAGS.cameras),
-      FLAGS.out,
-      image_size=c.parse_image_size(FLAGS.image_size),
-      overwrite=FLAGS.overwrite,
-      fps=FLAGS.fps,
-      video_codec=FLAGS.video_codec,
-      crf=FLAGS.crf,
-      compress_quality=FLAGS.compress_quality,
-    )
-  except KeyboardInterrupt:
-    sys.exit(130)
-  except (ValueError, FileExistsError, FileNotFoundError) as e:
-    print(f'error: {e}', file=sys.stderr)
-    sys.exit(2)
+  cli.no_positional(argv)
+  compile_cache.enable(FLAGS.compilation_cache)
+  run(
+    FLAGS.dataset,
+    FLAGS.format,
+    c.check_cameras(FLAGS.cameras),
+    FLAGS.out,
+    image_size=c.parse_image_size(FLAGS.image_size),
+    overwrite=FLAGS.overwrite,
+    fps=FLAGS.fps,
+    video_codec=FLAGS.video_codec,
+    crf=FLAGS.crf,
+    compress_quality=FLAGS.compress_quality,
+  )
 
 
 if __name__ == '__main__':
-  define_flags()
-  app.run(main)
+  cli.run(main, define_flags)

@@ -5,10 +5,12 @@ from __future__ import annotations
 import json
 import os
 
+import mujoco
 import numpy as np
 import pytest
 
-from envs_mjx import constants
+from envs_mjx import collect, constants, dataset, scene
+from experiments import cli
 from experiments.analysis import grasp_probe
 
 
@@ -48,8 +50,6 @@ def test_scripted_demos_close_on_the_cube_and_a_moved_cube_shows_up(native_demos
 
 def test_tool_point_is_mujocos_site_position():
   # Independent of our code: at the start pose MuJoCo places the right tool site where mj_forward does.
-  import mujoco
-  from envs_mjx import scene
 
   model = scene.make_model('transfer_cube', 'joint')
   d = mujoco.MjData(model)
@@ -65,8 +65,6 @@ def test_tool_point_is_mujocos_site_position():
 
 @pytest.mark.slow
 def test_cli_end_to_end(native_demos, write_tiny_checkpoint, tmp_path):
-  from envs_mjx import collect, dataset
-
   batch = native_demos('transfer_cube', 3)
   eps = collect.split_episodes({k: np.asarray(v)[:3] for k, v in batch.items()}, 'transfer_cube', 0, 0)
   data_dir = str(tmp_path / 'demos')
@@ -74,7 +72,8 @@ def test_cli_end_to_end(native_demos, write_tiny_checkpoint, tmp_path):
   wd = tmp_path / 'run'
   write_tiny_checkpoint(wd, camera_names=())  # state only: no rendering in the rollout
   out = str(tmp_path / 'probe')
-  res = grasp_probe.main(
+  res = cli.call(
+    grasp_probe,
     [
       '--workdir',
       str(wd),
@@ -88,7 +87,7 @@ def test_cli_end_to_end(native_demos, write_tiny_checkpoint, tmp_path):
       '200',
       '--out',
       out,
-    ]
+    ],
   )
   with open(os.path.join(out, 'grasp_probe.json')) as f:
     saved = json.load(f)
@@ -100,6 +99,6 @@ def test_cli_end_to_end(native_demos, write_tiny_checkpoint, tmp_path):
   assert os.path.getsize(os.path.join(out, 'grasp_probe.png')) > 0
   assert res['success_rate'] == 0.0
   with pytest.raises(ValueError, match='ends before the last probe step'):
-    grasp_probe.main(['--workdir', str(wd), '--dataset', data_dir, '--episode_len', '150'])
+    cli.call(grasp_probe, ['--workdir', str(wd), '--dataset', data_dir, '--episode_len', '150'])
   with pytest.raises(ValueError, match='does not exist'):
-    grasp_probe.main(['--workdir', str(wd), '--dataset', str(tmp_path / 'nope')])
+    cli.call(grasp_probe, ['--workdir', str(wd), '--dataset', str(tmp_path / 'nope')])

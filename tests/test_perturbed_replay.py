@@ -3,6 +3,8 @@
 import numpy as np
 import pytest
 
+from envs_mjx import scene
+from experiments import cli
 from experiments.analysis import perturbed_replay
 
 
@@ -17,8 +19,6 @@ def test_offsets_touch_only_the_arm_joints_with_the_asked_spread():
 
 
 def test_tool_shift_is_zero_without_offsets_and_grows_with_sigma():
-  from envs_mjx import scene
-
   m = scene.make_model('transfer_cube', 'joint')
   q = np.tile(scene.start_qpos(m, np.array([[0.1, 0.5, 0.05, 1, 0, 0, 0]])), (4, 1))  # (4, nq)
   shifts = [
@@ -30,9 +30,9 @@ def test_tool_shift_is_zero_without_offsets_and_grows_with_sigma():
 
 def test_bad_sigmas_are_refused(tmp_path):
   with pytest.raises(ValueError, match='comma-separated numbers'):
-    perturbed_replay.main([f'--dataset={tmp_path}', '--sigmas=a,b'])
+    cli.call(perturbed_replay, [f'--dataset={tmp_path}', '--sigmas=a,b'])
   with pytest.raises(ValueError, match='>= 0 rad'):
-    perturbed_replay.main([f'--dataset={tmp_path}', '--sigmas=0.01,-0.02'])
+    cli.call(perturbed_replay, [f'--dataset={tmp_path}', '--sigmas=0.01,-0.02'])
 
 
 def test_clean_replays_succeed_in_both_engines_and_large_offsets_fail_in_both(native_demos):

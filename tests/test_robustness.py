@@ -22,7 +22,7 @@ from act_jax import metrics_io
 from act_jax import train as train_lib
 from envs_mjx import collect
 from envs_mjx import dataset
-from experiments import collect as collect_cli
+from envs_mjx import collection as collect_cli
 import test_dataset as td  # fake collection batches (tests only)
 import test_train as tt  # stand-in model and config (tests only)
 
@@ -415,18 +415,31 @@ def test_a_truncated_dataset_given_to_render_is_one_error_line(tmp_path):
 
 def test_ctrl_c_in_the_train_command_is_exit_130_with_the_resume_hint(tmp_path, monkeypatch, capsys):
   from absl import flags  # pylint: disable=import-outside-toplevel
-  from experiments import train as cli  # pylint: disable=import-outside-toplevel
+  from experiments import cli  # pylint: disable=import-outside-toplevel
+  from experiments import train as train_cmd  # pylint: disable=import-outside-toplevel
 
   def interrupted(*_, **__):
     raise train_lib.TrainingInterrupted('training interrupted at step 4: saved ...; rerun the same command')
 
   monkeypatch.setattr(train_lib, 'train_and_evaluate', interrupted)
+  (tmp_path / 'ds').mkdir()
+  before = set(flags.FLAGS)
   try:
-    flags.FLAGS(['experiments.train', '--dataset=x', f'--workdir={tmp_path}', f'--config={TINY}'])
     with pytest.raises(SystemExit) as e:
-      cli.main(['experiments.train'])
+      cli.run(
+        train_cmd.main,
+        train_cmd.define_flags,
+        [
+          'experiments.train',
+          f'--dataset={tmp_path / "ds"}',
+          f'--workdir={tmp_path / "w"}',
+          f'--config={TINY}',
+        ],
+      )
   finally:
     flags.FLAGS.unparse_flags()
+    for name in set(flags.FLAGS) - before:  # the command's flags, so that other tests can define them
+      delattr(flags.FLAGS, name)
   assert e.value.code == 130
   err = capsys.readouterr().err
   assert 'rerun the same command' in err and 'Traceback' not in err
