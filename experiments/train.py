@@ -20,6 +20,7 @@ from absl import flags
 from ml_collections import config_flags
 
 from act_jax import train as train_lib
+from act_jax import validate
 from experiments import cli, compile_cache
 
 _CONFIG_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), 'configs')
@@ -71,6 +72,8 @@ def main(argv):
   FLAGS = flags.FLAGS
   compile_cache.enable(FLAGS.compilation_cache)  # its bad value is an error before any work
   dataset, workdir = FLAGS.dataset, FLAGS.workdir or default_workdir(FLAGS.dataset)
+  validate.train_config(FLAGS.config)  # the settings and the output first, before anything is read
+  validate.output_dir(workdir, '--workdir')
   if not os.path.isdir(dataset):
     if dataset == DEFAULT_DATASET:
       raise ValueError(

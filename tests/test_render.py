@@ -493,7 +493,7 @@ def test_bad_input_raises_clear_errors(own):
     R.render(mjx.put_model(mm), _data(mm, mm.qpos0), "c", 10, 10)
 
 
-def test_render_cli_writes_mp4_and_rejects_bad_input(own, tmp_path, monkeypatch):
+def test_render_cli_writes_mp4_and_rejects_bad_input(own, tmp_path, monkeypatch, capsys):
   """experiments.render on a stub dataset (the reader and the scene are replaced by the own scene)."""
   import imageio.v3 as iio  # pylint: disable=import-outside-toplevel
   from envs_mjx import dataset as ds_lib  # pylint: disable=import-outside-toplevel
@@ -597,3 +597,131 @@ def test_batch_render_fn_passes_the_geom_loop_through(own):
   np.testing.assert_allclose(np.asarray(vec, np.int32), np.asarray(unr, np.int32), atol=1)
   with pytest.raises(ValueError, match="geom_loop"):
     jax.jit(data_lib.make_render_fn(mx, ("top",), 8, 8, geom_loop="loop"))(q)
+
+
+# --------------------------------------------------------------------------------------------------
+# Culling (tiles with candidate lists) against the full loop over geoms (culling=False).
+# The two compute the same (ray, geom) arithmetic, but XLA fuses and vectorises the two programs
+# differently, which moves the last bits of a ray parameter found by a cancelling quadratic: depth
+# differs by a few float32 roundings (measured: up to 2.2e-5 m at 480x640, 6.7e-6 m at 120x160), and
+# where a shadow ray grazes an occluder's edge that can flip it (measured: 8 of 614,400 pixels differ at
+# 480x640 top, one of them by 24 levels; none at 120x160 and below). Segmentation must be equal.
+DEPTH_TOL = 1e-4  # metres
+CULL_KW = dict(depth=True, segmentation=True)
+
+
+def _all_cameras(mx, qs, h, w, **kw):
+  """Outputs (states, cameras, ...) of every state x camera, one jitted program (cameras vmapped)."""
+  cams = jnp.arange(mx.ncam, dtype=jnp.int32)
+  one = lambda q, c: R.render_qpos(mx, q, c, h, w, **CULL_KW, **kw)
+  fn = jax.jit(jax.vmap(jax.vmap(one, (None, 0)), (0, None)))
+  return jax.tree.map(np.asarray, fn(jnp.asarray(np.asarray(qs, np.float32)), cams))
+
+
+def _assert_same_images(full, culled, what):
+  np.testing.assert_array_equal(culled["segmentation"], full["segmentation"], err_msg=what)
+  rgb = np.abs(culled["rgb"].astype(int) - full["rgb"].astype(int)).max(-1)
+  assert np.mean(rgb > 0) <= 2e-3, f"{what}: rgb differs on {np.mean(rgb > 0):.2%} of pixels"
+  derr = np.abs(culled["depth"] - full["depth"]).max()
+  assert derr <= DEPTH_TOL, f"{what}: depth differs by up to {derr:.2e} m"
+  assert (full["segmentation"] >= 0).mean() > 0.2, f"{what}: the test images hardly show anything"
+
+
+def _tile_counts(mx, q, camera, h, w, tile, k):
+  """Candidates per tile and culled segment of one camera image (the lists the renderer builds)."""
+  opts = R.options_for(mx)
+  st = R._static_info(mx, opts)
+  fr = R._frame(
+    mx, R.kinematics_data(mx, jnp.asarray(q, jnp.float32)), st, R.camera_id(mx, camera), opts, None, None
+  )
+  culled = R._culled_segments(st, k)
+  n_tiles = -(-h // tile) * -(-w // tile)
+  masks = R._screen_masks(fr, st, culled, h, w, tile, jnp.arange(n_tiles))
+  return [np.asarray(mk).sum(1) for mk in masks if mk is not None]
+
+
+@pytest.mark.integration
+def test_culling_matches_the_full_loop_with_overflowing_tiles(own):
+  """Own scene (every primitive type), shadows on, 36x52 images (partial tiles), two states: with one
+  candidate slot per pass every culled type's lists overflow, and the overflow passes must find every
+  geom the full loop finds."""
+  m, mx, _ = own
+  qs = _own_states(m)[1:]
+  counts = np.concatenate(_tile_counts(mx, qs[0], "top", 36, 52, 8, 1))
+  assert counts.max() > 1, "the overflow case is not exercised"
+  d = [_data(m, q) for q in qs]
+  full = renderer(mx, 36, 52, culling=False, **CULL_KW)
+  culled = renderer(mx, 36, 52, culling=True, tile_size=8, tile_candidates=1, **CULL_KW)
+  for n, dn in enumerate(d):
+    _assert_same_images(full(dn, "top"), culled(dn, "top"), f"own scene, state {n}")
+
+
+@pytest.mark.integration
+def test_culling_matches_the_full_loop_with_a_spotlight_shadow():
+  """Shadow rays towards a spot light (the positional-light lists) and material colours."""
+  m = mujoco.MjModel.from_xml_string(MATERIAL_XML)
+  R.register_model(m)
+  mx = mjx.put_model(m)
+  d = _data(m, m.qpos0)
+  full = renderer(mx, 40, 48, culling=False, **CULL_KW)(d, "c")
+  culled = renderer(mx, 40, 48, culling=True, tile_size=8, tile_candidates=1, **CULL_KW)(d, "c")
+  _assert_same_images(full, culled, "material scene")
+
+
+@pytest.mark.integration
+def test_culling_matches_the_full_loop_on_all_cameras_of_the_own_scene(own):
+  """All cameras (vmapped), three states, one and two slots per pass, 8 and 16 pixel tiles."""
+  m, mx, _ = own
+  qs = _own_states(m)
+  full = _all_cameras(mx, qs, 36, 52, culling=False)
+  for kw in (dict(tile_size=8, tile_candidates=1), dict(tile_size=16, tile_candidates=2)):
+    _assert_same_images(full, _all_cameras(mx, qs, 36, 52, culling=True, **kw), f"own scene {kw}")
+
+
+@pytest.mark.integration
+@pytest.mark.parametrize("task", ["transfer_cube", "insertion"])
+def test_culling_matches_the_full_loop_on_aloha(task):
+  """Both tasks, all seven cameras (the wrist cameras see their own grippers up close: spheres that
+  reach behind the camera plane cover every tile), three arm poses, 24x32 with 8x8 tiles."""
+  scene = pytest.importorskip("envs_mjx.scene")
+  m = scene.make_model(task)
+  R.register_model(m)
+  mx = mjx.put_model(m)
+  qs = _aloha_states(m)
+  full = _all_cameras(mx, qs, 24, 32, culling=False)
+  culled = _all_cameras(mx, qs, 24, 32, culling=True, tile_size=8)
+  _assert_same_images(full, culled, task)
+
+
+@pytest.mark.integration
+def test_culled_tiles_equal_the_full_loop_outside_jit(own):
+  """Op by op (no jit around the renderer), the tiled path with one slot per pass (every culled type's
+  lists overflow) gives the same hit geoms as the full loop and depths within a few roundings
+  (measured: 7.7e-7 m; the while loop's body is still compiled on its own),
+  for every tile of a 24x40 image with partial tiles, shadows on, three states and two cameras."""
+  m, mx, opts = own
+  st = R._static_info(mx, opts)
+  h, w, tile = 24, 40, 16  # 2 x 3 tiles, the last column of tiles half outside the image
+  idx = jnp.arange(h * w, dtype=jnp.int32)
+  overflow = False
+  for q in _own_states(m):
+    d = _data(m, q)
+    for cam in ("top", "wrist"):
+      fr = R._frame(mx, d, st, R.camera_id(mx, cam), opts, None, None)
+      full = R._render_block(
+        fr,
+        st,
+        R._pixel_dirs(fr, idx // w, idx % w, h, w),
+        True,
+        True,
+        lambda o, dd, tmin, tmax, any_hit=False, light=None, rays_valid=None: R._intersect(
+          fr, st.segments, o, dd, tmin, tmax, any_hit=any_hit
+        ),
+      )
+      tiled = R._render_tiles(fr, st, h, w, True, True, 1 << 20, tile, 1)
+      np.testing.assert_array_equal(np.asarray(tiled["k"]), np.asarray(full["k"]), err_msg=cam)
+      np.testing.assert_allclose(np.asarray(tiled["depth"]), np.asarray(full["depth"]), atol=DEPTH_TOL)
+      np.testing.assert_allclose(np.asarray(tiled["rgb_f"]), np.asarray(full["rgb_f"]), atol=2e-3)
+      counts = np.concatenate(_tile_counts(mx, q, cam, h, w, tile, 1))
+      overflow |= counts.max() > 1
+  assert overflow, "the overflow case is not exercised"
