@@ -148,7 +148,10 @@ def native_demos():
       models = (scene.make_model(task, "ee"), scene.make_model(task, "joint"))
       keys = collect.episode_keys(0, len(have), n - len(have))
       have += [native.scripted_demo(task, k, models=models) for k in keys]
-    return {k: np.stack([np.asarray(d[k]) for d in have[:n]]) for k in have[0]}
+    out = {k: np.stack([np.asarray(d[k]) for d in have[:n]]) for k in have[0]}
+    return {
+      k: v.astype(np.float32) if v.dtype == np.float64 else v for k, v in out.items()
+    }  # collect's dtypes
 
   return get
 

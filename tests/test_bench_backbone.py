@@ -25,6 +25,7 @@ def _resnet18_convs():
   return convs
 
 
+@pytest.mark.integration
 def test_flops_are_three_passes_of_every_conv_but_the_stems_input_grad():
   n, h, w = 2, 64, 96
   fwd = [2.0 * n * (h // sc) * (w // sc) * co * k * k * ci for ci, co, k, _, sc in _resnet18_convs()]
@@ -44,6 +45,7 @@ def test_flops_are_three_passes_of_every_conv_but_the_stems_input_grad():
     assert all(np.allclose(x, y, rtol=1e-4, atol=1e-4 * float(np.abs(y).max())) for x, y in zip(a, b))
 
 
+@pytest.mark.integration
 def test_cli_rows_and_bad_flags(capsys):
   rows = cli.call(
     bench_backbone,

@@ -28,6 +28,7 @@ def test_listed_convolutions_are_the_networks():
   assert set(listed) == seen
 
 
+@pytest.mark.integration
 def test_cli_rows_ratios_and_json(tmp_path, capsys):
   out = tmp_path / 'conv.json'
   rows = cli.call(

@@ -50,6 +50,7 @@ def test_device_counts_and_scaling_efficiency():
     common.device_counts(0)
 
 
+@pytest.mark.integration
 def test_profile_writes_a_trace_per_row(tmp_path, capsys):
   cli.call(
     bench_train,
@@ -74,6 +75,7 @@ def test_profile_writes_a_trace_per_row(tmp_path, capsys):
     cli.call(bench_train, ['--profile_steps=0'])
 
 
+@pytest.mark.integration
 def test_variants_run_as_labelled_row_groups_with_their_own_traces(tmp_path, capsys):
   cli.call(
     bench_train,

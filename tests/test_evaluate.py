@@ -255,7 +255,7 @@ def oracle_run(demos):
   return demo, env, pol, params, reset_keys, res
 
 
-@pytest.mark.slow
+@pytest.mark.integration
 def test_oracle_replay_reaches_scripted_success_rate(oracle_run):
   demo, _, _, _, _, res = oracle_run
   assert res.episode_len == 400 and res.num_envs == ORACLE_ENVS
@@ -275,7 +275,7 @@ def test_oracle_replay_reaches_scripted_success_rate(oracle_run):
   assert res.success.mean() == demo['success'].mean() and res.success.any()
 
 
-@pytest.mark.slow
+@pytest.mark.integration
 def test_mjx_vmapped_equals_separate_evaluations(oracle_run):
   """Each env evaluated on its own (a group of copies of itself) gives what the batch gave it."""
   _, env, pol, params, reset_keys, res = oracle_run
@@ -351,7 +351,7 @@ def test_cli_end_to_end(tiny_workdir, tmp_path):
   assert res['out_dir'] == out
 
 
-@pytest.mark.slow
+@pytest.mark.integration
 def test_cli_ensemble_m_sweep(tiny_workdir, tmp_path):
   """A comma-separated --ensemble_m: one evaluation per m on the same starts, each equal to the
   single-m command, and the sweep table over them."""

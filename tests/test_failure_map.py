@@ -47,6 +47,7 @@ def test_cells_count_envs_success_and_demos():
   assert sum(v[0] for v in got.values()) == 5 and sum(v[2] for v in got.values()) == 3
 
 
+@pytest.mark.integration
 def test_eval_positions_are_the_evaluation_reset():
   env = registry.make('transfer_cube', 'joint')
   ids = np.array([0, 3, 7])

@@ -35,6 +35,7 @@ def test_bad_sigmas_are_refused(tmp_path):
     cli.call(perturbed_replay, [f'--dataset={tmp_path}', '--sigmas=0.01,-0.02'])
 
 
+@pytest.mark.integration
 def test_clean_replays_succeed_in_both_engines_and_large_offsets_fail_in_both(native_demos):
   d = native_demos('transfer_cube', 3)
   ok = np.flatnonzero(np.asarray(d['strict_success']))[:3]  # demos that pass the strict check

@@ -564,6 +564,7 @@ def test_block_size_for_spreads_rays_over_the_batch():
     R.block_size_for(8, 0)
 
 
+@pytest.mark.integration
 def test_batch_render_fn_images_do_not_depend_on_the_block_size():
   """act_jax.data.make_render_fn with 8192-ray blocks (2 per 96x128 image) equals one block per image."""
   from act_jax import data as data_lib
@@ -580,6 +581,7 @@ def test_batch_render_fn_images_do_not_depend_on_the_block_size():
   np.testing.assert_array_equal(np.asarray(fixed), np.asarray(spread))
 
 
+@pytest.mark.integration
 def test_batch_render_fn_passes_the_geom_loop_through(own):
   """make_render_fn(geom_loop='unrolled') (the paper config's loop order) gives the same images.
 

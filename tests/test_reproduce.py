@@ -164,7 +164,7 @@ def test_bad_input_is_a_clear_error(tmp_path):
   assert r.returncode == 2 and 'move_prob must be in [0, 1]' in r.stderr, r.stderr[-2000:]
 
 
-@pytest.mark.slow
+@pytest.mark.integration
 def test_pretrain_stage_feeds_the_training_backbone(tmp_path):
   """--pretrain_steps: WORKDIR/backbone.npz is made once and the train stage starts from it."""
 

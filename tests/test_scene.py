@@ -56,6 +56,7 @@ def test_gripper_normalisation_round_trips():
   assert c.unnormalize_gripper(0.0) == pytest.approx(c.GRIPPER_POS_CLOSE)
 
 
+@pytest.mark.integration
 def test_reset_and_step_are_jittable_and_observe_the_original_layout():
   env = registry.make("transfer_cube", "joint")
   s = jax.jit(env.reset)(jax.random.PRNGKey(3))

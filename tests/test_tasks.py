@@ -122,6 +122,7 @@ def test_start_distributions_match_the_original():
   assert peg[:, 0].std() > 0.02  # really spread, not a constant
 
 
+@pytest.mark.integration
 def test_contact_index_is_the_same_when_built_inside_a_trace():
   """The slot index comes from a jitted forward pass; an env first built inside a trace still gets it."""
   m = scene.make_model("transfer_cube", "joint")

@@ -299,6 +299,7 @@ MULTI_DEVICE_SCRIPT = textwrap.dedent('''
 ''')
 
 
+@pytest.mark.integration
 def test_multi_device_step_equals_single_device():
   here = os.path.dirname(os.path.abspath(__file__))
   script = MULTI_DEVICE_SCRIPT.format(tests=here, root=os.path.dirname(here))
