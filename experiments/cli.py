@@ -172,13 +172,16 @@ def call(module: types.ModuleType, argv: Sequence[str] = ()) -> Any:
   was_parsed = fv.is_parsed()
   full = [module.__name__, *argv]
   saved_argv, sys.argv = sys.argv, full
+  ours: set[str] = set()
   try:
     rest = _define_and_parse(getattr(module, 'define_flags', None), full)
+    ours = set(fv) - before  # the command's flags; libraries imported by main keep theirs (grain's)
     return module.main(rest)
   finally:
     sys.argv = saved_argv
-    for name in set(fv) - before:
-      delattr(fv, name)
+    for name in ours or set(fv) - before:
+      if name in fv:
+        delattr(fv, name)
     if not was_parsed:
       fv.unparse_flags()
 
