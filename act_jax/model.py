@@ -16,7 +16,7 @@ backbone's batch-norm statistics and affine terms; constant, never updated, excl
 the original, which samples z whenever actions are passed).
 
 Deliberate differences from tonyzhaozh/act, all documented in docs/notes/model.md: the decoder applies all
-``dec_layers`` layers (the original returned the first layer's output, issue 25; the default is 1 layer so
+``dec_layers`` layers (the original returned the first layer's output, tonyzhaozh/act issue 25; the default is 1 layer so
 the computation is identical); no is_pad head (the original's is unused by its loss: 513 parameters); one
 backbone is built and shared by all cameras (the original indexes ``backbones[0]`` for every camera).
 """
@@ -82,7 +82,7 @@ def default_config() -> ml_collections.ConfigDict:
   # (torch.backends.cudnn.allow_tf32 = True); 'float32' forces full precision; 'default' leaves XLA's.
   c.matmul_precision = 'tensorfloat32'
   # Fold each frozen batch norm into its convolution (the same function; fewer passes over the
-  # activations on GPU, see BUILD_NOTES issue 4). Changes no parameter, so checkpoints move freely.
+  # activations on GPU, see BUILD_NOTES "Training speed"). Changes no parameter, so checkpoints move freely.
   c.fold_frozen_bn = False
   # The stem's 7x7 stride-2 conv as a space-to-depth 2x2 and a 4x4 conv on 12 channels, and its max
   # pool's implementation ('reduce_window' | 'strided_max' | 'separable'): see act_jax.backbone.ResNet18. The same

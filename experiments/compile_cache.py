@@ -1,7 +1,7 @@
 """JAX's persistent compilation cache, on by default for the command lines.
 
 The MJX programs are slow to compile: on the 2-core CPU box, 30 s of a 39 s evaluation of a tiny
-checkpoint is compiling the rollout scan (`python -m experiments.bench cache`, BUILD_NOTES session 6), and a wall-clock-limited job that reruns
+checkpoint is compiling the rollout scan (`python -m experiments.bench cache`), and a wall-clock-limited job that reruns
 `experiments.reproduce` compiles the same train step again on every call. JAX can keep compiled
 programs on disk, keyed by the program, the JAX/XLA version and the device, so a rerun of the same
 command (another seed, another checkpoint of the same architecture, a resumed run) loads them instead.

@@ -17,7 +17,7 @@ import pytest
 #   earlier test compiled, even where a new closure or a subprocess would otherwise compile the same
 #   program again (minutes each on 2 cores). Results do not change: JAX keys an entry by the whole
 #   program, the JAX/XLA version and the device. ACT_JAX_TEST_COMPILATION_CACHE=none turns it off (every
-#   program compiled afresh, as before session 20). tests/test_compile_cache.py sets its own folders.
+#   program compiled afresh). tests/test_compile_cache.py sets its own folders.
 # - demos/: the `demos` fixture's collections, so that the 64 demos of a task are collected once per
 #   session, not once per worker that needs them.
 # The folder is made once per session: this file is executed twice per process, as pytest's `conftest`

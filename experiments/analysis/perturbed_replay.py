@@ -1,5 +1,5 @@
 """How much action error do the tasks tolerate, and is MJX more fragile than MuJoCo's C engine?
-(a diagnostic for issue 6)
+(a diagnostic of the evaluation gap to the original)
 
   python -m experiments.analysis.perturbed_replay --dataset=DIR [--sigmas=0,0.01,0.02,0.03,0.04]
       [--num_episodes=48] [--seed=0] [--out=FILE.json]

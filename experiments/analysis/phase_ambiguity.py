@@ -1,4 +1,5 @@
-"""How well does the proprioception alone tell where in the episode a demo is? (a diagnostic for issue 6)
+"""How well does the proprioception alone tell where in the episode a demo is? (a diagnostic of the
+evaluation gap to the original)
 
   python -m experiments.analysis.phase_ambiguity --dataset=DIR [--window=50] [--out=FILE.json]
 

@@ -25,7 +25,7 @@ def training_config(model: ml_collections.ConfigDict) -> ml_collections.ConfigDi
   c.data.augmentation = 'none'  # 'none' | 'crop_resize' | 'brightness'
   # Diagnostic, not the paper: append every object's true position (x, y, z from the physics state)
   # to the qpos observation, to measure what perfect localisation would give (set model.state_dim to
-  # 14 + 3 per object; with model.camera_names=() the policy is state-only). See BUILD_NOTES issue 6.
+  # 14 + 3 per object; with model.camera_names=() the policy is state-only). See BUILD_NOTES, "Known issues".
   c.data.object_state = False
   # Recorded datasets (hdf5 folders, LeRobot roots) are read on the host by act_jax.input_pipeline:
   # worker processes (-1: every core but one, up to 16, none below 4 cores; 0: in the training

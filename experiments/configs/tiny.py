@@ -1,7 +1,7 @@
 """Small CPU preset: on the 2-core CPU box, 300 steps on the 50 seed-0 transfer_cube demos take 122 s in
-all, compilation included (about 5 steps/s), and validation L1 falls 0.43 -> 0.15 (session 22:
+all, compilation included (about 5 steps/s), and validation L1 falls 0.43 -> 0.15 (
 `python -m experiments.train --dataset=DEMOS --workdir=W --config=experiments/configs/tiny.py`). On 10
-demos it fell 0.47 -> 0.16, below holding the current pose (0.195; session 1, then ~1 step/s).
+demos it fell 0.47 -> 0.16, below holding the current pose (0.195).
 
 Same model family and pipeline as paper.py, shrunk: hidden 64, 2 encoder layers, 1 decoder
 layer, 1 CVAE layer, chunk 20, one 64x80 top camera (ResNet-18 still, stride 32 -> 2x3 tokens),
