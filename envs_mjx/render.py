@@ -679,6 +679,28 @@ def _segment_all(fr, t_, a, b, o, d, tmin, tmax, any_hit, best_t, best_i):
   return jnp.where(closer, tm, best_t), jnp.where(closer, im, best_i)
 
 
+_UNROLL_MAX = 4  # segments intersected in full with at most this many geoms: one (P,) pass per geom
+
+
+def _segment_unrolled(fr, t_, a, b, o, d, tmin, tmax, any_hit, best_t, best_i):
+  """`_segment_all` as a loop over the geoms a..b-1 on (P,) rays (o, d: 3-tuples of scalars or (P,)):
+  the same per-(ray, geom) arithmetic and tie order (strict `<` in ascending geom order), without the
+  (P, n) array and its reduction over a short axis, which XLA:CPU runs as a scalar loop."""
+  for g in range(a, b):
+    R, x, sz = fr["xmat"][g], fr["xpos"][g], fr["size"][g]
+    rel = [o[j] - x[j] for j in range(3)]
+    lo = [rel[0] * R[0, i] + rel[1] * R[1, i] + rel[2] * R[2, i] for i in range(3)]
+    ld = [d[0] * R[0, i] + d[1] * R[1, i] + d[2] * R[2, i] for i in range(3)]
+    t = _HIT[t_](*lo, *ld, sz[0], sz[1], sz[2], tmin, tmax)  # (P,) or scalar
+    t = jnp.where(fr["visible"][g], t, _INF)
+    if any_hit:
+      best_t = jnp.minimum(best_t, t)
+      continue
+    closer = t < best_t
+    best_t, best_i = jnp.where(closer, t, best_t), jnp.where(closer, g, best_i)
+  return best_t, best_i
+
+
 def _min_argmin(t, offset):
   """(min over axis 1, offset + its index) in one variadic reduction (one pass over t on GPU)."""
   return _min_argmin_of(t, jax.lax.broadcasted_iota(jnp.int32, t.shape, 1) + offset, 1)
@@ -860,7 +882,10 @@ def _segment_listed(fr, t_, a, b, lists, o, d, tmin, tmax, any_hit, best_t, best
     t = jnp.where(row(listed & fr["visible"][g]), t, _INF)
     if any_hit:
       return jnp.minimum(bt, jnp.min(t, axis=2)), bi
-    tm, im = _min_argmin_of(t, jnp.broadcast_to(row(g), t.shape), 2)
+    if k == 1:  # one slot: nothing to reduce (a reduction over a length-1 axis is a slow loop on CPU)
+      tm, im = t[..., 0], jnp.broadcast_to(g[:, :1], t.shape[:2])
+    else:
+      tm, im = _min_argmin_of(t, jnp.broadcast_to(row(g), t.shape), 2)
     closer = tm < bt
     return jnp.where(closer, tm, bt), jnp.where(closer, im, bi)
 
@@ -893,6 +918,9 @@ def _tiled_intersect(
   best_t = jnp.full((n_rays,), _INF)
   best_i = jnp.full((n_rays,), -1, jnp.int32)
   for (t_, a, b), cull, lst in zip(st.segments, culled, lists):
+    if not cull and b - a <= _UNROLL_MAX:
+      best_t, best_i = _segment_unrolled(fr, t_, a, b, o, d, tmin, tmax, any_hit, best_t, best_i)
+      continue
     if not cull:
       best_t, best_i = _segment_all(fr, t_, a, b, oc, dc, tminc, tmaxc, any_hit, best_t, best_i)
       continue
@@ -927,12 +955,15 @@ def _unit(a):
   return tuple(v * inv for v in a)
 
 
-def _render_block(fr, st, d, want_rgb, shadows, isect, rays_valid=None):
+def _render_block(fr, st, d, want_rgb, shadows, isect, rays_valid=None, planar=False):
   """Hit, depth and shaded colour of the camera rays with world directions d (3 x (P,)).
 
   isect(o, d, tmin, tmax, any_hit=False, light=None, rays_valid=None) is the ray-scene query: the full
   loop over geoms (`_intersect`) or the culled one of a tile block (`_tiled_intersect`); light: the
-  light index of a shadow query; rays_valid (P,) bool: the rays whose result is used."""
+  light index of a shadow query; rays_valid (P,) bool: the rays whose result is used. planar: 'rgb_f'
+  as three (P,) planes, each computed once (an optimization barrier ends the shading fusion there:
+  an interleaved (P, 3) result makes XLA:CPU evaluate the whole shading expression once per channel)
+  instead of one (P, 3) array."""
   o = tuple(fr["cam_pos"][j] for j in range(3))
   segs = st.segments
   t, k = isect(o, d, fr["znear"], fr["zfar"])
@@ -1017,8 +1048,7 @@ def _render_block(fr, st, d, want_rgb, shadows, isect, rays_valid=None):
       ds = tuple(jnp.where(lit, v, 0.0) for v in ds)
     a = tuple(v * fr["lact"][l] for v in a)
     col = add(col, a, ds)
-  col = jnp.stack(col, -1)  # (P, 3)
-  out["rgb_f"] = col
+  out["rgb_f"] = jax.lax.optimization_barrier(col) if planar else jnp.stack(col, -1)  # 3 x (P,) | (P, 3)
   return out
 
 
@@ -1054,8 +1084,9 @@ def block_size_for(batch: int, n_pixels: int, rays_per_step: int | None = None) 
   return -(-n_pixels // nb)
 
 
-def _render_tiles(fr, st, height, width, want_rgb, shadows, block_size, tile, k):
-  """`_render_block` over the image in tiles with culled geom lists; per-pixel results (H*W, ...)."""
+def _render_tiles(fr, st, height, width, want_rgb, shadows, block_size, tile, k, finish):
+  """`_render_block` over the image in tiles with culled geom lists, each block's results turned into
+  outputs by `finish` (`_finish`); the outputs per pixel (H*W, ...), row-major."""
   if tile <= 0 or k <= 0:
     raise ValueError(f"render: tile_size and tile_candidates must be positive, got {tile}, {k}")
   culled = _culled_segments(st, k)
@@ -1082,7 +1113,7 @@ def _render_tiles(fr, st, height, width, want_rgb, shadows, block_size, tile, k)
     inside = ((rows < height) & (cols < width)).reshape(-1)
     d = _pixel_dirs(fr, rows.reshape(-1), cols.reshape(-1), height, width)
     isect = functools.partial(_tiled_intersect, fr, st, culled, lst, tb, tp, k)
-    return _render_block(fr, st, d, want_rgb, shadows, isect, rays_valid=inside)
+    return finish(_render_block(fr, st, d, want_rgb, shadows, isect, rays_valid=inside, planar=True))
 
   if nb == 1:
     res = body((tile_ids, lists))
@@ -1168,7 +1199,11 @@ def render(
   if geom_loop not in GEOM_LOOPS:
     raise ValueError(f"render: geom_loop must be 'vectorized' or 'unrolled', got {geom_loop!r}")
   if culling:
-    res = _render_tiles(fr, st, height, width, rgb, shadows, block_size, int(tile_size), int(tile_candidates))
+    # Each tile block makes its requested outputs (uint8 rgb), so that lax.map stacks only those.
+    finish = functools.partial(_finish, st=st, opts=opts, rgb=rgb, depth=depth, segmentation=segmentation)
+    res = _render_tiles(
+      fr, st, height, width, rgb, shadows, block_size, int(tile_size), int(tile_candidates), finish
+    )
   else:
     n_pix = height * width
     bs = min(block_size, n_pix)
@@ -1189,18 +1224,29 @@ def render(
       idx = jnp.arange(nb * bs, dtype=jnp.int32).reshape(nb, bs)
       res = jax.lax.map(body, idx)
       res = jax.tree.map(lambda x: x.reshape((nb * bs,) + x.shape[2:])[:n_pix], res)
+    res = _finish(res, st, opts, rgb, depth, segmentation)
+  out = {key: v.reshape((height, width) + v.shape[1:]) for key, v in res.items()}
+  if rgb and not (depth or segmentation):
+    return out["rgb"]
+  return out
+
+
+def _finish(res, st, opts, rgb, depth, segmentation):
+  """Per-pixel results of `_render_block` (P, ...) -> the requested outputs: 'rgb' uint8 (P, 3) (the
+  background where nothing is hit), 'depth' float32 (P,), 'segmentation' int32 (P,) geom id or -1."""
   out = {}
   k = res["k"]
   if rgb:
-    col = jnp.where((k >= 0)[:, None], res["rgb_f"], jnp.asarray(opts.background))
-    out["rgb"] = jnp.round(jnp.clip(col, 0.0, 1.0) * 255.0).astype(jnp.uint8).reshape(height, width, 3)
+    col = res["rgb_f"]
+    if isinstance(col, tuple):  # planar
+      col = jnp.stack(col, -1)
+    col = jnp.where((k >= 0)[:, None], col, jnp.asarray(opts.background))
+    out["rgb"] = jnp.round(jnp.clip(col, 0.0, 1.0) * 255.0).astype(jnp.uint8)
   if depth:
-    out["depth"] = res["depth"].astype(jnp.float32).reshape(height, width)
+    out["depth"] = res["depth"].astype(jnp.float32)
   if segmentation:
     seg = jnp.where(k >= 0, jnp.asarray(st.geom_ids)[jnp.maximum(k, 0)] if st.geom_ids.size else -1, -1)
-    out["segmentation"] = seg.astype(jnp.int32).reshape(height, width)
-  if rgb and not (depth or segmentation):
-    return out["rgb"]
+    out["segmentation"] = seg.astype(jnp.int32)
   return out
 
 

@@ -720,7 +720,8 @@ def test_culled_tiles_equal_the_full_loop_outside_jit(own):
           fr, st.segments, o, dd, tmin, tmax, any_hit=any_hit
         ),
       )
-      tiled = R._render_tiles(fr, st, h, w, True, True, 1 << 20, tile, 1)
+      raw = lambda r: {"k": r["k"], "depth": r["depth"], "rgb_f": jnp.stack(r["rgb_f"], -1)}  # planar
+      tiled = R._render_tiles(fr, st, h, w, True, True, 1 << 20, tile, 1, raw)
       np.testing.assert_array_equal(np.asarray(tiled["k"]), np.asarray(full["k"]), err_msg=cam)
       np.testing.assert_allclose(np.asarray(tiled["depth"]), np.asarray(full["depth"]), atol=DEPTH_TOL)
       np.testing.assert_allclose(np.asarray(tiled["rgb_f"]), np.asarray(full["rgb_f"]), atol=2e-3)

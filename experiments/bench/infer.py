@@ -7,7 +7,11 @@
 2. Per-step cost of temporal ensembling, measured in the same run for the ring buffer
    (act_jax.ensemble, O(K^2 A) memory) and the original's growing-array formula (a T x (T+K) x A
    array of every prediction, written here in JAX with fixed shapes), and their ratio.
-3. Closed-loop evaluation throughput (env-steps/s, compile excluded) and compile time for each
+3. One control step of the evaluation taken apart (``step``): at the evaluation's group size, the
+   camera render (previous and culled renderer), the policy query, the temporal-ensemble update and
+   the env step (its physics substeps) each jitted alone, and the whole scan body, in ms per step
+   and as shares of the whole; says where an evaluation's time goes on this device.
+4. Closed-loop evaluation throughput (env-steps/s, compile excluded) and compile time for each
    ``--eval_envs`` count with the same policy, rendering its camera every step, with the temporal
    ensemble (query every step) and open loop (query every K steps), each with the previous renderer
    (``old``: culling=False, every ray against every geom) and the culled one (``new``) in the same
@@ -60,7 +64,8 @@ def define_flags() -> None:
     'modes', 'te,open', 'evaluation modes: comma list of te (temporal ensemble), open (open loop)'
   )
   flags.DEFINE_string('task', 'transfer_cube', 'evaluation task')
-  flags.DEFINE_string('skip', '', 'comma list of parts to skip: latency,ensemble,eval')
+  flags.DEFINE_string('skip', '', 'comma list of parts to skip: latency,ensemble,step,eval')
+  flags.DEFINE_integer('step_iters', 5, 'timed calls per component of the step breakdown')
   flags.DEFINE_string('json', None, 'also write the numbers to this JSON file')
 
 
@@ -175,6 +180,72 @@ def bench_ensemble(t_len: int, k: int, batches: Sequence[int], a: int = 14) -> l
   return rows
 
 
+def bench_step(pol, h: int, w: int, chunk_size: int) -> list[dict]:
+  """ms per control step of each part of the evaluation's scan body at the first --eval_envs count's
+  group size (each part jitted alone on the same states, timed after a compiling call)."""
+  import jax  # pylint: disable=import-outside-toplevel
+  import jax.numpy as jnp  # pylint: disable=import-outside-toplevel
+
+  from act_jax import ensemble, evaluate  # pylint: disable=import-outside-toplevel
+  from envs_mjx import registry  # pylint: disable=import-outside-toplevel
+  from envs_mjx import render as render_lib  # pylint: disable=import-outside-toplevel
+
+  n = _ints(FLAGS.eval_envs)[0]
+  g = evaluate.group_size_for(min(FLAGS.group_size, n), n)
+  env = registry.make(FLAGS.task, 'joint')
+  state = jax.jit(jax.vmap(env.reset))(evaluate.env_keys(0, g))
+  mx = env.mjx_model
+  bs = render_lib.block_size_for(g, h * w)
+  cam = pol.cameras[0] if pol.cameras else 'top'
+
+  def images(data, culling):
+    one = lambda d: evaluate.render_physics(mx, d, cam, h, w, block_size=bs, culling=culling)
+    return jnp.stack([jax.vmap(one)(data)] * max(len(pol.cameras), 1), axis=1)  # (B, N_cam, H, W, 3)
+
+  imgs = jax.jit(lambda d: images(d, True))(state.data)
+  obs = {'qpos': state.obs['qpos'].astype(jnp.float32), 'images': imgs}
+  buf = ensemble.init(chunk_size, 14, (g,))
+  chunk = jnp.zeros((g, chunk_size, 14), jnp.float32)
+  action = state.obs['qpos'].astype(jnp.float32)
+
+  def whole(state, buf):  # the scan body of a TE evaluation (query every step), record=False
+    o = {'qpos': state.obs['qpos'].astype(jnp.float32), 'images': images(state.data, True)}
+    buf, a = ensemble.update(buf, pol.act(pol.params, o).astype(jnp.float32), jnp.int32(3))
+    return jax.vmap(env.step)(state, a), buf
+
+  parts = [
+    ('render (old)', jax.jit(lambda d: images(d, False)), (state.data,)),
+    ('render (new)', jax.jit(lambda d: images(d, True)), (state.data,)),
+    ('policy query', jax.jit(pol.act), (pol.params, obs)),
+    ('ensemble update', jax.jit(lambda b, c: ensemble.update(b, c, jnp.int32(3))), (buf, chunk)),
+    ('env step (physics)', jax.jit(jax.vmap(env.step)), (state, action)),
+    ('whole step (new)', jax.jit(whole), (state, buf)),
+  ]
+  rows = []
+  print(f'one control step at {g} envs, {h}x{w}, {FLAGS.step_iters} timed calls each:', flush=True)
+  for name, fn, args in parts:
+    t0 = time.perf_counter()
+    jax.block_until_ready(fn(*args))
+    compile_s = time.perf_counter() - t0
+    med, _ = _timeit(lambda fn=fn, args=args: jax.block_until_ready(fn(*args)), FLAGS.step_iters)
+    rows.append({'part': name, 'envs': g, 'ms_per_step': med * 1e3, 'compile_s': compile_s})
+  total = sum(
+    r['ms_per_step']
+    for r in rows
+    if r['part'] in {'render (new)', 'policy query', 'ensemble update', 'env step (physics)'}
+  )
+  for r in rows:
+    r['share_of_parts'] = (
+      r['ms_per_step'] / total if not r['part'].startswith(('whole', 'render (old)')) else None
+    )
+    share = f"{r['share_of_parts']:6.1%}" if r['share_of_parts'] is not None else f"{'-':>6}"
+    print(
+      f"  {r['part']:20s} {r['ms_per_step']:10.2f} ms  {share}  (compile {r['compile_s']:.1f} s)", flush=True
+    )
+  print(f'  sum of the new parts {total:.2f} ms; the scan body fuses them into one program', flush=True)
+  return rows
+
+
 def bench_eval(pol, h: int, w: int, chunk_size: int) -> list[dict]:
   """Closed-loop env-steps/s (compile excluded) and compile seconds per env count x mode x renderer."""
   from act_jax import evaluate  # pylint: disable=import-outside-toplevel
@@ -239,9 +310,9 @@ def run() -> dict:
   from act_jax import model as model_lib, policy as policy_lib  # pylint: disable=import-outside-toplevel
 
   skip = {s for s in FLAGS.skip.split(',') if s}
-  bad = skip - {'latency', 'ensemble', 'eval'}
+  bad = skip - {'latency', 'ensemble', 'step', 'eval'}
   if bad:
-    raise ValueError(f'--skip takes latency, ensemble, eval; got {sorted(bad)}.')
+    raise ValueError(f'--skip takes latency, ensemble, step, eval; got {sorted(bad)}.')
   h, w = parse_image_size(FLAGS.image_size)
   cfg = _model_config()
   names = ('hidden_dim', 'dim_feedforward', 'nheads', 'enc_layers', 'dec_layers', 'chunk_size', 'image_size')
@@ -258,7 +329,7 @@ def run() -> dict:
   )
 
   pol = None
-  if not {'latency', 'eval'} <= skip:
+  if not {'latency', 'step', 'eval'} <= skip:
     t0 = time.perf_counter()
     variables = jax.jit(lambda r: model_lib.init_params(cfg, r, (h, w)))(jax.random.PRNGKey(0))
     pol = policy_lib.from_variables(
@@ -284,6 +355,9 @@ def run() -> dict:
 
   if 'ensemble' not in skip:
     out['ensemble'] = bench_ensemble(FLAGS.episode_len, cfg.chunk_size, _ints(FLAGS.ensemble_batch))
+
+  if 'step' not in skip:
+    out['step'] = bench_step(pol, h, w, cfg.chunk_size)
 
   if 'eval' not in skip:
     out['eval'] = bench_eval(pol, h, w, cfg.chunk_size)
