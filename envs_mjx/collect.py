@@ -17,13 +17,14 @@ import jax.numpy as jp
 import numpy as np
 
 from envs_mjx import constants as c
+from envs_mjx import demo_style as style_lib
 from envs_mjx import registry
 from envs_mjx import scripted
 from envs_mjx import tasks
 
 
-def _episode(task: str, rng: jax.Array, noise_scale: float, episode_len: int) -> dict:
-  """One full demo (EE rollout + joint replay) for one env; vmapped by `collect_batch`."""
+def _episode(task: str, rng: jax.Array, noise_scale: float, episode_len: int, demo_style: str) -> dict:
+  """One full demo (EE rollout + joint replay) for one env in `demo_style`; vmapped by `collect_batch`."""
   env_ee, env_j = registry.make(task, "ee"), registry.make(task, "joint")  # built outside any trace
   pose_key, noise_key = jax.random.split(rng)
   object_poses = tasks.sample_object_poses(task, pose_key)
@@ -31,9 +32,10 @@ def _episode(task: str, rng: jax.Array, noise_scale: float, episode_len: int) ->
   if noise_scale > 0:
     kl, kr = jax.random.split(noise_key)
     left, right = scripted.add_noise(left, kl, noise_scale), scripted.add_noise(right, kr, noise_scale)
+  plan = style_lib.make_plan(task, demo_style, (left, right), style_lib.style_key(rng))
 
   def ee_body(s, t):
-    a = scripted.ee_action((left, right), t.astype(jp.float32))  # (16,)
+    a = style_lib.action(task, demo_style, plan, t.astype(jp.float32))  # (16,)
     s2 = env_ee.step(s, a)
     return s2, (s.obs["qpos"], a[jp.array([7, 15])], env_ee.tool_positions(s.data), s2.reward)
 
@@ -89,9 +91,9 @@ CPU_MAX_BATCH = c.CPU_MAX_BATCH  # the XLA:CPU deadlock workaround; see constant
 
 
 @functools.lru_cache(maxsize=None)
-def _batched(task: str, noise_scale: float, episode_len: int) -> Callable:
+def _batched(task: str, noise_scale: float, episode_len: int, demo_style: str) -> Callable:
   registry.make(task, "ee"), registry.make(task, "joint")  # compile the models before tracing
-  return jax.jit(jax.vmap(lambda k: _episode(task, k, noise_scale, episode_len)))
+  return jax.jit(jax.vmap(lambda k: _episode(task, k, noise_scale, episode_len, demo_style)))
 
 
 def episode_keys(seed: int, start: int, count: int) -> jax.Array:
@@ -107,15 +109,19 @@ def collect_batch(
   noise_scale: float = 0.0,
   episode_len: int | None = None,
   devices: int = 1,
+  demo_style: str = "scripted",
 ) -> dict[str, np.ndarray]:
   """Runs len(keys) demos at once; returns numpy arrays with a leading episode axis.
 
   `episode_len` defaults to the env config's (`registry.make(task).config.episode_len`, 400).
+  `demo_style` (envs_mjx.demo_style): 'scripted' plays the scripted policy as it is, 'human' in each
+  episode's random style (timing, pauses, path wobble, approach side, grasp height).
 
   With devices > 1 the batch is split evenly over the first `devices` local devices (data parallel:
   the keys are sharded along the episode axis and the jitted program follows that sharding).
   """
   c.check_task(task)
+  style_lib.check_style(demo_style)
   episode_len = resolve_episode_len(task, episode_len)
   if devices > 1:
     avail = jax.local_devices()
@@ -125,7 +131,7 @@ def collect_batch(
       raise ValueError(f"batch {keys.shape[0]} does not split evenly over {devices} devices")
     mesh = jax.sharding.Mesh(np.array(avail[:devices]), ("data",))
     keys = jax.device_put(keys, jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("data")))
-  fn = _batched(task, float(noise_scale), int(episode_len))
+  fn = _batched(task, float(noise_scale), int(episode_len), demo_style)
   if devices == 1:
     return map_in_cpu_chunks(fn, keys)
   return jax.tree_util.tree_map(np.asarray, fn(keys))
@@ -162,12 +168,17 @@ def collect(
   noise_scale: float = 0.0,
   episode_len: int | None = None,
   start: int = 0,
+  demo_style: str = "scripted",
 ) -> dict[str, np.ndarray]:
   """`num_envs` demos with episode indices start..start+num_envs-1 of the run seeded `rng_seed`."""
   if num_envs <= 0:
     raise ValueError(f"num_envs must be positive, got {num_envs}")
   return collect_batch(
-    task, episode_keys(rng_seed, start, num_envs), noise_scale=noise_scale, episode_len=episode_len
+    task,
+    episode_keys(rng_seed, start, num_envs),
+    noise_scale=noise_scale,
+    episode_len=episode_len,
+    demo_style=demo_style,
   )
 
 

@@ -31,6 +31,7 @@ import numpy as np
 from act_jax import atomic_io, folder_lock, validate
 from envs_mjx import collect as collect_lib
 from envs_mjx import constants as c
+from envs_mjx import demo_style as style_lib
 from envs_mjx import dataset, registry, render
 
 PASS_RATE_PRIOR = 0.8  # scripted demos pass the strict check ~90 % of the time; plan for 80 %
@@ -98,10 +99,13 @@ def run(
   overwrite: bool = False,
   max_batches: int = 0,
   log: Callable[[str], None] = print,
+  demo_style: str = 'scripted',
 ) -> dict:
   """Collects `num_episodes` verified demos into `out`; returns a summary dict (also written as
   OUT/collect_summary.json). `max_batches`: give up after simulating this many batches' worth of
-  demos (0: twice `num_episodes`, a 50 % pass rate).
+  demos (0: twice `num_episodes`, a 50 % pass rate). `demo_style` (envs_mjx.demo_style): 'scripted'
+  demos as the script plays them, or 'human' ones with a random style per episode; the dataset's
+  manifest and summary record it.
 
   OUT is locked while the command runs (act_jax.folder_lock). A folder holding anything this function
   did not write is refused. `overwrite` replaces a complete dataset: the new one is collected in
@@ -113,10 +117,13 @@ def run(
     raise ValueError(f'--num_envs and --num_episodes must be positive (got {num_envs} and {num_episodes})')
   if noise < 0:
     raise ValueError(f'--noise must be >= 0, got {noise}')
+  if demo_style not in style_lib.STYLES:
+    raise ValueError(f'--demo_style must be one of {", ".join(style_lib.STYLES)}, got {demo_style!r}')
   manifest = dict(
     task=task,
     seed=seed,
     noise=noise,
+    demo_style=demo_style,
     cameras=list(cameras),
     image_size=list(image_size) if cameras else None,
     episode_len=c.EPISODE_LEN,
@@ -200,12 +207,13 @@ def _collect_into(
 ) -> dict:
   """Collects into OUT (which holds no complete dataset), resuming the batches of an interrupted run
   with the same settings; writes the dataset, its summary and, last, its manifest."""
-  task, seed, noise = manifest['task'], manifest['seed'], manifest['noise']
+  task, seed, noise, style = manifest['task'], manifest['seed'], manifest['noise'], manifest['demo_style']
   progress = os.path.join(out, dataset.PROGRESS_NAME)
   resumed = False
   if os.path.exists(os.path.join(progress, 'manifest.json')):
     with open(os.path.join(progress, 'manifest.json')) as f:
       old = json.load(f)
+    old.setdefault('demo_style', 'scripted')  # progress saved before styles were recorded
     if old == manifest:
       resumed = True
     elif overwrite:
@@ -262,7 +270,7 @@ def _collect_into(
           f'only {kept} of {attempted} scripted demos passed the strict check; the scripted policy '
           'is failing (see BUILD_NOTES.md)'
         )
-      res = collect_lib.collect(task, seed, batch, noise_scale=noise, start=start)
+      res = collect_lib.collect(task, seed, batch, noise_scale=noise, start=start, demo_style=style)
       res = {k: v for k, v in res.items() if k not in ('ee_tool', 'replay_tool', 'strict_flags')}
       if cameras:
         res.update(
@@ -328,6 +336,7 @@ def _collect_into(
   final = dataset.dataset_dir(final_out, task)
   summary = dict(
     task=task,
+    demo_style=style,
     dataset=final,
     episodes=len(episodes),
     attempted=attempted,
@@ -350,7 +359,7 @@ def _collect_into(
     ),
   )
   log(
-    f'scripted success over {attempted} demos: strict {100 * n_strict / attempted:.1f} %, '
+    f'{style}-style demo success over {attempted} demos: strict {100 * n_strict / attempted:.1f} %, '
     f'paper metric (stage 4 at any step) {100 * n_paper / attempted:.1f} %'
   )
   log(f'wrote {len(episodes)} verified demos to {final} in {_fmt_s(summary["wall_s"])}')

@@ -9,11 +9,11 @@ from __future__ import annotations
 import functools
 
 import jax
-import jax.numpy as jnp
 import mujoco
 import numpy as np
 
 from envs_mjx import constants as c
+from envs_mjx import demo_style as style_lib
 from envs_mjx import env as env_lib
 from envs_mjx import scene
 from envs_mjx import scripted
@@ -92,7 +92,9 @@ def rollout(
 
 
 @functools.lru_cache(maxsize=None)
-def _scripted_plan_fn(task: str, noise_scale: float, episode_len: int):
+def _scripted_plan_fn(
+  task: str, noise_scale: float, episode_len: int, demo_style: str, ranges: style_lib.HumanRanges
+):
   """Jitted (key) -> (object poses (n_obj, 7), EE actions (T, 16)): the same draws as collect._episode."""
 
   def plan(key):
@@ -102,8 +104,8 @@ def _scripted_plan_fn(task: str, noise_scale: float, episode_len: int):
     if noise_scale > 0:
       kl, kr = jax.random.split(noise_key)
       left, right = scripted.add_noise(left, kl, noise_scale), scripted.add_noise(right, kr, noise_scale)
-    ts = jnp.arange(episode_len, dtype=jnp.float32)
-    return object_poses, jax.vmap(lambda t: scripted.ee_action((left, right), t))(ts)
+    p = style_lib.make_plan(task, demo_style, (left, right), style_lib.style_key(key), ranges)
+    return object_poses, style_lib.actions(task, demo_style, p, episode_len)
 
   return jax.jit(plan)
 
@@ -115,6 +117,8 @@ def scripted_demo(
   noise_scale: float = 0.0,
   episode_len: int | None = None,
   models: tuple[mujoco.MjModel, mujoco.MjModel] | None = None,
+  demo_style: str = "scripted",
+  human_ranges: style_lib.HumanRanges = style_lib.HUMAN,
 ) -> dict[str, np.ndarray]:
   """One scripted demo on the C engine, following collect._episode's recipe step for step.
 
@@ -122,7 +126,8 @@ def scripted_demo(
   by the opening in force, one step behind as in the original's recording) is replayed in the joint
   scene, and the replay is verified with the strict check. `key` is an episode key of
   `collect.episode_keys`, so demo i here starts where MJX's demo i starts. `models` = (EE, joint)
-  MjModels, built once by the caller for many demos. Returns the replay's records and the verdicts.
+  MjModels, built once by the caller for many demos. `demo_style` (envs_mjx.demo_style) plays the script
+  as it is ('scripted') or in the episode's random human style ('human', with `human_ranges`). Returns the replay's records and the verdicts.
   """
   m_ee, m_j = (
     models if models is not None else (scene.make_model(task, "ee"), scene.make_model(task, "joint"))
@@ -130,7 +135,10 @@ def scripted_demo(
   if episode_len is None:
     episode_len = int(env_lib.default_config().episode_len)
   object_poses, ee_actions = (
-    np.asarray(x, np.float64) for x in _scripted_plan_fn(task, noise_scale, episode_len)(key)
+    np.asarray(x, np.float64)
+    for x in _scripted_plan_fn(
+      task, noise_scale, episode_len, style_lib.check_style(demo_style), human_ranges
+    )(key)
   )
   ee = rollout(task, "ee", object_poses, ee_actions, model=m_ee)
   grip_in_force = np.concatenate([np.zeros((1, 2)), ee_actions[:-1, [7, 15]]])  # (T, 2)
@@ -149,6 +157,7 @@ def scripted_demo(
     success=bool(rep["reward"].max() == 4),
     strict_success=bool(tasks.strict_success(task, rep["strict"])),
     ee_success=bool(ee["reward"].max() == 4),
+    ee_action=ee_actions,
     ee_tool=ee["tool"],
     replay_tool=rep["tool"],
   )

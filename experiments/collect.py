@@ -2,6 +2,7 @@
 
   python -m experiments.collect [--task=transfer_cube] [--num_episodes=50] [--num_envs=64]
       [--out=data/<task>] [--cameras=top --image_size=480x640] [--seed=0] [--overwrite]
+      [--demo_style=scripted|human]
 
 Simulates batches of scripted demos (EE-space script, then the joint-space replay that is kept when it
 passes the strict success check) until `--num_episodes` verified demos exist, then writes the first
@@ -9,6 +10,10 @@ passes the strict success check) until `--num_episodes` verified demos exist, th
 margin for failures), at most `--num_envs` (and 8 on a CPU). Each finished batch is saved under
 OUT/_progress, so an interrupted run (Ctrl-C, kill) resumes when the same command runs again. The
 dataset appears in OUT only when complete; OUT/.act_jax_dataset.json, written last, marks it.
+
+--demo_style=human plays the script in a random human-like style per episode (phase timing, pauses,
+smooth path wobble, approach side, grasp height; envs_mjx/demo_style.py), still verified by the strict
+check; the manifest's settings and the summary record the style.
 
 --overwrite replaces a complete dataset of this command: the new one is collected beside it in
 OUT.act_jax-new (resumable like any collection) and swapped in when complete, so OUT holds the old,
@@ -52,6 +57,11 @@ def define_flags() -> None:
   flags.DEFINE_integer(
     "max_batches", 0, "give up after this many batches' worth of demos (0: twice --num_episodes)"
   )
+  flags.DEFINE_string(
+    "demo_style",
+    "scripted",
+    "scripted: the script as it is; human: a random style per episode (envs_mjx/demo_style.py)",
+  )
   compile_cache.define_flag()
 
 
@@ -73,6 +83,7 @@ def main(argv: list[str]) -> None:
       image_size=image_size,
       overwrite=FLAGS.overwrite,
       max_batches=FLAGS.max_batches,
+      demo_style=FLAGS.demo_style,
       log=lambda m: print(m, flush=True),
     )
   except RuntimeError as e:  # the scripted policy failing: one line, as bad input
