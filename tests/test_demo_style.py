@@ -1,9 +1,9 @@
 """Demo styles (envs_mjx/demo_style.py): style 'human' demos pass the strict check on the C engine, differ
 from episode to episode, keep the documented bounds; style 'scripted' is the script itself.
 
-The C-engine demos are 16 per task (the 200-per-task measurement of the strict rate is in the notes: a
-command, not a test); the MJX-vs-C agreement on a human-style key compiles a new MJX program and is in
-the integration tier.
+The default tier runs 8 C-engine demos per task (the integration tier 64; the 200-per-task measurement
+of the strict rate is a command, see envs_mjx/demo_style.py); the MJX-vs-C agreement on a human-style
+key compiles a new MJX program and is in the integration tier.
 """
 
 import dataclasses
@@ -25,11 +25,16 @@ from envs_mjx import native
 from envs_mjx import scene
 from envs_mjx import scripted
 from envs_mjx import tasks
+from experiments.analysis import demo_diversity
 import test_dataset as td  # fake collection batches (tests only)
 
 N_HUMAN = 8  # C-engine human-style demos per task in the default tier (about 1 s each)
 MIN_STRICT = 7  # of N_HUMAN: at the measured ~97 % strict rate, 6 or fewer happen with p ~ 2 %
 N_HUMAN_STAT, MIN_STRICT_STAT = 64, 58  # the integration tier's larger sample: >= 90 %
+
+# The pure-function checks run for transfer_cube in the default tier, for insertion in the integration tier.
+TIER_TASKS = [c.TASKS[0], pytest.param(c.TASKS[1], marks=pytest.mark.integration)]
+assert c.TASKS[0] == "transfer_cube"
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -113,7 +118,7 @@ def _plan_before_styles(task, key):
   return object_poses, jax.vmap(lambda t: scripted.ee_action((left, right), t))(ts)
 
 
-@pytest.mark.parametrize("task", c.TASKS)
+@pytest.mark.parametrize("task", TIER_TASKS)
 def test_scripted_style_is_the_script_itself(task):
   """Style 'scripted' (the C-engine demo's default) gives bit for bit the actions of the code before
   styles, which match an independent numpy interpolation of the tables. Style 'human' with every range
@@ -154,7 +159,7 @@ GRASP_DZ = {"transfer_cube": ((0.0, 0.0), (-0.015, 0.0)), "insertion": ((-0.008,
 BUDGET = {"transfer_cube": (310.0, 370.0), "insertion": (340.0, 385.0)}  # (script time, by step)
 
 
-@pytest.mark.parametrize("task", c.TASKS)
+@pytest.mark.parametrize("task", TIER_TASKS)
 def test_human_style_keeps_its_documented_bounds(task):
   """Over 64 keys: the critical waypoint is reached within the budget, the time warp is monotone and
   at most 1.7x the script's speed, the tool is exactly where the script (shifted by the grasp height)
@@ -251,3 +256,20 @@ def test_mjx_human_demos_match_the_c_engine(task, human_demos):
     )
     assert err.max() < 0.005
     assert bool(d["strict_success"][i]) == ref[i]["strict_success"]
+
+
+def test_diversity_summary_and_table():
+  """demo_diversity's summary (mean, sd, min, max; a stage never reached left out) and its table."""
+  rows = [
+    dict(time_to_grasp=150.0, time_to_stage4=float("nan"), strict_success=1.0),
+    dict(time_to_grasp=170.0, time_to_stage4=230.0, strict_success=0.0),
+  ]
+  s = demo_diversity.summarize(rows)
+  assert s["time_to_grasp"] == dict(mean=160.0, sd=10.0, min=150.0, max=170.0, n=2)
+  assert s["time_to_stage4"]["n"] == 1 and s["time_to_stage4"]["mean"] == 230.0
+  table = demo_diversity.format_table(
+    dict(task="insertion", num_episodes=2, seed=0, summary={"scripted": s, "human": s})
+  )
+  assert "| time to grasp (stage >= 1) (steps) | 160 +- 10 [150, 170] |" in table
+  with pytest.raises(ValueError, match="num_episodes"):
+    demo_diversity.run("insertion", "/nonexistent/never-written", num_episodes=1)
