@@ -20,7 +20,7 @@ Random elements of style 'human' (HumanRanges holds the ranges; the per-task win
 | tempo | one duration factor for the whole schedule | x[0.9, 1.1] | both arms share one time warp, so every hand-over / insertion stays synchronised; see budget |
 | phase timing | a duration factor per segment between consecutive waypoint times (of both arms) | x[0.8, 1.25] | the same poses are reached in the same order, only sooner or later; see budget |
 | pauses | at each waypoint time (the start included), with prob. 0.3, a hold of both arms | 3-20 steps | the pose is held still (script time stops); see budget |
-| budget | the last contact-critical waypoint (transfer_cube: release at 310; insertion: end of the push at 340) is reached by step 370 / 385: pauses are shortened first, then the movement is compressed uniformly | movement at most 1/0.63 x the script's speed | transfer_cube's strict window is the last 20 steps (from 380), insertion's the last step: the task is complete and held before it |
+| budget | the last contact-critical waypoint (transfer_cube: release at 310; insertion: end of the push at 340) is reached by step 370 / 385: pauses are shortened first, then the movement is compressed uniformly | movement at most 1.7x the script's speed (0.9 x 0.8 x the compression, which is >= 0.82) | transfer_cube's strict window is the last 20 steps (from 380), insertion's the last step: the task is complete and held before it |
 | path wobble | per arm and axis a sum of 3 sinusoids of script time, times a smooth window that is 1 in free windows and 0 elsewhere | amplitude <= 2 cm (x, y), 1 cm (z); 1-4 cycles per 400 steps | zero (with zero slope) at every grasp, hand-over and insertion, so those poses are the script's; free-space transits only |
 | approach side | per arm a sideways (y) detour on the approach from the start pose, sign +-1 at random | 2-6 cm at mid-approach, 0 at both ends | the approach ends at the scripted pose above the object (transfer_cube left arm: beside the meeting point) |
 | grasp height | per grasping arm a z offset of every waypoint after the start (grasp and everything after it) | transfer_cube right on the cube -15..0 mm; insertion right on the peg -8..0 mm, left on the socket -8..+8 mm | the pads stay on the object's side faces (the scripted grasp is 15 mm above the cube centre, at the peg top, at the socket centre); the object sits at the same offset in the hand, so shifting the whole post-grasp path by it puts the object where the script puts it at the hand-over / insertion |
@@ -28,6 +28,14 @@ Random elements of style 'human' (HumanRanges holds the ranges; the per-task win
 Everything else (orientations, gripper commands, the waypoint positions) is the script's. The key is
 fold_in(episode key, STYLE_STREAM): the object poses and the waypoint noise of episode i are the same in
 both styles, so style 'human' demo i starts where style 'scripted' demo i starts.
+
+Measured on the C engine (envs_mjx.native.scripted_demo, seed 0, episodes 0-199, 2-core CPU box): strict
+success of style 'human' 196/200 (98.0 %) on transfer_cube and 194/200 (97.0 %) on insertion, against
+198/200 and 197/200 for style 'scripted'. Of the failures, all 4 on transfer_cube and 3 of the 6 on
+insertion pass in the EE rollout and miss in the joint replay, like most scripted failures.
+`python -m experiments.analysis.demo_diversity --task=TASK --out=DIR --num_episodes=200 --num_paths=0`
+reruns both styles on those episodes and reports the rates with the spread of timing and paths
+(docs/results/demo_style/ holds the 50-episode tables and the 20-path plots).
 """
 
 from __future__ import annotations
