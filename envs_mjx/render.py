@@ -961,9 +961,7 @@ def _render_block(fr, st, d, want_rgb, shadows, isect, rays_valid=None, planar=F
   isect(o, d, tmin, tmax, any_hit=False, light=None, rays_valid=None) is the ray-scene query: the full
   loop over geoms (`_intersect`) or the culled one of a tile block (`_tiled_intersect`); light: the
   light index of a shadow query; rays_valid (P,) bool: the rays whose result is used. planar: 'rgb_f'
-  as three (P,) planes, each computed once (an optimization barrier ends the shading fusion there:
-  an interleaved (P, 3) result makes XLA:CPU evaluate the whole shading expression once per channel)
-  instead of one (P, 3) array."""
+  as a tuple of three (P,) channels instead of one (P, 3) array."""
   o = tuple(fr["cam_pos"][j] for j in range(3))
   segs = st.segments
   t, k = isect(o, d, fr["znear"], fr["zfar"])
@@ -1048,7 +1046,7 @@ def _render_block(fr, st, d, want_rgb, shadows, isect, rays_valid=None, planar=F
       ds = tuple(jnp.where(lit, v, 0.0) for v in ds)
     a = tuple(v * fr["lact"][l] for v in a)
     col = add(col, a, ds)
-  out["rgb_f"] = jax.lax.optimization_barrier(col) if planar else jnp.stack(col, -1)  # 3 x (P,) | (P, 3)
+  out["rgb_f"] = col if planar else jnp.stack(col, -1)  # 3 x (P,) | (P, 3)
   return out
 
 
@@ -1200,10 +1198,14 @@ def render(
     raise ValueError(f"render: geom_loop must be 'vectorized' or 'unrolled', got {geom_loop!r}")
   if culling:
     # Each tile block makes its requested outputs (uint8 rgb), so that lax.map stacks only those.
-    finish = functools.partial(_finish, st=st, opts=opts, rgb=rgb, depth=depth, segmentation=segmentation)
+    finish = functools.partial(
+      _finish, st=st, opts=opts, rgb=rgb, depth=depth, segmentation=segmentation, packed=True
+    )
     res = _render_tiles(
       fr, st, height, width, rgb, shadows, block_size, int(tile_size), int(tile_candidates), finish
     )
+    if rgb:
+      res["rgb"] = _unpack(res["rgb"])
   else:
     n_pix = height * width
     bs = min(block_size, n_pix)
@@ -1231,23 +1233,41 @@ def render(
   return out
 
 
-def _finish(res, st, opts, rgb, depth, segmentation):
+def _finish(res, st, opts, rgb, depth, segmentation, packed=False):
   """Per-pixel results of `_render_block` (P, ...) -> the requested outputs: 'rgb' uint8 (P, 3) (the
-  background where nothing is hit), 'depth' float32 (P,), 'segmentation' int32 (P,) geom id or -1."""
+  background where nothing is hit), 'depth' float32 (P,), 'segmentation' int32 (P,) geom id or -1.
+
+  packed (planar 'rgb_f' only): 'rgb' as one uint32 (P,) per pixel, r | g << 8 | b << 16 (`_unpack`
+  restores (P, 3)). XLA:CPU fuses the whole shading into the op that makes the image and evaluates
+  it once per output element: with one packed element per pixel the shading runs once per pixel,
+  with (P, 3) uint8 once per channel, three times the work."""
   out = {}
   k = res["k"]
   if rgb:
     col = res["rgb_f"]
-    if isinstance(col, tuple):  # planar
-      col = jnp.stack(col, -1)
-    col = jnp.where((k >= 0)[:, None], col, jnp.asarray(opts.background))
-    out["rgb"] = jnp.round(jnp.clip(col, 0.0, 1.0) * 255.0).astype(jnp.uint8)
+    if packed:
+      hit = k >= 0
+      ch = [
+        jnp.round(jnp.clip(jnp.where(hit, col[c], opts.background[c]), 0.0, 1.0) * 255.0).astype(jnp.uint32)
+        for c in range(3)
+      ]
+      out["rgb"] = ch[0] | (ch[1] << 8) | (ch[2] << 16)
+    else:
+      if isinstance(col, tuple):
+        col = jnp.stack(col, -1)
+      col = jnp.where((k >= 0)[:, None], col, jnp.asarray(opts.background))
+      out["rgb"] = jnp.round(jnp.clip(col, 0.0, 1.0) * 255.0).astype(jnp.uint8)
   if depth:
     out["depth"] = res["depth"].astype(jnp.float32)
   if segmentation:
     seg = jnp.where(k >= 0, jnp.asarray(st.geom_ids)[jnp.maximum(k, 0)] if st.geom_ids.size else -1, -1)
     out["segmentation"] = seg.astype(jnp.int32)
   return out
+
+
+def _unpack(rgb32):
+  """uint32 (P,) r | g << 8 | b << 16 -> uint8 (P, 3)."""
+  return jnp.stack([((rgb32 >> (8 * c)) & 255).astype(jnp.uint8) for c in range(3)], -1)
 
 
 def kinematics_data(
