@@ -1,0 +1,264 @@
+"""The experiment queue (experiments/queue_lib.py, python -m experiments.queue) on cheap fake steps
+(tests/queue_fake_step.py: units of sleep with saved progress), and the real tiny plan in the
+integration tier."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+
+import pytest
+
+from experiments import queue_lib
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+FAKE = os.path.join(ROOT, 'tests', 'queue_fake_step.py')
+
+PLAN = textwrap.dedent(
+  f'''
+  import os, sys
+  from experiments.queue_lib import Step
+
+  FAKE = {FAKE!r}
+  OPTIONS = dict(units=6, unit_s=0.25, fail=False, check_units=8, eval_s=0.5)
+
+
+  def fake(root, name, deps=(), extra=(), **kw):
+    w = os.path.join(root, 'w', name)
+    return Step(name, command=(sys.executable, FAKE, '--name=' + name, '--workdir=' + w, *extra),
+                deps=tuple(deps), workdir=w, **kw)
+
+
+  def get_plan(root, units, unit_s, fail, check_units, eval_s):
+    steps = [
+      fake(root, 'train', extra=('--units=%d' % units, '--unit_s=%g' % unit_s),
+           time_limit_flag='--time_limit_s', resumable=True),
+      fake(root, 'eval', deps=('train',), extra=('--units=2', '--unit_s=%g' % (eval_s / 2), '--no_resume')),
+      fake(root, 'bench', extra=('--units=1', '--unit_s=0.01')),
+    ]
+    if fail:
+      steps += [
+        fake(root, 'broken', extra=('--fail',)),
+        fake(root, 'after_broken', deps=('broken',), extra=('--units=1', '--unit_s=0.01')),
+      ]
+    if check_units:
+      w = os.path.join(root, 'w', 'train')
+      steps.append(fake(root, 'check', deps=('train',), extra=('--units=1', '--unit_s=0.01'),
+                        done_when={{os.path.join(w, 'progress.json'): {{'done': check_units}}}}))
+    return steps
+  '''
+)
+FAST = dict(kill_margin_s=0.3, grace_s=0.2, reserve_s=0.1, progress_every_s=0.5)
+
+
+@pytest.fixture
+def plan(tmp_path):
+  path = tmp_path / 'plan.py'
+  path.write_text(PLAN)
+  return str(path)
+
+
+def _queue(plan: str, workdir: str, *args: str, timeout: float = 60) -> subprocess.CompletedProcess:
+  return subprocess.run(
+    [sys.executable, '-m', 'experiments.queue', f'--plan={plan}', f'--workdir={workdir}', *args],
+    cwd=ROOT,
+    capture_output=True,
+    text=True,
+    timeout=timeout,
+  )
+
+
+def _fast_flags() -> list[str]:
+  return [f'--{k}={v}' for k, v in FAST.items()]
+
+
+def _order(workdir: str) -> list[str]:
+  with open(os.path.join(workdir, 'w', 'order.txt')) as f:
+    return f.read().split('\n')[:-1]
+
+
+def test_plan_needs_several_time_limited_calls_then_exits_0(plan, tmp_path):
+  """With a 1.3 s budget the 1.5 s training takes two calls (exit 3, resumed from its progress) and the
+  0.5 s evaluation, which must run whole, waits for a call with time for it; then exit 0."""
+  wd = str(tmp_path / 'q')
+  steps = queue_lib.load_plan(plan, wd, {'check_units': 0})
+  codes = []
+  for _ in range(8):
+    settings = queue_lib.Settings(time_limit_s=1.3, echo=False, **FAST)
+    codes.append(queue_lib.run_queue(steps, wd, os.path.join(wd, 'results'), settings, log=lambda m: None))
+    if codes[-1] == 0:
+      break
+  assert len(codes) >= 3 and codes[-1] == 0 and set(codes[:-1]) == {3}, codes
+  state = json.load(open(os.path.join(wd, 'queue.json')))
+  train = state['steps']['train']
+  assert train['state'] == 'done' and train['calls'] >= 2
+  assert [h['outcome'] for h in train['history']][0].startswith('paused (exit 3)')
+  assert json.load(open(os.path.join(wd, 'w', 'train', 'result.json')))['units'] == 6
+  assert state['steps']['eval']['calls'] == 1  # never started without the time to finish
+  assert len(state['calls']) == len(codes) and [c['exit'] for c in state['calls']] == codes
+  # dependency order: eval starts only after train ended
+  order = _order(wd)
+  assert order.index('start eval') > order.index('end train')
+  # a further call has nothing to do and says so
+  settings = queue_lib.Settings(time_limit_s=1.3, echo=False, **FAST)
+  assert queue_lib.run_queue(steps, wd, os.path.join(wd, 'results'), settings, log=lambda m: None) == 0
+
+
+def test_command_exit_codes_status_and_results(plan, tmp_path):
+  wd = str(tmp_path / 'q')
+  r = _queue(plan, wd, '--time_limit_s=1.2', '--plan_set=check_units=0', *_fast_flags())
+  assert r.returncode == 3, r.stderr
+  assert 'train: call 1' in r.stdout and 'budget left' in r.stdout
+  r = _queue(plan, wd, '--status', '--plan_set=check_units=0')
+  assert r.returncode == 0, r.stderr
+  rows = {line.split('|')[1].strip(): line for line in r.stdout.splitlines() if line.startswith('| ')}
+  assert '| paused | 1 |' in rows['train'] and '| pending | 0 |' in rows['eval']
+  assert '| pending | 0 |' in rows['bench'] and 'no call running' in r.stdout  # no time was left for it
+  assert os.path.join(wd, 'results', 'train') in rows['train']
+  for _ in range(6):
+    r = _queue(plan, wd, '--time_limit_s=2.5', '--plan_set=check_units=0', *_fast_flags())
+    if r.returncode != 3:
+      break
+  assert r.returncode == 0, r.stdout + r.stderr
+  # the results folder holds the small files only: no checkpoints, no arrays
+  res = os.path.join(wd, 'results')
+  found = sorted(os.path.relpath(os.path.join(d, f), res) for d, _, fs in os.walk(res) for f in fs)
+  assert {'train/result.json', 'train/metrics.jsonl', 'train/plot.png', 'train/log_tail.txt'} <= set(found)
+  assert {'queue.json', 'status.md', 'eval/result.json'} <= set(found)
+  assert not [f for f in found if 'checkpoints' in f or f.endswith(('.npz', '.bin'))], found
+  assert os.path.exists(os.path.join(wd, 'w', 'train', 'checkpoints', 'state.bin'))
+  assert 'unit 6 of 6' in open(os.path.join(res, 'train', 'log_tail.txt')).read()
+  status = open(os.path.join(res, 'status.md')).read()
+  assert '| train | done |' in status and '| eval | done | 1 |' in status
+  # bad input: one error line, exit 2
+  r = _queue(plan, wd, '--plan_set=nope=1')
+  assert r.returncode == 2 and r.stderr.startswith('error:') and 'nope' in r.stderr
+
+
+def test_failed_step_blocks_its_dependents_only(plan, tmp_path):
+  wd = str(tmp_path / 'q')
+  steps = queue_lib.load_plan(plan, wd, {'fail': True, 'check_units': 0, 'units': 1})
+  res = os.path.join(wd, 'results')
+  code = queue_lib.run_queue(steps, wd, res, queue_lib.Settings(echo=False, **FAST), log=lambda m: None)
+  assert code == queue_lib.EXIT_FAILED
+  state = json.load(open(os.path.join(wd, 'queue.json')))['steps']
+  assert state['broken']['state'] == 'failed' and 'a fake failure' in state['broken']['error']
+  assert state['after_broken']['state'] == 'pending' and state['after_broken']['calls'] == 0
+  assert all(state[n]['state'] == 'done' for n in ('train', 'eval', 'bench'))
+  assert 'a fake failure' in open(os.path.join(res, 'broken', 'log_tail.txt')).read()
+  rows = queue_lib.status_rows(steps, json.load(open(os.path.join(wd, 'queue.json'))), res)
+  assert {r['step']: r['state'] for r in rows}['after_broken'] == 'blocked'
+  # without --retry_failed a rerun does not run it again; with it, it fails again
+  assert queue_lib.run_queue(steps, wd, res, queue_lib.Settings(echo=False), log=lambda m: None) == 1
+  assert json.load(open(os.path.join(wd, 'queue.json')))['steps']['broken']['calls'] == 1
+  settings = queue_lib.Settings(echo=False, retry_failed=True)
+  assert queue_lib.run_queue(steps, wd, res, settings, log=lambda m: None) == 1
+  assert json.load(open(os.path.join(wd, 'queue.json')))['steps']['broken']['calls'] == 2
+
+
+def test_step_stopped_at_the_limit(plan, tmp_path):
+  """A step still running when the budget is spent is interrupted: a resumable one is paused with its
+  progress; one that must run whole is redone, only in a call with more time than it ran, and fails
+  when no call of this time limit can give it that."""
+  wd = str(tmp_path / 'q')
+  res = os.path.join(wd, 'results')
+
+  def fake(name, units, **kw):  # no time limit flag: it runs until the queue interrupts it
+    w = f'{wd}/w/{name}'
+    argv = (sys.executable, FAKE, f'--name={name}', f'--workdir={w}', f'--units={units}', '--unit_s=0.1')
+    return queue_lib.Step(name, command=argv, workdir=w, **kw)
+
+  steps = [fake('train', 40, resumable=True), fake('eval', 12)]
+  settings = queue_lib.Settings(time_limit_s=1.5, echo=False, **{**FAST, 'grace_s': 0.5})
+  t0 = time.time()
+  assert queue_lib.run_queue(steps, wd, res, settings, log=lambda m: None) == 3
+  assert time.time() - t0 < 3.0
+  train = json.load(open(os.path.join(wd, 'queue.json')))['steps']['train']
+  assert (
+    train['state'] == 'paused' and 'stopped at the time limit (exit 130)' in train['history'][-1]['outcome']
+  )
+  assert 0 < json.load(open(os.path.join(wd, 'w', 'train', 'progress.json')))['done'] < 40
+  steps = steps[1:]  # the evaluation alone: 1.2 s, stopped after 0.9 s
+  assert queue_lib.run_queue(steps, wd, res, settings, log=lambda m: None) == 3
+  ev = json.load(open(os.path.join(wd, 'queue.json')))['steps']['eval']
+  assert ev['state'] == 'pending' and ev['history'][-1]['outcome'].endswith('redone')
+  lines = []
+  assert queue_lib.run_queue(steps, wd, res, settings, log=lines.append) == queue_lib.EXIT_FAILED
+  ev = json.load(open(os.path.join(wd, 'queue.json')))['steps']['eval']
+  assert ev['state'] == 'failed' and ev['calls'] == 1 and 'more than a call' in ev['error'], lines
+  settings = queue_lib.Settings(time_limit_s=3.0, echo=False, retry_failed=True, **{**FAST, 'grace_s': 0.5})
+  assert queue_lib.run_queue(steps, wd, res, settings, log=lambda m: None) == 0
+
+
+def test_exit_0_is_done_only_when_done_when_holds(plan, tmp_path):
+  """A step whose command exits 0 when it paused (experiments.train) names a summary field: until it
+  holds the step stays paused."""
+  wd = str(tmp_path / 'q')
+  steps = queue_lib.load_plan(plan, wd, {'units': 2, 'unit_s': 0.01, 'check_units': 3})
+  res = os.path.join(wd, 'results')
+  assert queue_lib.run_queue(steps, wd, res, queue_lib.Settings(echo=False), log=lambda m: None) == 3
+  check = json.load(open(os.path.join(wd, 'queue.json')))['steps']['check']
+  assert check['state'] == 'paused' and 'done_when' in check['history'][-1]['outcome']
+  steps = queue_lib.load_plan(plan, wd, {'units': 2, 'unit_s': 0.01, 'check_units': 2})
+  assert queue_lib.run_queue(steps, wd, res, queue_lib.Settings(echo=False), log=lambda m: None) == 0
+
+
+def test_resume_after_the_queue_is_killed(plan, tmp_path):
+  """kill -9 of a queue call mid-step: its step dies with it (no orphan writing on), the lock file it
+  leaves blocks nobody, and the next call resumes the step from its progress."""
+  wd = str(tmp_path / 'q')
+  args = [sys.executable, '-m', 'experiments.queue', f'--plan={plan}', f'--workdir={wd}', '--quiet']
+  args += ['--plan_set=units=200', '--plan_set=unit_s=0.05', '--plan_set=check_units=0', *_fast_flags()]
+  proc = subprocess.Popen(args, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+  state_path = os.path.join(wd, 'queue.json')
+  progress = os.path.join(wd, 'w', 'train', 'progress.json')
+  child = None
+  try:
+    for _ in range(200):
+      time.sleep(0.1)
+      if os.path.exists(progress) and os.path.exists(state_path):
+        child = json.load(open(state_path))['steps']['train'].get('pid')
+        if child:
+          break
+    assert child, 'the queue never started its first step'
+    r = _queue(plan, wd, '--status', '--plan_set=check_units=0')
+    assert 'a call is running now' in r.stdout and '| train | running |' in r.stdout
+  finally:
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+  for _ in range(50):  # the step's death signal
+    if queue_lib._process_start(child) is None:  # pylint: disable=protected-access
+      break
+    time.sleep(0.1)
+  assert queue_lib._process_start(child) is None  # pylint: disable=protected-access
+  assert os.path.exists(os.path.join(wd, '.act_jax.lock'))
+  r = _queue(plan, wd, '--status', '--plan_set=check_units=0')
+  assert '| train | interrupted |' in r.stdout and 'no call running' in r.stdout
+  before = json.load(open(progress))['done']
+  r = _queue(plan, wd, '--plan_set=units=200', '--plan_set=unit_s=0.01', '--plan_set=check_units=0')
+  assert r.returncode == 0, r.stdout + r.stderr
+  assert 'interrupted in an earlier call' in r.stdout
+  state = json.load(open(state_path))['steps']['train']
+  assert state['state'] == 'done' and state['history'][0]['outcome'].startswith('interrupted')
+  log = open(os.path.join(wd, 'logs', 'train.log')).read()
+  assert f'unit {before + 1} of 200' in log.split('===== queue call')[-1]  # resumed, not restarted
+
+
+def test_bad_plans_are_refused(tmp_path):
+  s = queue_lib.Step
+  with pytest.raises(ValueError, match='unknown step'):
+    queue_lib.check_plan([s('a', module='m', deps=('b',))])
+  with pytest.raises(ValueError, match='cycle'):
+    queue_lib.check_plan([s('a', module='m', deps=('b',)), s('b', module='m', deps=('a',))])
+  with pytest.raises(ValueError, match='more than once'):
+    queue_lib.check_plan([s('a', module='m'), s('a', module='m')])
+  with pytest.raises(ValueError, match='exactly one'):
+    queue_lib.check_plan([s('a')])
+  with pytest.raises(ValueError, match='queue folder'):
+    queue_lib.check_plan([s('a', module='m', workdir=str(tmp_path))], str(tmp_path))
+  assert queue_lib.topological_order([s('b', module='m', deps=('a',)), s('a', module='m')]) == ['a', 'b']
