@@ -262,3 +262,85 @@ def test_bad_plans_are_refused(tmp_path):
   with pytest.raises(ValueError, match='queue folder'):
     queue_lib.check_plan([s('a', module='m', workdir=str(tmp_path))], str(tmp_path))
   assert queue_lib.topological_order([s('b', module='m', deps=('a',)), s('a', module='m')]) == ['a', 'b']
+
+
+PAPER = os.path.join(ROOT, 'experiments', 'plans', 'paper.py')
+TINY = os.path.join(ROOT, 'experiments', 'plans', 'tiny.py')
+
+
+def _flag(step: queue_lib.Step, name: str) -> str | None:
+  return next((a.split('=', 1)[1] for a in step.args if a.startswith(f'--{name}=')), None)
+
+
+def test_paper_plan_priorities_and_dependencies(tmp_path):
+  steps = queue_lib.load_plan(PAPER, str(tmp_path))
+  queue_lib.check_plan(steps, str(tmp_path))
+  names = [s.name for s in steps]
+  by_name = {s.name: s for s in steps}
+  trains = [s for s in steps if s.module == 'experiments.train']
+  evals = [s for s in steps if s.module == 'experiments.eval']
+  assert len(trains) == 2 * 3 * 2 and len(evals) == 2 * len(trains)  # tasks x seeds x checkpoints; 2 modes
+  for t in trains:
+    assert t.time_limit_flag == '--time_limit_s' and t.resumable
+    k = int(_flag(t, 'config.num_steps'))
+    assert k in (10_000, 20_000) and t.done_when[os.path.join(t.workdir, 'summary.json')]['final_step'] == k
+    assert _flag(t, 'config').endswith('configs/paper.py') and 'backbone.npz' in _flag(
+      t, 'config.backbone_weights'
+    )
+  assert {_flag(t, 'config.seed') for t in trains} == {'0', '1', '2'}
+  assert {(_flag(e, 'num_envs'), _flag(e, 'which')) for e in evals} == {('500', 'latest')}
+  assert sum('--temporal_agg' in e.args for e in evals) == sum('--notemporal_agg' in e.args for e in evals)
+  # the 20,000-step run continues the 10,000-step workdir only after both evaluations of step 10,000
+  t20 = by_name['train_insertion_s2_20000']
+  assert set(t20.deps) == {f'eval_insertion_s2_10000_{m}' for m in ('temporal_agg', 'open_loop')}
+  assert t20.workdir == by_name['train_insertion_s2_10000'].workdir
+  # priority: main runs, then ablations (from the same demos and backbone), then the bench rows
+  kinds = [n.split('_')[0] for n in queue_lib.topological_order(steps)]
+  first_ablate, first_bench = kinds.index('ablate'), kinds.index('bench')
+  assert all(k in ('collect', 'pretrain', 'train', 'eval') for k in kinds[:first_ablate])
+  assert all(k == 'ablate' for k in kinds[first_ablate:first_bench]) and set(kinds[first_bench:]) == {'bench'}
+  studies = {_flag(s, 'study') for s in steps if s.module == 'experiments.ablate'}
+  assert studies == {'chunk_size', 'cvae'}
+  demos = [s for s in steps if s.module == 'experiments.reproduce']
+  assert {_flag(s, 'pipeline.num_episodes') for s in demos} == {'10', '25'}
+  assert all(s.time_limit_flag == '--pipeline.time_limit_s' for s in demos)
+  assert [s.args[:2] for s in steps if s.module == 'experiments.bench'][0][0] == 'all'
+  assert len(names) == len(set(names))
+  # the dry run: the same structure at the tiny config, CPU sizes
+  dry = queue_lib.load_plan(PAPER, str(tmp_path), {'dry_run': True})
+  assert [s.name.rsplit('_', 1)[0] for s in dry if s.module == 'experiments.train'][:2] == [
+    'train_transfer_cube_s0'
+  ] * 2
+  assert all(_flag(s, 'config').endswith('configs/tiny.py') for s in dry if s.module == 'experiments.train')
+  assert all('--backend=cpu' in s.args for s in dry if s.module == 'experiments.bench')
+  assert {_flag(e, 'num_envs') for e in dry if e.module == 'experiments.eval'} == {'2'}
+
+
+@pytest.mark.integration
+def test_tiny_plan_end_to_end(tmp_path):
+  """experiments/plans/tiny.py for real: demos, 30 training steps in three calls of 10, both evaluation
+  modes, the render bench row; the results folder holds their small files only."""
+  wd = str(tmp_path / 'tiny')
+  codes = []
+  for _ in range(5):
+    r = _queue(TINY, wd, '--time_limit_s=1500', '--quiet', timeout=1800)
+    codes.append(r.returncode)
+    if r.returncode != 3:
+      break
+  assert codes == [3, 3, 0], (codes, r.stdout[-3000:], r.stderr[-3000:])
+  state = json.load(open(os.path.join(wd, 'queue.json')))['steps']
+  assert state['train']['calls'] == 3 and all(e['state'] == 'done' for e in state.values())
+  summary = json.load(open(os.path.join(wd, 'train', 'summary.json')))
+  assert summary['final_step'] == 30 and summary['complete']
+  res = os.path.join(wd, 'results')
+  for mode in ('temporal_agg', 'open_loop'):
+    r = json.load(open(os.path.join(res, f'eval_{mode}', 'results.json')))
+    assert r['num_envs'] == 2 and r['mode'] == mode
+  assert os.path.exists(os.path.join(res, 'train', 'summary.json'))
+  assert os.path.exists(os.path.join(res, 'train', 'metrics.jsonl'))
+  assert os.path.exists(os.path.join(res, 'bench_render', 'bench.md'))
+  found = [os.path.join(d, f) for d, _, fs in os.walk(res) for f in fs]
+  assert not [f for f in found if 'checkpoints' in f or f.endswith(('.tfrecord', '.npz', '.mp4'))]
+  assert os.path.isdir(os.path.join(wd, 'train', 'checkpoints'))
+  r = _queue(TINY, wd, '--status')
+  assert '| train | done | 3 |' in r.stdout and '5 done' in r.stdout

@@ -1,6 +1,8 @@
 """`python -m experiments.bench NAME [flags]`: runs the benchmark experiments/bench/NAME.py.
 
-`python -m experiments.bench NAME --help` lists the benchmark's flags.
+`python -m experiments.bench NAME --help` lists the benchmark's flags. `python -m experiments.bench all
+--out=DIR` runs the performance rows (render, infer, train, collect, data), each as its own process,
+into one markdown table and JSON (experiments/bench/all.py).
 """
 
 from __future__ import annotations
@@ -11,6 +13,7 @@ import sys
 from experiments import cli
 
 NAMES = (
+  "all",
   "collect",
   "render",
   "train",

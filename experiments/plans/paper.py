@@ -1,0 +1,143 @@
+"""The paper's simulated experiments, in priority order, for `python -m experiments.queue`:
+
+  python -m experiments.queue --plan=experiments/plans/paper.py --workdir=runs/queue/paper --time_limit_s=3300
+  python -m experiments.queue --plan=experiments/plans/paper.py --plan_set=dry_run=True \\
+      --workdir=/tmp/paper_dry --time_limit_s=900      # the same steps at the tiny config, on a CPU
+
+1. transfer_cube and insertion: 50 scripted demos, a sim-pretrained backbone (experiments.pretrain_backbone),
+   the paper config trained with each seed of `seeds`, evaluated at `checkpoints` (10,000 and 20,000
+   steps: the run continues in the same workdir after the first evaluation) with `eval_envs` rollouts
+   per model in both modes (temporal ensemble, open loop) on the same start states.
+2. Ablations on `ablation_tasks` (experiments.ablate, from the same demos and backbone): chunk_size and
+   cvae; the temporal-ensemble ablation is the two evaluation modes of every variant; num_demos as one
+   experiments.reproduce pipeline per count in `demo_counts` (the 50-demo point is the seed-0 run of 1).
+3. The performance rows: `python -m experiments.bench all`, one step per row.
+
+dry_run=True keeps the structure and shrinks every size (tiny config, 4 demos, 20 / 40 steps, 2
+rollouts of 20 steps, CPU bench sizes) so that the whole plan runs on a CPU.
+"""
+
+from __future__ import annotations
+
+import os
+
+from experiments.plans import steps
+
+OPTIONS = dict(
+  tasks=('transfer_cube', 'insertion'),
+  seeds=(0, 1, 2),
+  checkpoints=(10_000, 20_000),
+  eval_envs=500,
+  num_episodes=50,
+  collect_envs=64,
+  pretrain_steps=3000,
+  config='paper',
+  ablation_tasks=('transfer_cube',),
+  studies=('chunk_size', 'cvae'),
+  demo_counts=(10, 25),
+  bench_rows=('render', 'infer', 'train', 'collect', 'data'),
+  dry_run=False,
+)
+
+DRY_RUN = dict(
+  checkpoints=(20, 40),
+  eval_envs=2,
+  num_episodes=4,
+  collect_envs=4,
+  pretrain_steps=2,
+  config='tiny',
+  demo_counts=(3,),
+)
+DRY_TRAIN = ('--config.eval_every=10', '--config.checkpoint_every=10', '--config.num_val_batches=1')
+DRY_EVAL = ('--episode_len=20', '--group_size=2', '--num_videos=0')
+DRY_PIPELINE = (
+  '--pipeline.eval_envs=2',
+  '--pipeline.eval_group_size=2',
+  '--pipeline.eval_episode_len=20',
+  '--pipeline.num_videos=0',
+  '--config.num_steps=20',
+  '--config.eval_every=10',
+  '--config.checkpoint_every=10',
+  '--config.num_val_batches=1',
+)
+
+
+def seed_runs(seeds, task_dir: str) -> list[tuple[str, str, tuple[str, ...]]]:
+  """(label, training workdir, config overrides) per trained model: one run per seed."""
+  return [(f's{s}', os.path.join(task_dir, f'seed{s}'), (f'--config.seed={s}',)) for s in seeds]
+
+
+def main_runs(root, task, o) -> list:
+  """Priority 1 for one task: demos, backbone, per seed: train to each checkpoint, evaluate it in both modes."""
+  task_dir = os.path.join(root, task)
+  data = os.path.join(task_dir, 'data')
+  backbone = os.path.join(task_dir, 'backbone', 'backbone.npz')
+  dry = o['dry_run']
+  plan = [
+    steps.collect(f'collect_{task}', task, data, o['num_episodes'], o['collect_envs']),
+    steps.pretrain(f'pretrain_{task}', data, backbone, o['config'], o['pretrain_steps'], [f'collect_{task}'],
+                   ('--pretrain.batch_size=2', '--pretrain.eval_every=1') if dry else ()),
+  ]  # fmt: skip
+  for label, workdir, overrides in seed_runs(o['seeds'], task_dir):
+    deps = [f'pretrain_{task}']
+    for k in o['checkpoints']:
+      name = f'train_{task}_{label}_{k}'
+      over = (*overrides, f'--config.backbone_weights={backbone}', *(DRY_TRAIN if dry else ()))
+      plan.append(steps.train(name, data, workdir, o['config'], k, deps, over))
+      deps = []
+      for mode in steps.EVAL_MODES:
+        out = os.path.join(workdir, 'eval', f'step{k}_{mode}')
+        ev = f'eval_{task}_{label}_{k}_{mode}'
+        plan.append(
+          steps.evaluate(ev, workdir, out, mode, o['eval_envs'], [name], k, DRY_EVAL if dry else ())
+        )
+        deps.append(ev)  # the next training continues this workdir only after both evaluations
+  return plan
+
+
+def ablations(root, task, o) -> list:
+  """Priority 2 for one task: experiments.ablate studies and the num_demos pipelines."""
+  task_dir = os.path.join(root, task)
+  data = os.path.join(task_dir, 'data')
+  backbone = os.path.join(task_dir, 'backbone', 'backbone.npz')
+  common = (
+    f'--pipeline.task={task}',
+    f'--config.backbone_weights={backbone}',
+    f'--pipeline.eval_envs={o["eval_envs"]}',
+  )
+  common += DRY_PIPELINE if o['dry_run'] else ()
+  deps = [f'collect_{task}', f'pretrain_{task}']
+  plan = []
+  for study in o['studies']:
+    args = (f'--study={study}', f'--pipeline.dataset={data}', *common)
+    if o['dry_run'] and study == 'chunk_size':
+      args += ('--values=1,10',)
+    plan.append(
+      steps.pipeline(
+        f'ablate_{task}_{study}',
+        'ablate',
+        os.path.join(root, 'ablate', f'{task}_{study}'),
+        o['config'],
+        args,
+        deps,
+      )
+    )
+  for n in o['demo_counts']:
+    workdir = os.path.join(root, 'ablate', f'{task}_demos_{n}')
+    args = (f'--pipeline.num_episodes={n}', f'--pipeline.collect_envs={min(n, o["collect_envs"])}', *common)
+    plan.append(steps.pipeline(f'ablate_{task}_demos_{n}', 'reproduce', workdir, o['config'], args, deps))
+  return plan
+
+
+def get_plan(root: str, **o) -> list:
+  if o['dry_run']:
+    o = {**o, **DRY_RUN}
+  plan = []
+  for task in o['tasks']:
+    plan += main_runs(root, task, o)
+  for task in o['ablation_tasks']:
+    plan += ablations(root, task, o)
+  extra = ('--backend=cpu',) if o['dry_run'] else ()
+  for row in o['bench_rows']:
+    plan.append(steps.bench(f'bench_{row}', os.path.join(root, 'bench', row), [row], extra))
+  return plan
