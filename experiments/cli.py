@@ -147,9 +147,12 @@ def run(
   finally:
     sys.argv = saved_argv
 
-  def guarded(args: list[str]) -> Any:
+  def guarded(args: list[str]) -> int | None:
     try:
-      return main(args)
+      out = main(args)
+      # absl exits with main's value: an int is the status; anything else (experiments.eval returns
+      # its results dict) would be printed to stderr with status 1, so it means success here.
+      return out if isinstance(out, int) and not isinstance(out, bool) else None
     except app.UsageError as e:
       _fail(f'{e} (--help lists the flags)')
     except ValueError as e:

@@ -244,15 +244,25 @@ def _recover(state: dict, steps: Sequence[Step], log: Callable[[str], None]) -> 
 
 
 # --------------------------------------------------------------------------- results
-def copy_results(step: Step, dest: str, max_bytes: int = MAX_RESULT_BYTES) -> list[str]:
+def copy_results(
+  step: Step, dest: str, max_bytes: int = MAX_RESULT_BYTES, skip: Sequence[str] = ()
+) -> list[str]:
   """Copies the files of step.workdir that match step.results into DEST (same relative paths), skipping
-  EXCLUDED_DIRS, lock and temporary files and files over `max_bytes`; only files that changed are
-  copied (each atomically). Returns the relative paths now in DEST from this workdir."""
+  EXCLUDED_DIRS, the folders in SKIP (the results folder itself), lock and temporary files and files
+  over `max_bytes`; only files that changed are copied (each atomically). Returns the relative paths
+  now in DEST from this workdir."""
   if not step.workdir or not os.path.isdir(step.workdir):
     return []
+  skip_real = {os.path.realpath(p) for p in (dest, *skip)}
   copied = []
   for folder, dirs, files in os.walk(step.workdir):
-    dirs[:] = sorted(d for d in dirs if d not in EXCLUDED_DIRS and not d.startswith('.'))
+    dirs[:] = sorted(
+      d
+      for d in dirs
+      if d not in EXCLUDED_DIRS
+      and not d.startswith('.')
+      and os.path.realpath(os.path.join(folder, d)) not in skip_real
+    )
     for name in sorted(files):
       if name.startswith('.') or '.tmp-' in name or not any(fnmatch.fnmatch(name, g) for g in step.results):
         continue
@@ -551,6 +561,9 @@ def run_queue(
       unknown = sorted(set(settings.only) - set(by_name))
       if unknown:
         raise ValueError(f'--only names unknown step(s) {unknown}.')
+    counts = {k: sum(entries[st.name]['state'] == k for st in steps) for k in STATES}
+    budget = 'no time limit' if deadline is None else f'time limit {settings.time_limit_s:g} s'
+    log(f'{len(steps)} steps: ' + ', '.join(f'{v} {k}' for k, v in counts.items() if v) + f'; {budget}')
     tried: set[str] = set()
     try:
       while True:
@@ -694,7 +707,7 @@ def _run_step(
   else:
     entry.pop('error', None)
     log(f'{step.name}: {outcome} after {_fmt_s(seconds)}')
-  entry['results'] = copy_results(step, dest)
+  entry['results'] = copy_results(step, dest, skip=(results_dir,))
   save()
 
 

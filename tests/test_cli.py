@@ -41,6 +41,10 @@ TOY = textwrap.dedent('''
         raise KeyboardInterrupt
       if mode == 'bug':
         raise KeyError('a bug, not bad input')
+      if mode == 'dict':
+        return {'results': 1}
+      if mode == 'paused':
+        return 3
       print(f'ran with batch_size {flags.FLAGS.config.batch_size}')
 
 
@@ -109,6 +113,13 @@ def test_interrupt_is_exit_130_and_bugs_keep_their_traceback(toy):
   assert _one_error_line(toy('--mode=interrupt'), code=130) == 'interrupted'
   r = toy('--mode=bug')
   assert r.returncode == 1 and 'Traceback' in r.stderr and 'KeyError' in r.stderr
+
+
+def test_exit_status_is_mains_int_else_0(toy):
+  # a main returning its results (experiments.eval) succeeds quietly; an int is the exit status
+  r = toy('--mode=dict')
+  assert r.returncode == 0 and r.stderr == '', r.stderr
+  assert toy('--mode=paused').returncode == 3
 
 
 def test_help_shows_the_module_docstring(toy):

@@ -53,7 +53,7 @@ PLAN = textwrap.dedent(
     return steps
   '''
 )
-FAST = dict(kill_margin_s=0.3, grace_s=0.2, reserve_s=0.1, progress_every_s=0.5)
+FAST = dict(kill_margin_s=0.5, grace_s=0.2, reserve_s=0.1, progress_every_s=0.5)
 
 
 @pytest.fixture
@@ -83,7 +83,7 @@ def _order(workdir: str) -> list[str]:
 
 
 def test_plan_needs_several_time_limited_calls_then_exits_0(plan, tmp_path):
-  """With a 1.3 s budget the 1.5 s training takes two calls (exit 3, resumed from its progress) and the
+  """With a 1.3 s budget the 1.5 s training takes several calls (exit 3, resumed from its progress) and the
   0.5 s evaluation, which must run whole, waits for a call with time for it; then exit 0."""
   wd = str(tmp_path / 'q')
   steps = queue_lib.load_plan(plan, wd, {'check_units': 0})

@@ -176,7 +176,8 @@ def summary_rows(run: Run, data: Any, models: int) -> list[tuple[str, str, float
       out.append(('batch 1', 'query latency ms (median)', data['latency']['median_ms']))
     for r in data.get('eval', []):
       mode = 'temporal ensemble' if r['mode'] == 'te' else 'open loop'
-      out.append((f"{r['num_envs']} envs, {mode}", 'eval env-steps/s', r['env_steps_per_s']))
+      renderer = '' if r.get('renderer', 'new') == 'new' else f", {r['renderer']} renderer"
+      out.append((f"{r['num_envs']} envs, {mode}{renderer}", 'eval env-steps/s', r['env_steps_per_s']))
   elif run.row == 'train':
     n = 1 if run.name == 'train_1' else models
     for r in data:
