@@ -4,6 +4,7 @@ integration tier."""
 
 from __future__ import annotations
 
+import importlib
 import json
 import os
 import signal
@@ -13,8 +14,9 @@ import textwrap
 import time
 
 import pytest
+from absl import flags
 
-from experiments import queue_lib
+from experiments import cli, queue_lib
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 FAKE = os.path.join(ROOT, 'tests', 'queue_fake_step.py')
@@ -344,3 +346,30 @@ def test_tiny_plan_end_to_end(tmp_path):
   assert os.path.isdir(os.path.join(wd, 'train', 'checkpoints'))
   r = _queue(TINY, wd, '--status')
   assert '| train | done | 3 |' in r.stdout and '5 done' in r.stdout
+
+
+@pytest.mark.parametrize('dry_run', [False, True])
+def test_paper_plan_command_lines_parse(tmp_path, dry_run):
+  """Every kind of step of the paper plan parses with its command's own flags (config overrides
+  included), so that a misspelt flag fails here and not hours into a GPU job."""
+  steps = queue_lib.load_plan(PAPER, str(tmp_path), {'dry_run': dry_run})
+  kinds = {}
+  for s in steps:
+    kinds.setdefault((s.module, s.args[0] if s.module == 'experiments.bench' else s.name.split('_')[0]), s)
+  assert len(kinds) == 7  # collect, pretrain, train, eval, ablate, reproduce, bench all
+  fv = flags.FLAGS
+  for (module, _), s in kinds.items():
+    name, args = (
+      (f'{module}.{s.args[0]}', list(s.args[1:])) if module == 'experiments.bench' else (module, list(s.args))
+    )
+    argv = [name, *args] + ([f'{s.time_limit_flag}=100'] if s.time_limit_flag else [])
+    command = importlib.import_module(name)
+    before, saved = set(fv), sys.argv
+    sys.argv = argv  # ml_collections reads --config.FIELD overrides from sys.argv
+    try:
+      cli._define_and_parse(command.define_flags, argv)  # pylint: disable=protected-access
+    finally:
+      sys.argv = saved
+      for flag in set(fv) - before:
+        delattr(fv, flag)
+      fv.unparse_flags()
