@@ -3,13 +3,16 @@ table, and, in the integration tier, a CPU smoke run where one row fails and the
 
 from __future__ import annotations
 
+import importlib
 import json
 import os
 import subprocess
 import sys
 
 import pytest
+from absl import flags
 
+from experiments import cli
 from experiments.bench import all as bench_all
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -114,3 +117,26 @@ def test_bench_all_cpu_smoke(tmp_path):
   md = open(os.path.join(out, 'bench.md')).read()
   assert '| render | 24x32, batch 2 | JAX renderer images/s |' in md and '| data | failed (exit' in md
   assert os.path.exists(os.path.join(out, 'render.log')) and os.path.exists(os.path.join(out, 'data.log'))
+
+
+def test_every_run_parses_with_its_benchmarks_flags():
+  """The GPU and CPU flags of every run are flags of its benchmark (a misspelt one fails here, not as a
+  failed row of a GPU job)."""
+  fv = flags.FLAGS
+  for run in bench_all.runs(3):
+    module = importlib.import_module(f'experiments.bench.{run.bench}')
+    for args in (run.gpu, run.cpu):
+      argv = [run.bench, *args] + ([f'{run.json_flag}=/tmp/x.json'] if run.json_flag else [])
+      before, saved = set(fv), sys.argv
+      try:
+        if run.bench == 'data':  # it parses its own FlagValues
+          module._FLAGS(argv)  # pylint: disable=protected-access
+          module._FLAGS.unparse_flags()  # pylint: disable=protected-access
+        else:
+          sys.argv = argv
+          cli._define_and_parse(module.define_flags, argv)  # pylint: disable=protected-access
+      finally:
+        sys.argv = saved
+        for name in set(fv) - before:
+          delattr(fv, name)
+        fv.unparse_flags()

@@ -8,7 +8,8 @@ memory, compile caches or crash never touch the next):
   render   images/s of the culled JAX renderer at 240x320 and 480x640, batches 1, 64, 512, beside
            MuJoCo's OpenGL renderer (experiments/bench/render.py)
   infer    query latency (batch 1) and closed-loop evaluation env-steps/s at 1, 64 and 1000 envs with
-           the temporal ensemble and open loop, paper model, 480x640 (experiments/bench/infer.py)
+           the temporal ensemble and open loop, paper model, 480x640 (experiments/bench/infer.py; its
+           ensembling and step-breakdown parts are left out)
   train    the paper config's train step, fp32 (TF32) and bf16, batches 8 and 64, for one model
            (train_1) and for --models models trained together (train_N, config.num_models: the row
            fails where the config has no such field) (experiments/bench/train.py)
@@ -71,8 +72,8 @@ def runs(models: int) -> list[Run]:
       'infer',
       'infer',
       'infer',
-      ('--skip=ensemble', '--eval_envs=1,64,1000', '--modes=te,open', '--renderers=new'),
-      ('--skip=ensemble', '--eval_envs=2', '--modes=te,open', '--renderers=new', '--hidden_dim=32',
+      ('--skip=ensemble,step', '--eval_envs=1,64,1000', '--modes=te,open', '--renderers=new'),
+      ('--skip=ensemble,step', '--eval_envs=2', '--modes=te,open', '--renderers=new', '--hidden_dim=32',
        '--dim_feedforward=64', '--nheads=4', '--enc_layers=1', '--chunk_size=5', '--image_size=32x40',
        '--eval_episode_len=10', '--group_size=2', '--latency_iters=2'),
     ),
