@@ -6,8 +6,8 @@ over geoms (the previous renderer, `culling=False`), and MuJoCo's OpenGL rendere
 
 For every image size and batch, a JAX number is images/s of `jit(vmap(render_qpos))` (MJX kinematics
 + ray casting + shading, shadows on unless --noshadows) on `batch` different states, timed after a
-warm-up call that compiles; `old` renders with culling=False, `new` with culling, in the same run, and
-ratio = new / old; cpu ratio is the ratio of process CPU seconds per image (old / new), the steadier
+warm-up call that compiles, from the fastest of --repeats calls made in turns with the other renderer;
+`old` renders with culling=False, `new` with culling, in the same run, and ratio = new / old; cpu ratio is the ratio of process CPU seconds per image (old / new), the steadier
 number on a shared machine. Each row also checks that both give the same image (max |difference| of the uint8
 pixels, printed). The OpenGL number is frames/s of `mujoco.Renderer` (one frame at a time:
 mj_kinematics, mj_camlight, update_scene, render) on the same states; its backend is MUJOCO_GL
@@ -43,7 +43,9 @@ def define_flags() -> None:
   flags.DEFINE_string("camera", "top", "camera to render")
   flags.DEFINE_string("sizes", "240x320,480x640", "comma list of HxW image sizes")
   flags.DEFINE_string("batches", "1,64,512", "comma list of batch sizes (states rendered per call)")
-  flags.DEFINE_integer("repeats", 3, "timed calls per (size, batch, renderer) after the warm-up")
+  flags.DEFINE_integer(
+    "repeats", 5, "timed rounds per (size, batch): one call of each renderer per round, the fastest kept"
+  )
   flags.DEFINE_integer("block_size", 0, "rays per lax.map step per image (0: envs_mjx.render.block_size_for)")
   flags.DEFINE_enum("geom_loop", "vectorized", ["vectorized", "unrolled"], "loop order of the old renderer")
   flags.DEFINE_integer("tile_size", 16, "culling tile side in pixels (envs_mjx.render.TILE_SIZE)")
@@ -87,28 +89,40 @@ def make_states(m, n: int, seed: int = 0) -> np.ndarray:
 
 
 def bench_jax(
-  mx, states: np.ndarray, camera: str, height: int, width: int, repeats: int, **kw
-) -> tuple[float, float, float, np.ndarray]:
-  """(images/s, compile seconds, process CPU seconds per image, the images) of
-  jit(vmap(render_qpos)) on `states`. CPU seconds per image (all threads) is the steadier number on a
-  shared CPU machine."""
+  mx, states: np.ndarray, camera: str, height: int, width: int, repeats: int, kws: dict[str, dict]
+) -> dict[str, tuple[float, float, float, np.ndarray]]:
+  """Per renderer name of `kws` (its render_qpos keywords): (images/s, compile seconds, process CPU
+  seconds per image, the images) of jit(vmap(render_qpos)) on `states`.
+
+  The renderers are compiled first, then timed in turns (one call of each per round, `repeats`
+  rounds), and each keeps its fastest call: a load that comes and goes on a shared machine then
+  meets both alike instead of whichever ran during it. CPU seconds (all threads) are the steadier
+  number there."""
   import jax  # pylint: disable=import-outside-toplevel
   import jax.numpy as jnp  # pylint: disable=import-outside-toplevel
   from envs_mjx import render as R  # pylint: disable=import-outside-toplevel
 
   cam = R.camera_id(mx, camera)
-  if not kw.get("block_size"):
-    kw["block_size"] = R.block_size_for(states.shape[0], height * width)
-  fn = jax.jit(jax.vmap(lambda q: R.render_qpos(mx, q, cam, height, width, **kw)))
   q = jnp.asarray(states)
-  t0 = time.perf_counter()
-  images = np.asarray(jax.block_until_ready(fn(q)))
-  compile_s = time.perf_counter() - t0
-  t0, c0 = time.perf_counter(), time.process_time()
+  fns, compile_s, images = {}, {}, {}
+  for name, kw in kws.items():
+    kw = dict(kw)
+    if not kw.get("block_size"):
+      kw["block_size"] = R.block_size_for(states.shape[0], height * width)
+    fns[name] = jax.jit(jax.vmap(lambda q, kw=kw: R.render_qpos(mx, q, cam, height, width, **kw)))
+    t0 = time.perf_counter()
+    images[name] = np.asarray(jax.block_until_ready(fns[name](q)))
+    compile_s[name] = time.perf_counter() - t0
+  wall = {name: float("inf") for name in kws}
+  cpu = dict(wall)
   for _ in range(repeats):
-    jax.block_until_ready(fn(q))
-  n = states.shape[0] * repeats
-  return n / (time.perf_counter() - t0), compile_s, (time.process_time() - c0) / n, images
+    for name, fn in fns.items():
+      t0, c0 = time.perf_counter(), time.process_time()
+      jax.block_until_ready(fn(q))
+      wall[name] = min(wall[name], time.perf_counter() - t0)
+      cpu[name] = min(cpu[name], time.process_time() - c0)
+  n = states.shape[0]
+  return {name: (n / wall[name], compile_s[name], cpu[name] / n, images[name]) for name in kws}
 
 
 def bench_opengl(m, states: np.ndarray, camera: str, height: int, width: int) -> float:
@@ -183,10 +197,8 @@ def run() -> list[dict]:
     for b in batches:
       row = {"height": h, "width": w, "batch": b}
       images = {}
-      for name in which:
-        ips, comp, cpu, images[name] = bench_jax(
-          mx, states[:b], FLAGS.camera, h, w, FLAGS.repeats, **kws[name]
-        )
+      timed = bench_jax(mx, states[:b], FLAGS.camera, h, w, FLAGS.repeats, {n: kws[n] for n in which})
+      for name, (ips, comp, cpu, images[name]) in timed.items():
         row.update({f"{name}_img_s": ips, f"{name}_compile_s": comp, f"{name}_cpu_s_per_img": cpu})
       if len(images) == 2:
         row["max_abs_diff"] = int(np.abs(images["old"].astype(int) - images["new"].astype(int)).max())
