@@ -291,23 +291,37 @@ def put_replicated(data: EpisodeData, sharding: jax.sharding.Sharding | None = N
 
 
 def sample_episode_ids(
-  rng: jax.Array, step: jax.Array, batch_size: int, num_episodes: int, mode: str = 'epoch'
+  rng: jax.Array,
+  step: jax.Array,
+  batch_size: int,
+  num_episodes: int,
+  mode: str = 'epoch',
+  count: jax.Array | int | None = None,
 ) -> jax.Array:
   """Episode index per batch slot.
 
   'epoch': sample slot i of step s is element (s*B+i) of an endless sequence of
   independent random permutations of the episodes, i.e. every episode once per epoch
   as with the original's shuffled DataLoader. 'uniform': iid uniform episodes.
+
+  ``count`` (an int or a traced int32 scalar, <= num_episodes): draw from the first ``count``
+  episodes only (``config.data.train_episodes``). The arrays keep their shapes, so models with
+  different counts share one program: an epoch's permutation is the argsort of the same
+  num_episodes uniforms with those of episodes >= count set to +inf, which orders the first count
+  episodes first. ``count=None`` is the whole set (the same draws as ``count=num_episodes``).
   """
+  n = num_episodes if count is None else count
   if mode == 'uniform':
-    return jax.random.randint(jax.random.fold_in(rng, step), (batch_size,), 0, num_episodes)
+    return jax.random.randint(jax.random.fold_in(rng, step), (batch_size,), 0, n)
   if mode != 'epoch':
     raise ValueError(f"episode_sampling must be 'epoch' or 'uniform', got {mode!r}.")
   g = jnp.asarray(step, jnp.int32) * batch_size + jnp.arange(batch_size, dtype=jnp.int32)
-  epoch, pos = g // num_episodes, g % num_episodes
+  epoch, pos = g // n, g % n
 
   def one(ep, p):  # permutation of epoch `ep` as the argsort of iid uniforms (one sort)
     u = jax.random.uniform(jax.random.fold_in(rng, ep), (num_episodes,))
+    if count is not None:  # episodes past the subset sort last
+      u = jnp.where(jnp.arange(num_episodes) < count, u, jnp.inf)
     return jnp.argsort(u)[p].astype(jnp.int32)
 
   return jax.vmap(one)(epoch, pos)
@@ -322,8 +336,11 @@ def sample_batch(
   *,
   episode_sampling: str = 'epoch',
   action_offset: int = 0,
+  num_sampled: jax.Array | int | None = None,
 ) -> dict[str, jax.Array]:
   """One training batch, a pure function of (data, rng, step).
+
+  ``num_sampled``: draw from the first that many episodes only (:func:`sample_episode_ids`'s count).
 
   Returns 'qpos' (B,14), 'actions' (B,K,14), 'is_pad' (B,K) bool, 'episode' (B,),
   'timestep' (B,), plus 'images' (B,N,H,W,3) uint8 or 'physics_qpos' (B,nq) for rendering.
@@ -332,7 +349,7 @@ def sample_batch(
   """
   step = jnp.asarray(step, jnp.int32)
   ep_rng, t_rng = jax.random.split(rng)
-  ep = sample_episode_ids(ep_rng, step, batch_size, data.num_episodes, episode_sampling)  # (B,)
+  ep = sample_episode_ids(ep_rng, step, batch_size, data.num_episodes, episode_sampling, num_sampled)  # (B,)
   length = data.lengths[ep]  # (B,)
   t = jax.random.randint(jax.random.fold_in(t_rng, step), (batch_size,), 0, length)  # (B,)
   start = jnp.maximum(t - action_offset, 0)  # (B,)
@@ -440,6 +457,13 @@ class LoadedData:
   task: str
   image_source: str  # 'images' | 'render' | 'none'
   nq: int | None
+  # config.data.num_train_episodes: training samples come from train[:num_sampled] only (None: all)
+  num_sampled: int | None = None
+
+  @property
+  def sampled_ids(self) -> np.ndarray:
+    """Dataset indices of the training episodes that are sampled."""
+    return self.train_ids if self.num_sampled is None else self.train_ids[: self.num_sampled]
 
 
 def load_training_data(
@@ -453,10 +477,16 @@ def load_training_data(
   need_images: bool = True,
   dataset: Any = None,
   object_state: bool = False,
+  num_train_episodes: int = 0,
 ) -> LoadedData:
   """Reads the dataset at `path`, checks it against the config, splits, normalises, stacks.
 
   object_state=True appends each object's position to the qpos observation (:func:`with_object_state`).
+  num_train_episodes=n > 0 (``config.data.num_train_episodes``) trains on the first n episodes of the
+  training split only: the normalisation stats come from those n, and sampling draws from them
+  (``num_sampled``), while the stacked arrays keep every training episode, so that runs with other n
+  keep the same array shapes (and can be trained side by side, act_jax.multi_model). The validation
+  split does not change.
   """
   if dataset is None:
     import os  # pylint: disable=import-outside-toplevel
@@ -488,7 +518,15 @@ def load_training_data(
       '--config.model.chunk_size.'
     )
   train_ids, val_ids = split_episodes(len(episodes), seed, train_ratio)
-  stats = compute_norm_stats([episodes[i] for i in train_ids])
+  num_sampled = None
+  if num_train_episodes:
+    if not 1 <= num_train_episodes <= len(train_ids):
+      raise ValueError(
+        f'config.data.num_train_episodes={num_train_episodes} but the training split has '
+        f'{len(train_ids)} episodes; pass 1..{len(train_ids)} (0 = all).'
+      )
+    num_sampled = int(num_train_episodes)
+  stats = compute_norm_stats([episodes[i] for i in train_ids[:num_sampled]])
   mk = lambda ids: stack_episodes([episodes[i] for i in ids], stats, image_source=source, cameras=cameras)
   nq = np.asarray(episodes[0]['physics_qpos']).shape[1] if 'physics_qpos' in episodes[0] else None
   return LoadedData(
@@ -500,4 +538,5 @@ def load_training_data(
     task=getattr(dataset, 'task', ''),
     image_source=source,
     nq=nq,
+    num_sampled=num_sampled,
   )

@@ -161,6 +161,7 @@ class ACT(nn.Module):
     is_pad: jnp.ndarray | None = None,
     *,
     train: bool,
+    latent_on: jnp.ndarray | None = None,
   ) -> tuple[jnp.ndarray, tuple[jnp.ndarray | None, jnp.ndarray | None]]:
     """Predicts a chunk of actions.
 
@@ -172,6 +173,10 @@ class ACT(nn.Module):
       is_pad: (B, chunk_size) bool, True where the chunk runs past the episode end (masked in the CVAE
         encoder); None means nothing is padded.
       train: enables dropout (rng 'dropout').
+      latent_on: optional () bool, possibly traced: False computes what use_cvae=False computes (z = 0)
+        inside a use_cvae=True graph, with mu = logvar = 0 (so the KL term is exactly 0 and gives no
+        gradient). Lets models with and without the CVAE train in one vmapped program
+        (act_jax.multi_model); None = on.
     Returns:
       a_hat (B, chunk_size, action_dim) float32 and (mu, logvar) each (B, latent_dim) float32, or
       (None, None) when the CVAE encoder did not run.
@@ -220,6 +225,9 @@ class ACT(nn.Module):
       mu, logvar = latent_info[:, : cfg.latent_dim], latent_info[:, cfg.latent_dim :]
       eps = jax.random.normal(self.make_rng('latent'), mu.shape, jnp.float32)
       z = mu + jnp.exp(0.5 * logvar) * eps  # (B, latent)
+      if latent_on is not None:
+        z = jnp.where(latent_on, z, 0.0)
+        mu, logvar = jnp.where(latent_on, mu, 0.0), jnp.where(latent_on, logvar, 0.0)
     else:
       z = jnp.zeros((bsz, cfg.latent_dim), jnp.float32)  # prior mean
     latent_token = torch_dense(d, cfg.latent_dim, name='latent_out_proj', dtype=dtype)(z)  # (B, D)

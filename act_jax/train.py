@@ -150,15 +150,26 @@ def param_labels(params: Any, train_from: str = 'stem') -> Any:
   return flax.traverse_util.path_aware_map(label, params)
 
 
-def make_optimizer(config: ml_collections.ConfigDict, params: Any) -> optax.GradientTransformation:
+def make_optimizer(
+  config: ml_collections.ConfigDict,
+  params: Any,
+  *,
+  lr: float | jax.Array | None = None,
+  lr_backbone: float | jax.Array | None = None,
+) -> optax.GradientTransformation:
   """AdamW (lr, weight decay as in the original) with its own backbone learning rate; the backbone
-  stages before ``config.backbone_train_from`` get no update at all (no weight decay either)."""
+  stages before ``config.backbone_train_from`` get no update at all (no weight decay either).
+
+  ``lr`` / ``lr_backbone`` replace config.lr / config.lr_backbone; they may be traced scalars (one per
+  model of a multi-model step, act_jax.multi_model): the state layout does not depend on them."""
+  lr = config.lr if lr is None else lr
+  lr_backbone = config.lr_backbone if lr_backbone is None else lr_backbone
 
   def adamw(lr):
     return optax.adamw(lr, b1=0.9, b2=0.999, eps=1e-8, weight_decay=config.weight_decay)
 
   labels = param_labels(params, backbone_train_from(config))
-  transforms = {'backbone': adamw(config.lr_backbone), 'rest': adamw(config.lr)}
+  transforms = {'backbone': adamw(lr_backbone), 'rest': adamw(lr)}
   frozen = jax.tree.map(lambda l: l == 'frozen', labels)
   any_frozen = any(jax.tree.leaves(frozen))
   if any_frozen:  # only then, so the optimiser state of a fully trained backbone keeps its old layout
@@ -276,7 +287,9 @@ def calibrate_backbone(
   if not config.model.camera_names:
     return state
   if isinstance(data, data_lib.EpisodeData):
-    batch = data_lib.sample_batch(data, rng, 0, n, config.model.chunk_size, episode_sampling='uniform')
+    batch = data_lib.sample_batch(
+      data, rng, 0, n, config.model.chunk_size, episode_sampling='uniform', num_sampled=num_sampled(config)
+    )
   else:  # a host batch of n frames (recorded datasets)
     batch = dict(data)
   images = prepare_images(batch, render_fn)  # (n, N_cam, H, W, 3) uint8
@@ -325,25 +338,61 @@ def _model_images(config, batch, images_u8) -> jax.Array:
   return unit_images(images_u8)
 
 
-def _forward_loss(config, apply_fn, loss_fn, variables, batch, images_u8, rngs, train: bool):
+# Per-model values a step can take as traced scalars instead of the config's constants (`hp` of
+# make_model_step; act_jax.multi_model stacks one per model): 'kl_weight', 'lr', 'lr_backbone' (float32),
+# 'use_cvae' (bool: off = z 0 and no KL term, see model.ACT's latent_on), 'augmentation' (int32 index
+# into hp_augmentations), 'num_sampled' (int32: sample the first that many training episodes).
+HP_KEYS = ('kl_weight', 'lr', 'lr_backbone', 'use_cvae', 'augmentation', 'num_sampled')
+
+
+def _augment(images, rng, name_or_index, choices: tuple[str, ...]):
+  """config.data.augmentation `name_or_index` (a name, or a traced index into `choices`) of the images."""
+  if isinstance(name_or_index, str):
+    return images if name_or_index == 'none' else data_lib.augment_images(images, rng, name_or_index)
+  branches = [lambda x, r, a=a: data_lib.augment_images(x, r, a) for a in choices]
+  return jax.lax.switch(name_or_index, branches, images, rng)
+
+
+def _forward_loss(config, apply_fn, loss_fn, variables, batch, images_u8, rngs, train: bool, hp=None):
   """Forward + loss; returns (loss, metrics). Compute dtype is config.model.dtype (the model
-  casts internally and keeps float32 parameters), the loss is computed in float32."""
+  casts internally and keeps float32 parameters), the loss is computed in float32. `hp`: per-model
+  traced values replacing config ones (HP_KEYS; {} or None = the config's)."""
+  hp = hp or {}
   images = _model_images(config, batch, images_u8)
   aug_rng = rngs.pop('augment', None)
-  if train and images_u8 is not None and config.data.augmentation != 'none':
-    images = data_lib.augment_images(images, aug_rng, config.data.augmentation)
+  if train and images_u8 is not None:
+    if 'augmentation' in hp:
+      images = _augment(images, aug_rng, hp['augmentation'], hp_augmentations(config))
+    elif config.data.augmentation != 'none':
+      images = data_lib.augment_images(images, aug_rng, config.data.augmentation)
+  kw = {'latent_on': hp['use_cvae']} if 'use_cvae' in hp else {}
   with model_lib.precision_scope(config.model):
     a_hat, (mu, logvar) = apply_fn(
-      variables, batch['qpos'], images, batch['actions'], batch['is_pad'], train=train, rngs=rngs
+      variables, batch['qpos'], images, batch['actions'], batch['is_pad'], train=train, rngs=rngs, **kw
     )
   a_hat = a_hat.astype(jnp.float32)
   if mu is not None:
     mu, logvar = mu.astype(jnp.float32), logvar.astype(jnp.float32)
-  loss, parts = loss_fn(a_hat, batch['actions'], batch['is_pad'], mu, logvar, config.model.kl_weight)
+  kl_weight = hp.get('kl_weight', config.model.kl_weight)
+  loss, parts = loss_fn(a_hat, batch['actions'], batch['is_pad'], mu, logvar, kl_weight)
   return loss, {k: jnp.asarray(v, jnp.float32) for k, v in parts.items()}
 
 
-def _get_batch(config, data_or_batch, rng, step):
+def hp_augmentations(config) -> tuple[str, ...]:
+  """The augmentations a traced hp['augmentation'] indexes: data_lib.AUGMENTATIONS."""
+  del config
+  return data_lib.AUGMENTATIONS
+
+
+def num_sampled(config) -> int | None:
+  """config.data.num_train_episodes as sample_batch's num_sampled (None: every training episode)."""
+  n = int(config.data.get('num_train_episodes', 0) or 0)
+  return n or None
+
+
+def _get_batch(config, data_or_batch, rng, step, count=None):
+  """A training batch: sampled in-graph from EpisodeData (from its first `count` episodes when given)
+  or a ready batch."""
   if isinstance(data_or_batch, data_lib.EpisodeData):
     return data_lib.sample_batch(
       data_or_batch,
@@ -353,6 +402,7 @@ def _get_batch(config, data_or_batch, rng, step):
       config.model.chunk_size,
       episode_sampling=config.data.episode_sampling,
       action_offset=config.data.action_offset,
+      num_sampled=count,
     )
   return dict(data_or_batch)
 
@@ -370,12 +420,28 @@ def make_train_step(
   run's base key; the step's keys are folded in from state.step, so resuming from a
   checkpoint replays exactly the same stream.
   """
+  step = make_model_step(config, loss_fn=loss_fn, render_fn=render_fn, mesh=mesh)
+  return lambda state, data_or_batch, rng: step(state, data_or_batch, rng, {})
+
+
+def make_model_step(
+  config: ml_collections.ConfigDict,
+  *,
+  loss_fn: Callable | None = None,
+  render_fn: Callable | None = None,
+  mesh: Mesh | None = None,
+) -> Callable:
+  """`train_step(state, data_or_batch, rng, hp) -> (state, metrics)`: make_train_step's step with `hp`,
+  a dict of per-model traced values (HP_KEYS) that replace the config's; hp={} is make_train_step.
+  act_jax.multi_model vmaps it over a leading model axis."""
   loss_fn = default_loss() if loss_fn is None else loss_fn
   dropout_impl = dropout_rng_impl(config)
+  static_count = num_sampled(config)
 
-  def train_step(state: TrainState, data_or_batch, rng: jax.Array):
+  def train_step(state: TrainState, data_or_batch, rng: jax.Array, hp: Mapping[str, jax.Array]):
     step_rng = jax.random.fold_in(rng, state.step)
-    batch = _get_batch(config, data_or_batch, jax.random.fold_in(rng, _SAMPLE), state.step)
+    count = hp.get('num_sampled', static_count)
+    batch = _get_batch(config, data_or_batch, jax.random.fold_in(rng, _SAMPLE), state.step, count)
     if mesh is not None:
       batch = jax.lax.with_sharding_constraint(batch, NamedSharding(mesh, P('data')))
     images = prepare_images(batch, render_fn)  # (B, N, H, W, 3) uint8
@@ -387,11 +453,14 @@ def make_train_step(
         'augment': jax.random.fold_in(step_rng, _AUGMENT),
       }
       return _forward_loss(
-        config, state.apply_fn, loss_fn, state.variables(params), batch, images, rngs, train=True
+        config, state.apply_fn, loss_fn, state.variables(params), batch, images, rngs, train=True, hp=hp
       )
 
     (loss, metrics), grads = jax.value_and_grad(loss_of, has_aux=True)(state.params)
-    updates, opt_state = state.tx.update(grads, state.opt_state, state.params)
+    tx = state.tx
+    if 'lr' in hp or 'lr_backbone' in hp:  # the same transformation with this model's learning rates
+      tx = make_optimizer(config, state.params, lr=hp.get('lr'), lr_backbone=hp.get('lr_backbone'))
+    updates, opt_state = tx.update(grads, state.opt_state, state.params)
     params = optax.apply_updates(state.params, updates)
     metrics = dict(metrics, loss=loss, grad_norm=optax.tree.norm(grads))
     return state.replace(step=state.step + 1, params=params, opt_state=opt_state), metrics
@@ -414,14 +483,16 @@ def make_eval_step(
   """
   loss_fn = default_loss() if loss_fn is None else loss_fn
 
-  def eval_step(state: TrainState, data_or_batch, rng: jax.Array, index: jax.Array | int = 0):
+  def eval_step(
+    state: TrainState, data_or_batch, rng: jax.Array, index: jax.Array | int = 0, hp: Mapping | None = None
+  ):
     batch = _get_batch(config, data_or_batch, jax.random.fold_in(rng, _SAMPLE), index)
     if mesh is not None:
       batch = jax.lax.with_sharding_constraint(batch, NamedSharding(mesh, P('data')))
     images = prepare_images(batch, render_fn)
     rngs = {'latent': jax.random.fold_in(jax.random.fold_in(rng, index), _LATENT)}
     loss, metrics = _forward_loss(
-      config, state.apply_fn, loss_fn, state.variables(), batch, images, rngs, train=False
+      config, state.apply_fn, loss_fn, state.variables(), batch, images, rngs, train=False, hp=hp
     )
     return dict(metrics, loss=loss, **_prior_l1_by_horizon(config, state, batch, images))
 
@@ -611,10 +682,16 @@ def train_and_evaluate(
   """
   validate.train_config(config)
   validate.output_dir(workdir, '--workdir')
+  loop, ckpt_dir = _train_and_evaluate, workdir
+  if int(config.get('num_models', 1)) > 1:  # N models in one program, WORKDIR/model_<i>/ each
+    # imported here: multi_model builds on this module (its steps, states and checkpoints)
+    from act_jax import multi_model  # pylint: disable=import-outside-toplevel
+
+    loop, ckpt_dir = multi_model.train_loop, multi_model.model_dir(workdir, 0)
   previous = _first_interrupt_stops_the_loop()
   try:
     with folder_lock.deferred() as take_lock:
-      summary = _train_and_evaluate(
+      summary = loop(
         config,
         dataset_dir,
         workdir,
@@ -628,9 +705,9 @@ def train_and_evaluate(
         take_lock=take_lock,
       )
   except KeyboardInterrupt:
-    step = _last_saved_step(workdir)
+    step = _last_saved_step(ckpt_dir)
     where = (
-      f'the last checkpoint is step {step} in {os.path.join(workdir, "checkpoints", "latest")}'
+      f'the last checkpoint is step {step} in {os.path.join(ckpt_dir, "checkpoints", "latest")}'
       if step is not None
       else 'no checkpoint was saved yet'
     )
@@ -645,7 +722,7 @@ def train_and_evaluate(
   if interrupted and not summary['complete']:
     raise TrainingInterrupted(
       f'training interrupted at step {summary["final_step"]}: saved the latest checkpoint in '
-      f'{os.path.join(workdir, "checkpoints", "latest")}; rerun the same command (same --workdir) to resume.'
+      f'{os.path.join(ckpt_dir, "checkpoints", "latest")}; rerun the same command (same --workdir) to resume.'
     )
   return summary
 
@@ -688,6 +765,11 @@ def _train_and_evaluate(
       raise ValueError(
         f'{dataset_dir}: config.data.object_state needs simulator states, which recorded data lacks.'
       )
+    if num_sampled(config):
+      raise ValueError(
+        f'{dataset_dir}: config.data.num_train_episodes applies to collected (TFDS) datasets only; '
+        'for a recorded dataset, point --dataset at a folder holding the episodes to train on.'
+      )
     loaded = input_pipeline.load_recorded_data(
       recorded,
       cameras=cams,
@@ -708,6 +790,7 @@ def _train_and_evaluate(
       need_images=bool(cams),
       dataset=dataset,
       object_state=bool(config.data.get('object_state', False)),
+      num_train_episodes=num_sampled(config) or 0,
     )
   check_state_dim(config, loaded.train.qpos.shape[-1])
   if loaded.image_source == 'render' and render_fn is None:
@@ -815,7 +898,7 @@ def _train_and_evaluate(
     'norm_stats': loaded.stats.to_dict(),
     'config': config_json,
     'task': loaded.task,
-    'train_episodes': loaded.train_ids.tolist(),
+    'train_episodes': loaded.sampled_ids.tolist(),
     'val_episodes': loaded.val_ids.tolist(),
   }
   acc_dev, n_acc = None, 0  # on-device running sums over the logging window (no host sync)

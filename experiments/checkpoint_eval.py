@@ -272,11 +272,9 @@ def format_summary(summary: dict, n: int) -> str:
   return '\n'.join(lines)
 
 
-def run(args: types.SimpleNamespace) -> dict:
-  """Evaluates the checkpoint as the flags say; returns results.json's dict (plus 'out_dir'), or for a
-  sweep {'sweep': the table, 'runs': each setting's results, 'out_dir': OUT}."""
-
-  t_start = time.perf_counter()
+def check_settings(args: types.SimpleNamespace) -> tuple[list[dict], tuple[int, int] | None]:
+  """The settings' bad values as ValueErrors before anything loads; returns (the sweep's settings,
+  the video size or None)."""
   if args.num_envs < 1:
     raise ValueError(f'--num_envs must be >= 1, got {args.num_envs}.')
   if args.group_size < 1:
@@ -290,7 +288,15 @@ def run(args: types.SimpleNamespace) -> dict:
   video_size = _parse_size(args.video_size) if args.video_size else None
   if args.video_camera is not None:
     constants.check_cameras((args.video_camera,))
+  return sweep, video_size
 
+
+def run(args: types.SimpleNamespace) -> dict:
+  """Evaluates the checkpoint as the flags say; returns results.json's dict (plus 'out_dir'), or for a
+  sweep {'sweep': the table, 'runs': each setting's results, 'out_dir': OUT}."""
+
+  t_start = time.perf_counter()
+  sweep, video_size = check_settings(args)
   pol = policy_lib.load_policy(args.workdir, which=args.which, step=args.step, bf16=args.bf16)
   eval_sweep.check_periods(sweep, pol.chunk_size)
   task = resolve_task(pol.task, args.task, args.workdir)
@@ -342,7 +348,6 @@ def _run_one_locked(args: types.SimpleNamespace, ctx: dict, setting: dict, out_d
   t_start = time.perf_counter()
   pol, task, cameras, env = ctx['pol'], ctx['task'], ctx['cameras'], ctx['env']
   episode_len, temporal_agg = ctx['episode_len'], setting['temporal_agg']
-  mode = 'temporal_agg' if temporal_agg else 'open_loop'
   os.makedirs(out_dir, exist_ok=True)
   if not args.quiet:
     print(
@@ -369,6 +374,21 @@ def _run_one_locked(args: types.SimpleNamespace, ctx: dict, setting: dict, out_d
     query_period=setting['query_period'],
     verbose=not args.quiet,
   )
+  return write_results(args, ctx, setting, out_dir, res, t_start)
+
+
+def write_results(
+  args: types.SimpleNamespace,
+  ctx: dict,
+  setting: dict,
+  out_dir: str,
+  res: evaluate.EvalResult,
+  t_start: float,
+) -> dict:
+  """OUT_DIR/results.json, videos and the joint plot of one policy's evaluation RES; returns the dict."""
+  pol, task, cameras, env = ctx['pol'], ctx['task'], ctx['cameras'], ctx['env']
+  episode_len, temporal_agg = ctx['episode_len'], setting['temporal_agg']
+  mode = 'temporal_agg' if temporal_agg else 'open_loop'
   summary = summarize(res, task)
 
   # Media: a few successes and failures, and the joint targets of one rollout.
@@ -406,7 +426,7 @@ def _run_one_locked(args: types.SimpleNamespace, ctx: dict, setting: dict, out_d
 
   results = {
     'task': task,
-    'workdir': os.path.abspath(args.workdir),
+    'workdir': os.path.abspath(pol.workdir or args.workdir),
     'checkpoint': {'which': pol.which, 'step': pol.step, 'dataset_task': pol.task},
     'num_envs': res.num_envs,
     'seed': args.seed,

@@ -13,6 +13,11 @@ A comma-separated ``--ensemble_m`` (with ``--temporal_agg``) or ``--query_period
 per value on the same start states, each in OUT/<label>/, and writes the comparison table
 OUT/sweep.json, sweep.md and sweep.png (``experiments.eval_sweep``). The evaluation itself is
 ``experiments/checkpoint_eval.py``.
+
+A workdir of a multi-model training run (``--config.num_models=N``: WORKDIR/model_<i>/) is evaluated
+as a whole: all N models in one vmapped program on the same start states, each model's results in
+OUT/model_<i>/ and the per-model table with the mean +- sd in OUT/results.json
+(``experiments/multi_eval.py``).
 """
 
 from __future__ import annotations
@@ -21,7 +26,8 @@ from typing import Sequence
 
 from absl import flags
 
-from experiments import checkpoint_eval, cli, compile_cache
+from act_jax import multi_model
+from experiments import checkpoint_eval, cli, compile_cache, multi_eval
 
 
 def define_flags() -> None:
@@ -82,11 +88,13 @@ def define_flags() -> None:
 def main(argv: Sequence[str]) -> dict:
   cli.no_positional(argv)
   compile_cache.enable(flags.FLAGS.compilation_cache)
-  return checkpoint_eval.run(
-    checkpoint_eval.settings(
-      flags.FLAGS.workdir, **{k: getattr(flags.FLAGS, k) for k in checkpoint_eval.DEFAULTS}
-    )
+  args = checkpoint_eval.settings(
+    flags.FLAGS.workdir, **{k: getattr(flags.FLAGS, k) for k in checkpoint_eval.DEFAULTS}
   )
+  dirs = multi_model.model_dirs(args.workdir)
+  if dirs:  # a multi-model workdir: every model in one program, on the same starts
+    return multi_eval.run(args, dirs)
+  return checkpoint_eval.run(args)
 
 
 if __name__ == '__main__':

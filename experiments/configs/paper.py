@@ -34,6 +34,9 @@ def training_config(model: ml_collections.ConfigDict) -> ml_collections.ConfigDi
   c.data.loader_threads = 2
   c.data.loader_prefetch = 4
   c.data.geom_loop = 'vectorized'  # renderer loop order over geoms for in-graph rendering: 'vectorized' | 'unrolled' (same images)
+  # Train on the first n episodes of the training split only (0 = all), normalised with their stats;
+  # the arrays keep every episode, so models with other n can share one program (num_models).
+  c.data.num_train_episodes = 0
   c.seed = 0
   # PRNG implementation of the dropout masks: 'threefry' (JAX's default, the stream of earlier runs) |
   # 'rbg' | 'unsafe_rbg' (XLA's RngBitGenerator: cheaper bits on GPU, another stream; see
@@ -65,6 +68,12 @@ def training_config(model: ml_collections.ConfigDict) -> ml_collections.ConfigDi
   c.early_stop_patience = 0
   c.checkpoint_every = 500
   c.tensorboard = True
+  # Train N independent models in one jitted program (act_jax.multi_model), each in WORKDIR/model_<i>/;
+  # 1 = one model in WORKDIR itself. model_overrides: per-model values of fields that keep the arrays'
+  # shapes, 'KEY=V0,V1,...;KEY=...' (seed, lr, lr_backbone, kl_weight, use_cvae, augmentation,
+  # num_train_episodes; seeds default to seed + i). See act_jax.validate.model_overrides.
+  c.num_models = 1
+  c.model_overrides = ''
   return c
 
 
