@@ -378,15 +378,18 @@ def _common_latest(ckpts: Sequence[ckpt_lib.Checkpointer], dirs: Sequence[str]) 
   return step
 
 
-def _check_run_config(workdir: str, config_json: dict, has_checkpoints: bool) -> None:
+def check_run_config(workdir: str, config_json: dict) -> None:
   """A workdir with checkpoints resumes only with the same number of models."""
   path = os.path.join(workdir, 'config.json')
-  if not has_checkpoints or not os.path.isfile(path):
+  if not os.path.isfile(path):
     return
   with open(path) as f:
     saved = json.load(f)
   was, now = int(saved.get('num_models', 1) or 1), int(config_json.get('num_models', 1))
-  if was != now:
+  trained = os.path.isdir(os.path.join(workdir, 'checkpoints')) or any(
+    os.path.isdir(os.path.join(model_dir(workdir, i), 'checkpoints')) for i in range(was)
+  )
+  if was != now and trained:
     raise ValueError(
       f'workdir {workdir!r} holds a run of {was} model(s), not {now}; resume it with '
       f'--config.num_models={was} or use a new --workdir.'
@@ -433,15 +436,15 @@ def train_loop(
   dirs = [model_dir(workdir, i) for i in range(n_models)]
   take_lock(workdir, 'training workdir')  # creates it: the first write, after the input checks
   config_jsons = [train_lib.config_to_json(c) for c in configs]
+  run_json = train_lib.config_to_json(config)
+  check_run_config(workdir, run_json)
   ckpts = []
   for d, cj in zip(dirs, config_jsons):
     os.makedirs(d, exist_ok=True)
     ck = ckpt_lib.Checkpointer(d)
     ck.check_compatible(cj)
     ckpts.append(ck)
-  run_json = train_lib.config_to_json(config)
   common = _common_latest(ckpts, dirs)
-  _check_run_config(workdir, run_json, common is not None)
 
   variables = initial_variables(configs, prog, model)
   state = stacked_state(prog, variables, model)

@@ -688,6 +688,10 @@ def train_and_evaluate(
     from act_jax import multi_model  # pylint: disable=import-outside-toplevel
 
     loop, ckpt_dir = multi_model.train_loop, multi_model.model_dir(workdir, 0)
+  elif os.path.isfile(os.path.join(workdir, 'config.json')):  # not one model in a multi-model workdir
+    from act_jax import multi_model  # pylint: disable=import-outside-toplevel
+
+    multi_model.check_run_config(workdir, config_to_json(config))
   previous = _first_interrupt_stops_the_loop()
   try:
     with folder_lock.deferred() as take_lock:

@@ -389,6 +389,7 @@ def write_results(
   pol, task, cameras, env = ctx['pol'], ctx['task'], ctx['cameras'], ctx['env']
   episode_len, temporal_agg = ctx['episode_len'], setting['temporal_agg']
   mode = 'temporal_agg' if temporal_agg else 'open_loop'
+  os.makedirs(out_dir, exist_ok=True)
   summary = summarize(res, task)
 
   # Media: a few successes and failures, and the joint targets of one rollout.

@@ -156,7 +156,7 @@ def native_demos():
   return get
 
 
-def _write_tiny_checkpoint(workdir, task='transfer_cube', camera_names=('top',)):
+def _write_tiny_checkpoint(workdir, task='transfer_cube', camera_names=('top',), seed=0):
   """An untrained tiny ACT checkpoint (hidden 32, chunk 5, 32x64 images) written through the public
   API, with norm stats of the start pose so that its chunks stay near it."""
   import jax
@@ -174,7 +174,7 @@ def _write_tiny_checkpoint(workdir, task='transfer_cube', camera_names=('top',))
   m.chunk_size, m.latent_dim, m.camera_names = 5, 4, tuple(camera_names)
   config = paper.training_config(m)
   config.data.image_height, config.data.image_width = 32, 64
-  state = train_lib.create_train_state(config, jax.random.PRNGKey(0)).replace(step=jnp.int32(3))
+  state = train_lib.create_train_state(config, jax.random.PRNGKey(seed)).replace(step=jnp.int32(3))
   from envs_mjx import constants
 
   start = np.concatenate([constants.START_ARM_POSE[:6], [1.0], constants.START_ARM_POSE[:6], [1.0]])
@@ -200,5 +200,5 @@ def _write_tiny_checkpoint(workdir, task='transfer_cube', camera_names=('top',))
 
 @pytest.fixture(scope="session")
 def write_tiny_checkpoint():
-  """The writer of tiny untrained checkpoints: write_tiny_checkpoint(workdir, task=, camera_names=)."""
+  """The writer of tiny untrained checkpoints: write_tiny_checkpoint(workdir, task=, camera_names=, seed=)."""
   return _write_tiny_checkpoint

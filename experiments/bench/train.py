@@ -7,6 +7,7 @@
       [--profile=DIR]   (trace each row's steps; prints device time by kernel and category)
       [--set KEY=VALUE ...]   (config overrides for every row, e.g. --set model.maxpool_impl=strided_max)
       [--variants='base;KEY=VALUE,KEY=VALUE;...']   (config variants to compare, one row group each)
+      [--num_models=1,2,4,8]   (N models in one vmapped program against N separate programs)
 
 For every (dtype, batch) it times three jitted functions on the same synthetic state-only
 data (physics qpos of the task scene, rendered in-graph like a real run):
@@ -29,6 +30,14 @@ labelled v0, v1, ... (legend printed first) so that 'x base' compares them in on
   --variants='base;model.fold_frozen_bn=True;model.fold_frozen_bn=True,model.stem_space_to_depth=True'
 VALUEs are Python literals where they parse as one (True, 3, 0.5, ('top',)), true/false as booleans,
 anything else a string; KEY must be an existing config field.
+
+--num_models=1,2,4,...: multi-model training instead (act_jax.multi_model). For every (dtype, batch)
+and N it times the full step of N models in one vmapped program (seeds 0..N-1, on the same synthetic
+data) back to back, and, in the same run, N separate single-model programs: the single-model step
+called on N states in turn per step, as N training processes sharing the device one after another
+would. Printed: the N-model step time, the N separate steps' total, per-model samples/s of each,
+the speed-up (separate / vmapped), and the N-model step time and per-model throughput against one model
+alone (the goal: 8 models in at most 2x one model's step time, >= 4x its per-model throughput).
 """
 
 from __future__ import annotations
@@ -45,6 +54,7 @@ from absl import flags
 from mujoco import mjx
 
 from act_jax import data as data_lib
+from act_jax import multi_model
 from act_jax import train as train_lib
 from envs_mjx import render as render_lib
 from envs_mjx import scene
@@ -240,6 +250,113 @@ def bench_one(
   )
 
 
+def _synthetic_data(config, nq: int, qpos0, mesh) -> data_lib.EpisodeData:
+  """bench_one's synthetic state-only episodes (8 of max(2 x chunk, 50) steps), replicated on the mesh."""
+  rng = np.random.default_rng(0)
+  e_n, t_len = 8, max(2 * config.model.chunk_size, 50)
+  phys = np.tile(np.asarray(qpos0, np.float32)[None, None], (e_n, t_len, 1))
+  k = min(16, nq)  # jiggle the arm joints so the rendered images vary
+  phys[..., :k] += 0.05 * rng.normal(size=(e_n, t_len, k)).astype(np.float32)
+  data = data_lib.EpisodeData(
+    qpos=rng.normal(size=(e_n, t_len, 14)).astype(np.float32),
+    action=rng.normal(size=(e_n, t_len, 14)).astype(np.float32),
+    lengths=np.full((e_n,), t_len, np.int32),
+    action_pad=np.zeros(14, np.float32),
+    physics_qpos=phys,
+  )
+  return train_lib.replicate(data, mesh)
+
+
+def bench_models(config, batch: int, dtype: str, steps: int, mx_render, nq: int, qpos0, counts) -> list[dict]:
+  """Per N in COUNTS: {'n', 't_multi' (s per N-model step), 't_separate' (s for N single-model steps),
+  'compile_s'}; 't_one' (one model's step) is the same in every row."""
+  config = config.copy_and_resolve_references()
+  with config.unlocked():
+    config.batch_size = batch
+    config.model.dtype = 'bfloat16' if dtype == 'bfloat16' else 'float32'
+    if dtype in FP32_PRECISION:
+      config.model.matmul_precision = FP32_PRECISION[dtype]
+  mesh = train_lib.make_mesh()
+  train_lib.check_batch_divisible(config, mesh)
+  data = _synthetic_data(config, nq, qpos0, mesh)
+  single = train_lib.jit_train_step(
+    train_lib.make_train_step(config, render_fn=mx_render, mesh=mesh), mesh, donate=False
+  )
+  n_max = max(counts)
+  run_cfg = config.copy_and_resolve_references()
+  with run_cfg.unlocked():
+    run_cfg.num_models = n_max
+    run_cfg.model_overrides = ''
+  configs = multi_model.model_configs(run_cfg)  # seeds 0 .. n_max - 1
+  prog = multi_model.program_config(configs)
+  variables = multi_model.initial_variables(configs, prog, None)  # one vmapped init for all
+  first = train_lib.state_from_variables(config, variables[0])
+  states = [  # one apply_fn / optimiser for all, so the one compiled step takes every state
+    train_lib.replicate(
+      first.replace_from_tree(train_lib.state_from_variables(config, v).checkpoint_tree()), mesh
+    )
+    for v in variables
+  ]
+  keys = [jax.random.PRNGKey(100 + i) for i in range(n_max)]
+  single_c = single.lower(states[0], data, keys[0]).compile()
+  t_one = time_back_to_back(single_c, (states[0], data, keys[0]), steps)
+  rows = []
+  for n in counts:
+
+    def separate(n=n):  # N single-model programs, one after another (dispatched asynchronously)
+      return [single_c(states[i], data, keys[i]) for i in range(n)]
+
+    t_sep = time_back_to_back(separate, (), steps)
+    state = train_lib.replicate(multi_model.stacked_state(prog, variables[:n], None), mesh)
+    rngs = train_lib.replicate(jnp.stack(keys[:n]), mesh)
+    step = train_lib.jit_train_step(
+      multi_model.make_multi_train_step(prog, {}, render_fn=mx_render, mesh=mesh), mesh, donate=False
+    )
+    t0 = time.perf_counter()
+    multi_c = step.lower(state, data, rngs).compile()
+    compile_s = time.perf_counter() - t0
+    t_multi = time_back_to_back(multi_c, (state, data, rngs), steps)
+    rows.append(dict(n=n, t_multi=t_multi, t_separate=t_sep, t_one=t_one, compile_s=compile_s))
+    del state, multi_c
+  return rows
+
+
+def run_models(a, config, batches, dtypes, m, render) -> None:
+  """--num_models: the multi-model rows (bench_models) for every (dtype, batch)."""
+  counts = [int(x) for x in a.num_models.split(',') if x.strip()]
+  if not counts or min(counts) < 1:
+    raise ValueError(f'--num_models takes comma-separated model counts >= 1, got {a.num_models!r}.')
+  print(
+    f'{"dtype":12} {"batch":>5} {"models":>6} {"step_ms":>9} {"separate_ms":>11} {"per-model/s":>11} '
+    f'{"separate/s":>10} {"speed-up":>8} {"x 1 step":>8} {"x 1 per-model":>13} {"compile_s":>9}',
+    flush=True,
+  )
+  for dtype in dtypes:
+    for b in batches:
+      try:
+        rows = bench_models(config, b, dtype, a.steps, render, m.nq, m.qpos0, counts)
+      except Exception as e:  # pylint: disable=broad-except
+        if is_out_of_memory(e):
+          print(f'{dtype:12} {b:5d}  out of memory: the largest batch that fits is the row above', flush=True)
+          break
+        raise
+      for r in rows:
+        n = r['n']
+        print(
+          f'{dtype:12} {b:5d} {n:6d} {1e3 * r["t_multi"]:9.1f} {1e3 * r["t_separate"]:11.1f} '
+          f'{n * b / r["t_multi"]:11.1f} {n * b / r["t_separate"]:10.1f} {r["t_separate"] / r["t_multi"]:8.2f} '
+          f'{r["t_multi"] / r["t_one"]:8.2f} {n * r["t_one"] / r["t_multi"]:13.2f} {r["compile_s"]:9.1f}',
+          flush=True,
+        )
+  print(
+    'step_ms: one step of N models in one vmapped program (back to back, as in training); separate_ms: '
+    'N single-model programs stepped one after another, measured in the same run; per-model/s and '
+    'separate/s: samples per second summed over the N models; speed-up: separate_ms / step_ms; '
+    "x 1 step: step_ms over one model's step (goal for 8 models: <= 2); x 1 per-model: the N-model "
+    "program's samples/s over one model's (goal: >= 4)."
+  )
+
+
 def print_profile(folder: str, steps: int) -> None:
   """Where a profiled row's device time went; a trace without a device timeline (CPU) says so."""
   try:
@@ -305,6 +422,12 @@ def define_flags() -> None:
     'device time goes (experiments.analysis.profile_trace)',
   )
   flags.DEFINE_integer('profile_steps', 3, 'steps traced per row with --profile')
+  flags.DEFINE_string(
+    'num_models',
+    '',
+    'comma-separated model counts, e.g. 1,2,4,8: time N models in one vmapped step against N separate '
+    'single-model programs (multi-model training) instead of the usual rows',
+  )
   flags.DEFINE_float('peak_tflops', 0.0, 'peak FLOP/s for MFU on unknown devices')
   flags.DEFINE_integer(
     'devices',
@@ -362,6 +485,13 @@ def main(argv: list[str]) -> None:
   )
   if set_overrides:
     print(f'config overrides (every row): {", ".join(set_overrides)}', flush=True)
+  if a.num_models:
+    if a.variants or a.profile or a.devices or a.parts != 'full':
+      raise ValueError(
+        '--num_models times the full step on one device; drop --variants/--profile/--devices/--parts.'
+      )
+    run_models(a, config, batches, dtypes, m, render_fn(config, rays[0], loops[0]))
+    return
   if a.variants:
     for label, overrides, _ in variant_configs:
       print(
