@@ -411,6 +411,14 @@ def test_eval_cli_evaluates_every_model_with_mean_and_sd(two_model_workdir, tmp_
 # --------------------------------------------------------------------------- benchmark
 
 
+def test_bench_train_num_models_refuses_bad_counts_and_other_modes():
+  with pytest.raises(ValueError, match='--num_models takes'):
+    cli.call(bench_train, ['--config=tiny', '--num_models=0'])
+  with pytest.raises(ValueError, match='drop --variants'):
+    cli.call(bench_train, ['--config=tiny', '--num_models=1,2', '--parts=model'])
+
+
+@pytest.mark.integration
 def test_bench_train_num_models_rows(capsys):
   cli.call(
     bench_train,
@@ -434,5 +442,3 @@ def test_bench_train_num_models_rows(capsys):
     step_ms, separate_ms = float(l[3]), float(l[4])
     assert step_ms > 0 and separate_ms > 0 and float(l[7]) == pytest.approx(separate_ms / step_ms, rel=0.02)
   assert 'x 1 per-model' in out
-  with pytest.raises(ValueError, match='--num_models takes'):
-    cli.call(bench_train, ['--config=tiny', '--num_models=0'])

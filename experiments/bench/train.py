@@ -321,11 +321,19 @@ def bench_models(config, batch: int, dtype: str, steps: int, mx_render, nq: int,
   return rows
 
 
-def run_models(a, config, batches, dtypes, m, render) -> None:
+def parse_counts(text: str) -> list[int]:
+  """--num_models '1,2,4,8' -> [1, 2, 4, 8] ('' -> [], the usual rows)."""
+  try:
+    counts = [int(x) for x in text.split(',') if x.strip()]
+  except ValueError:
+    counts = [0]
+  if text.strip() and (not counts or min(counts) < 1):
+    raise ValueError(f'--num_models takes comma-separated model counts >= 1, got {text!r}.')
+  return counts
+
+
+def run_models(a, counts, config, batches, dtypes, m, render) -> None:
   """--num_models: the multi-model rows (bench_models) for every (dtype, batch)."""
-  counts = [int(x) for x in a.num_models.split(',') if x.strip()]
-  if not counts or min(counts) < 1:
-    raise ValueError(f'--num_models takes comma-separated model counts >= 1, got {a.num_models!r}.')
   print(
     f'{"dtype":12} {"batch":>5} {"models":>6} {"step_ms":>9} {"separate_ms":>11} {"per-model/s":>11} '
     f'{"separate/s":>10} {"speed-up":>8} {"x 1 step":>8} {"x 1 per-model":>13} {"compile_s":>9}',
@@ -444,6 +452,11 @@ def main(argv: list[str]) -> None:
   set_overrides = list(a.set)
   if a.profile_steps < 1:
     raise ValueError(f'--profile_steps must be >= 1, got {a.profile_steps}')
+  counts = parse_counts(a.num_models)
+  if counts and (a.variants or a.profile or a.devices or a.parts != 'full'):
+    raise ValueError(
+      '--num_models times the full step on one device; drop --variants/--profile/--devices/--parts.'
+    )
 
   config = load_config(a.config)
   if a.fold_bn:
@@ -485,12 +498,8 @@ def main(argv: list[str]) -> None:
   )
   if set_overrides:
     print(f'config overrides (every row): {", ".join(set_overrides)}', flush=True)
-  if a.num_models:
-    if a.variants or a.profile or a.devices or a.parts != 'full':
-      raise ValueError(
-        '--num_models times the full step on one device; drop --variants/--profile/--devices/--parts.'
-      )
-    run_models(a, config, batches, dtypes, m, render_fn(config, rays[0], loops[0]))
+  if counts:
+    run_models(a, counts, config, batches, dtypes, m, render_fn(config, rays[0], loops[0]))
     return
   if a.variants:
     for label, overrides, _ in variant_configs:
