@@ -11,6 +11,12 @@ continues from the latest checkpoint in --workdir (same rng stream). Outputs in 
 checkpoints/{latest,best}/, metrics.jsonl, tb/ (TensorBoard), loss_curves.png, config.json,
 norm_stats.json, summary.json. Multi-host: launch one process per host with --multihost
 (calls jax.distributed.initialize(), which reads the cluster from the environment).
+
+--config.num_models=N trains N independent models in one jitted program (act_jax.multi_model), each in
+WORKDIR/model_<i>/ with the outputs above; --config.model_overrides='seed=0,1,2;kl_weight=10,1,1'
+gives per-model values of the fields that keep shapes (seed, lr, lr_backbone, kl_weight, use_cvae,
+augmentation, num_train_episodes; seeds default to seed + i). `python -m experiments.eval
+--workdir=WORKDIR` then evaluates all N on the same starts.
 """
 
 import os

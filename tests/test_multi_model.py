@@ -300,6 +300,11 @@ def test_tiny_config_fifty_steps_equal_single_runs(tmp_path, native_demos):
     val_a = [r['val/loss'] for r in rows(multi_model.model_dir(wd, i)) if 'val/loss' in r]
     val_b = [r['val/loss'] for r in rows(single) if 'val/loss' in r]
     np.testing.assert_allclose(val_a, val_b, rtol=1e-4)
+  # the CVAE-off model's checkpoint (with the unused CVAE encoder parameters) loads as a policy
+  pol = policy_lib.load_policy(multi_model.model_dir(wd, 1), which='latest')
+  assert not pol.config.model.use_cvae
+  chunk = pol({'qpos': jnp.zeros((2, 14)), 'images': jnp.zeros((2, 1, 64, 80, 3), jnp.uint8)})
+  assert chunk.shape == (2, 20, 14) and bool(jnp.isfinite(chunk).all())
 
 
 # --------------------------------------------------------------------------- evaluation
