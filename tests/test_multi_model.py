@@ -296,10 +296,19 @@ def test_tiny_config_fifty_steps_equal_single_runs(tmp_path, native_demos):
     a = ckpt_lib.load_checkpoint(multi_model.model_dir(wd, i), 'latest')
     b = ckpt_lib.load_checkpoint(single, 'latest')
     assert a['step'] == b['step'] == 50
-    assert_params_close(a['params'], b['params'], rtol=1e-4, atol=1e-5)
-    val_a = [r['val/loss'] for r in rows(multi_model.model_dir(wd, i)) if 'val/loss' in r]
-    val_b = [r['val/loss'] for r in rows(single) if 'val/loss' in r]
-    np.testing.assert_allclose(val_a, val_b, rtol=1e-4)
+    ra, rb = rows(multi_model.model_dir(wd, i)), rows(single)
+    # the first 25 steps (mean training loss) and the validation after them agree to float rounding ...
+    train_a, train_b = [[r['train/loss'] for r in x if 'train/loss' in r] for x in (ra, rb)]
+    val_a, val_b = [[r['val/loss'] for r in x if 'val/loss' in r] for x in (ra, rb)]
+    np.testing.assert_allclose(train_a[0], train_b[0], rtol=1e-5)
+    np.testing.assert_allclose(val_a[0], val_b[0], rtol=1e-5)
+    # ... and then drift apart slowly: AdamW normalises each gradient component, so on components whose
+    # gradient is near 0 a rounding-level difference (vmap turns the per-model convolutions into one
+    # grouped convolution, summed in another order) moves a parameter by up to ~lr (1e-4) per step.
+    # Measured at step 50: validation loss 3e-4 relative, parameters <= 2.9e-3 absolute (layer4).
+    np.testing.assert_allclose(val_a[1], val_b[1], rtol=2e-3)
+    np.testing.assert_allclose(train_a[1], train_b[1], rtol=2e-3)
+    assert_params_close(a['params'], b['params'], rtol=0, atol=50 * config.lr)
   # the CVAE-off model's checkpoint (with the unused CVAE encoder parameters) loads as a policy
   pol = policy_lib.load_policy(multi_model.model_dir(wd, 1), which='latest')
   assert not pol.config.model.use_cvae
