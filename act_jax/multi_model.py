@@ -138,8 +138,8 @@ def stack(trees: Sequence[Any]) -> Any:
 
 
 def unstack(tree: Any, i: int) -> Any:
-  """Model i's slice of a stacked tree."""
-  return jax.tree.map(lambda x: x[i], tree)
+  """Model i's slice of a stacked tree (host arrays stay arrays, 0-d ones included)."""
+  return jax.tree.map(lambda x: np.asarray(x[i]) if isinstance(x, np.ndarray) else x[i], tree)
 
 
 def model_dirs(workdir: str) -> list[str] | None:
@@ -192,12 +192,12 @@ def initial_variables(
   fold_in(PRNGKey(seed_i), 100), backbone weights loaded), in the program's layout: a CVAE-off model
   in a program with the CVAE encoder also gets (unused) CVAE parameters, from the same key."""
   keys = jnp.stack([jax.random.fold_in(jax.random.PRNGKey(int(c.seed)), 100) for c in configs])
-  full = _init_batched(prog, _module_for(model, prog), keys)
+  full = jax.device_get(_init_batched(prog, _module_for(model, prog), keys))  # host: slicing compiles nothing
   out = [unstack(full, i) for i in range(len(configs))]
   off = [i for i, c in enumerate(configs) if bool(c.model.use_cvae) != bool(prog.model.use_cvae)]
   if off:
     cfg_off = configs[off[0]]
-    own = _init_batched(cfg_off, _module_for(model, cfg_off), keys[np.asarray(off)])
+    own = jax.device_get(_init_batched(cfg_off, _module_for(model, cfg_off), keys[np.asarray(off)]))
     for j, i in enumerate(off):
       out[i] = _merge(out[i], unstack(own, j))
   weights = prog.get('backbone_weights', '')
@@ -451,10 +451,11 @@ def train_loop(
   best = [math.inf] * n_models
   last_val: list[dict] = [{} for _ in range(n_models)]
   acc: list[dict] = [{} for _ in range(n_models)]
+  host = jax.device_get(state)  # per-model slices are taken on the host (on the device each compiles)
   if common is not None:
     trees = []
     for i, (ck, l) in enumerate(zip(ckpts, loaded)):
-      restored, meta = ck.restore(unstack(state, i), 'latest', common)
+      restored, meta = ck.restore(unstack(host, i), 'latest', common)
       trees.append(restored.checkpoint_tree())
       best[i] = float(meta.get('best_val_loss', math.inf))
       last_val[i] = dict(meta.get('last_val') or {})
@@ -475,7 +476,7 @@ def train_loop(
       own = train_lib.state_from_variables(c, variables[i], _module_for(model, c))
       key = jax.random.fold_in(jax.random.PRNGKey(int(c.seed)), train_lib._CALIBRATE)  # pylint: disable=protected-access
       cal = train_lib.calibrate_backbone(c, own, l.train, render_fn, key)
-      trees.append(dict(unstack(state, i).checkpoint_tree(), model_state=jax.device_get(cal.model_state)))
+      trees.append(dict(unstack(host, i).checkpoint_tree(), model_state=jax.device_get(cal.model_state)))
     state = state.replace_from_tree(stack(trees))
   start_step = int(np.asarray(state.step)[0])
   for d, l, cj in zip(dirs, loaded, config_jsons):
@@ -513,7 +514,7 @@ def train_loop(
   if jax.process_index() == 0:
     varying = ', '.join(f'{f}={[_get(c, f) for c in configs]}' for f in varying_fields(configs))
     print(
-      f'act-jax train: {n_models} models in one program ({train_lib.count_params(unstack(state.params, 0)):,} '
+      f'act-jax train: {n_models} models in one program ({train_lib.count_params(unstack(host.params, 0)):,} '
       f'params each; seeds {[int(c.seed) for c in configs]}{"; " + varying if varying else ""}), '
       f'{len(loaded[0].train_ids)} train / {len(loaded[0].val_ids)} val episodes, images: '
       f'{loaded[0].image_source}, devices: {mesh.devices.size} x {jax.devices()[0].device_kind}, '

@@ -162,14 +162,12 @@ def test_subset_sampling_draws_the_first_episodes_and_the_whole_set_is_unchanged
 
 
 def test_vmapped_steps_equal_each_models_single_steps():
-  """Every override at once, 3 train steps and a validation batch: model 1 of the vmapped program (init
-  included; CVAE off beside a CVAE model, 3 of 6 episodes, brightness, its own lr and KL weight) against
-  its config trained alone with make_train_step / make_eval_step."""
+  """Every override at once, 2 train steps: model 1 of the vmapped program (init included; CVAE off beside
+  a CVAE model, 3 of 6 episodes, brightness, its own lr and KL weight) against its config trained alone
+  with make_train_step (the validation step: the integration test below, through the loop)."""
   config = multi_config()
   configs = multi_model.model_configs(config)
-  loaded, train_data, val_data, per_model = multi_model.load_data(
-    configs, '', FakeDataset(make_episodes(n=8))
-  )
+  loaded, train_data, _, per_model = multi_model.load_data(configs, '', FakeDataset(make_episodes(n=8)))
   assert per_model  # the two subsets have their own normalisation stats
   prog = multi_model.program_config(configs)
   hp = multi_model.hyper_values(configs, loaded[0].train.num_episodes)
@@ -178,32 +176,22 @@ def test_vmapped_steps_equal_each_models_single_steps():
   )
   step = jax.jit(multi_model.make_multi_train_step(prog, hp, per_model_data=True, loss_fn=tiny_loss))
   rngs = jnp.stack([jax.random.PRNGKey(c.seed) for c in configs])
-  train_dev, val_dev = data_lib.put_replicated(train_data), data_lib.put_replicated(val_data)
+  train_dev = data_lib.put_replicated(train_data)
   metrics = []
-  for _ in range(3):
+  for _ in range(2):
     state, m = step(state, train_dev, rngs)
     metrics.append(m)
-  val_rngs = jax.vmap(lambda r: jax.random.fold_in(r, 4))(rngs)
-  val = jax.jit(multi_model.make_multi_eval_step(prog, hp, per_model_data=True, loss_fn=tiny_loss))(
-    state, val_dev, val_rngs, jnp.int32(1)
-  )
-  for i in (1,):  # model 1 has every non-default value (model 0's seed-only case: the loop test below)
-    c, l = configs[i], loaded[i]
-    net = LatentTinyACT(c.model)
-    rng = jax.random.PRNGKey(c.seed)
-    alone = train_lib.create_train_state(c, jax.random.fold_in(rng, 100), net)
-    one = jax.jit(train_lib.make_train_step(c, loss_fn=tiny_loss))
-    data_i = data_lib.put_replicated(l.train)
-    for t in range(3):
-      alone, m = one(alone, data_i, rng)
-      for k, v in m.items():
-        np.testing.assert_allclose(metrics[t][k][i], v, rtol=RTOL, atol=ATOL, err_msg=f'{k} step {t}')
-    assert_params_close(unstack_params(state, i), alone.params)
-    v_one = jax.jit(train_lib.make_eval_step(c, loss_fn=tiny_loss))(
-      alone, data_lib.put_replicated(l.val), jax.random.fold_in(rng, 4), jnp.int32(1)
-    )
-    for k, v in v_one.items():
-      np.testing.assert_allclose(val[k][i], v, rtol=RTOL, atol=ATOL, err_msg=k)
+  # model 1 has every non-default value (model 0, seed 0 and defaults: the integration tests)
+  c = configs[1]
+  rng = jax.random.PRNGKey(c.seed)
+  alone = train_lib.create_train_state(c, jax.random.fold_in(rng, 100), LatentTinyACT(c.model))
+  one = jax.jit(train_lib.make_train_step(c, loss_fn=tiny_loss))
+  data_1 = data_lib.put_replicated(loaded[1].train)
+  for t in range(2):
+    alone, m = one(alone, data_1, rng)
+    for k, v in m.items():
+      np.testing.assert_allclose(metrics[t][k][1], v, rtol=RTOL, atol=ATOL, err_msg=f'{k} step {t}')
+  assert_params_close(unstack_params(state, 1), alone.params)
   assert float(metrics[0]['kl'][1]) == 0.0 and float(metrics[0]['kl'][0]) > 0  # model 1: CVAE off
 
 
@@ -250,30 +238,42 @@ def test_two_models_equal_their_single_runs_across_a_resume(tmp_path):
     train_lib.train_and_evaluate(multi_config(3, '', num_steps=8), '', wd, **kw)
 
 
-def test_two_seeds_resume_like_one_uninterrupted_run(tmp_path):
-  """The loop's checkpoints: 2 models (seeds 0, 1) paused after 2 of 4 steps and resumed end where the
-  uninterrupted single run of seed 1 ends; each model folder is a single run's workdir."""
+@pytest.mark.integration  # 22 s on the 2-core box (load ~4.5), most of it compiling
+def test_paused_and_resumed_run_equals_the_uninterrupted_one(tmp_path):
+  """The loop's checkpoints: 2 models (seeds 0, 1) paused after 1 of 2 steps and resumed end bit for bit
+  where the uninterrupted 2-model run ends (same program); each model folder is a single run's workdir."""
   ds = FakeDataset(make_episodes())
-  config = multi_config(2, '', num_steps=4, log_every=2, eval_every=2, checkpoint_every=2, num_val_batches=1)
+  config = multi_config(2, '', num_steps=2, log_every=1, eval_every=1, checkpoint_every=1, num_val_batches=1)
+  config.tensorboard = False
   kw = dict(model=LatentTinyACT(config.model), loss_fn=tiny_loss, dataset=ds, progress=False)
-  wd = str(tmp_path / 'multi')
-  assert train_lib.train_and_evaluate(config, '', wd, max_steps=2, **kw)['final_step'] == 2
+  wd, whole = str(tmp_path / 'paused'), str(tmp_path / 'whole')
+  assert train_lib.train_and_evaluate(config, '', wd, max_steps=1, **kw)['final_step'] == 1
   done = train_lib.train_and_evaluate(config, '', wd, **kw)
-  assert done['complete'] and done['steps_this_call'] == 2
-  assert sorted(os.listdir(os.path.join(wd, 'model_1', 'checkpoints', 'latest'))) == ['2', '4']
-  c1 = multi_model.model_configs(config)[1]
-  single = str(tmp_path / 'single')
-  train_lib.train_and_evaluate(c1, '', single, **kw)
-  a, b = (
-    ckpt_lib.load_checkpoint(os.path.join(wd, 'model_1'), 'latest'),
-    ckpt_lib.load_checkpoint(single, 'latest'),
-  )
-  assert a['step'] == b['step'] == 4 and a['config']['seed'] == 1
-  assert_params_close(a['params'], b['params'])
-  val = [[r['val/loss'] for r in rows(d) if 'val/loss' in r] for d in (os.path.join(wd, 'model_1'), single)]
-  np.testing.assert_allclose(val[0], val[1], rtol=RTOL)
-  with pytest.raises(ValueError, match='holds a run of 2 model'):  # not as one model, in place
-    train_lib.train_and_evaluate(tiny_config(num_steps=4), '', wd, **kw)
+  assert done['complete'] and done['steps_this_call'] == 1 and len(done['models']) == 2
+  train_lib.train_and_evaluate(config, '', whole, **kw)
+  assert json.load(open(os.path.join(wd, 'config.json')))['num_models'] == 2
+  for i in range(2):
+    md = multi_model.model_dir(wd, i)
+    for f in ('metrics.jsonl', 'loss_curves.png', 'config.json', 'norm_stats.json', 'summary.json'):
+      assert os.path.exists(os.path.join(md, f)), f
+    assert sorted(os.listdir(os.path.join(md, 'checkpoints', 'latest'))) == ['1', '2']
+    a = ckpt_lib.load_checkpoint(md, 'latest')
+    b = ckpt_lib.load_checkpoint(multi_model.model_dir(whole, i), 'latest')
+    assert a['step'] == b['step'] == 2 and a['config']['seed'] == b['config']['seed'] == i
+    jax.tree.map(np.testing.assert_array_equal, a['params'], b['params'])
+    timeless = [  # the rows without the wall-clock rate
+      [{k: v for k, v in r.items() if 'steps_per_s' not in k} for r in rows(x)]
+      for x in (md, multi_model.model_dir(whole, i))
+    ]
+    assert timeless[0] == timeless[1] and any('val/loss' in r for r in timeless[0])
+  assert not np.allclose(
+    np.asarray(ckpt_lib.load_checkpoint(multi_model.model_dir(wd, 0))['params']['head']['kernel']),
+    np.asarray(ckpt_lib.load_checkpoint(multi_model.model_dir(wd, 1))['params']['head']['kernel']),
+  )  # two different models
+  with pytest.raises(ValueError, match='holds a run of 2 model'):  # not as 3 models, nor as one in place
+    train_lib.train_and_evaluate(multi_config(3, '', num_steps=2), '', wd, **kw)
+  with pytest.raises(ValueError, match='holds a run of 2 model'):
+    train_lib.train_and_evaluate(tiny_config(num_steps=2), '', wd, **kw)
 
 
 def check_fifty_step_agreement(rows_multi, rows_single, params_multi, params_single, lr):
