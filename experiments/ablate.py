@@ -1,8 +1,25 @@
-"""The paper's ablations on one task: every variant is a whole `experiments.reproduce` pipeline on one
-shared set of demos, and the study ends with one table and one plot.
+"""The paper's ablations on one task, each study one command ending in one table and one plot.
 
+  python -m experiments.ablate --study=seeds         # the paper configuration, --pipeline.seeds models
+  python -m experiments.ablate --study=temporal_agg  # the same, temporal ensembling vs open loop
+  python -m experiments.ablate --study=cvae [--pipeline.demo_style=human]   # CVAE on, off (z = 0)
+  python -m experiments.ablate --study=num_demos [--values=10,25,50,100,200,500,1000]
   python -m experiments.ablate --study=chunk_size [--values=1,10,50,100]
-  python -m experiments.ablate --study=cvae          # CVAE on, CVAE off (z = 0)
+      [--pipeline.seeds=3]   # training seeds per variant
+
+By default (experiments/multi_study.py) every variant is trained with --pipeline.seeds training seeds,
+the variants of a study as the models of ONE multi-model program where their shapes agree (one program
+per chunk size), all evaluated on the same starts with and without temporal ensembling; the table
+WORKDIR/<study>.json/.md/.png gives per variant and mode the paper metric and strict success with Wilson
+95 % intervals per seed, mean +- sd over seeds, and McNemar's exact p against the paper's configuration
+(seed-paired, pooled over seeds), beside the paper's finding. --per_variant_pipelines runs the older
+layout below instead (chunk_size and cvae only, one seed).
+
+With --per_variant_pipelines every variant is a whole `experiments.reproduce` pipeline on one shared
+set of demos:
+
+  python -m experiments.ablate --per_variant_pipelines --study=chunk_size [--values=1,10,50,100]
+  python -m experiments.ablate --per_variant_pipelines --study=cvae
       [--pipeline.task=transfer_cube] [--pipeline.workdir=runs/ablate/<task>] [--pipeline.dataset=DIR]
       [--pipeline.eval_envs=500] [--pipeline.time_limit_s=540]
       [--pipeline.pretrain_steps=4000 [--pipeline.pretrain.move_prob=...]]   # one backbone for all variants
@@ -34,7 +51,7 @@ from absl import flags
 from ml_collections import config_flags
 
 from act_jax import folder_lock, validate
-from experiments import cli, compile_cache, pipeline
+from experiments import cli, compile_cache, multi_study, pipeline
 from experiments.atomic_io import save_figure_atomic, write_json_atomic, write_text_atomic
 
 _CONFIG_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), 'configs')
@@ -260,6 +277,7 @@ def _ablate(
       pipeline_kw.get('num_episodes', 50),
       pipeline_kw.get('collect_envs', 64),
       pipeline_kw.get('seed', 0),
+      pipeline_kw.get('demo_style', 'scripted'),
     )
   elif not os.path.isdir(dataset):
     raise FileNotFoundError(
@@ -296,7 +314,12 @@ def _ablate(
 
 def define_flags() -> None:
   """The command line's flags (defined only when run as a program)."""
-  flags.DEFINE_enum('study', 'chunk_size', list(STUDIES), 'which ablation')
+  flags.DEFINE_enum('study', 'chunk_size', list(multi_study.STUDIES), 'which ablation')
+  flags.DEFINE_bool(
+    'per_variant_pipelines',
+    False,
+    'each variant a whole reproduce pipeline, one seed (chunk_size and cvae only) instead of multi-model programs',
+  )
   flags.DEFINE_string('values', None, "comma-separated variants (default: the paper's)")
   config_flags.DEFINE_config_file(
     'pipeline',
@@ -316,10 +339,15 @@ def define_flags() -> None:
 def main(argv) -> int:
   cli.no_positional(argv)
   f = flags.FLAGS
-  values = parse_values(f.study, f.values)
   task, workdir, kw = pipeline.settings_from_config(f.pipeline, 'ablate')
-  compile_cache.enable(f.compilation_cache)
-  out = ablate(f.config, task, f.study, workdir, values=values, **kw)
+  if f.per_variant_pipelines:
+    values = parse_values(f.study, f.values)
+    compile_cache.enable(f.compilation_cache)
+    out = ablate(f.config, task, f.study, workdir, values=values, **kw)
+  else:
+    values = multi_study.parse_values(f.study, f.values)
+    compile_cache.enable(f.compilation_cache)
+    out = multi_study.run_study(f.config, task, f.study, workdir, values=values, seeds=f.pipeline.seeds, **kw)
   return pipeline.EXIT_PAUSED if out['status'] == 'paused' else 0
 
 

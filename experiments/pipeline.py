@@ -96,8 +96,11 @@ def _device() -> str:
 
 
 # --------------------------------------------------------------------------- stages
-def run_collect(task: str, out: str, num_episodes: int, num_envs: int, seed: int) -> dict:
-  """Collects the demos unless `out` already holds the dataset; returns the collection summary."""
+def run_collect(
+  task: str, out: str, num_episodes: int, num_envs: int, seed: int, demo_style: str = 'scripted'
+) -> dict:
+  """Collects the demos (of `demo_style`, envs_mjx.demo_style) unless `out` already holds the dataset;
+  returns the collection summary."""
 
   summary_path = os.path.join(out, 'collect_summary.json')
   if os.path.exists(dataset.dataset_dir(out, task)) and os.path.exists(summary_path):
@@ -108,10 +111,21 @@ def run_collect(task: str, out: str, num_episodes: int, num_envs: int, seed: int
         f'{out} holds {summary.get("episodes")} demos, not --pipeline.num_episodes={num_episodes}; '
         'use another --pipeline.workdir or the same --pipeline.num_episodes.'
       )
+    style = (dataset.read_manifest(out) or {}).get('demo_style', 'scripted')
+    if style != demo_style:
+      raise ValueError(
+        f'{out} holds {style} demos, not --pipeline.demo_style={demo_style}; use another --pipeline.workdir.'
+      )
     print(f'[collect] {out} already holds {num_episodes} verified {task} demos', flush=True)
     return summary
   return collection.run(
-    task, num_envs, num_episodes, out, seed=seed, log=lambda m: print(f'[collect] {m}', flush=True)
+    task,
+    num_envs,
+    num_episodes,
+    out,
+    seed=seed,
+    demo_style=demo_style,
+    log=lambda m: print(f'[collect] {m}', flush=True),
   )
 
 
@@ -395,6 +409,7 @@ def _reproduce(
   num_episodes: int = 50,
   collect_envs: int = 64,
   seed: int = 0,
+  demo_style: str = 'scripted',
   max_train_steps: int | None = None,
   time_limit_s: float | None = None,
   eval_envs: int = 500,
@@ -430,7 +445,7 @@ def _reproduce(
 
   if 'collect' in stages and dataset is None:
     t0 = time.time()
-    summary = run_collect(task, data_dir, num_episodes, collect_envs, seed)
+    summary = run_collect(task, data_dir, num_episodes, collect_envs, seed, demo_style)
     if log.status('collect') != 'done':
       log.record(
         'collect',
@@ -551,6 +566,7 @@ def settings_from_config(cfg, command: str) -> tuple[str, str, dict]:
     num_episodes=cfg.num_episodes,
     collect_envs=cfg.collect_envs,
     seed=cfg.seed,
+    demo_style=cfg.demo_style,
     max_train_steps=cfg.max_train_steps,
     time_limit_s=cfg.time_limit_s,
     eval_envs=cfg.eval_envs,

@@ -25,7 +25,7 @@ class FakePipeline:
     self.calls, self.collects = [], []
     self.pause = set(pause_first_call_of)
 
-  def collect(self, task, out, num_episodes, num_envs, seed):
+  def collect(self, task, out, num_episodes, num_envs, seed, demo_style='scripted'):
     self.collects.append((task, out, num_episodes, seed))
     os.makedirs(out, exist_ok=True)
     return {}

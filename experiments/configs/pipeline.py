@@ -24,6 +24,9 @@ def get_config() -> ml_collections.ConfigDict:
   c.num_episodes = 50  # scripted demos to collect (the paper: 50)
   c.collect_envs = 64  # most demos simulated at once
   c.seed = 0  # demo seed (episode i: fold_in(PRNGKey(seed), i))
+  c.demo_style = 'scripted'  # or 'human': style-randomised demos (envs_mjx.demo_style)
+  # experiments.ablate: training seeds per variant, the models of one multi-model program
+  c.seeds = 3
   # training: at most this many steps per call / stop after about this many seconds of the call
   c.max_train_steps = placeholder(int)
   c.time_limit_s = placeholder(float)
