@@ -257,7 +257,7 @@ def study_table(study: str, models: Sequence[dict], reference=None) -> dict:
           'pooled': stats.rate_summary(k, n),
         }
         ref_mode = info.get('ref_mode', mode)
-        if ref_name is not None and (name, mode) != (ref_name, ref_mode):
+        if ref_name is not None and (study == 'seeds' or (name, mode) != (ref_name, ref_mode)):
           tot_a = tot_b = tot_n = 0
           per_p = []
           for m in ms:
