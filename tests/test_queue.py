@@ -281,7 +281,9 @@ def test_paper_plan_priorities_and_dependencies(tmp_path):
   by_name = {s.name: s for s in steps}
   trains = [s for s in steps if s.module == 'experiments.train']
   evals = [s for s in steps if s.module == 'experiments.eval']
-  assert len(trains) == 2 * 3 * 2 and len(evals) == 2 * len(trains)  # tasks x seeds x checkpoints; 2 modes
+  assert len(trains) == 2 * 2 and len(evals) == 2 * len(
+    trains
+  )  # tasks x checkpoints (seeds: models); 2 modes
   for t in trains:
     assert t.time_limit_flag == '--time_limit_s' and t.resumable
     k = int(_flag(t, 'config.num_steps'))
@@ -289,29 +291,35 @@ def test_paper_plan_priorities_and_dependencies(tmp_path):
     assert _flag(t, 'config').endswith('configs/paper.py') and 'backbone.npz' in _flag(
       t, 'config.backbone_weights'
     )
-  assert {_flag(t, 'config.seed') for t in trains} == {'0', '1', '2'}
+  assert {(_flag(t, 'config.num_models'), _flag(t, 'config.model_overrides')) for t in trains} == {
+    ('3', 'seed=0,1,2')
+  }
   assert {(_flag(e, 'num_envs'), _flag(e, 'which')) for e in evals} == {('500', 'latest')}
   assert sum('--temporal_agg' in e.args for e in evals) == sum('--notemporal_agg' in e.args for e in evals)
   # the 20,000-step run continues the 10,000-step workdir only after both evaluations of step 10,000
-  t20 = by_name['train_insertion_s2_20000']
-  assert set(t20.deps) == {f'eval_insertion_s2_10000_{m}' for m in ('temporal_agg', 'open_loop')}
-  assert t20.workdir == by_name['train_insertion_s2_10000'].workdir
+  t20 = by_name['train_insertion_seeds_20000']
+  assert set(t20.deps) == {f'eval_insertion_seeds_10000_{m}' for m in ('temporal_agg', 'open_loop')}
+  assert t20.workdir == by_name['train_insertion_seeds_10000'].workdir
   # priority: main runs, then ablations (from the same demos and backbone), then the bench rows
   kinds = [n.split('_')[0] for n in queue_lib.topological_order(steps)]
   first_ablate, first_bench = kinds.index('ablate'), kinds.index('bench')
   assert all(k in ('collect', 'pretrain', 'train', 'eval') for k in kinds[:first_ablate])
   assert all(k == 'ablate' for k in kinds[first_ablate:first_bench]) and set(kinds[first_bench:]) == {'bench'}
-  studies = {_flag(s, 'study') for s in steps if s.module == 'experiments.ablate'}
-  assert studies == {'chunk_size', 'cvae'}
-  demos = [s for s in steps if s.module == 'experiments.reproduce']
-  assert {_flag(s, 'pipeline.num_episodes') for s in demos} == {'10', '25'}
-  assert all(s.time_limit_flag == '--pipeline.time_limit_s' for s in demos)
+  ablate = [s for s in steps if s.module == 'experiments.ablate']
+  assert sorted(_flag(s, 'study') for s in ablate) == sorted(
+    ['chunk_size', 'cvae', 'cvae', 'temporal_agg', 'num_demos']
+  )
+  assert {_flag(s, 'pipeline.seeds') for s in ablate} == {'3'}
+  assert [_flag(s, 'pipeline.demo_style') for s in ablate if _flag(s, 'study') == 'cvae'].count('human') == 1
+  (nd,) = [s for s in ablate if _flag(s, 'study') == 'num_demos']
+  assert _flag(nd, 'values') == '10,25,50,100,200,500,1000' and _flag(nd, 'pipeline.dataset') is None
+  assert all(s.time_limit_flag == '--pipeline.time_limit_s' for s in ablate)
   assert [s.args[:2] for s in steps if s.module == 'experiments.bench'][0][0] == 'all'
   assert len(names) == len(set(names))
   # the dry run: the same structure at the tiny config, CPU sizes
   dry = queue_lib.load_plan(PAPER, str(tmp_path), {'dry_run': True})
   assert [s.name.rsplit('_', 1)[0] for s in dry if s.module == 'experiments.train'][:2] == [
-    'train_transfer_cube_s0'
+    'train_transfer_cube_seeds'
   ] * 2
   assert all(_flag(s, 'config').endswith('configs/tiny.py') for s in dry if s.module == 'experiments.train')
   assert all('--backend=cpu' in s.args for s in dry if s.module == 'experiments.bench')
@@ -355,8 +363,11 @@ def test_paper_plan_command_lines_parse(tmp_path, dry_run):
   steps = queue_lib.load_plan(PAPER, str(tmp_path), {'dry_run': dry_run})
   kinds = {}
   for s in steps:
-    kinds.setdefault((s.module, s.args[0] if s.module == 'experiments.bench' else s.name.split('_')[0]), s)
-  assert len(kinds) == 7  # collect, pretrain, train, eval, ablate, reproduce, bench all
+    kind = s.args[0] if s.module == 'experiments.bench' else s.name.split('_')[0]
+    if s.module == 'experiments.ablate':  # every study: their flags differ
+      kind = s.name
+    kinds.setdefault((s.module, kind), s)
+  assert len(kinds) == 5 + 5  # collect, pretrain, train, eval, bench all; five ablate studies
   fv = flags.FLAGS
   for (module, _), s in kinds.items():
     name, args = (

@@ -5,12 +5,13 @@
       --workdir=/tmp/paper_dry --time_limit_s=900      # the same steps at the tiny config, on a CPU
 
 1. transfer_cube and insertion: 50 scripted demos, a sim-pretrained backbone (experiments.pretrain_backbone),
-   the paper config trained with each seed of `seeds`, evaluated at `checkpoints` (10,000 and 20,000
-   steps: the run continues in the same workdir after the first evaluation) with `eval_envs` rollouts
-   per model in both modes (temporal ensemble, open loop) on the same start states.
-2. Ablations on `ablation_tasks` (experiments.ablate, from the same demos and backbone): chunk_size and
-   cvae; the temporal-ensemble ablation is the two evaluation modes of every variant; num_demos as one
-   experiments.reproduce pipeline per count in `demo_counts` (the 50-demo point is the seed-0 run of 1).
+   the paper config trained with the seeds of `seeds` as the models of one multi-model program
+   (`--config.num_models`, per-model seeds), evaluated at `checkpoints` (10,000 and 20,000 steps: the
+   run continues in the same workdir after the first evaluation) with `eval_envs` rollouts per model in
+   both modes (temporal ensemble, open loop) on the same start states: each seed and mean +- sd.
+2. Ablations on `ablation_tasks` (experiments.ablate's multi-model studies, `len(seeds)` training seeds
+   per variant, the same backbone): chunk_size, cvae on scripted and on human-style demos, temporal_agg
+   and num_demos (`demo_counts`; it collects its own demos, enough for the largest count).
 3. The performance rows: `python -m experiments.bench all`, one step per row.
 
 dry_run=True keeps the structure and shrinks every size (tiny config, 4 demos, 20 / 40 steps, 2
@@ -33,8 +34,8 @@ OPTIONS = dict(
   pretrain_steps=3000,
   config='paper',
   ablation_tasks=('transfer_cube',),
-  studies=('chunk_size', 'cvae'),
-  demo_counts=(10, 25),
+  studies=('chunk_size', 'cvae', 'cvae_human', 'temporal_agg', 'num_demos'),
+  demo_counts=(10, 25, 50, 100, 200, 500, 1000),
   bench_rows=('render', 'infer', 'train', 'collect', 'data'),
   dry_run=False,
 )
@@ -46,7 +47,8 @@ DRY_RUN = dict(
   collect_envs=4,
   pretrain_steps=2,
   config='tiny',
-  demo_counts=(3,),
+  demo_counts=(3, 4),
+  seeds=(0, 1),
 )
 DRY_TRAIN = ('--config.eval_every=10', '--config.checkpoint_every=10', '--config.num_val_batches=1')
 DRY_EVAL = ('--episode_len=20', '--group_size=2', '--num_videos=0')
@@ -63,8 +65,13 @@ DRY_PIPELINE = (
 
 
 def seed_runs(seeds, task_dir: str) -> list[tuple[str, str, tuple[str, ...]]]:
-  """(label, training workdir, config overrides) per trained model: one run per seed."""
-  return [(f's{s}', os.path.join(task_dir, f'seed{s}'), (f'--config.seed={s}',)) for s in seeds]
+  """(label, training workdir, config overrides) per training program: all seeds as the models of one
+  multi-model run (experiments.eval then evaluates every model of the workdir on the same starts)."""
+  overrides = (
+    f'--config.num_models={len(seeds)}',
+    f'--config.model_overrides=seed={",".join(map(str, seeds))}',
+  )
+  return [('seeds', os.path.join(task_dir, 'train'), overrides)]
 
 
 def main_runs(root, task, o) -> list:
@@ -109,7 +116,13 @@ def ablations(root, task, o) -> list:
   deps = [f'collect_{task}', f'pretrain_{task}']
   plan = []
   for study in o['studies']:
-    args = (f'--study={study}', f'--pipeline.dataset={data}', *common)
+    if study == 'num_demos':  # collects its own demos, as many as its largest count needs
+      args = ('--study=num_demos', f'--values={",".join(map(str, o["demo_counts"]))}', *common)
+    elif study == 'cvae_human':  # the paper's human-data row: human-style demos, collected by the study
+      args = ('--study=cvae', '--pipeline.demo_style=human', *common)
+    else:
+      args = (f'--study={study}', f'--pipeline.dataset={data}', *common)
+    args += (f'--pipeline.seeds={len(o["seeds"])}',)
     if o['dry_run'] and study == 'chunk_size':
       args += ('--values=1,10',)
     plan.append(
@@ -122,10 +135,6 @@ def ablations(root, task, o) -> list:
         deps,
       )
     )
-  for n in o['demo_counts']:
-    workdir = os.path.join(root, 'ablate', f'{task}_demos_{n}')
-    args = (f'--pipeline.num_episodes={n}', f'--pipeline.collect_envs={min(n, o["collect_envs"])}', *common)
-    plan.append(steps.pipeline(f'ablate_{task}_demos_{n}', 'reproduce', workdir, o['config'], args, deps))
   return plan
 
 
