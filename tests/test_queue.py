@@ -84,6 +84,9 @@ def _order(workdir: str) -> list[str]:
     return f.read().split('\n')[:-1]
 
 
+# Sub-second budgets: a loaded box (a Python start of about a second, a late SIGINT) misses them, so
+# this runs in the integration tier, on a box whose load one controls.
+@pytest.mark.integration
 def test_plan_needs_several_time_limited_calls_then_exits_0(plan, tmp_path):
   """With a 1.3 s budget the 1.5 s training takes several calls (exit 3, resumed from its progress) and the
   0.5 s evaluation, which must run whole, waits for a call with time for it; then exit 0."""
@@ -163,6 +166,9 @@ def test_failed_step_blocks_its_dependents_only(plan, tmp_path):
   assert json.load(open(os.path.join(wd, 'queue.json')))['steps']['broken']['calls'] == 2
 
 
+# Sub-second budgets: a loaded box (a Python start of about a second, a late SIGINT) misses them, so
+# this runs in the integration tier, on a box whose load one controls.
+@pytest.mark.integration
 def test_step_stopped_at_the_limit(plan, tmp_path):
   """A step still running when the budget is spent is interrupted: a resumable one is paused with its
   progress; one that must run whole is redone, only in a call with more time than it ran, and fails

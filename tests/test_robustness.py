@@ -274,12 +274,13 @@ def test_ctrl_c_saves_and_a_corrupt_checkpoint_is_skipped_with_a_bit_identical_r
       os.kill(os.getpid(), signal.SIGINT)
 
   monkeypatch.setattr(metrics_io.MetricsWriter, 'write', write_then_ctrl_c)
+  before = signal.getsignal(signal.SIGINT)  # the default handler, or what a test runner installed
   with pytest.raises(
     train_lib.TrainingInterrupted, match='interrupted at step 8: saved .* rerun the same command'
   ):
     train_lib.train_and_evaluate(tt.tiny_config(), '', wd, **_train_kw())
   monkeypatch.undo()
-  assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # the handler was put back
+  assert signal.getsignal(signal.SIGINT) is before  # the handler was put back
   assert sorted(os.listdir(os.path.join(wd, 'checkpoints', 'latest'))) == ['6', '8']
   uninterrupted = ckpt_lib.load_checkpoint(wd, 'latest', step=8)
   _flip_a_byte(os.path.join(wd, 'checkpoints', 'latest', '8'))
