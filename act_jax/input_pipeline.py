@@ -197,6 +197,12 @@ class RecordedData:
   nq: int | None
   dataset: episodes_lib.RecordedDataset
 
+  @property
+  def sampled_ids(self) -> np.ndarray:
+    """Dataset indices of the training episodes that are sampled: all of them (a training subset,
+    `data.num_train_episodes`, is refused for recorded data)."""
+    return self.train_ids
+
 
 def load_recorded_data(
   dataset: episodes_lib.RecordedDataset,
