@@ -22,6 +22,8 @@ import pickle
 import zipfile
 from typing import Any, Mapping
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
 from act_jax.backbone import BLOCKS_PER_STAGE, FROZEN_BN_COLLECTION, RESNET18_STAGES
@@ -102,7 +104,7 @@ def read_torch_file(path: str) -> dict[str, np.ndarray]:
   """Reads a torch.save'd state dict (zip format, torch >= 1.6) into numpy arrays without torch."""
   if not zipfile.is_zipfile(path):
     try:
-      import torch  # noqa: F401  (optional; not a dependency)
+      import torch  # noqa: PLC0415  (optional dependency, not in pyproject)
     except ImportError:
       raise ValueError(
         f'{path} is not a zip-format torch file (legacy torch < 1.6 format?) and torch is '
@@ -277,9 +279,6 @@ def load_backbone_weights(
   module: str = 'backbone',
 ) -> dict[str, Any]:
   """Returns a copy of ACT ``variables`` whose backbone conv kernels and frozen BN come from ``source``."""
-  import jax
-  import jax.numpy as jnp
-
   converted = convert_resnet18(source, prefix=prefix)
   new = {k: v for k, v in variables.items()}
   for collection in ('params', FROZEN_BN_COLLECTION):

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 from typing import Any, Callable, Mapping, Sequence
 
 import flax.struct
@@ -384,7 +385,7 @@ def make_render_fn(
   renderer's own default). geom_loop: the renderer's loop order over geoms (`envs_mjx.render.render`);
   the images are the same either way, only speed and compile time differ.
   """
-  from envs_mjx import render as render_lib  # pylint: disable=import-outside-toplevel
+  from envs_mjx import render as render_lib  # noqa: PLC0415  (heavy: mujoco.mjx, about 1.3 s; cameras only)
 
   cameras = tuple(cameras)
   multi = getattr(render_lib, 'render_qpos_cameras', None)  # one kinematics pass for all cameras
@@ -489,14 +490,13 @@ def load_training_data(
   split does not change.
   """
   if dataset is None:
-    import os  # pylint: disable=import-outside-toplevel
-
     if not path or not os.path.exists(path):
       raise ValueError(
         f'dataset directory {path!r} does not exist; pass --dataset=DIR pointing at a '
         'dataset written by envs_mjx.dataset.write_dataset.'
       )
-    from envs_mjx import dataset as dataset_lib  # pylint: disable=import-outside-toplevel
+    # tensorflow_datasets (about 0.3 s to import) only when a collected dataset is read from disk
+    from envs_mjx import dataset as dataset_lib  # noqa: PLC0415  (heavy, reading from disk only)
 
     try:
       dataset = dataset_lib.read_dataset(path)

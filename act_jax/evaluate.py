@@ -30,6 +30,8 @@ import numpy as np
 
 from act_jax import ensemble
 from envs_mjx import constants
+from envs_mjx import render as render_lib
+from envs_mjx import tasks
 
 PolicyFn = Callable[[Any, dict], jax.Array]
 MAX_STAGE = 4  # both ALOHA tasks have 4 reward stages
@@ -95,8 +97,6 @@ def render_physics(
   ``data``, which after ``mjx.step`` belong to the previous substep: this matches exactly how the
   training images are rendered from the stored physics qpos.
   """
-  from envs_mjx import render as render_lib  # imported lazily: state-only policies need no renderer
-
   kw = {} if block_size is None else {'block_size': block_size}
   return render_lib.render_qpos(mx, data.qpos, camera, height, width, culling=culling, **kw)
 
@@ -113,8 +113,6 @@ def _policy_obs(env, state, t, env_ids, cameras, image_size, render_fn):
     h, w = image_size
     mx = env.mjx_model
     if render_fn is None:  # render_physics, the renderer's rays per step spread over the group
-      from envs_mjx import render as render_lib  # pylint: disable=import-outside-toplevel
-
       render_fn = functools.partial(render_physics, block_size=render_lib.block_size_for(b, h * w))
     imgs = [jax.vmap(lambda d, c=cam: render_fn(mx, d, c, h, w))(state.data) for cam in cameras]
     obs['images'] = jnp.stack(imgs, axis=1)  # (B, N_cam, H, W, 3) uint8
@@ -320,8 +318,6 @@ def evaluate(
   strict = None
   if 'strict' in cat:
     if strict_fn is None and hasattr(env, 'task'):
-      from envs_mjx import tasks  # pylint: disable=import-outside-toplevel
-
       strict_fn = functools.partial(tasks.strict_success, env.task)
     if strict_fn is not None:
       strict = np.asarray(strict_fn(cat['strict'])).astype(bool).reshape(n)

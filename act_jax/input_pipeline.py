@@ -20,15 +20,13 @@ from __future__ import annotations
 
 import dataclasses
 import os
-from typing import TYPE_CHECKING, Iterator, Sequence
+from typing import Iterator, Sequence
 
 import grain
 import numpy as np
 
+from act_jax import data as data_lib
 from act_jax.datasets import episodes as episodes_lib
-
-if TYPE_CHECKING:
-  from act_jax import data as data_lib
 
 
 @dataclasses.dataclass
@@ -55,8 +53,6 @@ def host_episodes(
   Each episode's action offset is 1 when it is a real-robot hdf5 episode (`sim` False), as the
   original reads it, else `action_offset` (config.data.action_offset).
   """
-  from act_jax import data as data_lib  # not at module top: worker processes import this module, not JAX
-
   ed = data_lib.stack_episodes(episodes, stats)
   offsets = np.array([1 if e.get('sim') is False else action_offset for e in episodes], np.int32)
   return HostEpisodes(
@@ -215,8 +211,6 @@ def load_recorded_data(
   action_offset: int = 0,
 ) -> RecordedData:
   """Checks a recorded dataset against the config, splits it, normalises it (no frames are read)."""
-  from act_jax import data as data_lib  # not at module top: worker processes import this module, not JAX
-
   episodes = dataset.episodes
   missing = [c for c in cameras if c not in dataset.cameras]
   if missing:

@@ -29,7 +29,7 @@ class MetricsWriter:
     atomic_io.write_text_atomic(self.path, kept)  # a kill here keeps the old rows, not half of them
     self._f = open(self.path, 'a')
     if tensorboard:
-      from tensorboardX import SummaryWriter  # pylint: disable=import-outside-toplevel
+      from tensorboardX import SummaryWriter  # noqa: PLC0415  (heavy, about 0.4 s; TensorBoard logging only)
 
       self._tb = SummaryWriter(os.path.join(workdir, 'tb'), purge_step=resume_step + 1 or None)
 
@@ -68,10 +68,11 @@ def split_curves_figure(rows: list[dict], panels, val_label: str = 'val'):
   """A matplotlib figure with one panel per (key, y label, title or None) in ``panels``, each showing
   rows' ``train/<key>`` (line) and ``val/<key>`` (dots, labelled ``val_label``) against ``step``; log-scale
   y where the train values are positive. The caller saves and closes it."""
-  import matplotlib  # pylint: disable=import-outside-toplevel
+  # matplotlib (about 0.8 s to import) only where a figure is drawn; the Agg backend before pyplot
+  import matplotlib  # noqa: PLC0415  (heavy, plots only)
 
   matplotlib.use('Agg')
-  import matplotlib.pyplot as plt  # pylint: disable=import-outside-toplevel
+  import matplotlib.pyplot as plt  # noqa: PLC0415  (heavy, plots only)
 
   fig, axes = plt.subplots(1, len(panels), figsize=(5 * len(panels), 3.6), squeeze=False)
   for ax, (key, ylabel, title) in zip(axes[0], panels):
@@ -93,7 +94,7 @@ def split_curves_figure(rows: list[dict], panels, val_label: str = 'val'):
 
 def plot_curves(jsonl_path: str, png_path: str) -> str:
   """Train and validation loss (and L1) against step; log-scale y."""
-  import matplotlib.pyplot as plt  # pylint: disable=import-outside-toplevel
+  import matplotlib.pyplot as plt  # noqa: PLC0415  (heavy, plots only)
 
   rows = read_jsonl(jsonl_path) if os.path.exists(jsonl_path) else []
   fig = split_curves_figure(rows, [(k, k, f'{k} (train vs validation)') for k in ('loss', 'l1')])

@@ -42,10 +42,12 @@ import jax
 import jax.numpy as jnp
 import ml_collections
 import numpy as np
+import tqdm
 from jax.sharding import NamedSharding, PartitionSpec as P
 
 from act_jax import atomic_io
 from act_jax import checkpoint as ckpt_lib
+from act_jax import convert
 from act_jax import data as data_lib
 from act_jax import metrics_io
 from act_jax import train as train_lib
@@ -202,8 +204,6 @@ def initial_variables(
       out[i] = _merge(out[i], unstack(own, j))
   weights = prog.get('backbone_weights', '')
   if weights:  # the same file for every model, as each single run loads it
-    from act_jax import convert  # pylint: disable=import-outside-toplevel
-
     if not os.path.exists(weights):
       raise ValueError(
         f'config.backbone_weights={weights!r} does not exist; pass the path of a '
@@ -300,7 +300,9 @@ def load_data(
   train / validation EpisodeData; the last value says whether the normalised arrays are per model."""
   c0 = configs[0]
   if dataset is None:
-    from act_jax import datasets as datasets_lib  # pylint: disable=import-outside-toplevel
+    # the readers of recorded and collected data (h5py, av, pyarrow, tensorflow_datasets: about 2 s to
+    # import) only when training from disk
+    from act_jax import datasets as datasets_lib  # noqa: PLC0415  (heavy, training from disk only)
 
     if datasets_lib.detect_format(dataset_dir) != 'tfds':
       raise ValueError(
@@ -308,7 +310,7 @@ def load_data(
         'the device; a recorded dataset (hdf5 folder, LeRobot root) is read by host workers per model: '
         'train its models as separate programs (num_models=1).'
       )
-    from envs_mjx import dataset as dataset_lib  # pylint: disable=import-outside-toplevel
+    from envs_mjx import dataset as dataset_lib  # noqa: PLC0415  (heavy, training from disk only)
 
     if not os.path.exists(dataset_dir):
       raise ValueError(f'dataset directory {dataset_dir!r} does not exist; pass --dataset=DIR.')
@@ -529,8 +531,6 @@ def train_loop(
       )
   bar = None
   if progress and jax.process_index() == 0:
-    import tqdm  # pylint: disable=import-outside-toplevel
-
     bar = tqdm.tqdm(total=config.num_steps, initial=start_step, dynamic_ncols=True, unit='step')
 
   metas = [

@@ -26,7 +26,10 @@ import jax.numpy as jnp
 import ml_collections
 import numpy as np
 
+from act_jax import checkpoint as ckpt_lib
+from act_jax import data as data_lib
 from act_jax import ensemble
+from act_jax import model as model_lib
 
 ActFn = Callable[[Any, Mapping[str, jax.Array]], jax.Array]
 
@@ -66,8 +69,6 @@ def policy_params(variables: Any, stats) -> dict[str, Any]:
 
 @functools.lru_cache(maxsize=16)
 def _cached_act_fn(model_config_json: str, bf16: bool, object_state: bool = False) -> ActFn:
-  from act_jax import model as model_lib  # pylint: disable=import-outside-toplevel
-
   cfg = ml_collections.ConfigDict(json.loads(model_config_json))
   if 'camera_names' in cfg:
     cfg.camera_names = tuple(cfg.camera_names)
@@ -85,8 +86,6 @@ def _cached_act_fn(model_config_json: str, bf16: bool, object_state: bool = Fals
           'this policy was trained with config.data.object_state: it needs '
           'obs["physics_qpos"] (B, nq) to read the object positions from.'
         )
-      from act_jax import data as data_lib  # pylint: disable=import-outside-toplevel
-
       qpos = jnp.concatenate([qpos, data_lib.object_state(jnp.asarray(obs['physics_qpos'], jnp.float32))], -1)
     qpos = (qpos - norm['qpos_mean']) / norm['qpos_std']  # (B, state_dim)
     if not cams:  # a state-only policy: no camera, an empty image stack
@@ -145,8 +144,6 @@ def load_policy(workdir: str, *, which: str = 'best', step: int | None = None, b
   which: 'best' (lowest validation loss, what the original evaluates) or 'latest'; step: a specific
   saved step (default: the newest of that kind).
   """
-  from act_jax import checkpoint as ckpt_lib  # pylint: disable=import-outside-toplevel
-
   if which not in ('best', 'latest'):
     raise ValueError(f"which must be 'best' or 'latest', got {which!r}.")
   if not os.path.isdir(workdir):
@@ -217,8 +214,6 @@ def from_variables(
 
 def identity_stats(dim: int = 14):
   """Normalisation stats that change nothing (mean 0, std 1)."""
-  from act_jax import data as data_lib  # pylint: disable=import-outside-toplevel
-
   z, o = np.zeros(dim, np.float32), np.ones(dim, np.float32)
   return data_lib.NormStats(qpos_mean=z, qpos_std=o, action_mean=z, action_std=o)
 

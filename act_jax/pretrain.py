@@ -38,6 +38,7 @@ import optax
 from act_jax import backbone as backbone_lib
 from act_jax import data as data_lib
 from act_jax import model as model_lib
+from envs_mjx import constants
 
 ARM_DOFS = (
   data_lib.ARM_DOFS
@@ -69,9 +70,7 @@ def default_config() -> ml_collections.ConfigDict:
 
 def object_ranges(task: str) -> tuple[np.ndarray, np.ndarray]:
   """(lo, hi), each (n_obj, 3): the task's start ranges, in the order of the objects' free joints."""
-  from envs_mjx import constants as c  # pylint: disable=import-outside-toplevel
-
-  ranges = c.OBJECT_START_RANGES[c.check_task(task)]
+  ranges = constants.OBJECT_START_RANGES[constants.check_task(task)]
   lo = np.stack([np.asarray(r[0], np.float32) for r in ranges])
   hi = np.stack([np.asarray(r[1], np.float32) for r in ranges])
   return lo, hi

@@ -29,11 +29,17 @@ import jax.numpy as jnp
 import ml_collections
 import numpy as np
 import optax
+import tqdm
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
 from act_jax import atomic_io
+from act_jax import backbone as backbone_lib
+from act_jax import checkpoint as ckpt_lib
+from act_jax import convert
 from act_jax import data as data_lib
 from act_jax import folder_lock
+from act_jax import losses
+from act_jax import metrics_io
 from act_jax import model as model_lib
 from act_jax import validate
 
@@ -79,8 +85,6 @@ def default_model(config: ml_collections.ConfigDict):
 
 
 def default_loss():
-  from act_jax import losses  # pylint: disable=import-outside-toplevel
-
   return losses.act_loss
 
 
@@ -256,8 +260,6 @@ def create_train_state(config: ml_collections.ConfigDict, rng: jax.Array, model=
   variables = init_variables(config, rng, model)
   weights = config.get('backbone_weights', '')
   if weights:  # e.g. torchvision's ImageNet resnet18-f37072fd.pth, as the original starts from
-    from act_jax import convert  # pylint: disable=import-outside-toplevel
-
     if not os.path.exists(weights):
       raise ValueError(
         f'config.backbone_weights={weights!r} does not exist; pass the path of a '
@@ -281,8 +283,6 @@ def calibrate_backbone(
   (:func:`act_jax.backbone.calibrate_frozen_bn`). A deviation from the original, which starts from
   ImageNet weights and statistics; see BUILD_NOTES.md.
   """
-  from act_jax import backbone as backbone_lib  # pylint: disable=import-outside-toplevel
-
   n = int(config.backbone_bn_calibration)
   if not config.model.camera_names:
     return state
@@ -587,12 +587,14 @@ def config_to_json(config: ml_collections.ConfigDict) -> dict:
 
 def make_scene_render_fn(config, task: str) -> Callable:
   """Render function for state-only datasets: MJX model of the dataset's task scene."""
-  from mujoco import mjx  # pylint: disable=import-outside-toplevel
-  from envs_mjx import scene  # pylint: disable=import-outside-toplevel
+  # the scene and renderer (mujoco, mujoco.mjx: about 1.5 s to import) serve camera configs only
+  from mujoco import mjx  # noqa: PLC0415  (heavy, camera configs only)
+
+  from envs_mjx import render as render_lib  # noqa: PLC0415  (heavy, camera configs only)
+  from envs_mjx import scene  # noqa: PLC0415  (heavy, camera configs only)
 
   if not task:
     raise ValueError('the dataset names no task, so the scene to render cannot be built.')
-  from envs_mjx import render as render_lib  # pylint: disable=import-outside-toplevel
 
   geom_loop = config.data.get('geom_loop', 'vectorized')
   if geom_loop not in render_lib.GEOM_LOOPS:
@@ -685,11 +687,11 @@ def train_and_evaluate(
   loop, ckpt_dir = _train_and_evaluate, workdir
   if int(config.get('num_models', 1)) > 1:  # N models in one program, WORKDIR/model_<i>/ each
     # imported here: multi_model builds on this module (its steps, states and checkpoints)
-    from act_jax import multi_model  # pylint: disable=import-outside-toplevel
+    from act_jax import multi_model  # noqa: PLC0415  (import cycle: multi_model imports this module)
 
     loop, ckpt_dir = multi_model.train_loop, multi_model.model_dir(workdir, 0)
   elif os.path.isfile(os.path.join(workdir, 'config.json')):  # not one model in a multi-model workdir
-    from act_jax import multi_model  # pylint: disable=import-outside-toplevel
+    from act_jax import multi_model  # noqa: PLC0415  (import cycle: multi_model imports this module)
 
     multi_model.check_run_config(workdir, config_to_json(config))
   previous = _first_interrupt_stops_the_loop()
@@ -746,9 +748,6 @@ def _train_and_evaluate(
   take_lock: Callable[[str, str], str],
 ) -> dict:
   """train_and_evaluate's loop; takes the workdir's lock with `take_lock` (folder_lock.deferred)."""
-  from act_jax import checkpoint as ckpt_lib  # pylint: disable=import-outside-toplevel
-  from act_jax import metrics_io  # pylint: disable=import-outside-toplevel
-
   if config.num_steps <= 0:
     raise ValueError(f'num_steps must be positive, got {config.num_steps}.')
   if max_steps is not None and max_steps <= 0:
@@ -758,12 +757,13 @@ def _train_and_evaluate(
   cams = tuple(config.model.camera_names)
   recorded = None  # an hdf5 folder or LeRobot root: sampled and read on the host (act_jax.input_pipeline)
   if dataset is None:
-    from act_jax import datasets as datasets_lib  # pylint: disable=import-outside-toplevel
+    # recorded-data readers (h5py, av, pyarrow: about 1.8 s to import) only when training from disk
+    from act_jax import datasets as datasets_lib  # noqa: PLC0415  (heavy, training from disk only)
 
     if datasets_lib.detect_format(dataset_dir) != 'tfds':
       recorded = datasets_lib.open_dataset(dataset_dir)
   if recorded is not None:
-    from act_jax import input_pipeline  # pylint: disable=import-outside-toplevel
+    from act_jax import input_pipeline  # noqa: PLC0415  (heavy: grain, recorded datasets only)
 
     if config.data.get('object_state', False):
       raise ValueError(
@@ -890,8 +890,6 @@ def _train_and_evaluate(
       )
   bar = None
   if progress and jax.process_index() == 0:
-    import tqdm  # pylint: disable=import-outside-toplevel
-
     bar = tqdm.tqdm(total=config.num_steps, initial=start_step, dynamic_ncols=True, unit='step')
 
   # The last validation and training-window metrics travel in the checkpoint meta, so a call that

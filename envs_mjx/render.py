@@ -41,6 +41,8 @@ import mujoco
 from mujoco import mjx
 import numpy as np
 
+from envs_mjx import constants, scene
+
 PLANE = int(mujoco.mjtGeom.mjGEOM_PLANE)
 SPHERE = int(mujoco.mjtGeom.mjGEOM_SPHERE)
 CAPSULE = int(mujoco.mjtGeom.mjGEOM_CAPSULE)
@@ -158,10 +160,6 @@ def _register_project_scenes() -> None:
   if _SCENES_REGISTERED:
     return
   _SCENES_REGISTERED = True
-  try:
-    from envs_mjx import constants, scene  # pylint: disable=import-outside-toplevel
-  except ImportError:
-    return
   for task in constants.TASKS:
     for control in constants.CONTROL_MODES:
       register_model(scene.make_model(task, control))

@@ -27,6 +27,7 @@ the steps it starts have it to themselves.
 from __future__ import annotations
 
 import ast
+import ctypes
 import dataclasses
 import fnmatch
 import importlib.util
@@ -406,10 +407,8 @@ def _set_child_death_signal() -> None:
   """In the child before exec: its own process group (the queue stops it and its workers at once) and,
   on Linux, SIGKILL when the queue process dies."""
   os.setsid()
-  try:
-    import ctypes  # pylint: disable=import-outside-toplevel  (only in the forked child, Linux only)
-
-    ctypes.CDLL(None).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+  try:  # ctypes is imported at module top: nothing is imported in the forked child
+    ctypes.CDLL(None).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG (Linux; elsewhere AttributeError)
   except (OSError, AttributeError):
     pass
 

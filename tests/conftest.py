@@ -3,11 +3,16 @@
 from __future__ import annotations
 
 import atexit
+import fcntl
+import gc
 import os
 import shutil
 import tempfile
 
+import numpy as np
 import pytest
+
+from envs_mjx import constants  # numpy only: no JAX before the env vars below
 
 # One temporary folder per test session, removed at exit, shared by every process of the session: the
 # pytest-xdist workers README runs and every command line a test starts as a subprocess (they all
@@ -79,7 +84,7 @@ def _mappings_and_rss() -> tuple[int, int]:
 
 def pytest_configure(config):  # pylint: disable=unused-argument
   """The test process uses the session's compilation cache too (before anything compiles)."""
-  from experiments import compile_cache  # pylint: disable=import-outside-toplevel
+  from experiments import compile_cache  # noqa: PLC0415  (imports JAX: after the env vars above)
 
   compile_cache.enable(SESSION_CACHE or 'none')
 
@@ -89,8 +94,7 @@ def _drop_compiled_programs_when_large():
   yield
   maps, rss = _mappings_and_rss()
   if maps > _MAX_MAPPINGS or rss > _MAX_RSS_BYTES:
-    import gc  # pylint: disable=import-outside-toplevel
-    import jax  # pylint: disable=import-outside-toplevel
+    import jax  # noqa: PLC0415  (imports JAX: after the env vars above)
 
     jax.clear_caches()
     gc.collect()
@@ -100,9 +104,7 @@ def _session_demos(task: str, n: int = N_MJX_DEMOS) -> dict:
   """collect.collect(task, 0, n), run once per test session: the first process to ask collects and
   saves it under DEMOS_DIR (written to a temporary name, then renamed), while the others wait on the
   task's lock and load the file. The loaded arrays are bit-identical to the collected ones."""
-  import fcntl  # pylint: disable=import-outside-toplevel
-  import numpy as np  # pylint: disable=import-outside-toplevel
-  from envs_mjx import collect  # pylint: disable=import-outside-toplevel
+  from envs_mjx import collect  # noqa: PLC0415  (heavy: only the fixtures that use it)
 
   os.makedirs(DEMOS_DIR, exist_ok=True)
   path = os.path.join(DEMOS_DIR, f'{task}_seed0_{n}.npz')
@@ -137,8 +139,7 @@ def native_demos():
   """native_demos(task, n=N_DEMOS): the first n scripted demos of seed 0 on MuJoCo's C engine
   (envs_mjx.native.scripted_demo, the same episode keys and recipe as the MJX collection), stacked into
   a batch dict with collect's keys; computed once per process (under a second per demo)."""
-  import numpy as np  # pylint: disable=import-outside-toplevel
-  from envs_mjx import collect, native, scene  # pylint: disable=import-outside-toplevel
+  from envs_mjx import collect, native, scene  # noqa: PLC0415  (heavy: only the fixtures that use it)
 
   cache: dict = {}
 
@@ -159,14 +160,14 @@ def native_demos():
 def _write_tiny_checkpoint(workdir, task='transfer_cube', camera_names=('top',), seed=0):
   """An untrained tiny ACT checkpoint (hidden 32, chunk 5, 32x64 images) written through the public
   API, with norm stats of the start pose so that its chunks stay near it."""
-  import jax
-  import jax.numpy as jnp
-  import numpy as np
-  from act_jax import checkpoint as ckpt_lib
-  from act_jax import data as data_lib
-  from act_jax import model as model_lib
-  from act_jax import train as train_lib
-  from experiments.configs import paper
+  import jax  # noqa: PLC0415  (imports JAX: after the env vars above)
+  import jax.numpy as jnp  # noqa: PLC0415  (imports JAX: after the env vars above)
+
+  from act_jax import checkpoint as ckpt_lib  # noqa: PLC0415  (heavy: only the fixtures that use it)
+  from act_jax import data as data_lib  # noqa: PLC0415  (heavy: only the fixtures that use it)
+  from act_jax import model as model_lib  # noqa: PLC0415  (heavy: only the fixtures that use it)
+  from act_jax import train as train_lib  # noqa: PLC0415  (heavy: only the fixtures that use it)
+  from experiments.configs import paper  # noqa: PLC0415  (heavy: only the fixtures that use it)
 
   m = model_lib.default_config()
   m.hidden_dim, m.nheads, m.dim_feedforward = 32, 2, 64
@@ -175,8 +176,6 @@ def _write_tiny_checkpoint(workdir, task='transfer_cube', camera_names=('top',),
   config = paper.training_config(m)
   config.data.image_height, config.data.image_width = 32, 64
   state = train_lib.create_train_state(config, jax.random.PRNGKey(seed)).replace(step=jnp.int32(3))
-  from envs_mjx import constants
-
   start = np.concatenate([constants.START_ARM_POSE[:6], [1.0], constants.START_ARM_POSE[:6], [1.0]])
   stats = data_lib.NormStats(
     qpos_mean=start.astype(np.float32),

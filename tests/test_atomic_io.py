@@ -3,6 +3,8 @@
 import json
 import os
 
+import matplotlib
+import matplotlib.pyplot as plt
 import pytest
 
 from experiments import atomic_io
@@ -16,11 +18,7 @@ def test_json_and_text_replace_whole_files(tmp_path):
 
 
 def test_figure_is_a_png_and_a_failed_save_keeps_the_previous_one(tmp_path):
-  import matplotlib  # pylint: disable=import-outside-toplevel
-
   matplotlib.use('Agg')
-  import matplotlib.pyplot as plt  # pylint: disable=import-outside-toplevel
-
   fig, ax = plt.subplots()
   ax.plot([0, 1], [1, 0])
   p = str(tmp_path / 'plot.png')

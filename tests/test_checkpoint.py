@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from act_jax import checkpoint as ckpt_lib
+from act_jax import data as data_lib
 from act_jax import train as train_lib
 import test_train as tt  # stand-in model and config (tests only)
 
@@ -19,8 +20,6 @@ def _state(hidden=32, seed=0):
 
 
 def _meta(cfg, **kw):
-  from act_jax import data as data_lib
-
   st = data_lib.compute_norm_stats(tt.make_episodes(2))
   return dict(config=train_lib.config_to_json(cfg), norm_stats=st.to_dict(), **kw)
 

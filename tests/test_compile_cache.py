@@ -107,7 +107,7 @@ def test_command_lines_take_the_flag(tmp_path, cli, args, code):
 def test_the_suite_shares_one_session_cache():
   """The test process and the command lines it starts use one cache folder, also after this conftest
   is executed a second time as tests.conftest (tests/test_collect.py imports it)."""
-  import tests.conftest as second  # here: executes conftest a second time, what this test is about
+  import tests.conftest as second  # noqa: PLC0415  (executes conftest a second time: what is tested)
 
   if second.SESSION_CACHE is None:  # ACT_JAX_TEST_COMPILATION_CACHE=none
     assert os.environ[compile_cache.ENV_VAR] == 'none' and not jax.config.jax_enable_compilation_cache
@@ -124,7 +124,7 @@ def test_the_suite_shares_one_session_cache():
 def test_session_demos_are_collected_once_and_loaded_bit_identical(tmp_path, monkeypatch):
   """conftest's `demos` store: the first call collects and saves, later calls (other workers) load
   the same arrays from the file without collecting again."""
-  import tests.conftest as conf  # here: conftest executed as a module of its own (see above)
+  import tests.conftest as conf  # noqa: PLC0415  (conftest executed as a module of its own, see above)
 
   calls, made = [], []
 

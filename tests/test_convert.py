@@ -7,14 +7,18 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from act_jax import train as train_lib
 from act_jax.backbone import ResNet18
 from act_jax.convert import (
   convert_resnet18,
+  export_resnet18,
   load_backbone_weights,
   load_state_dict,
   read_torch_file,
   resnet18_key_map,
 )
+from act_jax.model import default_config, init_params
+from experiments.configs import paper
 
 FIXTURES = os.path.join(os.path.dirname(__file__), os.pardir, 'act_jax', 'fixtures')
 NPZ = os.path.join(FIXTURES, 'resnet18_stem_layer12.npz')
@@ -97,8 +101,6 @@ def test_full_state_dict_matches_the_module_tree():
 
 
 def test_npz_source_and_load_into_act_variables(tmp_path):
-  from act_jax.model import default_config, init_params
-
   cfg = default_config()
   cfg.hidden_dim, cfg.nheads, cfg.dim_feedforward, cfg.chunk_size = 16, 2, 32, 4
   shapes = jax.eval_shape(lambda r: init_params(cfg, r, (64, 64)), jax.random.key(0))
@@ -136,10 +138,6 @@ def test_clear_errors():
 
 def test_train_state_starts_from_config_backbone_weights(tmp_path):
   """config.backbone_weights puts a torchvision state dict into the initial train state."""
-  from act_jax import train as train_lib
-  from act_jax.model import default_config
-  from experiments.configs import paper
-
   m = default_config()
   m.hidden_dim, m.nheads, m.dim_feedforward, m.chunk_size = 16, 2, 32, 4
   m.enc_layers = m.cvae_enc_layers = 1
@@ -163,9 +161,6 @@ def test_train_state_starts_from_config_backbone_weights(tmp_path):
 
 def test_export_resnet18_is_the_inverse_of_convert():
   """Flax backbone -> torchvision-layout state dict -> Flax backbone gives the same arrays back."""
-  from act_jax.backbone import ResNet18
-  from act_jax.convert import export_resnet18
-
   variables = ResNet18().init(jax.random.PRNGKey(3), jnp.zeros((1, 32, 32, 3)))
   rng = np.random.default_rng(0)
   frozen = jax.tree.map(lambda x: rng.normal(size=x.shape).astype(np.float32), variables['frozen_bn'])

@@ -2,10 +2,13 @@
 
 import jax
 import jax.numpy as jnp
+import mujoco
 import numpy as np
 import pytest
 
 from act_jax import data as data_lib
+from envs_mjx import render as render_lib
+from envs_mjx import scene
 
 
 def make_episodes(n=6, lengths=None, nq=20, seed=0, cams=(), hw=(8, 10)):
@@ -194,9 +197,6 @@ def test_bad_datasets_raise_clear_errors():
 @pytest.mark.parametrize('task', ['transfer_cube', 'insertion'])
 def test_object_state_is_each_objects_position_in_mujoco(task):
   """object_state reads each object's position as MuJoCo's own kinematics places the free bodies."""
-  import mujoco
-  from envs_mjx import scene
-
   m = scene.make_model(task, 'joint')
   d = mujoco.MjData(m)
   rng = np.random.default_rng(1)
@@ -275,8 +275,6 @@ def test_augmentations():
 
 
 def test_make_render_fn_stacks_cameras_in_order(monkeypatch):
-  from envs_mjx import render as render_lib
-
   cams = ('top', 'angle', 'left_wrist')
   code = {c: i for i, c in enumerate(cams)}
 

@@ -3,6 +3,8 @@
 import json
 import os
 
+import matplotlib.pyplot as plt
+
 from act_jax import metrics_io
 
 
@@ -19,8 +21,6 @@ def test_writer_drops_rows_after_the_resume_step(tmp_path):
 
 
 def test_split_curves_figure_has_one_panel_per_key_with_train_and_val_lines():
-  import matplotlib.pyplot as plt
-
   rows = [{'step': s, 'train/loss': 2.0 / s, 'train/err': 0.0} for s in range(1, 6)]
   rows += [{'step': 5, 'val/loss': 0.5}]
   fig = metrics_io.split_curves_figure(

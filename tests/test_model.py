@@ -1,14 +1,22 @@
 """ACT model: shapes, CVAE behaviour, dropout/determinism, jit, config variants and the paper's size."""
 
 import math
+import os
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from act_jax.losses import act_loss
 from act_jax.model import ACT, count_params, default_config, init_params
-from act_jax.transformer import sine_position_embedding_2d, sinusoid_table
+from act_jax.transformer import (
+  DecoderLayer,
+  EncoderLayer,
+  MultiHeadAttention,
+  sine_position_embedding_2d,
+  sinusoid_table,
+)
 
 H = W = 64
 # unsafe_rbg keys compile far faster than threefry on CPU; the model is agnostic to the key type.
@@ -317,9 +325,6 @@ def test_layers_match_torch_building_blocks():
   """Against torch's nn.MultiheadAttention / nn.TransformerEncoderLayer / nn.TransformerDecoderLayer
   (the blocks DETR's layers are built from; with no position embedding the layers coincide).
   Fixture made by act_jax/fixtures/make_resnet_fixture.py."""
-  import os
-  from act_jax.transformer import DecoderLayer, EncoderLayer, MultiHeadAttention
-
   path = os.path.join(os.path.dirname(__file__), os.pardir, 'act_jax', 'fixtures', 'torch_layers.npz')
   with np.load(path) as z:
     w = {k: z[k] for k in z.files}
@@ -371,8 +376,6 @@ def test_gradients_reach_every_parameter(tiny):
   b_v whatever the attention weights (a property of the original's architecture, kept). At init that layer's
   biases are zero (torch MHA init), so the attention output b_v is 0 (no gradient for out_proj's kernel) and
   the self-attention output is exactly 0 (none for norm1's scale either), until the biases move."""
-  from act_jax.losses import act_loss
-
   cfg, variables = tiny
   model = ACT(cfg)
   qpos, images, actions, is_pad = _inputs(2, 1)

@@ -9,9 +9,12 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from act_jax import checkpoint as ckpt_lib
 from act_jax import data as data_lib
 from act_jax import model as model_lib
 from act_jax import policy as policy_lib
+from act_jax import train as train_lib
+from experiments.configs import paper
 
 
 def _tiny_model_config():
@@ -54,10 +57,6 @@ def _obs(b, seed=1):
 
 def _save_checkpoint(workdir, task='transfer_cube', step=7):
   """A checkpoint written through the training engineer's public API (Checkpointer + TrainState)."""
-  from act_jax import checkpoint as ckpt_lib
-  from act_jax import train as train_lib
-  from experiments.configs import paper
-
   config = paper.training_config(_tiny_model_config())
   config.data.image_height, config.data.image_width = H, W
   state = train_lib.create_train_state(config, jax.random.PRNGKey(1))
@@ -192,8 +191,6 @@ def test_object_state_policy_reads_the_physics_qpos():
 
 def test_matmul_precision_reaches_every_conv_and_matmul(saved):
   """config.model.matmul_precision is applied to the traced policy and train step (TF32 on GPUs)."""
-  from act_jax import train as train_lib
-
   _, config, variables, stats = saved
   params = policy_lib.policy_params(variables, stats)
   obs = _obs(1)

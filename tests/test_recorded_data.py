@@ -2,19 +2,28 @@
 
 from __future__ import annotations
 
+import io
 import json
 import os
+import subprocess
+import sys
 
 import h5py
 import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
 import pytest
+from PIL import Image
 
 from act_jax import data as data_lib
 from act_jax import datasets
 from act_jax import input_pipeline as ip
+from act_jax import train as train_lib
 from act_jax.datasets import hdf5, lerobot
 from envs_mjx import dataset as dataset_lib
 from experiments import export
+from experiments.bench import data as bench_data
+import test_train as tt  # stand-in model and config (tests only)
 
 HW = (16, 24)  # even sides (yuv420p video)
 CAMS = ('top', 'left_wrist')
@@ -145,9 +154,6 @@ def test_demos_to_lerobot_v3_read_back_within_codec_tolerance(collected, tmp_pat
 
 def test_lerobot_v21_layout_is_read(tmp_path):
   """A v2.1 root (one parquet and one mp4 per episode, jsonl metadata), built here by hand."""
-  import pyarrow as pa
-  import pyarrow.parquet as pq
-
   root = tmp_path / 'v21'
   eps = demo_episodes(lengths=(9, 11), cams=('top',))
   codec = lerobot.pick_codec()
@@ -211,9 +217,6 @@ def test_lerobot_v21_layout_is_read(tmp_path):
 def test_compressed_hdf5_is_decoded_as_act_plus_plus_does(tmp_path):
   """JPEG rows zero-padded to the longest, /compress_len, attrs['compress']; decoded to the recorded
   channel order (cv2.imencode reads the array as BGR and cv2.imdecode gives it back as it was)."""
-  from PIL import Image
-  import io
-
   frames = picture(6, 3)
   rows = []
   for f in frames:  # what cv2.imencode('.jpg', f, quality 50) stores: the JPEG of f read as BGR
@@ -319,32 +322,29 @@ def test_input_pipeline_batches_equal_the_in_memory_reference(collected, tmp_pat
 
 
 def test_train_from_an_hdf5_folder(collected, tmp_path):
-  from act_jax import train as train_lib
-  from tests.test_train import TinyACT, tiny_config, tiny_loss
-
   src_dir, _ = collected
   _export(src_dir, 'hdf5', tmp_path / 'h5')
-  cfg = tiny_config(num_steps=4)
+  cfg = tt.tiny_config(num_steps=4)
   with cfg.unlocked():
     cfg.model.camera_names = CAMS
     cfg.data.image_height, cfg.data.image_width = HW
     cfg.data.loader_workers = 0
     cfg.log_every = cfg.eval_every = cfg.checkpoint_every = 2
     cfg.num_val_batches = 1
-  kw = dict(model=TinyACT(cfg.model), loss_fn=tiny_loss, progress=False)
+  kw = dict(model=tt.TinyACT(cfg.model), loss_fn=tt.tiny_loss, progress=False)
   wd = str(tmp_path / 'wd')
   s = train_lib.train_and_evaluate(cfg, str(tmp_path / 'h5'), wd, **kw)
   assert s['final_step'] == 4 and np.isfinite(s['best_val_loss'])
   rows = [json.loads(line) for line in open(os.path.join(wd, 'metrics.jsonl'))]
   assert any('train/data_wait_frac' in r for r in rows)
   # the config's cameras must be recorded ones
-  bad = tiny_config(num_steps=4)
+  bad = tt.tiny_config(num_steps=4)
   with bad.unlocked():
     bad.model.camera_names = ('cam_high',)
     bad.data.image_height, bad.data.image_width = HW
   with pytest.raises(ValueError, match='cam_high'):
     train_lib.train_and_evaluate(
-      bad, str(tmp_path / 'h5'), str(tmp_path / 'wd2'), **dict(kw, model=TinyACT(bad.model))
+      bad, str(tmp_path / 'h5'), str(tmp_path / 'wd2'), **dict(kw, model=tt.TinyACT(bad.model))
     )
 
 
@@ -405,9 +405,6 @@ def test_bad_lerobot_inputs_name_the_file_and_the_fault(collected, tmp_path):
 
 
 def test_train_cli_reports_bad_input_as_one_error_line(tmp_path):
-  import subprocess
-  import sys
-
   d = tmp_path / 'bad'
   d.mkdir()
   (d / 'episode_0.hdf5').write_text('x')
@@ -447,8 +444,6 @@ def test_lerobot_pipeline_with_threads_decodes_the_same_frames(collected, tmp_pa
 
 
 def test_bench_data_writes_a_row_per_format_cameras_and_workers(tmp_path):
-  from experiments.bench import data as bench_data
-
   out = str(tmp_path / 'rows.json')
   bench_data.main(
     ['--make=hdf5,lerobot', '--episodes=2', '--length=12', '--image_size=16x24', '--cameras=1,2']

@@ -8,9 +8,13 @@ import os
 import subprocess
 import sys
 
+import jax
+import numpy as np
 import pytest
 
 from act_jax import datasets
+from envs_mjx import dataset as dataset_lib
+from envs_mjx import registry, render
 from experiments import collect, export
 from experiments.configs import sim_3cam
 
@@ -85,12 +89,6 @@ def test_collect_export_hdf5_train_evaluate_three_cameras(tmp_path):
 @pytest.mark.integration
 def test_export_renders_state_only_demos_as_envs_mjx_render_does(tmp_path):
   """A dataset without stored images: the exported frames are envs_mjx.render's pictures of its states."""
-  import jax
-  import numpy as np
-
-  from envs_mjx import dataset as dataset_lib
-  from envs_mjx import registry, render
-
   mx = registry.make('transfer_cube', 'joint').mjx_model
   rng = np.random.default_rng(0)
   eps = []

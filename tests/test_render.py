@@ -13,6 +13,7 @@ import subprocess
 import sys
 import tempfile
 
+import mujoco
 import numpy as np
 import pytest
 
@@ -68,8 +69,6 @@ SCENE_XML = """
 
 def _gl_reference_main(spec_path: str, out_path: str) -> None:
   """Subprocess mode: OpenGL rgb, depth and geom segmentation for every job in spec_path."""
-  import mujoco  # pylint: disable=import-outside-toplevel
-
   sys.path.insert(0, REPO)
   spec = np.load(spec_path, allow_pickle=True)["jobs"]
   out, models, renderers = {}, {}, {}
@@ -81,7 +80,7 @@ def _gl_reference_main(spec_path: str, out_path: str) -> None:
       elif key.lstrip().startswith("<mujoco"):
         models[key] = mujoco.MjModel.from_xml_string(key)
       else:
-        from envs_mjx import scene  # pylint: disable=import-outside-toplevel
+        from envs_mjx import scene  # noqa: PLC0415  (subprocess mode: after sys.path has the repo)
 
         models[key] = scene.make_model(key)
     m = models[key]
@@ -137,12 +136,20 @@ if __name__ == "__main__" and len(sys.argv) == 4 and sys.argv[1] == "--gl-refere
   sys.exit(0)
 
 # ------------------------------------------------------------------------------------------------------
+import dataclasses  # noqa: E402
+
+import imageio.v3 as iio  # noqa: E402
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
-import mujoco  # noqa: E402
 from mujoco import mjx  # noqa: E402
 
+from act_jax import data as data_lib  # noqa: E402
+from envs_mjx import constants  # noqa: E402
+from envs_mjx import dataset as ds_lib  # noqa: E402
 from envs_mjx import render as R  # noqa: E402
+from envs_mjx import scene as scene_lib  # noqa: E402
+from experiments import cli  # noqa: E402
+from experiments import render as render_cli  # noqa: E402
 
 H, W = 120, 160
 
@@ -195,11 +202,9 @@ def _own_states(m: mujoco.MjModel) -> list[np.ndarray]:
 
 
 def _aloha_states(m: mujoco.MjModel) -> list[np.ndarray]:
-  from envs_mjx import constants as c  # pylint: disable=import-outside-toplevel
-
   rng = np.random.default_rng(1)
   reset = m.qpos0.copy()
-  reset[:16] = np.r_[c.START_ARM_POSE, c.START_ARM_POSE]
+  reset[:16] = np.r_[constants.START_ARM_POSE, constants.START_ARM_POSE]
   states = [reset]
   for _ in range(2):
     q = reset.copy()
@@ -396,8 +401,6 @@ def test_invisible_and_hidden_groups_are_not_drawn(own):
 
 
 def dataclasses_replace(obj, **kw):
-  import dataclasses  # pylint: disable=import-outside-toplevel
-
   return dataclasses.replace(obj, **kw)
 
 
@@ -453,13 +456,11 @@ def test_render_qpos_runs_mjx_kinematics(own):
 def test_cube_clearly_visible_from_top(size):
   """The 4 cm red cube of transfer_cube covers the expected area from `top` and stands out."""
   scene = pytest.importorskip("envs_mjx.scene")
-  from envs_mjx import constants as c  # pylint: disable=import-outside-toplevel
-
   m = scene.make_model("transfer_cube")
   R.register_model(m)
   mx = mjx.put_model(m)
   q = m.qpos0.copy()
-  q[:16] = np.r_[c.START_ARM_POSE, c.START_ARM_POSE]
+  q[:16] = np.r_[constants.START_ARM_POSE, constants.START_ARM_POSE]
   q[16:19] = (0.1, 0.5, 0.02)  # cube resting on the table
   hh, ww = size
   out = _jrender(mx, _data(m, q), "top", hh, ww, segmentation=True)
@@ -495,12 +496,6 @@ def test_bad_input_raises_clear_errors(own):
 
 def test_render_cli_writes_mp4_and_rejects_bad_input(own, tmp_path, monkeypatch, capsys):
   """experiments.render on a stub dataset (the reader and the scene are replaced by the own scene)."""
-  import imageio.v3 as iio  # pylint: disable=import-outside-toplevel
-  from envs_mjx import dataset as ds_lib  # pylint: disable=import-outside-toplevel
-  from envs_mjx import scene as scene_lib  # pylint: disable=import-outside-toplevel
-  from experiments import cli  # pylint: disable=import-outside-toplevel
-  from experiments import render as render_cli  # pylint: disable=import-outside-toplevel
-
   m, _, _ = own
   qs = np.stack(_own_states(m)).astype(np.float32)  # (3, nq): a 3-step "episode"
   eps = [{"physics_qpos": qs, "images": {}, "metadata": {"episode_index": 0}}]
@@ -567,10 +562,7 @@ def test_block_size_for_spreads_rays_over_the_batch():
 @pytest.mark.integration
 def test_batch_render_fn_images_do_not_depend_on_the_block_size():
   """act_jax.data.make_render_fn with 8192-ray blocks (2 per 96x128 image) equals one block per image."""
-  from act_jax import data as data_lib
-  from envs_mjx import scene
-
-  m = scene.make_model("transfer_cube")
+  m = scene_lib.make_model("transfer_cube")
   mx = mjx.put_model(m)
   q = np.tile(m.qpos0[None].astype(np.float32), (3, 1))
   q[:, :6] += 0.1 * np.random.default_rng(0).normal(size=(3, 6))
@@ -588,8 +580,6 @@ def test_batch_render_fn_passes_the_geom_loop_through(own):
   On the small scene with every primitive type, an invisible and a hidden-group geom: the unrolled
   program has one copy of the per-geom code per geom, and the ALOHA scene's took minutes to compile
   on 2 cores (the loop order does not depend on the scene)."""
-  from act_jax import data as data_lib
-
   m, mx, _ = own
   q = np.tile(m.qpos0[None].astype(np.float32), (2, 1))
   q[:, -2:] += 0.3 * np.random.default_rng(1).normal(size=(2, 2))  # the two arm hinges

@@ -13,6 +13,7 @@ import time
 import jax
 import numpy as np
 import pytest
+from absl import flags
 
 from act_jax import atomic_io
 from act_jax import checkpoint as ckpt_lib
@@ -23,6 +24,8 @@ from act_jax import train as train_lib
 from envs_mjx import collect
 from envs_mjx import dataset
 from envs_mjx import collection as collect_cli
+from experiments import cli
+from experiments import train as train_cmd
 import test_dataset as td  # fake collection batches (tests only)
 import test_train as tt  # stand-in model and config (tests only)
 
@@ -415,10 +418,6 @@ def test_a_truncated_dataset_given_to_render_is_one_error_line(tmp_path):
 
 
 def test_ctrl_c_in_the_train_command_is_exit_130_with_the_resume_hint(tmp_path, monkeypatch, capsys):
-  from absl import flags  # pylint: disable=import-outside-toplevel
-  from experiments import cli  # pylint: disable=import-outside-toplevel
-  from experiments import train as train_cmd  # pylint: disable=import-outside-toplevel
-
   def interrupted(*_, **__):
     raise train_lib.TrainingInterrupted('training interrupted at step 4: saved ...; rerun the same command')
 

@@ -68,9 +68,9 @@ def jax_backbone_pass(
 
 def time_torch(batch: int, height: int, width: int, dtype: str, steps: int) -> float:
   """Seconds per forward + backward of torchvision's ResNet-18 trunk, back to back (CUDA synced)."""
-  import torch  # optional dependency, imported where used
-  import torchvision  # optional dependency, imported where used
-  from torchvision.ops.misc import FrozenBatchNorm2d  # optional dependency, imported where used
+  import torch  # noqa: PLC0415  (optional dependency, not in pyproject)
+  import torchvision  # noqa: PLC0415  (optional dependency, not in pyproject)
+  from torchvision.ops.misc import FrozenBatchNorm2d  # noqa: PLC0415  (optional dependency)
 
   if not torch.cuda.is_available():
     raise RuntimeError('PyTorch sees no CUDA device')
@@ -105,8 +105,8 @@ def time_torch(batch: int, height: int, width: int, dtype: str, steps: int) -> f
 def torch_available() -> str | None:
   """None if PyTorch + torchvision with CUDA can run the reference, else why not."""
   try:
-    import torch  # optional dependency, imported where used
-    import torchvision  # noqa: F401  optional dependency, imported where used
+    import torch  # noqa: PLC0415  (optional dependency, not in pyproject)
+    import torchvision  # noqa: F401, PLC0415  (optional dependency, not in pyproject)
   except ImportError as e:
     return f'PyTorch/torchvision not importable ({e})'
   if not torch.cuda.is_available():
@@ -163,8 +163,8 @@ def main(argv: list[str]) -> list[dict]:
   if why_not:
     print(f'torchvision reference skipped: {why_not}', flush=True)
   else:
-    import torch  # optional dependency, imported where used
-    import torchvision  # optional dependency, imported where used
+    import torch  # noqa: PLC0415  (optional dependency, not in pyproject)
+    import torchvision  # noqa: PLC0415  (optional dependency, not in pyproject)
 
     print(
       f'torchvision reference: torch {torch.__version__} (CUDA {torch.version.cuda}, cuDNN '

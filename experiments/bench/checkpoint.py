@@ -13,13 +13,18 @@ the save is on disk, both medians, and for the manifests the sha256 seconds per 
 from __future__ import annotations
 
 import argparse
+import importlib
 import os
 import shutil
 import statistics
 import tempfile
 import time
 
+import jax
 import numpy as np
+
+from act_jax import checkpoint as ckpt_lib
+from act_jax import train as train_lib
 
 
 def _dir_bytes(path: str) -> int:
@@ -74,13 +79,6 @@ def main(argv: list[str] | None = None) -> dict:
   args = p.parse_args(argv)
   if args.saves < 1:
     raise SystemExit('bench checkpoint: --saves must be >= 1')
-  import importlib  # pylint: disable=import-outside-toplevel
-
-  import jax  # pylint: disable=import-outside-toplevel
-
-  from act_jax import checkpoint as ckpt_lib  # pylint: disable=import-outside-toplevel
-  from act_jax import train as train_lib  # pylint: disable=import-outside-toplevel
-
   config = importlib.import_module(f'experiments.configs.{args.config}').get_config()
   t = time.perf_counter()
   state = train_lib.create_train_state(config, jax.random.PRNGKey(0))

@@ -30,8 +30,12 @@ from typing import Sequence
 
 from absl import app
 from absl import flags
+import jax
+import jax.numpy as jnp
 import numpy as np
 
+from act_jax import ensemble, evaluate, model as model_lib, policy as policy_lib
+from envs_mjx import registry, render as render_lib
 from envs_mjx.constants import parse_image_size
 from experiments import atomic_io
 
@@ -84,8 +88,6 @@ def _ints(s: str) -> list[int]:
 
 
 def _model_config():
-  from act_jax import model as model_lib  # pylint: disable=import-outside-toplevel
-
   c = model_lib.default_config()
   c.hidden_dim, c.dim_feedforward, c.nheads = FLAGS.hidden_dim, FLAGS.dim_feedforward, FLAGS.nheads
   c.enc_layers, c.dec_layers, c.chunk_size = FLAGS.enc_layers, FLAGS.dec_layers, FLAGS.chunk_size
@@ -106,15 +108,11 @@ def _timeit(fn, iters: int) -> tuple[float, float]:
 # ------------------------------------------------------------------------------------------------
 # The original's temporal aggregation with a growing all_time_actions array, in JAX (fixed shapes).
 def original_agg_init(t_len: int, k: int, a: int, batch: int):
-  import jax.numpy as jnp  # pylint: disable=import-outside-toplevel
-
   return jnp.zeros((batch, t_len, t_len + k, a), jnp.float32)  # (B, T, T+K, A)
 
 
 def original_agg_step(all_time_actions, chunk, t, m: float = 0.01):
   """all_time_actions[[t], t:t+K] = chunk; mean of the populated column t with exp weights."""
-  import jax  # pylint: disable=import-outside-toplevel
-  import jax.numpy as jnp  # pylint: disable=import-outside-toplevel
 
   def one(buf, c):
     buf = jax.lax.dynamic_update_slice(buf, c[None], (t, t, 0))  # row t, columns t..t+K-1
@@ -128,10 +126,6 @@ def original_agg_step(all_time_actions, chunk, t, m: float = 0.01):
 
 
 def bench_ensemble(t_len: int, k: int, batches: Sequence[int], a: int = 14) -> list[dict]:
-  import jax  # pylint: disable=import-outside-toplevel
-  import jax.numpy as jnp  # pylint: disable=import-outside-toplevel
-  from act_jax import ensemble  # pylint: disable=import-outside-toplevel
-
   rows = []
   for b in batches:
     chunks = jax.random.uniform(jax.random.PRNGKey(0), (t_len, b, k, a), minval=0.1, maxval=1.0)
@@ -183,13 +177,6 @@ def bench_ensemble(t_len: int, k: int, batches: Sequence[int], a: int = 14) -> l
 def bench_step(pol, h: int, w: int, chunk_size: int) -> list[dict]:
   """ms per control step of each part of the evaluation's scan body at the first --eval_envs count's
   group size (each part jitted alone on the same states, timed after a compiling call)."""
-  import jax  # pylint: disable=import-outside-toplevel
-  import jax.numpy as jnp  # pylint: disable=import-outside-toplevel
-
-  from act_jax import ensemble, evaluate  # pylint: disable=import-outside-toplevel
-  from envs_mjx import registry  # pylint: disable=import-outside-toplevel
-  from envs_mjx import render as render_lib  # pylint: disable=import-outside-toplevel
-
   n = _ints(FLAGS.eval_envs)[0]
   g = evaluate.group_size_for(min(FLAGS.group_size, n), n)
   env = registry.make(FLAGS.task, 'joint')
@@ -248,10 +235,6 @@ def bench_step(pol, h: int, w: int, chunk_size: int) -> list[dict]:
 
 def bench_eval(pol, h: int, w: int, chunk_size: int) -> list[dict]:
   """Closed-loop env-steps/s (compile excluded) and compile seconds per env count x mode x renderer."""
-  from act_jax import evaluate  # pylint: disable=import-outside-toplevel
-  from envs_mjx import registry  # pylint: disable=import-outside-toplevel
-  from envs_mjx import render as render_lib  # pylint: disable=import-outside-toplevel
-
   renderers = _choices(FLAGS.renderers, ('old', 'new'), 'renderers')
   modes = _choices(FLAGS.modes, ('te', 'open'), 'modes')
   env = registry.make(FLAGS.task, 'joint')
@@ -305,10 +288,6 @@ def bench_eval(pol, h: int, w: int, chunk_size: int) -> list[dict]:
 
 def run() -> dict:
   """Runs the parts of the parsed FLAGS; prints them and returns the numbers."""
-  import jax  # pylint: disable=import-outside-toplevel
-  import jax.numpy as jnp  # pylint: disable=import-outside-toplevel
-  from act_jax import model as model_lib, policy as policy_lib  # pylint: disable=import-outside-toplevel
-
   skip = {s for s in FLAGS.skip.split(',') if s}
   bad = skip - {'latency', 'ensemble', 'step', 'eval'}
   if bad:

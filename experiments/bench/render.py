@@ -27,8 +27,16 @@ from typing import Sequence  # noqa: E402
 
 from absl import app  # noqa: E402
 from absl import flags  # noqa: E402
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import mujoco  # noqa: E402
+from mujoco import mjx  # noqa: E402
 import numpy as np  # noqa: E402
 
+from envs_mjx import constants  # noqa: E402
+from envs_mjx import render as R  # noqa: E402
+from envs_mjx import scene  # noqa: E402
+from envs_mjx.constants import parse_image_size  # noqa: E402
 from experiments import atomic_io  # noqa: E402
 
 FLAGS = flags.FLAGS
@@ -60,8 +68,6 @@ def define_flags() -> None:
 
 
 def _sizes(text: str) -> list[tuple[int, int]]:
-  from envs_mjx.constants import parse_image_size  # pylint: disable=import-outside-toplevel
-
   return [parse_image_size(s) for s in text.split(",") if s]
 
 
@@ -77,11 +83,9 @@ def _ints(text: str) -> list[int]:
 
 def make_states(m, n: int, seed: int = 0) -> np.ndarray:
   """n physics qpos of the scene: arms perturbed around the start pose, objects moved on the table."""
-  from envs_mjx import constants as c  # pylint: disable=import-outside-toplevel
-
   rng = np.random.default_rng(seed)
   q = np.tile(m.qpos0, (n, 1))
-  q[:, :16] = np.r_[c.START_ARM_POSE, c.START_ARM_POSE]
+  q[:, :16] = np.r_[constants.START_ARM_POSE, constants.START_ARM_POSE]
   joints = np.r_[np.ones(6), 0, 0, np.ones(6), 0, 0].astype(bool)
   q[:, :16][:, joints] += rng.uniform(-0.3, 0.3, (n, joints.sum()))
   q[:, 16:18] += rng.uniform(-0.05, 0.05, (n, 2))
@@ -98,10 +102,6 @@ def bench_jax(
   rounds), and each keeps its fastest call: a load that comes and goes on a shared machine then
   meets both alike instead of whichever ran during it. CPU seconds (all threads) are the steadier
   number there."""
-  import jax  # pylint: disable=import-outside-toplevel
-  import jax.numpy as jnp  # pylint: disable=import-outside-toplevel
-  from envs_mjx import render as R  # pylint: disable=import-outside-toplevel
-
   cam = R.camera_id(mx, camera)
   q = jnp.asarray(states)
   fns, compile_s, images = {}, {}, {}
@@ -127,8 +127,6 @@ def bench_jax(
 
 def bench_opengl(m, states: np.ndarray, camera: str, height: int, width: int) -> float:
   """frames/s of mujoco.Renderer on `states`, one after the other."""
-  import mujoco  # pylint: disable=import-outside-toplevel
-
   d = mujoco.MjData(m)
   r = mujoco.Renderer(m, height, width)
   try:
@@ -157,11 +155,6 @@ def run() -> list[dict]:
     raise ValueError(f"--renderers={FLAGS.renderers!r}: give a comma list of old, new")
   if FLAGS.repeats < 1 or FLAGS.tile_size < 1 or FLAGS.tile_candidates < 1:
     raise ValueError("--repeats, --tile_size and --tile_candidates must be positive")
-
-  import jax  # pylint: disable=import-outside-toplevel
-  from mujoco import mjx  # pylint: disable=import-outside-toplevel
-  from envs_mjx import render as R  # pylint: disable=import-outside-toplevel
-  from envs_mjx import scene  # pylint: disable=import-outside-toplevel
 
   m = scene.make_model(FLAGS.task)
   R.register_model(m)
