@@ -8,6 +8,8 @@ that once in numpy, and `touching` is a cheap masked reduction inside jitted cod
 from __future__ import annotations
 
 import dataclasses
+import functools
+import hashlib
 
 import jax
 import jax.numpy as jp
@@ -66,13 +68,28 @@ def _contact_slot_geoms(mx: mjx.Model) -> tuple[jax.Array, jax.Array]:
   return d._impl.contact.geom1, d._impl.contact.geom2  # pylint: disable=protected-access
 
 
+# (geom1, geom2) of the MJX contact slots per model, keyed by the model's bytes: tracing the forward
+# pass takes seconds, and every env of the same scene (evaluation, collection, tests) has the same slots.
+_SLOT_GEOMS: dict[bytes, tuple[np.ndarray, np.ndarray]] = {}
+
+
+def _model_digest(m: mujoco.MjModel) -> bytes:
+  buf = np.zeros(mujoco.mj_sizeModel(m), np.uint8)
+  mujoco.mj_saveModel(m, None, buf)
+  return hashlib.sha256(buf.tobytes()).digest()
+
+
 def make_contact_index(task: str, mj_model: mujoco.MjModel, mx: mjx.Model) -> ContactIndex:
   """Maps the task's contact groups to MJX contact slots (the slot order is fixed per model)."""
-  try:
-    g1, g2 = (np.asarray(g) for g in _contact_slot_geoms(mx))
-  except jax.errors.TracerArrayConversionError:  # env first built inside a trace: op by op, slower
-    with jax.ensure_compile_time_eval():
-      g1, g2 = (np.asarray(g) for g in _contact_slot_geoms(mx))
+  key = _model_digest(mj_model)
+  if key not in _SLOT_GEOMS:
+    try:
+      slots = tuple(np.asarray(g) for g in _contact_slot_geoms(mx))
+    except jax.errors.TracerArrayConversionError:  # env first built inside a trace: op by op, slower
+      with jax.ensure_compile_time_eval():
+        slots = tuple(np.asarray(g) for g in _contact_slot_geoms(mx))
+    _SLOT_GEOMS[key] = slots
+  g1, g2 = _SLOT_GEOMS[key]
   names, masks = [], []
   for name, (side_a, side_b) in _GROUPS[task].items():
     ids_a = [mj_model.geom(g).id for g in side_a]
@@ -85,14 +102,23 @@ def make_contact_index(task: str, mj_model: mujoco.MjModel, mx: mjx.Model) -> Co
   return ContactIndex(tuple(names), np.stack(masks))
 
 
+@functools.lru_cache(maxsize=32)
+def _group_geom_ids(task: str, m: mujoco.MjModel) -> tuple[tuple[str, np.ndarray, np.ndarray], ...]:
+  """(group name, geom ids of side a, geom ids of side b) of the task's contact groups in model `m`."""
+  return tuple(
+    (name, np.array([m.geom(g).id for g in side_a]), np.array([m.geom(g).id for g in side_b]))
+    for name, (side_a, side_b) in _GROUPS[task].items()
+  )
+
+
 def touching_native(task: str, m: mujoco.MjModel, d: mujoco.MjData) -> dict[str, bool]:
   """The same contact groups from MuJoCo's C engine contact list (for cross-checks)."""
+  hit = d.contact.dist[: d.ncon] < 0  # penetrating contacts, as the MJX groups count them
+  g1, g2 = d.contact.geom1[: d.ncon][hit], d.contact.geom2[: d.ncon][hit]
   out = {}
-  pairs = {(int(d.contact.geom1[i]), int(d.contact.geom2[i])) for i in range(d.ncon) if d.contact.dist[i] < 0}
-  for name, (side_a, side_b) in _GROUPS[task].items():
-    ids_a = {m.geom(g).id for g in side_a}
-    ids_b = {m.geom(g).id for g in side_b}
-    out[name] = any((a in ids_a and b in ids_b) or (a in ids_b and b in ids_a) for a, b in pairs)
+  for name, ids_a, ids_b in _group_geom_ids(task, m):
+    a1, b1, a2, b2 = np.isin(g1, ids_a), np.isin(g1, ids_b), np.isin(g2, ids_a), np.isin(g2, ids_b)
+    out[name] = bool(np.any((a1 & b2) | (b1 & a2)))
   return out
 
 

@@ -17,16 +17,19 @@ commands can be imported by one process), a `main(argv)` that reads `flags.FLAGS
   back; `--help` shows the command's module docstring and its flags.
 
 `call(module, argv)` runs a command inside the calling process (tests): same flags and parsing, but
-errors propagate as exceptions.
+errors propagate as exceptions; `run_captured(module, argv)` runs it in-process with the whole
+convention (exit status, the `error:` line) and returns what it printed.
 """
 
 from __future__ import annotations
 
+import contextlib
+import io
 import os
 import re
 import sys
 import types
-from typing import Any, Callable, Sequence
+from typing import Any, Callable, NamedTuple, Sequence
 
 from absl import app, flags
 from ml_collections import config_flags
@@ -129,11 +132,15 @@ def _usage_doc(main: Main) -> None:
 
 
 def run(
-  main: Main, define_flags: Callable[[], None] | None = None, argv: Sequence[str] | None = None
+  main: Main,
+  define_flags: Callable[[], None] | None = None,
+  argv: Sequence[str] | None = None,
+  on_parsed: Callable[[], None] | None = None,
 ) -> None:
   """Runs a command line: defines its flags, parses the process's arguments (or `argv`, argv[0] the
   program), calls main(positional argv) under absl, and applies the error convention of the module
-  docstring. Exits with main's return value when it is an int (absl's convention), else 0."""
+  docstring. Exits with main's return value when it is an int (absl's convention), else 0.
+  `on_parsed` is called once the flags are parsed (run_captured notes the command's flags there)."""
   argv = list(sys.argv if argv is None else argv)
   _usage_doc(main)
   saved_argv, sys.argv = sys.argv, argv  # ml_collections reads --config.FIELD overrides from sys.argv
@@ -146,6 +153,8 @@ def run(
       _fail(os_error_message(e))
   finally:
     sys.argv = saved_argv
+  if on_parsed is not None:
+    on_parsed()
 
   def guarded(args: list[str]) -> int | None:
     try:
@@ -187,6 +196,46 @@ def call(module: types.ModuleType, argv: Sequence[str] = ()) -> Any:
         delattr(fv, name)
     if not was_parsed:
       fv.unparse_flags()
+
+
+class Completed(NamedTuple):
+  """What `run_captured` saw: the exit status and the text written to stdout and stderr."""
+
+  returncode: int
+  stdout: str
+  stderr: str
+
+
+def run_captured(module: types.ModuleType, argv: Sequence[str] = ()) -> Completed:
+  """Runs command `module` through `run` in this process, as `python -m module argv...` would, and
+  returns its exit status and output. The whole error convention applies (one `error:` line, exit 2),
+  without the seconds a new interpreter spends importing JAX, MuJoCo and Flax. The command's flags are
+  removed afterwards, as in `call`."""
+  fv = flags.FLAGS
+  app.define_help_flags()  # once per process: they stay defined
+  before = set(fv)
+  was_parsed = fv.is_parsed()
+  ours: set[str] = set()  # the command's flags; libraries imported by main keep theirs (grain's)
+  out, err = io.StringIO(), io.StringIO()
+  code: Any = 0
+  try:
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+      run(
+        module.main,
+        getattr(module, 'define_flags', None),
+        argv=[module.__name__, *argv],
+        on_parsed=lambda: ours.update(set(fv) - before),
+      )
+  except SystemExit as e:
+    code = e.code
+  finally:
+    for name in ours or set(fv) - before:
+      if name in fv:
+        delattr(fv, name)
+    if not was_parsed:
+      fv.unparse_flags()
+  status = code if isinstance(code, int) else (0 if code is None else 1)
+  return Completed(status, out.getvalue(), err.getvalue())
 
 
 def require_dataset(path: str) -> None:

@@ -1,6 +1,7 @@
 """The shared command-line entry (experiments/cli.py): one `error:` line and exit 2 for bad input, 130
 for Ctrl-C, quiet logging, --help from the module docstring; and cli.call for in-process runs."""
 
+import importlib
 import os
 import subprocess
 import sys
@@ -162,6 +163,7 @@ def test_os_error_message():
   [
     ('experiments.analysis.compare_evals', ['/nonexistent/a.json', '/nonexistent/b.json'], 'does not exist'),
     ('experiments.eval', ['--workdir=/nonexistent/run'], 'does not exist'),
+    ('experiments.collect', ['--task=pick_banana', '--out=/nonexistent/d'], 'unknown task'),
     ('experiments.bench', ['precision', '--size=x'], 'invalid literal'),
   ],
 )
@@ -182,3 +184,28 @@ def test_mjx_import_is_quiet_without_hiding_other_output():
   assert r.returncode == 0 and r.stdout == 'after\n', (r.stdout, r.stderr)
   assert experiments._ABSENT_WARP.match("Failed to import warp: No module named 'warp'")
   assert not experiments._ABSENT_WARP.match('Failed to import warp: CUDA driver too old')  # a real error
+
+
+def test_run_captured_behaves_as_the_command_line(toy, tmp_path_factory, monkeypatch):
+  """cli.run_captured (the in-process runner of the bad-input tests) gives the exit status, stdout and
+  error line that `python toy_cmd.py ...` gives."""
+  d = os.path.dirname(toy('--mode=ok').args[1])
+  monkeypatch.syspath_prepend(d)
+  module = importlib.import_module('toy_cmd')
+  cases = [
+    ['--config.batch_size=4'],
+    ['--mode=value'],
+    ['--mode=os'],
+    ['--n=abc'],
+    ['stray'],
+    ['--config.batch_sise=8'],
+    ['--mode=interrupt'],
+    ['--mode=dict'],
+    ['--mode=paused'],
+  ]
+  for args in cases:
+    want, got = toy(*args), cli.run_captured(module, args)
+    assert got.returncode == want.returncode, args
+    assert got.stdout == want.stdout, args
+    assert got.stderr.strip().splitlines()[-1:] == want.stderr.strip().splitlines()[-1:], args
+  assert 'mode' not in flags.FLAGS  # its flags are gone: the next command can define them again

@@ -2,8 +2,6 @@
 
 import json
 import os
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -12,6 +10,8 @@ import tensorflow_datasets as tfds
 from envs_mjx import collect
 from envs_mjx import dataset
 from envs_mjx import collection
+from experiments import cli
+from experiments import collect as collect_cmd
 
 
 def _fake_batch(n, t=6, nq=23, start=0, fail_every=0):
@@ -209,12 +209,7 @@ def test_non_empty_output_folder_is_refused(tmp_path, fake_physics):
   ],
 )
 def test_command_line_rejects_bad_input(tmp_path, args, message):
-  r = subprocess.run(
-    [sys.executable, "-m", "experiments.collect", f"--out={tmp_path}/o", *args],
-    capture_output=True,
-    text=True,
-    cwd=os.path.dirname(os.path.dirname(__file__)),
-    timeout=300,
-  )
+  r = cli.run_captured(collect_cmd, [f"--out={tmp_path}/o", *args])
   assert r.returncode == 2, r.stderr
-  assert message in r.stderr
+  assert message in r.stderr.strip().splitlines()[-1]
+  assert not os.path.exists(tmp_path / "o")

@@ -9,8 +9,6 @@ key compiles a new MJX program and is in the integration tier.
 import dataclasses
 import json
 import os
-import subprocess
-import sys
 
 import jax
 import jax.numpy as jp
@@ -25,6 +23,8 @@ from envs_mjx import native
 from envs_mjx import scene
 from envs_mjx import scripted
 from envs_mjx import tasks
+from experiments import cli
+from experiments import collect as collect_cmd
 from experiments.analysis import demo_diversity
 import test_dataset as td  # fake collection batches (tests only)
 
@@ -227,13 +227,7 @@ def test_collection_records_the_style_in_the_dataset(tmp_path, monkeypatch):
 
 
 def test_collect_command_refuses_an_unknown_style(tmp_path):
-  r = subprocess.run(
-    [sys.executable, "-m", "experiments.collect", "--demo_style=humanlike", f"--out={tmp_path / 'd'}"],
-    cwd=ROOT,
-    capture_output=True,
-    text=True,
-    timeout=300,
-  )
+  r = cli.run_captured(collect_cmd, ["--demo_style=humanlike", f"--out={tmp_path / 'd'}"])
   assert r.returncode == 2, r.stderr[-2000:]
   assert r.stderr.strip().splitlines()[-1].startswith("error: --demo_style must be one of scripted, human")
   assert not os.path.exists(tmp_path / "d")

@@ -3,6 +3,7 @@ outputs and one clear line for bad input (tiny inputs; a subprocess only where t
 tested: a lock held by a live or killed process, a kill mid-write, a command's exit status)."""
 
 import glob
+import importlib
 import os
 import signal
 import subprocess
@@ -348,10 +349,10 @@ def _assert_one_error_line(r, message):
   assert message in lines[-1] and 'Traceback' not in r.stderr, r.stderr[-3000:]
 
 
-def _run(module, *args, timeout=300):
-  return subprocess.run(
-    [sys.executable, '-m', module, *args], cwd=ROOT, env=ENV, capture_output=True, text=True, timeout=timeout
-  )
+def _run(module, *args):
+  """The command run in this process with the whole exit convention (tests/test_cli.py runs the
+  commands as `python -m` and checks that the in-process runner behaves the same)."""
+  return cli.run_captured(importlib.import_module(module), args)
 
 
 # A path that not even root can create (sysfs); the tests that need it are skipped where it is writable.

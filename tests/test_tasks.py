@@ -129,6 +129,7 @@ def test_contact_index_is_the_same_when_built_inside_a_trace():
   mx = mjx.put_model(m)
   outside = tasks.make_contact_index("transfer_cube", m, mx)
   seen = {}
+  tasks._SLOT_GEOMS.clear()  # pylint: disable=protected-access  (the traced call computes the slots again)
 
   def traced(x):
     seen["inside"] = tasks.make_contact_index("transfer_cube", m, mx)

@@ -460,28 +460,16 @@ def _dataset_episodes(n, t_len, nq, cams=(), hw=(16, 20)):
   return eps
 
 
-CLI_SCRIPT = textwrap.dedent('''
-    import sys
-    sys.path.insert(0, {tests!r}); sys.path.insert(0, {root!r})
-    sys.argv = ['experiments.train'] + {argv!r}
-    import test_train as T
-    from act_jax import train as train_lib
-    train_lib.default_model = lambda c: T.TinyACT(c.model)  # stand-in model, tests only
-    train_lib.default_loss = lambda: T.tiny_loss
-    from experiments import cli, train
-    cli.run(train.main, train.define_flags)
-''')
-
-
-def _run_cli(argv):
-  """Runs the CLI (absl app, config_flags overrides) in a subprocess with the stand-in model."""
-  here = os.path.dirname(os.path.abspath(__file__))
-  script = CLI_SCRIPT.format(tests=here, root=os.path.dirname(here), argv=list(argv))
-  return subprocess.run([sys.executable, '-c', script], capture_output=True, text=True, timeout=300)
+def _run_cli(argv, monkeypatch):
+  """Runs the command (absl flags, config_flags overrides, the exit convention) in this process with
+  the stand-in model."""
+  monkeypatch.setattr(train_lib, 'default_model', lambda c: TinyACT(c.model))
+  monkeypatch.setattr(train_lib, 'default_loss', lambda: tiny_loss)
+  return cli.run_captured(train, argv)
 
 
 @pytest.mark.slow
-def test_cli_end_to_end_and_rerun_continues(tmp_path, capsys):
+def test_cli_end_to_end_and_rerun_continues(tmp_path, monkeypatch):
   """python -m experiments.train on a dataset written by envs_mjx.dataset (stand-in model)."""
 
   ds_dir = str(tmp_path / 'ds')
@@ -503,9 +491,9 @@ def test_cli_end_to_end_and_rerun_continues(tmp_path, capsys):
     '--config.checkpoint_every=2',
     '--config.num_val_batches=1',
   ]
-  r1 = _run_cli(common + ['--config.num_steps=2'])
+  r1 = _run_cli(common + ['--config.num_steps=2'], monkeypatch)
   assert r1.returncode == 0, r1.stderr[-3000:]
-  r2 = _run_cli(common + ['--config.num_steps=4'])  # same command, longer: continues from step 2
+  r2 = _run_cli(common + ['--config.num_steps=4'], monkeypatch)  # same command, longer: continues from step 2
   assert r2.returncode == 0, r2.stderr[-3000:]
   assert 'start step 0' in r1.stdout and 'start step 2' in r2.stdout and 'done: step 4' in r2.stdout
   assert sorted(os.listdir(os.path.join(wd, 'checkpoints', 'latest'))) == ['2', '4']
@@ -579,13 +567,15 @@ class _BackboneAndHead(nn.Module):
 @pytest.mark.parametrize('clip', [0.0, 1e-3])
 def test_backbone_train_from_freezes_the_stages_before_it(clip):
   net = _BackboneAndHead()
-  params = net.init(jax.random.PRNGKey(0), jnp.zeros((1, 32, 32, 3)))['params']
+  params = jax.jit(net.init)(jax.random.PRNGKey(0), jnp.zeros((1, 32, 32, 3)))['params']
   grads = jax.tree.map(jnp.ones_like, params)
+
+  def first_update(tx, g):  # jitted: one program instead of hundreds of op-by-op dispatches
+    return jax.jit(lambda g, p: tx.update(g, tx.init(p), p)[0])(g, params)
 
   def updates(**kw):
     tx = train_lib.make_optimizer(tiny_config(grad_clip_norm=clip, **kw), params)
-    u, _ = tx.update(grads, tx.init(params), params)
-    return flax.traverse_util.flatten_dict(u, sep='/')
+    return flax.traverse_util.flatten_dict(first_update(tx, grads), sep='/')
 
   # DETR's choice: conv1 and layer1 keep their weights, layer2..4 train.
   u = updates(backbone_train_from='layer2')
@@ -607,8 +597,7 @@ def test_backbone_train_from_freezes_the_stages_before_it(clip):
       },
       sep='/',
     )
-    ref, _ = tx_all.update(g_masked, tx_all.init(params), params)
-    ref = flax.traverse_util.flatten_dict(ref, sep='/')
+    ref = flax.traverse_util.flatten_dict(first_update(tx_all, g_masked), sep='/')
     for k in u:
       if k not in frozen:
         np.testing.assert_allclose(u[k], ref[k], rtol=1e-6)
