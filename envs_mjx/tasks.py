@@ -103,23 +103,26 @@ def make_contact_index(task: str, mj_model: mujoco.MjModel, mx: mjx.Model) -> Co
 
 
 @functools.lru_cache(maxsize=32)
-def _group_geom_ids(task: str, m: mujoco.MjModel) -> tuple[tuple[str, np.ndarray, np.ndarray], ...]:
-  """(group name, geom ids of side a, geom ids of side b) of the task's contact groups in model `m`."""
-  return tuple(
-    (name, np.array([m.geom(g).id for g in side_a]), np.array([m.geom(g).id for g in side_b]))
-    for name, (side_a, side_b) in _GROUPS[task].items()
-  )
+def _group_pair_table(task: str, m: mujoco.MjModel) -> tuple[tuple[str, ...], np.ndarray]:
+  """The task's contact group names and a (n_groups, ngeom, ngeom) table: [k, a, b] is True when
+  geoms a and b touching counts for group k (either order)."""
+  names = tuple(_GROUPS[task])
+  table = np.zeros((len(names), m.ngeom, m.ngeom), bool)
+  for k, (side_a, side_b) in enumerate(_GROUPS[task].values()):
+    ids_a = [m.geom(g).id for g in side_a]
+    ids_b = [m.geom(g).id for g in side_b]
+    table[k][np.ix_(ids_a, ids_b)] = True
+    table[k][np.ix_(ids_b, ids_a)] = True
+  return names, table
 
 
 def touching_native(task: str, m: mujoco.MjModel, d: mujoco.MjData) -> dict[str, bool]:
   """The same contact groups from MuJoCo's C engine contact list (for cross-checks)."""
-  hit = d.contact.dist[: d.ncon] < 0  # penetrating contacts, as the MJX groups count them
-  g1, g2 = d.contact.geom1[: d.ncon][hit], d.contact.geom2[: d.ncon][hit]
-  out = {}
-  for name, ids_a, ids_b in _group_geom_ids(task, m):
-    a1, b1, a2, b2 = np.isin(g1, ids_a), np.isin(g1, ids_b), np.isin(g2, ids_a), np.isin(g2, ids_b)
-    out[name] = bool(np.any((a1 & b2) | (b1 & a2)))
-  return out
+  names, table = _group_pair_table(task, m)
+  contact = d.contact  # the d.ncon active contacts
+  hit = contact.dist < 0  # penetrating contacts, as the MJX groups count them
+  flags = table[:, contact.geom1[hit], contact.geom2[hit]].any(axis=1)  # (n_groups,)
+  return dict(zip(names, flags.tolist()))
 
 
 def _xp(*values):

@@ -306,14 +306,24 @@ def tiny_workdir(tmp_path_factory, write_tiny_checkpoint):
   return str(d)
 
 
+@pytest.fixture(scope='module')
+def state_only_workdir(tmp_path_factory, write_tiny_checkpoint):
+  d = tmp_path_factory.mktemp('tiny_state_only_run')
+  write_tiny_checkpoint(d, camera_names=())
+  return str(d)
+
+
 @pytest.mark.slow
-def test_cli_end_to_end(tiny_workdir, tmp_path):
+def test_cli_end_to_end(state_only_workdir, tmp_path):
+  """The command on a state-only checkpoint: the rollout skips the renderer (camera policies roll out
+  in tests/test_robot_policy.py and the integration tier); the videos are rendered from the recorded
+  physics states all the same."""
   out = str(tmp_path / 'ev')
   res = cli.call(
     eval_cli,
     [
       '--workdir',
-      tiny_workdir,
+      state_only_workdir,
       '--num_envs',
       '3',
       '--group_size',

@@ -63,7 +63,7 @@ def test_tool_point_is_mujocos_site_position():
   np.testing.assert_allclose(got[0, 0], want, atol=1e-9)
 
 
-@pytest.mark.slow
+@pytest.mark.integration
 def test_cli_end_to_end(native_demos, write_tiny_checkpoint, tmp_path):
   batch = native_demos('transfer_cube', 3)
   eps = collect.split_episodes({k: np.asarray(v)[:3] for k, v in batch.items()}, 'transfer_cube', 0, 0)
@@ -98,7 +98,17 @@ def test_cli_end_to_end(native_demos, write_tiny_checkpoint, tmp_path):
   assert p['failure']['offset_m']['150']['mean'][2] > 0.1
   assert os.path.getsize(os.path.join(out, 'grasp_probe.png')) > 0
   assert res['success_rate'] == 0.0
+
+
+def test_cli_rejects_bad_input_before_any_rollout(native_demos, write_tiny_checkpoint, tmp_path):
+  batch = native_demos('transfer_cube', 1)
+  eps = collect.split_episodes({k: np.asarray(v)[:1] for k, v in batch.items()}, 'transfer_cube', 0, 0)
+  data_dir = str(tmp_path / 'demos')
+  dataset.write_dataset(data_dir, 'transfer_cube', eps)
+  wd = tmp_path / 'run'
+  write_tiny_checkpoint(wd, camera_names=())
   with pytest.raises(ValueError, match='ends before the last probe step'):
     cli.call(grasp_probe, ['--workdir', str(wd), '--dataset', data_dir, '--episode_len', '150'])
   with pytest.raises(ValueError, match='does not exist'):
     cli.call(grasp_probe, ['--workdir', str(wd), '--dataset', str(tmp_path / 'nope')])
+  assert not os.path.exists(wd / 'grasp_probe')

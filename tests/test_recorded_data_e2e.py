@@ -13,9 +13,10 @@ import numpy as np
 import pytest
 
 from act_jax import datasets
+from envs_mjx import collection
 from envs_mjx import dataset as dataset_lib
 from envs_mjx import registry, render
-from experiments import collect, export
+from experiments import export
 from experiments.configs import sim_3cam
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -33,7 +34,7 @@ def _cli(*args):
 def test_collect_export_hdf5_train_evaluate_three_cameras(tmp_path):
   cams = sim_3cam.CAMERAS
   demos, h5, wd = str(tmp_path / 'demos'), str(tmp_path / 'h5'), str(tmp_path / 'wd')
-  collect.run('transfer_cube', 2, 2, demos, cameras=cams, image_size=HW, log=lambda *a, **k: None)
+  collection.run('transfer_cube', 2, 2, demos, cameras=cams, image_size=HW, log=lambda *a, **k: None)
   export.run(demos, 'hdf5', cams, h5, image_size=HW, log=lambda *a, **k: None)
   ds = datasets.open_dataset(h5)
   assert ds.cameras == tuple(sorted(cams)) and len(ds) == 2 and ds.image_size == HW
