@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import importlib
 import os
 import subprocess
 import sys
@@ -11,6 +12,7 @@ import numpy as np
 import pytest
 
 from envs_mjx import collect
+from experiments import cli as cli_lib
 from experiments import compile_cache
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -86,19 +88,15 @@ def test_unwritable_dir_is_a_clear_error(tmp_path):
     ('experiments.render', ['--dataset=unused', '--out=unused.mp4'], 2),
   ],
 )
-def test_command_lines_take_the_flag(tmp_path, cli, args, code):
+def test_command_lines_take_the_flag(tmp_path, monkeypatch, cli, args, code):
   """Every command line reads --compilation_cache before its work starts: a bad one is an error exit
-  with a hint."""
+  with a hint (run in this process: a bad folder is refused before JAX's settings change)."""
   blocker = tmp_path / 'a_file'
   blocker.write_text('x')
-  r = subprocess.run(
-    [sys.executable, '-m', cli, *args, f'--compilation_cache={blocker}'],
-    cwd=tmp_path,
-    env=dict(os.environ, PYTHONPATH=ROOT, JAX_PLATFORMS='cpu'),
-    capture_output=True,
-    text=True,
-    timeout=300,
-  )
+  monkeypatch.chdir(tmp_path)
+  before = jax.config.jax_compilation_cache_dir
+  r = cli_lib.run_captured(importlib.import_module(cli), [*args, f'--compilation_cache={blocker}'])
+  assert jax.config.jax_compilation_cache_dir == before
   assert r.returncode == code, (r.returncode, r.stderr[-2000:])
   assert 'not a writable directory' in r.stderr and '--compilation_cache=none' in r.stderr
   assert not os.path.exists(tmp_path / 'unused'), 'the command started working before checking the flag'
