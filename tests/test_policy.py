@@ -169,7 +169,7 @@ def test_object_state_policy_reads_the_physics_qpos():
   from obs['physics_qpos'] before normalising, and says so when they are missing."""
   c = _tiny_model_config()
   c.camera_names, c.state_dim = (), 17
-  variables = model_lib.init_params(c, jax.random.PRNGKey(0), (H, W))
+  variables = jax.jit(lambda r: model_lib.init_params(c, r, (H, W)))(jax.random.PRNGKey(0))
   rng = np.random.default_rng(3)
   stats = data_lib.NormStats(
     qpos_mean=rng.normal(size=17).astype(np.float32),
@@ -183,7 +183,9 @@ def test_object_state_policy_reads_the_physics_qpos():
   physics = rng.normal(size=(2, 23)).astype(np.float32)
   got = act(params, {'qpos': qpos, 'physics_qpos': physics})
   full = (np.concatenate([qpos, physics[:, 16:19]], -1) - stats.qpos_mean) / stats.qpos_std
-  want, _ = model_lib.ACT(c).apply(variables, jnp.asarray(full), jnp.zeros((2, 0, 1, 1, 3)), train=False)
+  want, _ = jax.jit(lambda v, q: model_lib.ACT(c).apply(v, q, jnp.zeros((2, 0, 1, 1, 3)), train=False))(
+    variables, jnp.asarray(full)
+  )
   np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-5, atol=1e-5)
   with pytest.raises(ValueError, match='physics_qpos'):
     act(params, {'qpos': qpos})
