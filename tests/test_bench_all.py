@@ -129,12 +129,8 @@ def test_every_run_parses_with_its_benchmarks_flags():
       argv = [run.bench, *args] + ([f'{run.json_flag}=/tmp/x.json'] if run.json_flag else [])
       before, saved = set(fv), sys.argv
       try:
-        if run.bench == 'data':  # it parses its own FlagValues
-          module._FLAGS(argv)  # pylint: disable=protected-access
-          module._FLAGS.unparse_flags()  # pylint: disable=protected-access
-        else:
-          sys.argv = argv
-          cli._define_and_parse(module.define_flags, argv)  # pylint: disable=protected-access
+        sys.argv = argv
+        cli._define_and_parse(module.define_flags, argv)  # pylint: disable=protected-access
       finally:
         sys.argv = saved
         for name in set(fv) - before:

@@ -63,14 +63,21 @@ def test_tool_point_is_mujocos_site_position():
   np.testing.assert_allclose(got[0, 0], want, atol=1e-9)
 
 
-@pytest.mark.integration
-def test_cli_end_to_end(native_demos, write_tiny_checkpoint, tmp_path):
-  batch = native_demos('transfer_cube', 3)
-  eps = collect.split_episodes({k: np.asarray(v)[:3] for k, v in batch.items()}, 'transfer_cube', 0, 0)
+def _demos_and_checkpoint(native_demos, write_tiny_checkpoint, tmp_path, n: int):
+  """A dataset of the first n C-engine demos and a state-only tiny checkpoint (no rendering in the
+  rollout): (dataset dir, workdir)."""
+  batch = native_demos('transfer_cube', n)
+  eps = collect.split_episodes({k: np.asarray(v)[:n] for k, v in batch.items()}, 'transfer_cube', 0, 0)
   data_dir = str(tmp_path / 'demos')
   dataset.write_dataset(data_dir, 'transfer_cube', eps)
   wd = tmp_path / 'run'
-  write_tiny_checkpoint(wd, camera_names=())  # state only: no rendering in the rollout
+  write_tiny_checkpoint(wd, camera_names=())
+  return data_dir, wd
+
+
+@pytest.mark.integration
+def test_cli_end_to_end(native_demos, write_tiny_checkpoint, tmp_path):
+  data_dir, wd = _demos_and_checkpoint(native_demos, write_tiny_checkpoint, tmp_path, 3)
   out = str(tmp_path / 'probe')
   res = cli.call(
     grasp_probe,
@@ -101,12 +108,7 @@ def test_cli_end_to_end(native_demos, write_tiny_checkpoint, tmp_path):
 
 
 def test_cli_rejects_bad_input_before_any_rollout(native_demos, write_tiny_checkpoint, tmp_path):
-  batch = native_demos('transfer_cube', 1)
-  eps = collect.split_episodes({k: np.asarray(v)[:1] for k, v in batch.items()}, 'transfer_cube', 0, 0)
-  data_dir = str(tmp_path / 'demos')
-  dataset.write_dataset(data_dir, 'transfer_cube', eps)
-  wd = tmp_path / 'run'
-  write_tiny_checkpoint(wd, camera_names=())
+  data_dir, wd = _demos_and_checkpoint(native_demos, write_tiny_checkpoint, tmp_path, 1)
   with pytest.raises(ValueError, match='ends before the last probe step'):
     cli.call(grasp_probe, ['--workdir', str(wd), '--dataset', data_dir, '--episode_len', '150'])
   with pytest.raises(ValueError, match='does not exist'):

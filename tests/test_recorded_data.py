@@ -21,6 +21,7 @@ from act_jax import input_pipeline as ip
 from act_jax import train as train_lib
 from act_jax.datasets import hdf5, lerobot
 from envs_mjx import dataset as dataset_lib
+from experiments import cli
 from experiments import export
 from experiments.bench import data as bench_data
 import test_train as tt  # stand-in model and config (tests only)
@@ -445,9 +446,10 @@ def test_lerobot_pipeline_with_threads_decodes_the_same_frames(collected, tmp_pa
 
 def test_bench_data_writes_a_row_per_format_cameras_and_workers(tmp_path):
   out = str(tmp_path / 'rows.json')
-  bench_data.main(
+  cli.call(
+    bench_data,
     ['--make=hdf5,lerobot', '--episodes=2', '--length=12', '--image_size=16x24', '--cameras=1,2']
-    + ['--workers=0', '--batches=2', '--batch_size=2', '--train_steps=0', f'--out={out}']
+    + ['--workers=0', '--batches=2', '--batch_size=2', '--train_steps=0', f'--out={out}'],
   )
   rows = json.load(open(out))
   assert [(r['format'], r['cameras'], r['workers']) for r in rows] == [

@@ -28,9 +28,8 @@ NAMES = (
 
 
 def main(argv: list[str]) -> None:
-  """argv: the process's arguments (argv[1] the benchmark's name). A benchmark with `define_flags` runs
-  through cli.run (absl flags, the shared error convention); one without parses its own flags in
-  main(flags)."""
+  """argv: the process's arguments (argv[1] the benchmark's name). Every benchmark runs through cli.run
+  (its `define_flags`, absl flags, the shared error convention)."""
   if len(argv) < 2 or argv[1] not in NAMES:
     got = f" (got {argv[1]!r})" if len(argv) > 1 else ""
     print(
@@ -39,10 +38,7 @@ def main(argv: list[str]) -> None:
     )
     sys.exit(2)
   module = importlib.import_module(f"experiments.bench.{argv[1]}")
-  if hasattr(module, "define_flags"):
-    cli.run(module.main, module.define_flags, argv=[f"python -m experiments.bench {argv[1]}", *argv[2:]])
-  else:
-    module.main(argv[2:])
+  cli.run(module.main, module.define_flags, argv=[f"python -m experiments.bench {argv[1]}", *argv[2:]])
 
 
 if __name__ == "__main__":

@@ -12,7 +12,6 @@ the save is on disk, both medians, and for the manifests the sha256 seconds per 
 
 from __future__ import annotations
 
-import argparse
 import importlib
 import os
 import shutil
@@ -22,9 +21,11 @@ import time
 
 import jax
 import numpy as np
+from absl import flags
 
 from act_jax import checkpoint as ckpt_lib
 from act_jax import train as train_lib
+from experiments import cli
 
 
 def _dir_bytes(path: str) -> int:
@@ -69,16 +70,17 @@ def _saves(ckpt_lib, work: str, state, meta, n: int, checksums: bool) -> dict:
   }
 
 
-def main(argv: list[str] | None = None) -> dict:
-  p = argparse.ArgumentParser(
-    prog='python -m experiments.bench checkpoint', description=__doc__.split('\n\n')[0]
-  )
-  p.add_argument('--config', default='tiny', choices=('tiny', 'paper'), help='experiments/configs/<name>.py')
-  p.add_argument('--saves', type=int, default=5, help='saves per variant (medians are printed)')
-  p.add_argument('--work', default=None, help='folder for the checkpoints (default: a temp dir)')
-  args = p.parse_args(argv)
+def define_flags() -> None:
+  flags.DEFINE_enum('config', 'tiny', ['tiny', 'paper'], 'experiments/configs/<name>.py')
+  flags.DEFINE_integer('saves', 5, 'saves per variant (medians are printed)')
+  flags.DEFINE_string('work', None, 'folder for the checkpoints (default: a temp dir)')
+
+
+def main(argv: list[str]) -> dict:
+  cli.no_positional(argv)
+  args = flags.FLAGS
   if args.saves < 1:
-    raise SystemExit('bench checkpoint: --saves must be >= 1')
+    raise ValueError(f'--saves must be >= 1, got {args.saves}.')
   config = importlib.import_module(f'experiments.configs.{args.config}').get_config()
   t = time.perf_counter()
   state = train_lib.create_train_state(config, jax.random.PRNGKey(0))
@@ -107,6 +109,4 @@ def main(argv: list[str] | None = None) -> dict:
 
 
 if __name__ == '__main__':
-  import sys  # pylint: disable=import-outside-toplevel
-
-  main(sys.argv[1:])
+  cli.run(main, define_flags)

@@ -33,27 +33,24 @@ from act_jax import input_pipeline as ip
 from act_jax import train as train_lib
 from act_jax.datasets import hdf5, lerobot
 from envs_mjx import constants
+from experiments import cli
 
-_FLAGS = flags.FlagValues()
-flags.DEFINE_string(
-  'dataset', '', 'hdf5 folder or LeRobot root (comma-separated for several)', flag_values=_FLAGS
-)
-flags.DEFINE_string(
-  'make', '', 'write synthetic datasets of these formats (hdf5,lerobot) and time them', flag_values=_FLAGS
-)
-flags.DEFINE_integer('episodes', 4, '--make: episodes', flag_values=_FLAGS)
-flags.DEFINE_integer('length', 100, '--make: steps per episode', flag_values=_FLAGS)
-flags.DEFINE_string('image_size', '480x640', '--make: HxW', flag_values=_FLAGS)
-flags.DEFINE_string(
-  'cameras', '', 'camera counts to time (default: all recorded cameras)', flag_values=_FLAGS
-)
-flags.DEFINE_string('workers', '0,1,2', 'worker process counts to time', flag_values=_FLAGS)
-flags.DEFINE_integer('threads', 2, 'read threads per worker', flag_values=_FLAGS)
-flags.DEFINE_integer('batch_size', 8, 'batch size', flag_values=_FLAGS)
-flags.DEFINE_integer('batches', 20, 'batches timed per row (after the first)', flag_values=_FLAGS)
-flags.DEFINE_string('config', 'tiny', 'config for the train step (preset name or file)', flag_values=_FLAGS)
-flags.DEFINE_integer('train_steps', 5, 'train steps timed (0: skip the train step)', flag_values=_FLAGS)
-flags.DEFINE_string('out', '', 'also write the rows as JSON here', flag_values=_FLAGS)
+
+def define_flags() -> None:
+  flags.DEFINE_string('dataset', '', 'hdf5 folder or LeRobot root (comma-separated for several)')
+  flags.DEFINE_string('make', '', 'write synthetic datasets of these formats (hdf5,lerobot) and time them')
+  flags.DEFINE_integer('episodes', 4, '--make: episodes')
+  flags.DEFINE_integer('length', 100, '--make: steps per episode')
+  flags.DEFINE_string('image_size', '480x640', '--make: HxW')
+  flags.DEFINE_string('cameras', '', 'camera counts to time (default: all recorded cameras)')
+  flags.DEFINE_string('workers', '0,1,2', 'worker process counts to time')
+  flags.DEFINE_integer('threads', 2, 'read threads per worker')
+  flags.DEFINE_integer('batch_size', 8, 'batch size')
+  flags.DEFINE_integer('batches', 20, 'batches timed per row (after the first)')
+  flags.DEFINE_string('config', 'tiny', 'config for the train step (preset name or file)')
+  flags.DEFINE_integer('train_steps', 5, 'train steps timed (0: skip the train step)')
+  flags.DEFINE_string('out', '', 'also write the rows as JSON here')
+
 
 _CAM_NAMES = ('cam_high', 'cam_low', 'cam_left_wrist', 'cam_right_wrist', 'top', 'angle')
 
@@ -165,9 +162,8 @@ def time_train_step(config, batch: dict, steps: int) -> float:
 
 
 def main(argv: Sequence[str]) -> None:
-  _FLAGS(['bench data'] + list(argv))
-
-  f = _FLAGS
+  cli.no_positional(argv)
+  f = flags.FLAGS
   tmp = None
   paths = [p for p in f.dataset.split(',') if p]
   if f.make:
