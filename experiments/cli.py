@@ -29,7 +29,7 @@ import os
 import re
 import sys
 import types
-from typing import Any, Callable, NamedTuple, Sequence
+from typing import Any, Callable, Iterator, NamedTuple, Sequence
 
 from absl import app, flags
 from ml_collections import config_flags
@@ -175,27 +175,40 @@ def run(
   app.run(guarded, argv=argv, flags_parser=lambda _: rest)
 
 
-def call(module: types.ModuleType, argv: Sequence[str] = ()) -> Any:
-  """Runs command `module` (its define_flags and main) in this process with command-line arguments
-  `argv` (without the program name) and returns main's value. Errors propagate (bad input as
-  ValueError); the command's flags are removed afterwards, so that another command can run next."""
+@contextlib.contextmanager
+def _command_flags() -> Iterator[Callable[[], None]]:
+  """Scope of one in-process command: the flags it defines (its own and the `--config.FIELD`
+  overrides ml_collections adds while parsing) are removed when the block ends, so that another
+  command can run next; libraries imported by main keep theirs (grain's). Yields `parsed()`, to call
+  once the command's flags are parsed (until then every new flag counts as the command's)."""
   fv = flags.FLAGS
+  app.define_help_flags()  # once per process: they stay defined
   before = set(fv)
   was_parsed = fv.is_parsed()
-  full = [module.__name__, *argv]
-  saved_argv, sys.argv = sys.argv, full
   ours: set[str] = set()
   try:
-    rest = _define_and_parse(getattr(module, 'define_flags', None), full)
-    ours = set(fv) - before  # the command's flags; libraries imported by main keep theirs (grain's)
-    return module.main(rest)
+    yield lambda: ours.update(set(fv) - before)
   finally:
-    sys.argv = saved_argv
     for name in ours or set(fv) - before:
       if name in fv:
         delattr(fv, name)
     if not was_parsed:
       fv.unparse_flags()
+
+
+def call(module: types.ModuleType, argv: Sequence[str] = ()) -> Any:
+  """Runs command `module` (its define_flags and main) in this process with command-line arguments
+  `argv` (without the program name) and returns main's value. Errors propagate (bad input as
+  ValueError); the command's flags are removed afterwards, so that another command can run next."""
+  full = [module.__name__, *argv]
+  saved_argv, sys.argv = sys.argv, full
+  try:
+    with _command_flags() as parsed:
+      rest = _define_and_parse(getattr(module, 'define_flags', None), full)
+      parsed()
+      return module.main(rest)
+  finally:
+    sys.argv = saved_argv
 
 
 class Completed(NamedTuple):
@@ -211,29 +224,13 @@ def run_captured(module: types.ModuleType, argv: Sequence[str] = ()) -> Complete
   returns its exit status and output. The whole error convention applies (one `error:` line, exit 2),
   without the seconds a new interpreter spends importing JAX, MuJoCo and Flax. The command's flags are
   removed afterwards, as in `call`."""
-  fv = flags.FLAGS
-  app.define_help_flags()  # once per process: they stay defined
-  before = set(fv)
-  was_parsed = fv.is_parsed()
-  ours: set[str] = set()  # the command's flags; libraries imported by main keep theirs (grain's)
   out, err = io.StringIO(), io.StringIO()
   code: Any = 0
   try:
-    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
-      run(
-        module.main,
-        getattr(module, 'define_flags', None),
-        argv=[module.__name__, *argv],
-        on_parsed=lambda: ours.update(set(fv) - before),
-      )
+    with _command_flags() as parsed, contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+      run(module.main, getattr(module, 'define_flags', None), argv=[module.__name__, *argv], on_parsed=parsed)
   except SystemExit as e:
     code = e.code
-  finally:
-    for name in ours or set(fv) - before:
-      if name in fv:
-        delattr(fv, name)
-    if not was_parsed:
-      fv.unparse_flags()
   status = code if isinstance(code, int) else (0 if code is None else 1)
   return Completed(status, out.getvalue(), err.getvalue())
 

@@ -32,7 +32,7 @@ def _dir_bytes(path: str) -> int:
   return sum(os.path.getsize(os.path.join(r, f)) for r, _, fs in os.walk(path) for f in fs)
 
 
-def _saves(ckpt_lib, work: str, state, meta, n: int, checksums: bool) -> dict:
+def _saves(work: str, state, meta, n: int, checksums: bool) -> dict:
   """Median seconds of n saves: blocked in save_latest (the loop's cost), until finished (wait), and
   of writing the manifest of a finished step (measured apart; it is part of the next save's call)."""
   shutil.rmtree(work, ignore_errors=True)
@@ -89,8 +89,8 @@ def main(argv: list[str]) -> dict:
   )
   meta = {'config': train_lib.config_to_json(config)}
   work = args.work or tempfile.mkdtemp(prefix='bench_checkpoint_')
-  base = _saves(ckpt_lib, os.path.join(work, 'plain'), state, meta, args.saves, checksums=False)
-  with_ = _saves(ckpt_lib, os.path.join(work, 'sha256'), state, meta, args.saves, checksums=True)
+  base = _saves(os.path.join(work, 'plain'), state, meta, args.saves, checksums=False)
+  with_ = _saves(os.path.join(work, 'sha256'), state, meta, args.saves, checksums=True)
   print(f'checkpoint size: {with_["bytes"] / 2**20:.1f} MiB per step ({jax.devices()[0].device_kind})')
   print(
     f'baseline save (no manifest): blocked {base["blocked_s"]:.3f} s, on disk after {base["save_s"]:.3f} s'
