@@ -87,7 +87,8 @@ def split_curves_figure(rows: list[dict], panels, val_label: str = 'val'):
     if any(f'train/{key}' in r and r[f'train/{key}'] > 0 for r in rows):
       ax.set_yscale('log')
     ax.grid(alpha=0.3)
-    ax.legend()
+    if ax.lines:  # before the first logged step there is nothing to label (matplotlib would warn)
+      ax.legend()
   fig.tight_layout()
   return fig
 
