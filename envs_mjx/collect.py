@@ -110,6 +110,7 @@ def collect_batch(
   episode_len: int | None = None,
   devices: int = 1,
   demo_style: str = "scripted",
+  cpu_chunk: int = CPU_MAX_BATCH,
 ) -> dict[str, np.ndarray]:
   """Runs len(keys) demos at once; returns numpy arrays with a leading episode axis.
 
@@ -119,6 +120,8 @@ def collect_batch(
 
   With devices > 1 the batch is split evenly over the first `devices` local devices (data parallel:
   the keys are sharded along the episode axis and the jitted program follows that sharding).
+  `cpu_chunk` is the largest batch one CPU call runs (`map_in_cpu_chunks`); only the deadlock check of
+  `python -m experiments.bench collect --cpu_chunk=N` changes it.
   """
   c.check_task(task)
   style_lib.check_style(demo_style)
@@ -133,29 +136,29 @@ def collect_batch(
     keys = jax.device_put(keys, jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("data")))
   fn = _batched(task, float(noise_scale), int(episode_len), demo_style)
   if devices == 1:
-    return map_in_cpu_chunks(fn, keys)
+    return map_in_cpu_chunks(fn, keys, chunk=cpu_chunk)
   return jax.tree_util.tree_map(np.asarray, fn(keys))
 
 
-def map_in_cpu_chunks(fn: Callable, *args) -> Any:
+def map_in_cpu_chunks(fn: Callable, *args, chunk: int = CPU_MAX_BATCH) -> Any:
   """``fn(*args)`` for a jitted, env-vmapped ``fn`` (every arg batched on axis 0), as numpy arrays.
 
-  On the CPU backend a batch of more than CPU_MAX_BATCH envs runs as consecutive CPU_MAX_BATCH-env calls
-  of one compiled program (the last chunk padded by repeating the final env; see CPU_MAX_BATCH);
+  On the CPU backend a batch of more than `chunk` (CPU_MAX_BATCH) envs runs as consecutive `chunk`-env
+  calls of one compiled program (the last chunk padded by repeating the final env; see CPU_MAX_BATCH);
   elsewhere it is one call.
   """
+  if chunk < 1:
+    raise ValueError(f"chunk must be >= 1, got {chunk}")
   n = jax.tree_util.tree_leaves(args)[0].shape[0]
-  if jax.default_backend() != "cpu" or n <= CPU_MAX_BATCH:
+  if jax.default_backend() != "cpu" or n <= chunk:
     return jax.tree_util.tree_map(np.asarray, fn(*args))
-  pad = (-n) % CPU_MAX_BATCH
+  pad = (-n) % chunk
   padded = jax.tree_util.tree_map(
     lambda x: jp.concatenate([x, jp.repeat(x[-1:], pad, axis=0)]) if pad else x, args
   )
   chunks = [
-    jax.tree_util.tree_map(
-      np.asarray, fn(*jax.tree_util.tree_map(lambda x: x[i : i + CPU_MAX_BATCH], padded))
-    )
-    for i in range(0, n + pad, CPU_MAX_BATCH)
+    jax.tree_util.tree_map(np.asarray, fn(*jax.tree_util.tree_map(lambda x: x[i : i + chunk], padded)))
+    for i in range(0, n + pad, chunk)
   ]
   return jax.tree_util.tree_map(lambda *xs: np.concatenate(xs)[:n], *chunks)
 

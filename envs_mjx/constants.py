@@ -91,11 +91,13 @@ def parse_image_size(text: str) -> tuple[int, int]:
   return h, w
 
 
-# On the CPU backend (jaxlib 0.10.2, the newest release) the 64-env insertion collection program, and a
-# 250-env evaluation scan, deadlock inside XLA:CPU's runtime after compiling (no thread makes progress;
-# reproduced 4 times, with and without XNNPACK or multi-threaded Eigen), while 8-env programs run. Large
-# CPU batches are therefore run as consecutive 8-env calls of one compiled program
-# (`collect.map_in_cpu_chunks`, `act_jax.evaluate.group_size_for`). Results depend on the program's batch
+# On the CPU backend with jaxlib 0.10.2 (the locked version) the 64-env insertion collection program,
+# and a 250-env evaluation scan, deadlock inside XLA:CPU's runtime after compiling (no thread makes
+# progress; reproduced 4 times, with and without XNNPACK or multi-threaded Eigen), while 8-env programs
+# run. Large CPU batches are therefore run as consecutive 8-env calls of one compiled program
+# (`collect.map_in_cpu_chunks`, `act_jax.evaluate.group_size_for`). With jaxlib 0.11.2 the 64-env
+# collection program runs to the end (`python -m experiments.bench collect --cpu_chunk=64`; BUILD_NOTES,
+# Platform workarounds): the cap goes once the lock moves to 0.11. Results depend on the program's batch
 # size at float rounding level: XLA vectorises a batch of 2 differently from a batch of 8, and contacts
 # amplify the last-bit differences, so the same seed can give different demos at different batch sizes.
 # A given seed and batch size always give the same demos.

@@ -100,6 +100,19 @@ def test_same_seed_gives_identical_demos(demos):
     np.testing.assert_array_equal(again[k], first[k][:n])
 
 
+def test_cpu_chunks_give_the_whole_batch_in_order():
+  fn = jax.jit(jax.vmap(lambda x, y: {"sum": x + y, "sq": x * x}))
+  x, y = jp.arange(11.0), jp.arange(11.0) * 10
+  whole = collect.map_in_cpu_chunks(fn, x, y, chunk=11)
+  for chunk in (1, 4, c.CPU_MAX_BATCH):
+    got = collect.map_in_cpu_chunks(fn, x, y, chunk=chunk)
+    assert all(isinstance(v, np.ndarray) and v.shape == (11,) for v in got.values())
+    np.testing.assert_array_equal(got["sum"], whole["sum"])
+    np.testing.assert_array_equal(got["sq"], whole["sq"])
+  with pytest.raises(ValueError, match="chunk must be >= 1"):
+    collect.map_in_cpu_chunks(fn, x, y, chunk=0)
+
+
 @pytest.mark.integration
 def test_batched_step_equals_unbatched():
   """vmap of the env step equals the step of each env alone (the default tier checks batch independence

@@ -5,11 +5,16 @@
 The work per demo is the whole recipe: EE rollout (400 control steps x 10 physics steps) plus the
 joint-space replay, i.e. 8,000 physics steps. Native MuJoCo runs the same demos with `mujoco.mj_step`,
 one process per CPU core. Prints physics steps/s, demos/s and verified demos/s and the MJX/native ratio.
+
+On the CPU backend MJX batches run as calls of at most `--cpu_chunk` envs (envs_mjx.constants.
+CPU_MAX_BATCH): `--cpu_chunk=64 --batches=64` runs the 64-env program whole, the check of whether the
+XLA:CPU deadlock that set that cap is still there. A watchdog stops the run with an `error:` line and
+exit status 3 when the MJX stage uses no CPU time for `--stall_s` seconds (a hang, not slow work).
 """
 
 from __future__ import annotations
 
-import json
+import contextlib
 import multiprocessing as mp
 import os
 import platform
@@ -20,12 +25,14 @@ import jax.numpy as jp
 import numpy as np
 from absl import flags
 
+from act_jax import atomic_io
 from envs_mjx import collect, native, scripted, tasks
 from envs_mjx import constants as c
 from experiments import cli
-from experiments.bench.common import device_counts, scaling_efficiency
+from experiments.bench.common import StallWatchdog, device_counts, scaling_efficiency
 
 PHYSICS_STEPS_PER_DEMO = 2 * c.EPISODE_LEN * c.N_SUBSTEPS  # EE rollout + joint replay
+USABLE_CORES = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
 
 
 def _worker_init():
@@ -71,19 +78,34 @@ def bench_native(task: str, n: int, procs: int, seed: int = 0) -> dict:
   )
 
 
-def bench_mjx(task: str, n: int, devices: int, seed: int = 0) -> dict:
+def bench_mjx(
+  task: str,
+  n: int,
+  devices: int,
+  seed: int = 0,
+  cpu_chunk: int = c.CPU_MAX_BATCH,
+  watchdog: StallWatchdog | None = None,
+) -> dict:
+  def stage(text):
+    if watchdog is not None:
+      watchdog.stage = text
+
   keys = collect.episode_keys(seed, 0, n)
+  stage(f"compiling and running the first {n}-env batch")
   t0 = time.perf_counter()
-  collect.collect_batch(task, keys, devices=devices)  # compile + first run
+  collect.collect_batch(task, keys, devices=devices, cpu_chunk=cpu_chunk)  # compile + first run
   t_first = time.perf_counter() - t0
+  print(f"    first call incl. compilation {t_first:.1f} s; timing a second {n}-env batch ...", flush=True)
   keys = collect.episode_keys(seed + 1, 0, n)
+  stage(f"running the timed {n}-env batch")
   t0 = time.perf_counter()
-  out = collect.collect_batch(task, keys, devices=devices)
+  out = collect.collect_batch(task, keys, devices=devices, cpu_chunk=cpu_chunk)
   dt = time.perf_counter() - t0
   ok = int(out["strict_success"].sum())
   return dict(
     engine=f"MJX {jax.devices()[0].platform} x{devices}",
     batch=n,
+    cpu_chunk=min(n, cpu_chunk) if jax.default_backend() == "cpu" else n,
     seconds=dt,
     first_call_s=t_first,
     demos_per_s=n / dt,
@@ -98,12 +120,25 @@ def define_flags() -> None:
   flags.DEFINE_enum("task", "transfer_cube", list(c.TASKS), "task of the demos")
   flags.DEFINE_string("batches", "64,512", "comma-separated MJX batch sizes")
   flags.DEFINE_integer("native_demos", 0, "demos for the native baseline (0: 4 per core)")
-  flags.DEFINE_integer("procs", os.cpu_count(), "native worker processes (default: all cores)")
+  flags.DEFINE_integer("procs", USABLE_CORES, "native worker processes (default: all usable cores)")
   flags.DEFINE_integer(
     "devices",
     1,
     "measure on 1, 2, 4, ... and this many devices: each batch in --batches is then per "
     "device (global batch = batch x devices), with the scaling efficiency against 1 device",
+  )
+  flags.DEFINE_integer(
+    "cpu_chunk",
+    c.CPU_MAX_BATCH,
+    "on the CPU backend, the most envs one MJX call runs (a larger batch runs as consecutive calls); "
+    "set it to the batch to run the whole batch as one program",
+    lower_bound=1,
+  )
+  flags.DEFINE_float(
+    "stall_s",
+    300.0,
+    "stop with exit status 3 when an MJX stage uses no CPU time for this many seconds (0: never)",
+    lower_bound=0.0,
   )
   flags.DEFINE_string("out", "", "optional JSON file for the results")
 
@@ -114,7 +149,8 @@ def main(argv: list[str]) -> None:
   batches = [int(b) for b in a.batches.split(",") if b]
 
   print(
-    f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
+    f"machine: {platform.processor() or platform.machine()}, {USABLE_CORES} usable cores of "
+    f"{os.cpu_count()}, "
     f"jax devices: {jax.devices()}"
   )
   rows = [bench_native(a.task, a.native_demos or 4 * a.procs, a.procs)]
@@ -135,23 +171,29 @@ def main(argv: list[str]) -> None:
   if counts[-1] > jax.device_count():
     raise ValueError(f"--devices={a.devices} but only {jax.device_count()} devices are visible")
   show(rows[0])
+  with contextlib.ExitStack() as stack:
+    watchdog = stack.enter_context(StallWatchdog(a.stall_s)) if a.stall_s else None
+    _bench_batches(a, batches, counts, rows, show, watchdog)
+  if a.out:
+    atomic_io.write_json_atomic(a.out, rows, indent=2)
+
+
+def _bench_batches(a, batches, counts, rows, show, watchdog) -> None:
   for n in batches:
     one = None
     for d in counts:
-      r = bench_mjx(a.task, n * d, d)
+      if jax.default_backend() == "cpu" and d == 1:
+        print(
+          f"MJX batch {n * d} as calls of at most {min(n * d, a.cpu_chunk)} envs: compiling ...", flush=True
+        )
+      r = bench_mjx(a.task, n * d, d, cpu_chunk=a.cpu_chunk, watchdog=watchdog)
       one = r if one is None else one
       r["devices"] = d
       r["scaling_efficiency"] = scaling_efficiency(r["demos_per_s"], d, one["demos_per_s"])
       rows.append(r)
       show(r)
-      print(
-        f"    (first call incl. compilation {r['first_call_s']:.1f} s"
-        + (f"; {d} devices: scaling efficiency {100 * r['scaling_efficiency']:.1f} %)" if d > 1 else ")"),
-        flush=True,
-      )
-  if a.out:
-    with open(a.out, "w") as f:
-      json.dump(rows, f, indent=2)
+      if d > 1:
+        print(f"    {d} devices: scaling efficiency {100 * r['scaling_efficiency']:.1f} %", flush=True)
 
 
 if __name__ == "__main__":

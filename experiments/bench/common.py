@@ -2,7 +2,11 @@
 
 from __future__ import annotations
 
+import os
+import sys
+import threading
 import time
+from typing import Callable
 
 import flax.linen as nn
 import jax
@@ -20,6 +24,60 @@ def time_back_to_back(fn, args, calls: int) -> float:
   outs = [fn(*args) for _ in range(calls)]
   jax.block_until_ready(outs)
   return (time.perf_counter() - t) / calls
+
+
+EXIT_STALLED = 3  # a watched stage stopped using CPU time (see StallWatchdog)
+
+
+def _report_stall_and_exit(stage: str, seconds: float) -> None:
+  print(
+    f"error: no progress for {seconds:.0f} s while {stage} (the process used no CPU time): the "
+    "program is stalled; rerun with a smaller batch",
+    file=sys.stderr,
+    flush=True,
+  )
+  os._exit(EXIT_STALLED)  # the stalled thread sits inside the runtime and cannot be interrupted
+
+
+class StallWatchdog:
+  """Detects a stage that hangs without working (the XLA:CPU deadlock of large CPU batches).
+
+  A daemon thread samples the process's CPU time once a second; if `stall_s` seconds pass in which it
+  grew by less than 5 % of one core, `on_stall(stage, stall_s)` runs once (by default an `error:` line
+  and exit status 3). A busy compile or run keeps the CPU time growing, so it never fires for slow
+  work, only for work that has stopped. `stage` names what is running, for the message.
+  """
+
+  def __init__(
+    self,
+    stall_s: float,
+    on_stall: Callable[[str, float], None] = _report_stall_and_exit,
+    period_s: float = 1.0,
+  ):
+    if stall_s <= 0:
+      raise ValueError(f"stall_s must be positive, got {stall_s}")
+    self.stall_s, self.on_stall, self.period_s = float(stall_s), on_stall, float(period_s)
+    self.stage = "starting"
+    self._stop = threading.Event()
+    self._thread = threading.Thread(target=self._watch, daemon=True)
+
+  def _watch(self) -> None:
+    last_cpu, last_t = time.process_time(), time.monotonic()
+    while not self._stop.wait(self.period_s):
+      cpu, t = time.process_time(), time.monotonic()
+      if cpu - last_cpu >= 0.05 * (t - last_t):
+        last_cpu, last_t = cpu, t
+      elif t - last_t >= self.stall_s:
+        self.on_stall(self.stage, t - last_t)
+        return
+
+  def __enter__(self) -> "StallWatchdog":
+    self._thread.start()
+    return self
+
+  def __exit__(self, *exc) -> None:
+    self._stop.set()
+    self._thread.join()
 
 
 def device_counts(n: int) -> list[int]:
