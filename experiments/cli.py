@@ -100,13 +100,21 @@ def _check_config_files(fv: flags.FlagValues, argv: Sequence[str]) -> None:
       raise ValueError(f'--{name}: config file {path.split(":", 1)[0]} does not exist.')
 
 
-def _define_and_parse(define_flags: Callable[[], None] | None, argv: list[str]) -> list[str]:
+def _define_and_parse(
+  define_flags: Callable[[], None] | None, argv: list[str], module_name: str | None = None
+) -> list[str]:
   """Defines the command's flags and parses `argv` (argv[0] the program); returns the positional
-  arguments as absl passes them to main. Raises ValueError for bad input."""
+  arguments as absl passes them to main. Raises ValueError for bad input.
+
+  absl's --help lists the flags of the module named argv[0]; a command run from a dispatcher (`python -m
+  experiments.bench NAME`) defines them in `module_name`, so they are made key flags of argv[0] too."""
   app.define_help_flags()  # --help, --helpfull (absl defines them only inside app.run otherwise)
   try:
     if define_flags is not None:
       define_flags()
+    if module_name and module_name != '__main__':
+      for flag in flags.FLAGS.flags_by_module_dict().get(module_name, []):
+        flags.FLAGS.register_key_flag_for_module(argv[0], flag)
     rest = flags.FLAGS(argv)
   except flags.Error as e:
     raise ValueError(_one_line(e)) from e
@@ -146,7 +154,7 @@ def run(
   saved_argv, sys.argv = sys.argv, argv  # ml_collections reads --config.FIELD overrides from sys.argv
   try:
     try:
-      rest = _define_and_parse(define_flags, argv)
+      rest = _define_and_parse(define_flags, argv, getattr(main, '__module__', None))
     except ValueError as e:
       _fail(f'{e} (--help lists the flags)')
     except OSError as e:

@@ -176,6 +176,19 @@ def test_project_commands_exit_2_on_bad_input(module, args, message):
   assert 'Traceback' not in r.stderr
 
 
+def test_bench_help_lists_the_benchmarks_own_flags():
+  """A benchmark's flags live in its module, not in the dispatcher that absl's --help looks at."""
+  r = subprocess.run(
+    [sys.executable, '-m', 'experiments.bench', 'precision', '--help'],
+    cwd=ROOT,
+    capture_output=True,
+    text=True,
+    timeout=300,
+  )
+  assert '--size:' in r.stdout, r.stdout + r.stderr
+  assert 'Try --helpfull' in r.stdout
+
+
 def test_mjx_import_is_quiet_without_hiding_other_output():
   """MuJoCo MJX prints "Failed to import warp: No module named 'warp'" when the optional Warp backend
   is absent; importing it through the experiments package drops exactly those lines."""
