@@ -415,7 +415,7 @@ def train_loop(
   time_limit_s: float | None,
   take_lock: Callable[[str, str], str],
 ) -> dict:
-  """act_jax.train.train_and_evaluate's loop for config.num_models > 1 (called by it, which checks the
+  """act_jax.training.train_and_evaluate's loop for config.num_models > 1 (called by it, which checks the
   config, handles Ctrl-C and passes `take_lock`). Returns the run's summary: the fields of a single run
   (over all models: final_step, complete, steps_this_call, call_s; best_val_loss the models' mean) and
   'models', each model's own summary."""
@@ -605,7 +605,7 @@ def train_loop(
       bar.update(1)
     if (
       time_limit_s is not None and time.time() - t_call > time_limit_s
-    ) or train_lib._STOP_REQUESTED.is_set():  # pylint: disable=protected-access
+    ) or train_lib.STOP_REQUESTED.is_set():
       break
   done = int(np.asarray(jax.device_get(state.step))[0])
   if saved_at < done < config.num_steps:  # stopped between checkpoints: save so that a rerun continues here

@@ -6,9 +6,10 @@ is one jitted function. Data parallelism uses `jax.sharding`: a 1-D Mesh over al
 devices with axis 'data'; params and optimiser state are replicated, the sampled batch
 is constrained to be sharded along 'data', and XLA inserts the gradient all-reduce.
 
-`train_and_evaluate` is the loop behind `python -m experiments.train` (Flax
-ImageNet-example style): resumable orbax checkpoints (latest and best-by-validation),
-JSONL + TensorBoard metrics, a PNG of the loss curves.
+`train_loop` is one model's loop behind `python -m experiments.train` (Flax ImageNet-example
+style): resumable orbax checkpoints (latest and best-by-validation), JSONL + TensorBoard metrics, a
+PNG of the loss curves. `act_jax.training.train_and_evaluate` is the entry point that picks it or
+act_jax.multi_model's loop.
 """
 
 from __future__ import annotations
@@ -16,8 +17,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import signal
-import sys
 import threading
 import time
 from typing import Any, Callable, Mapping
@@ -37,11 +36,9 @@ from act_jax import backbone as backbone_lib
 from act_jax import checkpoint as ckpt_lib
 from act_jax import convert
 from act_jax import data as data_lib
-from act_jax import folder_lock
 from act_jax import losses
 from act_jax import metrics_io
 from act_jax import model as model_lib
-from act_jax import validate
 
 # rng stream tags (fold_in constants), fixed so that a resumed run replays the same stream
 _SAMPLE, _DROPOUT, _LATENT, _AUGMENT, _VAL, _CALIBRATE = 0, 1, 2, 3, 4, 5
@@ -623,117 +620,12 @@ def evaluate(eval_step, state, val_data, config, rng) -> dict[str, float]:
   return sums
 
 
-# Set by the first Ctrl-C (SIGINT) of a training call: the loop stops after the current step and saves.
-_STOP_REQUESTED = threading.Event()
+# Set by the first Ctrl-C (SIGINT) of a training call (act_jax.training): the loop stops after the
+# current step and saves.
+STOP_REQUESTED = threading.Event()
 
 
-class TrainingInterrupted(KeyboardInterrupt):
-  """Ctrl-C ended a training call; the message says which checkpoint a rerun resumes from."""
-
-
-def _last_saved_step(workdir: str) -> int | None:
-  folder = os.path.join(workdir, 'checkpoints', 'latest')
-  steps = [int(n) for n in os.listdir(folder) if n.isdigit()] if os.path.isdir(folder) else []
-  return max(steps) if steps else None
-
-
-def _first_interrupt_stops_the_loop():
-  """SIGINT handler for a training call: the first Ctrl-C asks the loop to stop after its step (it then
-  saves a checkpoint), a second one interrupts at once. Returns the previous handler (None where
-  handlers cannot be set: not the main thread)."""
-  if threading.current_thread() is not threading.main_thread():
-    return None
-
-  def on_sigint(signum, frame):  # pylint: disable=unused-argument
-    if _STOP_REQUESTED.is_set():
-      raise KeyboardInterrupt
-    _STOP_REQUESTED.set()
-    print(
-      '\ninterrupt: stopping after this step and saving a checkpoint (Ctrl-C again to stop at once)',
-      file=sys.stderr,
-      flush=True,
-    )
-
-  return signal.signal(signal.SIGINT, on_sigint)
-
-
-def train_and_evaluate(
-  config: ml_collections.ConfigDict,
-  dataset_dir: str,
-  workdir: str,
-  *,
-  model=None,
-  loss_fn: Callable | None = None,
-  dataset: Any = None,
-  render_fn: Callable | None = None,
-  progress: bool = True,
-  max_steps: int | None = None,
-  time_limit_s: float | None = None,
-) -> dict:
-  """Trains (or resumes) in `workdir`; returns the final metrics summary.
-
-  `max_steps` / `time_limit_s` end this call early (for wall-clock-limited jobs): the latest checkpoint
-  is saved where it stops, so rerunning continues. `config.early_stop_patience` > 0 ends training
-  for good once that many validations in a row did not improve the best validation loss (the best
-  checkpoint is kept). The summary's `complete` says whether training is finished.
-
-  The config and `workdir` are checked before anything loads (ValueError); the call holds `workdir`'s
-  lock (act_jax.folder_lock) from its first write, so a second training in the same workdir is refused.
-  Ctrl-C stops after the current step, saves the latest checkpoint and raises TrainingInterrupted, whose
-  message says how to resume (a second Ctrl-C stops at once; the message then names the last checkpoint).
-  """
-  validate.train_config(config)
-  validate.output_dir(workdir, '--workdir')
-  loop, ckpt_dir = _train_and_evaluate, workdir
-  if int(config.get('num_models', 1)) > 1:  # N models in one program, WORKDIR/model_<i>/ each
-    # imported here: multi_model builds on this module (its steps, states and checkpoints)
-    from act_jax import multi_model  # noqa: PLC0415  (import cycle: multi_model imports this module)
-
-    loop, ckpt_dir = multi_model.train_loop, multi_model.model_dir(workdir, 0)
-  elif os.path.isfile(os.path.join(workdir, 'config.json')):  # not one model in a multi-model workdir
-    from act_jax import multi_model  # noqa: PLC0415  (import cycle: multi_model imports this module)
-
-    multi_model.check_run_config(workdir, config_to_json(config))
-  previous = _first_interrupt_stops_the_loop()
-  try:
-    with folder_lock.deferred() as take_lock:
-      summary = loop(
-        config,
-        dataset_dir,
-        workdir,
-        model=model,
-        loss_fn=loss_fn,
-        dataset=dataset,
-        render_fn=render_fn,
-        progress=progress,
-        max_steps=max_steps,
-        time_limit_s=time_limit_s,
-        take_lock=take_lock,
-      )
-  except KeyboardInterrupt:
-    step = _last_saved_step(ckpt_dir)
-    where = (
-      f'the last checkpoint is step {step} in {os.path.join(ckpt_dir, "checkpoints", "latest")}'
-      if step is not None
-      else 'no checkpoint was saved yet'
-    )
-    raise TrainingInterrupted(
-      f'training interrupted: {where}; rerun the same command (same --workdir) to resume.'
-    ) from None
-  finally:
-    if previous is not None:
-      signal.signal(signal.SIGINT, previous)
-    interrupted = _STOP_REQUESTED.is_set()
-    _STOP_REQUESTED.clear()
-  if interrupted and not summary['complete']:
-    raise TrainingInterrupted(
-      f'training interrupted at step {summary["final_step"]}: saved the latest checkpoint in '
-      f'{os.path.join(ckpt_dir, "checkpoints", "latest")}; rerun the same command (same --workdir) to resume.'
-    )
-  return summary
-
-
-def _train_and_evaluate(
+def train_loop(
   config: ml_collections.ConfigDict,
   dataset_dir: str,
   workdir: str,
@@ -747,7 +639,8 @@ def _train_and_evaluate(
   time_limit_s: float | None,
   take_lock: Callable[[str, str], str],
 ) -> dict:
-  """train_and_evaluate's loop; takes the workdir's lock with `take_lock` (folder_lock.deferred)."""
+  """One model's training loop behind act_jax.training.train_and_evaluate; takes the workdir's lock with
+  `take_lock` (folder_lock.deferred)."""
   if config.num_steps <= 0:
     raise ValueError(f'num_steps must be positive, got {config.num_steps}.')
   if max_steps is not None and max_steps <= 0:
@@ -992,7 +885,7 @@ def _train_and_evaluate(
           flush=True,
         )
       break
-    if (time_limit_s is not None and time.time() - t_call > time_limit_s) or _STOP_REQUESTED.is_set():
+    if (time_limit_s is not None and time.time() - t_call > time_limit_s) or STOP_REQUESTED.is_set():
       break
   done = int(state.step)
   if done > saved_at and done < config.num_steps and not early_stopped:

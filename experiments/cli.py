@@ -176,7 +176,7 @@ def run(
       _fail(str(e))
     except OSError as e:
       _fail(os_error_message(e))
-    except KeyboardInterrupt as e:  # e.g. act_jax.train.TrainingInterrupted says where a rerun resumes
+    except KeyboardInterrupt as e:  # e.g. act_jax.training.TrainingInterrupted says where a rerun resumes
       print(str(e) or 'interrupted', file=sys.stderr)
       sys.exit(EXIT_INTERRUPTED)
 

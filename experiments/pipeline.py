@@ -19,7 +19,7 @@ import jax
 
 from act_jax import checkpoint as ckpt_lib
 from act_jax import compare, folder_lock, pretrain, validate
-from act_jax import train as train_lib
+from act_jax import training
 from envs_mjx import collection, constants, dataset
 from experiments import backbone_pretraining, checkpoint_eval
 from experiments.analysis import failure_analysis
@@ -139,7 +139,7 @@ def run_pretrain(config, dataset_dir: str, out: str, pretrain_config) -> dict | 
 def run_train(
   config, dataset_dir: str, train_dir: str, max_steps: int | None, time_limit_s: float | None, progress: bool
 ) -> dict:
-  return train_lib.train_and_evaluate(
+  return training.train_and_evaluate(
     config, dataset_dir, train_dir, progress=progress, max_steps=max_steps, time_limit_s=time_limit_s
   )
 

@@ -25,7 +25,7 @@ import jax
 from absl import flags
 from ml_collections import config_flags
 
-from act_jax import train as train_lib
+from act_jax import training
 from act_jax import validate
 from experiments import cli, compile_cache
 
@@ -92,7 +92,7 @@ def main(argv):
   print(f'training on {dataset} into {workdir} (config {FLAGS["config"].config_filename})', flush=True)
   if FLAGS.multihost:
     jax.distributed.initialize()
-  summary = train_lib.train_and_evaluate(
+  summary = training.train_and_evaluate(
     FLAGS.config,
     dataset,
     workdir,

@@ -17,6 +17,7 @@ from act_jax import data as data_lib
 from act_jax import evaluate, multi_model, validate
 from act_jax import policy as policy_lib
 from act_jax import train as train_lib
+from act_jax import training
 from envs_mjx import collect, registry
 from experiments import checkpoint_eval, cli, multi_eval
 from experiments import eval as eval_cli
@@ -137,7 +138,7 @@ def test_bad_overrides_are_refused_before_anything_is_written(tmp_path, n, overr
   config = multi_config(n, overrides)
   wd = str(tmp_path / 'wd')
   with pytest.raises(ValueError, match=match):
-    train_lib.train_and_evaluate(config, '', wd, dataset=FakeDataset(make_episodes()), progress=False)
+    training.train_and_evaluate(config, '', wd, dataset=FakeDataset(make_episodes()), progress=False)
   assert not os.path.exists(wd)
 
 
@@ -207,9 +208,9 @@ def test_two_models_equal_their_single_runs_across_a_resume(tmp_path):
   config = multi_config(num_steps=8, log_every=4, eval_every=4, checkpoint_every=4, num_val_batches=2)
   kw = dict(model=LatentTinyACT(config.model), loss_fn=tiny_loss, dataset=ds, progress=False)
   wd = str(tmp_path / 'multi')
-  first = train_lib.train_and_evaluate(config, '', wd, max_steps=4, **kw)
+  first = training.train_and_evaluate(config, '', wd, max_steps=4, **kw)
   assert first['final_step'] == 4 and not first['complete']
-  done = train_lib.train_and_evaluate(config, '', wd, **kw)
+  done = training.train_and_evaluate(config, '', wd, **kw)
   assert done['complete'] and done['steps_this_call'] == 4 and len(done['models']) == 2
   assert json.load(open(os.path.join(wd, 'config.json')))['num_models'] == 2
   for i, c in enumerate(multi_model.model_configs(config)):
@@ -218,7 +219,7 @@ def test_two_models_equal_their_single_runs_across_a_resume(tmp_path):
       assert os.path.exists(os.path.join(md, f)), f
     assert json.load(open(os.path.join(md, 'config.json')))['seed'] == i
     single = str(tmp_path / f'single{i}')
-    s = train_lib.train_and_evaluate(c, '', single, **dict(kw, model=LatentTinyACT(c.model)))
+    s = training.train_and_evaluate(c, '', single, **dict(kw, model=LatentTinyACT(c.model)))
     a, b = ckpt_lib.load_checkpoint(md, 'latest'), ckpt_lib.load_checkpoint(single, 'latest')
     assert a['step'] == b['step'] == 8
     assert_params_close(a['params'], b['params'])
@@ -235,7 +236,7 @@ def test_two_models_equal_their_single_runs_across_a_resume(tmp_path):
   assert len(a['meta']['train_episodes']) == 3  # model 1 trained on 3 of the 6 training episodes
   # a workdir of 2 models resumes only as 2 models
   with pytest.raises(ValueError, match='holds a run of 2 model'):
-    train_lib.train_and_evaluate(multi_config(3, '', num_steps=8), '', wd, **kw)
+    training.train_and_evaluate(multi_config(3, '', num_steps=8), '', wd, **kw)
 
 
 @pytest.mark.integration  # 22 s on the 2-core box (load ~4.5), most of it compiling
@@ -247,10 +248,10 @@ def test_paused_and_resumed_run_equals_the_uninterrupted_one(tmp_path):
   config.tensorboard = False
   kw = dict(model=LatentTinyACT(config.model), loss_fn=tiny_loss, dataset=ds, progress=False)
   wd, whole = str(tmp_path / 'paused'), str(tmp_path / 'whole')
-  assert train_lib.train_and_evaluate(config, '', wd, max_steps=1, **kw)['final_step'] == 1
-  done = train_lib.train_and_evaluate(config, '', wd, **kw)
+  assert training.train_and_evaluate(config, '', wd, max_steps=1, **kw)['final_step'] == 1
+  done = training.train_and_evaluate(config, '', wd, **kw)
   assert done['complete'] and done['steps_this_call'] == 1 and len(done['models']) == 2
-  train_lib.train_and_evaluate(config, '', whole, **kw)
+  training.train_and_evaluate(config, '', whole, **kw)
   assert json.load(open(os.path.join(wd, 'config.json')))['num_models'] == 2
   for i in range(2):
     md = multi_model.model_dir(wd, i)
@@ -271,9 +272,9 @@ def test_paused_and_resumed_run_equals_the_uninterrupted_one(tmp_path):
     np.asarray(ckpt_lib.load_checkpoint(multi_model.model_dir(wd, 1))['params']['head']['kernel']),
   )  # two different models
   with pytest.raises(ValueError, match='holds a run of 2 model'):  # not as 3 models, nor as one in place
-    train_lib.train_and_evaluate(multi_config(3, '', num_steps=2), '', wd, **kw)
+    training.train_and_evaluate(multi_config(3, '', num_steps=2), '', wd, **kw)
   with pytest.raises(ValueError, match='holds a run of 2 model'):
-    train_lib.train_and_evaluate(tiny_config(num_steps=2), '', wd, **kw)
+    training.train_and_evaluate(tiny_config(num_steps=2), '', wd, **kw)
 
 
 def check_fifty_step_agreement(rows_multi, rows_single, params_multi, params_single, lr):
@@ -313,11 +314,11 @@ def test_tiny_config_fifty_steps_equal_single_runs(tmp_path, native_demos):
   config.num_models = 2
   config.model_overrides = 'seed=0,1;kl_weight=10,1;use_cvae=on,off'
   wd = str(tmp_path / 'multi')
-  train_lib.train_and_evaluate(config, '', wd, dataset=ds, progress=False, max_steps=25)
-  train_lib.train_and_evaluate(config, '', wd, dataset=ds, progress=False)
+  training.train_and_evaluate(config, '', wd, dataset=ds, progress=False, max_steps=25)
+  training.train_and_evaluate(config, '', wd, dataset=ds, progress=False)
   for i, c in enumerate(multi_model.model_configs(config)):
     single = str(tmp_path / f'single{i}')
-    train_lib.train_and_evaluate(c, '', single, dataset=ds, progress=False)
+    training.train_and_evaluate(c, '', single, dataset=ds, progress=False)
     a = ckpt_lib.load_checkpoint(multi_model.model_dir(wd, i), 'latest')
     b = ckpt_lib.load_checkpoint(single, 'latest')
     assert a['step'] == b['step'] == 50

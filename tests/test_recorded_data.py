@@ -18,7 +18,7 @@ from PIL import Image
 from act_jax import data as data_lib
 from act_jax import datasets
 from act_jax import input_pipeline as ip
-from act_jax import train as train_lib
+from act_jax import training
 from act_jax.datasets import hdf5, lerobot
 from envs_mjx import dataset as dataset_lib
 from experiments import cli
@@ -334,7 +334,7 @@ def test_train_from_an_hdf5_folder(collected, tmp_path):
     cfg.num_val_batches = 1
   kw = dict(model=tt.TinyACT(cfg.model), loss_fn=tt.tiny_loss, progress=False)
   wd = str(tmp_path / 'wd')
-  s = train_lib.train_and_evaluate(cfg, str(tmp_path / 'h5'), wd, **kw)
+  s = training.train_and_evaluate(cfg, str(tmp_path / 'h5'), wd, **kw)
   assert s['final_step'] == 4 and np.isfinite(s['best_val_loss'])
   rows = [json.loads(line) for line in open(os.path.join(wd, 'metrics.jsonl'))]
   assert any('train/data_wait_frac' in r for r in rows)
@@ -344,7 +344,7 @@ def test_train_from_an_hdf5_folder(collected, tmp_path):
     bad.model.camera_names = ('cam_high',)
     bad.data.image_height, bad.data.image_width = HW
   with pytest.raises(ValueError, match='cam_high'):
-    train_lib.train_and_evaluate(
+    training.train_and_evaluate(
       bad, str(tmp_path / 'h5'), str(tmp_path / 'wd2'), **dict(kw, model=tt.TinyACT(bad.model))
     )
 

@@ -22,6 +22,7 @@ from act_jax import data as data_lib
 from act_jax import folder_lock
 from act_jax import metrics_io
 from act_jax import train as train_lib
+from act_jax import training
 from envs_mjx import collect
 from envs_mjx import dataset
 from envs_mjx import collection as collect_cli
@@ -96,7 +97,7 @@ def test_training_refuses_a_workdir_in_use(tmp_path):
     with pytest.raises(
       folder_lock.FolderBusyError, match=f'training workdir {wd} is in use by process {p.pid}'
     ):
-      train_lib.train_and_evaluate(tt.tiny_config(), '', wd, dataset=tt.FakeDataset(tt.make_episodes()), **kw)
+      training.train_and_evaluate(tt.tiny_config(), '', wd, dataset=tt.FakeDataset(tt.make_episodes()), **kw)
   finally:
     _kill(p)
   assert sorted(os.listdir(wd)) == [folder_lock.LOCK_NAME]  # nothing of the refused run was written
@@ -280,16 +281,16 @@ def test_ctrl_c_saves_and_a_corrupt_checkpoint_is_skipped_with_a_bit_identical_r
   monkeypatch.setattr(metrics_io.MetricsWriter, 'write', write_then_ctrl_c)
   before = signal.getsignal(signal.SIGINT)  # the default handler, or what a test runner installed
   with pytest.raises(
-    train_lib.TrainingInterrupted, match='interrupted at step 8: saved .* rerun the same command'
+    training.TrainingInterrupted, match='interrupted at step 8: saved .* rerun the same command'
   ):
-    train_lib.train_and_evaluate(tt.tiny_config(), '', wd, **_train_kw())
+    training.train_and_evaluate(tt.tiny_config(), '', wd, **_train_kw())
   monkeypatch.undo()
   assert signal.getsignal(signal.SIGINT) is before  # the handler was put back
   assert sorted(os.listdir(os.path.join(wd, 'checkpoints', 'latest'))) == ['6', '8']
   uninterrupted = ckpt_lib.load_checkpoint(wd, 'latest', step=8)
   _flip_a_byte(os.path.join(wd, 'checkpoints', 'latest', '8'))
   capsys.readouterr()
-  again = train_lib.train_and_evaluate(tt.tiny_config(), '', wd, max_steps=2, **_train_kw())
+  again = training.train_and_evaluate(tt.tiny_config(), '', wd, max_steps=2, **_train_kw())
   assert 'step 8) is corrupt' in capsys.readouterr().err
   assert again['final_step'] == 8 and again['steps_this_call'] == 2  # from step 6
   resumed = ckpt_lib.load_checkpoint(wd, 'latest', step=8)
@@ -420,9 +421,9 @@ def test_a_truncated_dataset_given_to_render_is_one_error_line(tmp_path):
 
 def test_ctrl_c_in_the_train_command_is_exit_130_with_the_resume_hint(tmp_path, monkeypatch, capsys):
   def interrupted(*_, **__):
-    raise train_lib.TrainingInterrupted('training interrupted at step 4: saved ...; rerun the same command')
+    raise training.TrainingInterrupted('training interrupted at step 4: saved ...; rerun the same command')
 
-  monkeypatch.setattr(train_lib, 'train_and_evaluate', interrupted)
+  monkeypatch.setattr(training, 'train_and_evaluate', interrupted)
   (tmp_path / 'ds').mkdir()
   before = set(flags.FLAGS)
   try:

@@ -19,6 +19,7 @@ from act_jax import backbone as backbone_lib
 from act_jax import checkpoint as ckpt_lib
 from act_jax import data as data_lib
 from act_jax import train as train_lib
+from act_jax import training
 from envs_mjx import dataset as ds_lib
 from envs_mjx import scene
 from experiments import cli, train
@@ -314,8 +315,8 @@ def test_train_and_evaluate_outputs_and_resume(tmp_path):
   wd = str(tmp_path / 'wd')
   kw = dict(model=TinyACT(tiny_config().model), loss_fn=tiny_loss, dataset=ds, progress=False)
   # 6 steps, then the same call with num_steps 12 continues from the step-6 checkpoint
-  s6 = train_lib.train_and_evaluate(tiny_config(num_steps=6), '', wd, **kw)
-  s12 = train_lib.train_and_evaluate(tiny_config(), '', wd, **kw)
+  s6 = training.train_and_evaluate(tiny_config(num_steps=6), '', wd, **kw)
+  s12 = training.train_and_evaluate(tiny_config(), '', wd, **kw)
   assert s6['final_step'] == 6 and s12['final_step'] == 12
   for f in ('metrics.jsonl', 'loss_curves.png', 'config.json', 'norm_stats.json', 'summary.json'):
     assert os.path.exists(os.path.join(wd, f)), f
@@ -327,7 +328,7 @@ def test_train_and_evaluate_outputs_and_resume(tmp_path):
   best_val = min((r['val/loss'], r['step']) for r in rows if 'val/loss' in r)
   assert best_step == best_val[1] and s12['best_val_loss'] == pytest.approx(best_val[0])
   # rerunning the finished training trains nothing and still reports the last validation and window
-  again = train_lib.train_and_evaluate(tiny_config(), '', wd, **kw)
+  again = training.train_and_evaluate(tiny_config(), '', wd, **kw)
   assert again['steps_this_call'] == 0 and again['final_step'] == 12
   assert again['last_val'] == s12['last_val'] and again['last_val']['loss'] == pytest.approx(
     rows[-1]['val/loss']
@@ -351,7 +352,7 @@ def test_train_and_evaluate_outputs_and_resume(tmp_path):
   bad = tiny_config()
   bad.model.hidden_dim = 16
   with pytest.raises(ValueError, match='different config'):
-    train_lib.train_and_evaluate(bad, '', wd, **dict(kw, model=TinyACT(bad.model)))
+    training.train_and_evaluate(bad, '', wd, **dict(kw, model=TinyACT(bad.model)))
 
 
 def test_object_state_needs_a_matching_state_dim(tmp_path):
@@ -361,7 +362,7 @@ def test_object_state_needs_a_matching_state_dim(tmp_path):
   config = tiny_config(num_steps=2)
   config.data.object_state = True
   with pytest.raises(ValueError, match='state_dim=17'):
-    train_lib.train_and_evaluate(
+    training.train_and_evaluate(
       config,
       '',
       str(tmp_path / 'wd'),
@@ -378,17 +379,17 @@ def test_max_steps_pauses_and_resumes_bit_identical(tmp_path):
   ds = FakeDataset(make_episodes())
   kw = dict(model=TinyACT(tiny_config().model), loss_fn=tiny_loss, dataset=ds, progress=False)
   wd_a, wd_b = str(tmp_path / 'a'), str(tmp_path / 'b')
-  parts = [train_lib.train_and_evaluate(tiny_config(), '', wd_a, max_steps=5, **kw) for _ in range(3)]
+  parts = [training.train_and_evaluate(tiny_config(), '', wd_a, max_steps=5, **kw) for _ in range(3)]
   assert [p['final_step'] for p in parts] == [5, 10, 12]
   assert [p['complete'] for p in parts] == [False, False, True]
   assert [p['steps_this_call'] for p in parts] == [5, 5, 2]
-  whole = train_lib.train_and_evaluate(tiny_config(), '', wd_b, **kw)
+  whole = training.train_and_evaluate(tiny_config(), '', wd_b, **kw)
   assert whole['complete'] and whole['final_step'] == 12
 
   a, b = ckpt_lib.load_checkpoint(wd_a, 'latest'), ckpt_lib.load_checkpoint(wd_b, 'latest')
   jax.tree.map(np.testing.assert_array_equal, a['params'], b['params'])
   # a finished run does nothing more when called again
-  again = train_lib.train_and_evaluate(tiny_config(), '', wd_a, max_steps=5, **kw)
+  again = training.train_and_evaluate(tiny_config(), '', wd_a, max_steps=5, **kw)
   assert again['final_step'] == 12 and again['steps_this_call'] == 0 and again['complete']
 
 
@@ -400,13 +401,13 @@ def test_early_stopping_after_patience(tmp_path):
     num_steps=40, eval_every=2, checkpoint_every=100, lr=0.0, lr_backbone=0.0, early_stop_patience=3
   )
   wd = str(tmp_path / 'wd')
-  s = train_lib.train_and_evaluate(config, '', wd, **kw)
+  s = training.train_and_evaluate(config, '', wd, **kw)
   assert s['early_stopped'] and s['complete'] and s['final_step'] == 8  # best at 2; 4, 6, 8 stale
   rows = [json.loads(l) for l in open(os.path.join(wd, 'metrics.jsonl'))]
   assert [r['step'] for r in rows if 'val/loss' in r] == [2, 4, 6, 8]
   assert os.listdir(os.path.join(wd, 'checkpoints', 'best')) == ['2']
   # the stop is remembered: rerunning does not train further
-  s2 = train_lib.train_and_evaluate(config, '', wd, **kw)
+  s2 = training.train_and_evaluate(config, '', wd, **kw)
   assert s2['final_step'] == 8 and s2['steps_this_call'] == 0 and s2['early_stopped']
 
 
@@ -418,7 +419,7 @@ def test_backbone_bn_calibration_sets_statistics_of_training_frames(tmp_path):
   kw = dict(model=model, loss_fn=tiny_loss, dataset=ds, progress=False)
   config = tiny_config(num_steps=2, eval_every=2, checkpoint_every=2, backbone_bn_calibration=16)
   wd = str(tmp_path / 'wd')
-  train_lib.train_and_evaluate(config, '', wd, **kw)
+  training.train_and_evaluate(config, '', wd, **kw)
 
   bn = ckpt_lib.load_checkpoint(wd, 'latest')['model_state']['frozen_bn']['backbone_bn']
   # reference: the same frames through the initial conv, statistics in numpy
@@ -437,7 +438,7 @@ def test_backbone_bn_calibration_sets_statistics_of_training_frames(tmp_path):
   np.testing.assert_array_equal(bn['scale'], 1.0)
   # without it the identity stays
   wd2 = str(tmp_path / 'wd2')
-  train_lib.train_and_evaluate(tiny_config(num_steps=2, eval_every=2, checkpoint_every=2), '', wd2, **kw)
+  training.train_and_evaluate(tiny_config(num_steps=2, eval_every=2, checkpoint_every=2), '', wd2, **kw)
   bn2 = ckpt_lib.load_checkpoint(wd2, 'latest')['model_state']['frozen_bn']['backbone_bn']
   np.testing.assert_array_equal(bn2['mean'], 0.0)
   np.testing.assert_array_equal(bn2['var'], 1.0)
