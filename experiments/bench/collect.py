@@ -90,6 +90,10 @@ def bench_mjx(
     if watchdog is not None:
       watchdog.stage = text
 
+  # collect_batch splits only one-device CPU batches (map_in_cpu_chunks)
+  per_call = min(n, cpu_chunk) if jax.default_backend() == "cpu" and devices == 1 else n
+  calls = f"calls of at most {per_call} envs" if per_call < n else "one program"
+  print(f"MJX batch {n} as {calls}: compiling ...", flush=True)
   keys = collect.episode_keys(seed, 0, n)
   stage(f"compiling and running the first {n}-env batch")
   t0 = time.perf_counter()
@@ -105,7 +109,7 @@ def bench_mjx(
   return dict(
     engine=f"MJX {jax.devices()[0].platform} x{devices}",
     batch=n,
-    cpu_chunk=min(n, cpu_chunk) if jax.default_backend() == "cpu" else n,
+    cpu_chunk=per_call,
     seconds=dt,
     first_call_s=t_first,
     demos_per_s=n / dt,
@@ -171,29 +175,20 @@ def main(argv: list[str]) -> None:
   if counts[-1] > jax.device_count():
     raise ValueError(f"--devices={a.devices} but only {jax.device_count()} devices are visible")
   show(rows[0])
-  with contextlib.ExitStack() as stack:
-    watchdog = stack.enter_context(StallWatchdog(a.stall_s)) if a.stall_s else None
-    _bench_batches(a, batches, counts, rows, show, watchdog)
+  with StallWatchdog(a.stall_s) if a.stall_s else contextlib.nullcontext() as watchdog:
+    for n in batches:
+      one = None
+      for d in counts:
+        r = bench_mjx(a.task, n * d, d, cpu_chunk=a.cpu_chunk, watchdog=watchdog)
+        one = r if one is None else one
+        r["devices"] = d
+        r["scaling_efficiency"] = scaling_efficiency(r["demos_per_s"], d, one["demos_per_s"])
+        rows.append(r)
+        show(r)
+        if d > 1:
+          print(f"    {d} devices: scaling efficiency {100 * r['scaling_efficiency']:.1f} %", flush=True)
   if a.out:
     atomic_io.write_json_atomic(a.out, rows, indent=2)
-
-
-def _bench_batches(a, batches, counts, rows, show, watchdog) -> None:
-  for n in batches:
-    one = None
-    for d in counts:
-      if jax.default_backend() == "cpu" and d == 1:
-        print(
-          f"MJX batch {n * d} as calls of at most {min(n * d, a.cpu_chunk)} envs: compiling ...", flush=True
-        )
-      r = bench_mjx(a.task, n * d, d, cpu_chunk=a.cpu_chunk, watchdog=watchdog)
-      one = r if one is None else one
-      r["devices"] = d
-      r["scaling_efficiency"] = scaling_efficiency(r["demos_per_s"], d, one["demos_per_s"])
-      rows.append(r)
-      show(r)
-      if d > 1:
-        print(f"    {d} devices: scaling efficiency {100 * r['scaling_efficiency']:.1f} %", flush=True)
 
 
 if __name__ == "__main__":

@@ -43,7 +43,7 @@ class StallWatchdog:
   """Detects a stage that hangs without working (the XLA:CPU deadlock of large CPU batches).
 
   A daemon thread samples the process's CPU time once a second; if `stall_s` seconds pass in which it
-  grew by less than 5 % of one core, `on_stall(stage, stall_s)` runs once (by default an `error:` line
+  grew by less than 5 % of one core, `on_stall(stage, seconds without progress)` runs once (by default an `error:` line
   and exit status 3). A busy compile or run keeps the CPU time growing, so it never fires for slow
   work, only for work that has stopped. `stage` names what is running, for the message.
   """
