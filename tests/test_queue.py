@@ -287,9 +287,7 @@ def test_paper_plan_priorities_and_dependencies(tmp_path):
   by_name = {s.name: s for s in steps}
   trains = [s for s in steps if s.module == 'experiments.train']
   evals = [s for s in steps if s.module == 'experiments.eval']
-  assert len(trains) == 2 * 2 and len(evals) == 2 * len(
-    trains
-  )  # tasks x checkpoints (seeds: models); 2 modes
+  assert len(trains) == 2 * 3 * 2 and len(evals) == 2 * len(trains)  # tasks x seeds x checkpoints; 2 modes
   for t in trains:
     assert t.time_limit_flag == '--time_limit_s' and t.resumable
     k = int(_flag(t, 'config.num_steps'))
@@ -297,15 +295,24 @@ def test_paper_plan_priorities_and_dependencies(tmp_path):
     assert _flag(t, 'config').endswith('configs/paper.py') and 'backbone.npz' in _flag(
       t, 'config.backbone_weights'
     )
-  assert {(_flag(t, 'config.num_models'), _flag(t, 'config.model_overrides')) for t in trains} == {
-    ('3', 'seed=0,1,2')
-  }
+    assert _flag(t, 'config.num_models') is None and t.workdir.endswith(
+      f'train_seed{_flag(t, "config.seed")}'
+    )
+  assert sorted({_flag(t, 'config.seed') for t in trains}) == ['0', '1', '2']
   assert {(_flag(e, 'num_envs'), _flag(e, 'which')) for e in evals} == {('500', 'latest')}
   assert sum('--temporal_agg' in e.args for e in evals) == sum('--notemporal_agg' in e.args for e in evals)
   # the 20,000-step run continues the 10,000-step workdir only after both evaluations of step 10,000
-  t20 = by_name['train_insertion_seeds_20000']
-  assert set(t20.deps) == {f'eval_insertion_seeds_10000_{m}' for m in ('temporal_agg', 'open_loop')}
-  assert t20.workdir == by_name['train_insertion_seeds_10000'].workdir
+  t20 = by_name['train_insertion_seed1_20000']
+  assert set(t20.deps) == {f'eval_insertion_seed1_10000_{m}' for m in ('temporal_agg', 'open_loop')}
+  assert t20.workdir == by_name['train_insertion_seed1_10000'].workdir
+  # seed_programs='multi': the seeds as the models of one multi-model program
+  multi = queue_lib.load_plan(PAPER, str(tmp_path), {'seed_programs': 'multi'})
+  mtrains = [s for s in multi if s.module == 'experiments.train']
+  assert len(mtrains) == 2 * 2 and {
+    (_flag(t, 'config.num_models'), _flag(t, 'config.model_overrides')) for t in mtrains
+  } == {('3', 'seed=0,1,2')}
+  with pytest.raises(ValueError, match='seed_programs'):
+    queue_lib.load_plan(PAPER, str(tmp_path), {'seed_programs': 'vmap'})
   # priority: main runs, then ablations (from the same demos and backbone), then the bench rows
   kinds = [n.split('_')[0] for n in queue_lib.topological_order(steps)]
   first_ablate, first_bench = kinds.index('ablate'), kinds.index('bench')
@@ -325,7 +332,7 @@ def test_paper_plan_priorities_and_dependencies(tmp_path):
   # the dry run: the same structure at the tiny config, CPU sizes
   dry = queue_lib.load_plan(PAPER, str(tmp_path), {'dry_run': True})
   assert [s.name.rsplit('_', 1)[0] for s in dry if s.module == 'experiments.train'][:2] == [
-    'train_transfer_cube_seeds'
+    'train_transfer_cube_seed0'
   ] * 2
   assert all(_flag(s, 'config').endswith('configs/tiny.py') for s in dry if s.module == 'experiments.train')
   assert all('--backend=cpu' in s.args for s in dry if s.module == 'experiments.bench')

@@ -5,8 +5,8 @@
       --workdir=/tmp/paper_dry --time_limit_s=900      # the same steps at the tiny config, on a CPU
 
 1. transfer_cube and insertion: 50 scripted demos, a sim-pretrained backbone (experiments.pretrain_backbone),
-   the paper config trained with the seeds of `seeds` as the models of one multi-model program
-   (`--config.num_models`, per-model seeds), evaluated at `checkpoints` (10,000 and 20,000 steps: the
+   the paper config trained once per seed of `seeds` (`seed_programs='separate'`, the faster on a GPU;
+   'multi' trains them as the models of one multi-model program), evaluated at `checkpoints` (10,000 and 20,000 steps: the
    run continues in the same workdir after the first evaluation) with `eval_envs` rollouts per model in
    both modes (temporal ensemble, open loop) on the same start states: each seed and mean +- sd.
 2. Ablations on `ablation_tasks` (experiments.ablate's multi-model studies, `len(seeds)` training seeds
@@ -37,6 +37,7 @@ OPTIONS = dict(
   studies=('chunk_size', 'cvae', 'cvae_human', 'temporal_agg', 'num_demos'),
   demo_counts=(10, 25, 50, 100, 200, 500, 1000),
   bench_rows=('render', 'infer', 'train', 'collect', 'data'),
+  seed_programs='separate',
   dry_run=False,
 )
 
@@ -64,9 +65,15 @@ DRY_PIPELINE = (
 )
 
 
-def seed_runs(seeds, task_dir: str) -> list[tuple[str, str, tuple[str, ...]]]:
-  """(label, training workdir, config overrides) per training program: all seeds as the models of one
-  multi-model run (experiments.eval then evaluates every model of the workdir on the same starts)."""
+def seed_runs(seeds, task_dir: str, how: str = 'separate') -> list[tuple[str, str, tuple[str, ...]]]:
+  """(label, training workdir, config overrides) per training program. 'separate': one program per seed
+  in TASK_DIR/train_seed<S> (on one H200 one model's paper step takes 24.7 ms, 3 vmapped models 280.7 ms:
+  separate programs train 3 seeds 3.3x faster); 'multi': all seeds as the models of one multi-model run in
+  TASK_DIR/train (experiments.eval then evaluates every model of the workdir on the same starts)."""
+  if how == 'separate':
+    return [(f'seed{s}', os.path.join(task_dir, f'train_seed{s}'), (f'--config.seed={s}',)) for s in seeds]
+  if how != 'multi':
+    raise ValueError(f"seed_programs must be 'separate' or 'multi', got {how!r}.")
   overrides = (
     f'--config.num_models={len(seeds)}',
     f'--config.model_overrides=seed={",".join(map(str, seeds))}',
@@ -85,7 +92,7 @@ def main_runs(root, task, o) -> list:
     steps.pretrain(f'pretrain_{task}', data, backbone, o['config'], o['pretrain_steps'], [f'collect_{task}'],
                    ('--pretrain.batch_size=2', '--pretrain.eval_every=1') if dry else ()),
   ]  # fmt: skip
-  for label, workdir, overrides in seed_runs(o['seeds'], task_dir):
+  for label, workdir, overrides in seed_runs(o['seeds'], task_dir, o['seed_programs']):
     deps = [f'pretrain_{task}']
     for k in o['checkpoints']:
       name = f'train_{task}_{label}_{k}'
