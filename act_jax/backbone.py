@@ -13,11 +13,15 @@ block changes stride or width, ``downsample_conv`` / ``downsample_bn``.
 
 from __future__ import annotations
 
-from typing import Any
+import contextlib
+import contextvars
+import functools
+from typing import Any, Callable, Iterator
 
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+from jax import custom_batching
 
 # torchvision FrozenBatchNorm2d / DETR's copy use this epsilon.
 FROZEN_BN_EPS = 1e-5
@@ -106,6 +110,91 @@ def resolve_conv_impl(impl: str, out_positions: int) -> str:
   return impl
 
 
+# Set while a function is traced inside per_model_convolutions().
+_PER_MODEL = contextvars.ContextVar('act_jax_per_model_convolutions', default=False)
+
+
+@contextlib.contextmanager
+def per_model_convolutions() -> Iterator[None]:
+  """While a function is traced in this context, the backbone's XLA convolutions are :func:`looped_conv`
+  and ACT's 1x1 input projection :func:`pointwise_conv`: a vmap over models (act_jax.multi_model,
+  multi_impl='conv_loop') then keeps every model's convolution a plain one instead of one grouped
+  convolution. The same values either way."""
+  token = _PER_MODEL.set(True)
+  try:
+    yield
+  finally:
+    _PER_MODEL.reset(token)
+
+
+def per_model_active() -> bool:
+  """Whether the code being traced runs inside :func:`per_model_convolutions`."""
+  return _PER_MODEL.get()
+
+
+def _xla_conv(x: jnp.ndarray, w: jnp.ndarray, stride: int, pad: int) -> jnp.ndarray:
+  return jax.lax.conv_general_dilated(
+    x, w, (stride, stride), ((pad, pad), (pad, pad)), dimension_numbers=('NHWC', 'HWIO', 'NHWC')
+  )
+
+
+def _per_model(fn: Callable) -> Callable:
+  """FN as a custom_vmap function whose batching rule calls FN once per index of the vmapped axis
+  (a Python loop: N independent convolutions XLA schedules as it likes) and stacks the results."""
+  batched_fn = custom_batching.custom_vmap(fn)
+
+  @batched_fn.def_vmap
+  def _rule(axis_size, in_batched, *args):
+    outs = [fn(*(a[i] if b else a for a, b in zip(args, in_batched))) for i in range(axis_size)]
+    out = jax.tree.map(lambda *xs: jnp.stack(xs), *outs)
+    return out, jax.tree.map(lambda _: True, out)
+
+  return batched_fn
+
+
+@functools.lru_cache(maxsize=None)
+def _looped_conv_fn(stride: int, pad: int) -> Callable:
+  """looped_conv for one (stride, pad): a custom_vjp whose forward and backward (the convolution and
+  its two transposes, from jax.vjp of XLA's convolution) are each :func:`_per_model` functions, so
+  vmap(grad(...)) never builds a grouped convolution."""
+  conv = functools.partial(_xla_conv, stride=stride, pad=pad)
+  forward = _per_model(conv)
+  backward = _per_model(lambda x, w, g: jax.vjp(conv, x, w)[1](g))
+
+  @jax.custom_vjp
+  def f(x, w):
+    return forward(x, w)
+
+  def f_fwd(x, w):
+    return forward(x, w), (x, w)
+
+  def f_bwd(res, g):
+    x, w = res
+    return backward(x, w, g)
+
+  f.defvjp(f_fwd, f_bwd)
+  return f
+
+
+def looped_conv(x: jnp.ndarray, w: jnp.ndarray, stride: int, pad: int) -> jnp.ndarray:
+  """XLA's NHWC x HWIO convolution (as :func:`conv2d` with impl='xla'), which under ``jax.vmap`` runs
+  one convolution per index of the vmapped axis, forward and backward, instead of the grouped
+  convolution vmap makes of a batched kernel (slow on GPUs). Reverse-mode differentiable (custom_vjp);
+  not forward-mode."""
+  return _looped_conv_fn(int(stride), int(pad))(x, w)
+
+
+def pointwise_conv(lhs, rhs, window_strides, padding, lhs_dilation=None, rhs_dilation=None,
+                   dimension_numbers=None, feature_group_count=1, precision=None, **_):  # fmt: skip
+  """A drop-in ``conv_general_dilated`` for ``nn.Conv`` with a 1x1 kernel, stride 1, NHWC x HWIO: one
+  matmul over the channels (the same sum), which a vmap over models batches as a batched matmul
+  instead of a grouped convolution (ACT's input projection inside :func:`per_model_convolutions`)."""
+  del padding, lhs_dilation, rhs_dilation, dimension_numbers  # a 1x1, stride-1 kernel reads no neighbours
+  if rhs.shape[:2] != (1, 1) or tuple(window_strides) != (1, 1) or feature_group_count != 1:
+    raise ValueError(f'pointwise_conv takes 1x1 stride-1 kernels, got {rhs.shape} stride {window_strides}.')
+  return jnp.einsum('...c,co->...o', lhs, rhs[0, 0], precision=precision)
+
+
 def conv2d(x: jnp.ndarray, w: jnp.ndarray, stride: int, pad: int, impl: str = 'xla') -> jnp.ndarray:
   """NHWC x HWIO convolution with symmetric zero padding ``pad``: (N, H, W, C) -> (N, Ho, Wo, O).
 
@@ -116,14 +205,15 @@ def conv2d(x: jnp.ndarray, w: jnp.ndarray, stride: int, pad: int, impl: str = 'x
   and backward); the matmul does not. On larger maps the gain shrinks or turns into a loss (XLA's
   forward alone is faster on 4x4 and 8x10 maps) and every im2col costs compile time, hence 'auto' (see
   :func:`resolve_conv_impl`; ``python -m experiments.bench conv``, BUILD_NOTES "CPU convolutions").
+
+  Traced inside :func:`per_model_convolutions`, XLA's convolution is :func:`looped_conv`: the same
+  values, but one plain convolution per model under a vmap over models instead of a grouped one.
   """
   n, h, wd, c = x.shape
   k, o = w.shape[0], w.shape[-1]
   ho, wo = (h + 2 * pad - k) // stride + 1, (wd + 2 * pad - k) // stride + 1
   if resolve_conv_impl(impl, ho * wo) == 'xla':
-    return jax.lax.conv_general_dilated(
-      x, w, (stride, stride), ((pad, pad), (pad, pad)), dimension_numbers=('NHWC', 'HWIO', 'NHWC')
-    )
+    return looped_conv(x, w, stride, pad) if _PER_MODEL.get() else _xla_conv(x, w, stride, pad)
   xp = jnp.pad(x, ((0, 0), (pad, pad), (pad, pad), (0, 0))) if pad else x
   # tap (i, j) reads xp[stride*r + i, stride*s + j] for output (r, s); taps in the kernel's (i, j, C) order
   cols = [

@@ -32,7 +32,14 @@ import jax.numpy as jnp
 import ml_collections
 import numpy as np
 
-from act_jax.backbone import CONV_IMPLS, FROZEN_BN_COLLECTION, MAXPOOL_IMPLS, ResNet18
+from act_jax.backbone import (
+  CONV_IMPLS,
+  FROZEN_BN_COLLECTION,
+  MAXPOOL_IMPLS,
+  ResNet18,
+  per_model_active,
+  pointwise_conv,
+)
 from act_jax.transformer import (
   TransformerDecoder,
   TransformerEncoder,
@@ -290,6 +297,7 @@ class ACT(nn.Module):
       bias_init=torch_linear_bias(BACKBONE_CHANNELS),
       dtype=dtype,
       param_dtype=jnp.float32,
+      conv_general_dilated=pointwise_conv if per_model_active() else None,
       name='input_proj',
     )(feat)  # (B*N, h, w, D)
     fh, fw = feat.shape[1], feat.shape[2]

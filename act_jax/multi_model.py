@@ -46,6 +46,7 @@ import tqdm
 from jax.sharding import NamedSharding, PartitionSpec as P
 
 from act_jax import atomic_io
+from act_jax import backbone as backbone_lib
 from act_jax import checkpoint as ckpt_lib
 from act_jax import convert
 from act_jax import data as data_lib
@@ -54,6 +55,11 @@ from act_jax import train as train_lib
 from act_jax import validate
 
 MODEL_DIR = 'model_{}'
+# How one program computes N models (config.multi_impl; see make_multi_train_step). 'auto' is
+# AUTO_IMPL[backend]: the implementation `python -m experiments.bench train --num_models=...` measured
+# fastest there (BUILD_NOTES, "Multi-model training"); 'vmap' where none was measured.
+MULTI_IMPLS = ('auto', 'vmap', 'conv_loop', 'unroll')
+AUTO_IMPL = {'cpu': 'vmap'}
 # override field -> the hp key of act_jax.train.make_model_step that carries it as a traced value
 _HP_OF_FIELD = {
   'lr': 'lr',
@@ -238,6 +244,55 @@ def data_axes(data: data_lib.EpisodeData, per_model: bool) -> data_lib.EpisodeDa
   return data_lib.EpisodeData(qpos=ax, action=ax, lengths=None, action_pad=ax, physics_qpos=None, images=None)
 
 
+def resolve_impl(impl: str | None) -> str:
+  """'vmap', 'conv_loop' or 'unroll' for a config's multi_impl ('auto' or None: AUTO_IMPL of the backend)."""
+  impl = impl or 'auto'
+  if impl not in MULTI_IMPLS:
+    raise ValueError(f'config.multi_impl must be one of {MULTI_IMPLS}, got {impl!r}.')
+  return AUTO_IMPL.get(jax.default_backend(), 'vmap') if impl == 'auto' else impl
+
+
+def map_models(fn: Callable, impl: str, in_axes: Sequence[Any]) -> Callable:
+  """FN(*args) applied to every model: vmapped over IN_AXES ('vmap'; 'conv_loop' traced inside
+  act_jax.backbone.per_model_convolutions), or for 'unroll' called
+  once per model on the model's slices (an in_axes entry None: shared) with the outputs stacked, in
+  one program. N is the leading size of the first argument mapped on axis 0."""
+  if impl == 'vmap':
+    return jax.vmap(fn, in_axes=tuple(in_axes))
+  if impl == 'conv_loop':
+    vmapped = jax.vmap(fn, in_axes=tuple(in_axes))
+
+    def looped(*args):
+      with backbone_lib.per_model_convolutions():  # traced here: convolutions one per model
+        return vmapped(*args)
+
+    return looped
+
+  def unrolled(*args):
+    parts = [_split_by_axes(a, ax) for a, ax in zip(args, in_axes)]
+    n = next(leaf.shape[0] for subs, _, axes in parts for sub, a in zip(subs, axes) if a == 0
+             for leaf in jax.tree.leaves(sub))  # fmt: skip
+    outs = []
+    for i in range(n):
+      sliced = [
+        treedef.unflatten(
+          [sub if a is None else jax.tree.map(lambda x: x[i], sub) for sub, a in zip(subs, axes)]
+        )
+        for subs, treedef, axes in parts
+      ]
+      outs.append(fn(*sliced))
+    return jax.tree.map(lambda *xs: jnp.stack(xs), *outs)
+
+  return unrolled
+
+
+def _split_by_axes(tree: Any, axes: Any) -> tuple[list, Any, list]:
+  """TREE cut at the structure of AXES (an in_axes entry: None, 0 or a pytree prefix of TREE with those
+  leaves): (subtrees, the prefix's treedef, each subtree's axis)."""
+  leaves, treedef = jax.tree.flatten(axes, is_leaf=lambda x: x is None)
+  return treedef.flatten_up_to(tree), treedef, leaves
+
+
 def make_multi_train_step(
   prog: ml_collections.ConfigDict,
   hp: dict[str, np.ndarray],
@@ -246,15 +301,18 @@ def make_multi_train_step(
   loss_fn: Callable | None = None,
   render_fn: Callable | None = None,
   mesh=None,
+  impl: str | None = None,
 ) -> Callable:
-  """`train_step(state, data, rngs) -> (state, metrics)` of N models: make_model_step vmapped over the
-  leading model axis of the state, the rng keys (N, 2), hp and (per_model_data) the normalised arrays."""
+  """`train_step(state, data, rngs) -> (state, metrics)` of N models: make_model_step mapped over the
+  leading model axis of the state, the rng keys (N, 2), hp and (per_model_data) the normalised arrays,
+  by IMPL (resolve_impl; default prog.multi_impl)."""
+  impl = resolve_impl(impl or prog.get('multi_impl', 'auto'))
   step = train_lib.make_model_step(prog, loss_fn=loss_fn, render_fn=render_fn, mesh=mesh)
   hp_dev = {k: jnp.asarray(v) for k, v in hp.items()}
 
   def train_step(state, data, rngs):
     axes = data_axes(data, per_model_data) if isinstance(data, data_lib.EpisodeData) else 0
-    return jax.vmap(step, in_axes=(0, axes, 0, 0))(state, data, rngs, hp_dev)
+    return map_models(step, impl, (0, axes, 0, 0))(state, data, rngs, hp_dev)
 
   return train_step
 
@@ -267,14 +325,17 @@ def make_multi_eval_step(
   loss_fn: Callable | None = None,
   render_fn: Callable | None = None,
   mesh=None,
+  impl: str | None = None,
 ) -> Callable:
-  """`eval_step(state, val_data, rngs, index) -> metrics (N,)`: make_eval_step vmapped over the models."""
+  """`eval_step(state, val_data, rngs, index) -> metrics (N,)`: make_eval_step mapped over the models
+  (IMPL as make_multi_train_step's)."""
+  impl = resolve_impl(impl or eval_cfg.get('multi_impl', 'auto'))
   step = train_lib.make_eval_step(eval_cfg, loss_fn=loss_fn, render_fn=render_fn, mesh=mesh)
   hp_dev = {k: jnp.asarray(v) for k, v in hp.items() if k in ('use_cvae', 'kl_weight')}
 
   def eval_step(state, data, rngs, index):
     axes = data_axes(data, per_model_data)
-    return jax.vmap(step, in_axes=(0, axes, 0, None, 0))(state, data, rngs, index, hp_dev)
+    return map_models(step, impl, (0, axes, 0, None, 0))(state, data, rngs, index, hp_dev)
 
   return eval_step
 

@@ -286,6 +286,10 @@ class RobotPolicy:
       else (lambda: ensemble.open_loop_init(policy.chunk_size, self.action_dim, period=query_period))
     )
     self.query_period = ensemble.query_period(self._new_buffer())
+    # The buffer lives where the parameters do: a fresh one placed elsewhere (or not placed at all)
+    # would make the first query's program a different one from the second's, a second compile.
+    leaves = [x for x in jax.tree.leaves(policy.params) if isinstance(x, jax.Array)]
+    self._placement = leaves[0].sharding if leaves else None
     self.last_chunk: np.ndarray | None = None  # (K, A) the chunk of the latest query
     self.last_step_queried = False
     self.reset()
@@ -309,7 +313,8 @@ class RobotPolicy:
 
   def reset(self) -> None:
     """Starts a new episode: empties the chunk buffer and sets the step counter to 0."""
-    self._buffer = self._new_buffer()
+    buffer = self._new_buffer()
+    self._buffer = buffer if self._placement is None else jax.device_put(buffer, self._placement)
     self._t = 0
     self.last_chunk = None
     self.last_step_queried = False

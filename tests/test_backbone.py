@@ -1,5 +1,6 @@
 """ResNet-18 backbone: stride, frozen batch norm collection and its arithmetic."""
 
+import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -327,3 +328,30 @@ def test_unknown_conv_impl_is_refused():
     ResNet18(conv_impl='cudnn').init(jax.random.PRNGKey(0), x)
   with pytest.raises(ValueError, match='patches'):
     backbone.conv2d(x, jnp.zeros((3, 3, 3, 4)), 1, 1, 'im2col')
+
+
+@pytest.mark.parametrize('stride,pad,shared_input', [(1, 1, False), (2, 3, True)])
+def test_looped_conv_under_vmap_equals_the_grouped_one(stride, pad, shared_input):
+  """looped_conv under vmap(value_and_grad): XLA's convolution's values and both gradients, with one
+  plain convolution per model (no grouped convolution); pointwise_conv is nn.Conv's 1x1 convolution."""
+  k = jax.random.split(jax.random.PRNGKey(0), 3)
+  x = jax.random.normal(k[0], (2, 9, 11, 4) if shared_input else (3, 2, 9, 11, 4))
+  w = jax.random.normal(k[1], (3, 3, 3, 4, 5))
+
+  def grads(conv):
+    def loss(x, w):
+      return jnp.sum(jnp.sin(conv(x, w, stride, pad)))
+
+    fn = jax.vmap(jax.value_and_grad(loss, argnums=(0, 1)), in_axes=(None if shared_input else 0, 0))
+    return jax.jit(fn).lower(x, w)
+
+  ref, looped = grads(backbone._xla_conv), grads(backbone.looped_conv)  # pylint: disable=protected-access
+  assert 'feature_group_count = 3' in ref.as_text() and 'feature_group_count = 3' not in looped.as_text()
+  for a, b in zip(jax.tree.leaves(ref.compile()(x, w)), jax.tree.leaves(looped.compile()(x, w))):
+    np.testing.assert_allclose(b, a, rtol=1e-5, atol=1e-5)
+  conv = nn.Conv(5, (1, 1), conv_general_dilated=backbone.pointwise_conv)
+  plain = nn.Conv(5, (1, 1))
+  v = plain.init(k[2], x)
+  np.testing.assert_allclose(conv.apply(v, x), plain.apply(v, x), rtol=1e-5, atol=1e-6)
+  with pytest.raises(ValueError, match='1x1 stride-1'):
+    nn.Conv(5, (3, 3), conv_general_dilated=backbone.pointwise_conv).init(k[2], x)

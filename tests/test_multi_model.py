@@ -445,6 +445,9 @@ def test_bench_train_num_models_refuses_bad_counts_and_other_modes():
     cli.call(bench_train, ['--config=tiny', '--num_models=0'])
   with pytest.raises(ValueError, match='drop --variants'):
     cli.call(bench_train, ['--config=tiny', '--num_models=1,2', '--parts=model'])
+  with pytest.raises(ValueError, match='--multi_impls takes'):
+    bench_train.parse_impls('vmap,grouped')
+  assert bench_train.parse_impls('unroll, vmap') == ['unroll', 'vmap']
 
 
 @pytest.mark.integration
@@ -457,6 +460,7 @@ def test_bench_train_num_models_rows(capsys):
       '--dtypes=float32',
       '--steps=1',
       '--num_models=1,2',
+      '--multi_impls=vmap,unroll',
       '--height=32',
       '--width=32',
       '--set=model.hidden_dim=16',
@@ -466,8 +470,117 @@ def test_bench_train_num_models_rows(capsys):
   )
   out = capsys.readouterr().out
   lines = [l.split() for l in out.splitlines() if l.startswith('float32')]
-  assert [int(l[2]) for l in lines] == [1, 2]
+  assert [(int(l[2]), l[3]) for l in lines] == [(1, 'vmap'), (1, 'unroll'), (2, 'vmap'), (2, 'unroll')]
   for l in lines:
-    step_ms, separate_ms = float(l[3]), float(l[4])
-    assert step_ms > 0 and separate_ms > 0 and float(l[7]) == pytest.approx(separate_ms / step_ms, rel=0.02)
-  assert 'x 1 per-model' in out
+    step_ms, separate_ms = float(l[4]), float(l[5])
+    assert step_ms > 0 and separate_ms > 0 and float(l[8]) == pytest.approx(separate_ms / step_ms, rel=0.02)
+  assert 'x 1 per-model' in out and 'fastest float32 batch 2 N=2: ' in out
+
+
+def _tiny_act_models(n_layers: int):
+  """Everything a 2-model program of the real ACT needs on the tiny config (32x40 images, the smallest
+  ResNet-18 input), with seeds 0, 1 and learning rates 1e-3, 5e-4."""
+  config = tiny.get_config()
+  config.data.image_height, config.data.image_width = 32, 40
+  config.model.chunk_size = 5
+  if n_layers == 1:
+    config.model.enc_layers = config.model.dec_layers = 1
+    config.model.dim_feedforward = 64
+  config.batch_size, config.num_models, config.model_overrides = 2, 2, 'seed=0,1;lr=1e-3,5e-4'
+  configs = multi_model.model_configs(config)
+  episodes = make_episodes(n=4)
+  for i, ep in enumerate(episodes):
+    ep['images'] = {'top': np.random.default_rng(i).integers(0, 256, (len(ep['qpos']), 32, 40, 3), np.uint8)}
+  loaded, train_data, _, per_model = multi_model.load_data(configs, '', FakeDataset(episodes))
+  prog = multi_model.program_config(configs)
+  hp = multi_model.hyper_values(configs, loaded[0].train.num_episodes)
+  init = multi_model.stacked_state(prog, multi_model.initial_variables(configs, prog, None), None)
+  rngs = jnp.stack([jax.random.PRNGKey(c.seed) for c in configs])
+  return prog, hp, per_model, init, data_lib.put_replicated(train_data), rngs
+
+
+def _impl_steps(impls, steps, n_layers):
+  prog, hp, per_model, init, train_dev, rngs = _tiny_act_models(n_layers)
+  out = {}
+  for impl in impls:
+    step = jax.jit(multi_model.make_multi_train_step(prog, hp, per_model_data=per_model, impl=impl))
+    lowered = step.lower(init, train_dev, rngs)
+    grouped = 'feature_group_count = 2' in lowered.as_text()
+    compiled = lowered.compile()
+    state, metrics = init, []
+    for _ in range(steps):
+      state, m = compiled(state, train_dev, rngs)
+      metrics.append(jax.device_get(m))
+    out[impl] = (state, metrics, grouped)
+  return out
+
+
+def _assert_within_adam_rounding(a, b, steps, lr=1e-3):
+  """A and B agree to float32 rounding after STEPS AdamW steps at learning rate <= LR: all but a few in
+  10^4 elements within 1e-6, and none further apart than the STEPS updates can take them (Adam
+  normalises each gradient element, so one whose gradient is rounding noise may move by up to lr)."""
+  da, db = jax.tree.leaves(a), jax.tree.leaves(b)
+  assert len(da) == len(db)
+  diff = np.concatenate([np.abs(np.asarray(x) - np.asarray(y)).ravel() for x, y in zip(da, db)])
+  assert diff.max() <= steps * lr * 1.01 + 1e-6, diff.max()
+  assert np.mean(diff > 1e-6) < 1e-4, np.mean(diff > 1e-6)
+
+
+def _assert_impls_agree(out, steps):
+  ref_state, ref_metrics, ref_grouped = out['vmap']
+  assert ref_grouped  # vmap makes grouped convolutions of the models' convolutions
+  for impl, (state, metrics, grouped) in out.items():
+    if impl == 'vmap':
+      continue
+    assert not grouped, impl
+    for t in range(steps):
+      for k, v in ref_metrics[t].items():
+        np.testing.assert_allclose(metrics[t][k], v, rtol=RTOL, atol=ATOL, err_msg=f'{impl} {k} step {t}')
+    for i in range(2):
+      _assert_within_adam_rounding(unstack_params(state, i), unstack_params(ref_state, i), steps)
+  assert not np.allclose(ref_metrics[-1]['loss'][0], ref_metrics[-1]['loss'][1])  # two different models
+
+
+@pytest.mark.integration
+def test_every_multi_impl_equals_the_vmapped_program():
+  """The real ACT on the tiny config (32x40 images), 2 models with their own seeds and learning rates,
+  2 steps: 'conv_loop' (one plain convolution per model) and 'unroll' (the one-model step per model)
+  give the vmapped program's metrics and parameters to float32 rounding, and only 'vmap' builds
+  grouped convolutions. (The default tier checks looped_conv itself, tests/test_backbone.py, and both
+  implementations on the stand-in model below.)"""
+  _assert_impls_agree(_impl_steps(('vmap', 'conv_loop', 'unroll'), 2, n_layers=2), 2)
+
+
+def test_multi_impl_names():
+  assert multi_model.resolve_impl('unroll') == 'unroll'
+  assert multi_model.resolve_impl('auto') == multi_model.AUTO_IMPL.get(jax.default_backend(), 'vmap')
+  with pytest.raises(ValueError, match='multi_impl must be one of'):
+    multi_model.resolve_impl('grouped')
+
+
+def test_unrolled_models_on_the_stand_in_equal_vmap():
+  """Every override at once on the small stand-in model: 'unroll' (the one-model step once per model,
+  one program) gives the vmapped program's 2 steps."""
+  impl = 'unroll'
+  config = multi_config()
+  configs = multi_model.model_configs(config)
+  loaded, train_data, _, _ = multi_model.load_data(configs, '', FakeDataset(make_episodes(n=8)))
+  prog = multi_model.program_config(configs)
+  hp = multi_model.hyper_values(configs, loaded[0].train.num_episodes)
+  model = LatentTinyACT(prog.model)
+  init = multi_model.stacked_state(prog, multi_model.initial_variables(configs, prog, model), model)
+  rngs = jnp.stack([jax.random.PRNGKey(c.seed) for c in configs])
+  train_dev = data_lib.put_replicated(train_data)
+  states = {}
+  for name in ('vmap', impl):
+    step = jax.jit(
+      multi_model.make_multi_train_step(prog, hp, per_model_data=True, loss_fn=tiny_loss, impl=name)
+    )
+    state = init
+    for _ in range(2):
+      state, m = step(state, train_dev, rngs)
+    states[name] = (state, jax.device_get(m))
+  for k, v in states['vmap'][1].items():
+    np.testing.assert_allclose(states[impl][1][k], v, rtol=RTOL, atol=ATOL, err_msg=k)
+  for i in range(2):
+    assert_params_close(unstack_params(states[impl][0], i), unstack_params(states['vmap'][0], i))

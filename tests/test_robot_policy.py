@@ -8,6 +8,7 @@ comparison with a tiny untrained ACT checkpoint (its ResNet compiles take minute
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 
 import jax
@@ -203,9 +204,47 @@ def test_measure_latency_runs(toy, temporal_agg):
   _check_latency(toy, temporal_agg)
 
 
+_COMPILES = []
+jax.monitoring.register_event_duration_secs_listener(
+  lambda name, secs, **kw: (
+    _COMPILES.append(name) if name == '/jax/core/compile/backend_compile_duration' else None
+  )
+)
+
+
+def _compiles_per_call(robot, calls=3):
+  """The programs each of CALLS act() calls of a fresh episode lowered (compiled or loaded)."""
+  robot.reset()
+  h, w = robot.image_size
+  obs = {
+    'qpos': np.zeros(14, np.float32),
+    'images': {c: np.zeros((h, w, 3), np.uint8) for c in robot.cameras},
+  }
+  counts = []
+  for _ in range(calls):
+    before = len(_COMPILES)
+    robot.act(obs)
+    counts.append(len(_COMPILES) - before)
+  return counts
+
+
+def test_a_placed_policy_compiles_its_query_once(toy):
+  """Parameters placed on the device, as load() gives them: the first act() compiles the query, the second
+  and third reuse it (the fresh buffer is placed where the parameters are, like the query's output);
+  open loop compiles its buffer-only step once at the first step between queries."""
+  act = functools.partial(_toy_act)  # a chunk function of its own: no program of another test is reused
+  placed = dataclasses.replace(toy, act=act, params=jax.device_put(toy.params, jax.devices()[0]))
+  assert _compiles_per_call(policy_lib.RobotPolicy(placed)) == [1, 0, 0]
+  assert _compiles_per_call(policy_lib.RobotPolicy(placed), 3) == [0, 0, 0]  # a second robot: all cached
+  other = dataclasses.replace(placed, act=functools.partial(_toy_act))
+  assert _compiles_per_call(policy_lib.RobotPolicy(other, temporal_agg=False), 3)[0::2] == [1, 0]
+
+
 @pytest.mark.integration
 def test_load_and_measure_latency_of_a_checkpoint(tiny_workdir):
   robot = policy_lib.load(tiny_workdir, temporal_agg=False, query_period=2)
   assert robot.cameras == ('top',) and robot.image_size == (32, 64) and robot.query_period == 2
+  te = policy_lib.load(tiny_workdir)
+  assert _compiles_per_call(te) == [1, 0, 0]  # the loaded policy's query compiles once
   _check_latency(robot.policy, True)
   _check_latency(robot.policy, False)

@@ -7,7 +7,8 @@
       [--profile=DIR]   (trace each row's steps; prints device time by kernel and category)
       [--set KEY=VALUE ...]   (config overrides for every row, e.g. --set model.maxpool_impl=strided_max)
       [--variants='base;KEY=VALUE,KEY=VALUE;...']   (config variants to compare, one row group each)
-      [--num_models=1,2,4,8]   (N models in one vmapped program against N separate programs)
+      [--num_models=1,2,4,8 [--multi_impls=vmap,conv_loop,unroll]]   (N models in one program, by each
+                                implementation, against N separate programs)
 
 For every (dtype, batch) it times three jitted functions on the same synthetic state-only
 data (physics qpos of the task scene, rendered in-graph like a real run):
@@ -32,8 +33,10 @@ VALUEs are Python literals where they parse as one (True, 3, 0.5, ('top',)), tru
 anything else a string; KEY must be an existing config field.
 
 --num_models=1,2,4,...: multi-model training instead (act_jax.multi_model). For every (dtype, batch)
-and N it times the full step of N models in one vmapped program (seeds 0..N-1, on the same synthetic
-data) back to back, and, in the same run, N separate single-model programs: the single-model step
+and N it times the full step of N models in one program (seeds 0..N-1, on the same synthetic
+data) back to back by every implementation of --multi_impls ('vmap': every op batched over the
+models, convolutions grouped; 'conv_loop': vmap with one plain convolution per model; 'unroll': the
+one-model step N times in the program), and, in the same run, N separate single-model programs: the single-model step
 called on N states in turn per step, as N training processes sharing the device one after another
 would. Printed: the N-model step time, the N separate steps' total, per-model samples/s of each,
 the speed-up (separate / vmapped), and the N-model step time and per-model throughput against one model
@@ -267,9 +270,12 @@ def _synthetic_data(config, nq: int, qpos0, mesh) -> data_lib.EpisodeData:
   return train_lib.replicate(data, mesh)
 
 
-def bench_models(config, batch: int, dtype: str, steps: int, mx_render, nq: int, qpos0, counts) -> list[dict]:
-  """Per N in COUNTS: {'n', 't_multi' (s per N-model step), 't_separate' (s for N single-model steps),
-  'compile_s'}; 't_one' (one model's step) is the same in every row."""
+def bench_models(
+  config, batch: int, dtype: str, steps: int, mx_render, nq: int, qpos0, counts, impls=('vmap',)
+) -> list[dict]:
+  """Per N in COUNTS and implementation in IMPLS (act_jax.multi_model.MULTI_IMPLS): {'n', 'impl',
+  't_multi' (s per N-model step), 't_separate' (s for N single-model steps), 'compile_s'}; 't_one'
+  (one model's step) is the same in every row."""
   config = config.copy_and_resolve_references()
   with config.unlocked():
     config.batch_size = batch
@@ -309,15 +315,19 @@ def bench_models(config, batch: int, dtype: str, steps: int, mx_render, nq: int,
     t_sep = time_back_to_back(separate, (), steps)
     state = train_lib.replicate(multi_model.stacked_state(prog, variables[:n], None), mesh)
     rngs = train_lib.replicate(jnp.stack(keys[:n]), mesh)
-    step = train_lib.jit_train_step(
-      multi_model.make_multi_train_step(prog, {}, render_fn=mx_render, mesh=mesh), mesh, donate=False
-    )
-    t0 = time.perf_counter()
-    multi_c = step.lower(state, data, rngs).compile()
-    compile_s = time.perf_counter() - t0
-    t_multi = time_back_to_back(multi_c, (state, data, rngs), steps)
-    rows.append(dict(n=n, t_multi=t_multi, t_separate=t_sep, t_one=t_one, compile_s=compile_s))
-    del state, multi_c
+    for impl in impls:
+      step = train_lib.jit_train_step(
+        multi_model.make_multi_train_step(prog, {}, render_fn=mx_render, mesh=mesh, impl=impl),
+        mesh,
+        donate=False,
+      )
+      t0 = time.perf_counter()
+      multi_c = step.lower(state, data, rngs).compile()
+      compile_s = time.perf_counter() - t0
+      t_multi = time_back_to_back(multi_c, (state, data, rngs), steps)
+      rows.append(dict(n=n, impl=impl, t_multi=t_multi, t_separate=t_sep, t_one=t_one, compile_s=compile_s))
+      del multi_c
+    del state
   return rows
 
 
@@ -332,17 +342,29 @@ def parse_counts(text: str) -> list[int]:
   return counts
 
 
-def run_models(a, counts, config, batches, dtypes, m, render) -> None:
-  """--num_models: the multi-model rows (bench_models) for every (dtype, batch)."""
+def parse_impls(text: str) -> list[str]:
+  """--multi_impls 'vmap,conv_loop' -> the implementations (act_jax.multi_model.MULTI_IMPLS but 'auto')."""
+  impls = [x.strip() for x in text.split(',') if x.strip()]
+  known = [i for i in multi_model.MULTI_IMPLS if i != 'auto']
+  if not impls or any(i not in known for i in impls):
+    raise ValueError(f'--multi_impls takes a comma-separated list of {known}, got {text!r}.')
+  return impls
+
+
+def run_models(a, counts, config, batches, dtypes, m, render) -> list[dict]:
+  """--num_models: the multi-model rows (bench_models) for every (dtype, batch) and implementation;
+  returns them, and prints which implementation was fastest at each N."""
+  impls = parse_impls(a.multi_impls)
+  out = []
   print(
-    f'{"dtype":12} {"batch":>5} {"models":>6} {"step_ms":>9} {"separate_ms":>11} {"per-model/s":>11} '
+    f'{"dtype":12} {"batch":>5} {"models":>6} {"impl":>9} {"step_ms":>9} {"separate_ms":>11} {"per-model/s":>11} '
     f'{"separate/s":>10} {"speed-up":>8} {"x 1 step":>8} {"x 1 per-model":>13} {"compile_s":>9}',
     flush=True,
   )
   for dtype in dtypes:
     for b in batches:
       try:
-        rows = bench_models(config, b, dtype, a.steps, render, m.nq, m.qpos0, counts)
+        rows = bench_models(config, b, dtype, a.steps, render, m.nq, m.qpos0, counts, impls)
       except Exception as e:  # pylint: disable=broad-except
         if is_out_of_memory(e):
           print(f'{dtype:12} {b:5d}  out of memory: the largest batch that fits is the row above', flush=True)
@@ -350,19 +372,31 @@ def run_models(a, counts, config, batches, dtypes, m, render) -> None:
         raise
       for r in rows:
         n = r['n']
+        out.append(dict(r, dtype=dtype, batch=b))
         print(
-          f'{dtype:12} {b:5d} {n:6d} {1e3 * r["t_multi"]:9.1f} {1e3 * r["t_separate"]:11.1f} '
+          f'{dtype:12} {b:5d} {n:6d} {r["impl"]:>9} {1e3 * r["t_multi"]:9.1f} {1e3 * r["t_separate"]:11.1f} '
           f'{n * b / r["t_multi"]:11.1f} {n * b / r["t_separate"]:10.1f} {r["t_separate"] / r["t_multi"]:8.2f} '
           f'{r["t_multi"] / r["t_one"]:8.2f} {n * r["t_one"] / r["t_multi"]:13.2f} {r["compile_s"]:9.1f}',
           flush=True,
         )
+  best = {}
+  for r in out:  # the fastest implementation per (dtype, batch, N)
+    key = (r['dtype'], r['batch'], r['n'])
+    if key not in best or r['t_multi'] < best[key]['t_multi']:
+      best[key] = r
+  for (dtype, b, n), r in best.items():
+    sep = 'beats' if r['t_multi'] < r['t_separate'] else 'does not beat'
+    print(
+      f'fastest {dtype} batch {b} N={n}: {r["impl"]} ({1e3 * r["t_multi"]:.1f} ms; {sep} separate programs)'
+    )
   print(
-    'step_ms: one step of N models in one vmapped program (back to back, as in training); separate_ms: '
+    'step_ms: one step of N models in one program (impl: act_jax.multi_model.MULTI_IMPLS; back to back, as in training); separate_ms: '
     'N single-model programs stepped one after another, measured in the same run; per-model/s and '
     'separate/s: samples per second summed over the N models; speed-up: separate_ms / step_ms; '
     "x 1 step: step_ms over one model's step (goal for 8 models: <= 2); x 1 per-model: the N-model "
     "program's samples/s over one model's (goal: >= 4)."
   )
+  return out
 
 
 def print_profile(folder: str, steps: int) -> None:
@@ -435,6 +469,11 @@ def define_flags() -> None:
     '',
     'comma-separated model counts, e.g. 1,2,4,8: time N models in one vmapped step against N separate '
     'single-model programs (multi-model training) instead of the usual rows',
+  )
+  flags.DEFINE_string(
+    'multi_impls',
+    'vmap,conv_loop,unroll',
+    'with --num_models: the implementations to time (act_jax.multi_model.MULTI_IMPLS: vmap, conv_loop, unroll)',
   )
   flags.DEFINE_float('peak_tflops', 0.0, 'peak FLOP/s for MFU on unknown devices')
   flags.DEFINE_integer(

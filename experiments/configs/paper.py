@@ -74,6 +74,11 @@ def training_config(model: ml_collections.ConfigDict) -> ml_collections.ConfigDi
   # num_train_episodes; seeds default to seed + i). See act_jax.validate.model_overrides.
   c.num_models = 1
   c.model_overrides = ''
+  # How one program computes N models (act_jax.multi_model.MULTI_IMPLS): 'vmap' (every op batched over
+  # the models; a convolution becomes one grouped convolution), 'conv_loop' (vmap, but one plain
+  # convolution per model), 'unroll' (N copies of the one-model step in one program), or 'auto' (the
+  # one `bench train --num_models` measured fastest on the backend: multi_model.AUTO_IMPL).
+  c.multi_impl = 'auto'
   return c
 
 
