@@ -25,22 +25,24 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from act_jax import evaluate, folder_lock
+from act_jax import evaluate, folder_lock, multi_model
 from act_jax import policy as policy_lib
 from envs_mjx import constants, registry
 from experiments import checkpoint_eval, eval_sweep
 from experiments.atomic_io import write_json_atomic
 
 
-def stacked_policy(act, n: int):
-  """`policy(params (N, ...), obs (G*N, ...)) -> (G*N, K, A)`: `act` vmapped over N stacked policy params,
-  env j of the batch going to model j % N."""
+def stacked_policy(act, n: int, impl: str = 'vmap'):
+  """`policy(params (N, ...), obs (G*N, ...)) -> (G*N, K, A)`: `act` mapped over N stacked policy params,
+  env j of the batch going to model j % N, by IMPL (act_jax.multi_model.map_models: 'vmap', 'conv_loop'
+  with one plain convolution per model, 'unroll')."""
+  mapped = multi_model.map_models(act, impl, (0, 0))
 
   def policy(params, obs):
     g = obs['qpos'].shape[0] // n
-    per = jax.tree.map(lambda x: x.reshape(g, n, *x.shape[1:]), dict(obs))  # (G, N, ...)
-    chunk = jax.vmap(act, in_axes=(0, 1), out_axes=1)(params, per)  # (G, N, K, A)
-    return chunk.reshape(g * n, *chunk.shape[2:])
+    per = jax.tree.map(lambda x: jnp.swapaxes(x.reshape(g, n, *x.shape[1:]), 0, 1), dict(obs))  # (N, G, ...)
+    chunk = mapped(params, per)  # (N, G, K, A)
+    return jnp.swapaxes(chunk, 0, 1).reshape(g * n, *chunk.shape[2:])
 
   return policy
 
@@ -110,7 +112,7 @@ def run(args: types.SimpleNamespace, dirs: Sequence[str]) -> dict:
     params = jax.tree.map(lambda *xs: jnp.stack(xs), *[p.params for p in pols])
     res = evaluate.evaluate(
       env,
-      stacked_policy(p0.act, n),
+      stacked_policy(p0.act, n, multi_model.resolve_impl(p0.config.get('multi_impl', 'auto'))),
       params,
       chunk_size=p0.chunk_size,
       reset_keys=jnp.repeat(keys, n, axis=0),  # env e of model i at e * n + i

@@ -347,16 +347,17 @@ def two_model_workdir(tmp_path_factory, write_tiny_checkpoint):
   return str(wd)
 
 
-def test_stacked_policy_on_interleaved_envs_equals_each_model_alone_toy():
-  """multi_eval's layout on the toy env: 3 policies (another gain each) vmapped over 4 starts repeated
-  per model (groups of 2 starts x 3 models, the last padded) act as each policy evaluated alone."""
+@pytest.mark.parametrize('impl', ['vmap', 'unroll'])
+def test_stacked_policy_on_interleaved_envs_equals_each_model_alone_toy(impl):
+  """multi_eval's layout on the toy env: 3 policies (another gain each) mapped (IMPL) over 4 starts
+  repeated per model (groups of 2 starts x 3 models, the last padded) act as each policy alone."""
   env, k, n, starts = _ToyEnv(), 5, 3, 4
   pol = lambda w, obs: _toy_policy({'k': k, 'w': w}, obs)
   gains = jnp.asarray([0.2, -0.4, 0.7], jnp.float32)
   keys = evaluate.env_keys(3, starts)
   res = evaluate.evaluate(
     env,
-    multi_eval.stacked_policy(pol, n),
+    multi_eval.stacked_policy(pol, n, impl),
     gains,
     chunk_size=k,
     reset_keys=jnp.repeat(keys, n, axis=0),

@@ -306,11 +306,12 @@ def test_paper_plan_priorities_and_dependencies(tmp_path):
   assert set(t20.deps) == {f'eval_insertion_seed1_10000_{m}' for m in ('temporal_agg', 'open_loop')}
   assert t20.workdir == by_name['train_insertion_seed1_10000'].workdir
   # seed_programs='multi': the seeds as the models of one multi-model program
-  multi = queue_lib.load_plan(PAPER, str(tmp_path), {'seed_programs': 'multi'})
+  multi = queue_lib.load_plan(PAPER, str(tmp_path), {'seed_programs': 'multi', 'multi_impl': 'conv_loop'})
   mtrains = [s for s in multi if s.module == 'experiments.train']
   assert len(mtrains) == 2 * 2 and {
-    (_flag(t, 'config.num_models'), _flag(t, 'config.model_overrides')) for t in mtrains
-  } == {('3', 'seed=0,1,2')}
+    (_flag(t, 'config.num_models'), _flag(t, 'config.model_overrides'), _flag(t, 'config.multi_impl'))
+    for t in mtrains
+  } == {('3', 'seed=0,1,2', 'conv_loop')}
   with pytest.raises(ValueError, match='seed_programs'):
     queue_lib.load_plan(PAPER, str(tmp_path), {'seed_programs': 'vmap'})
   # priority: main runs, then ablations (from the same demos and backbone), then the bench rows

@@ -2,7 +2,8 @@
 
 `python -m experiments.bench NAME --help` lists the benchmark's flags. `python -m experiments.bench all
 --out=DIR` runs the performance rows (render, infer, train, collect, data), each as its own process,
-into one markdown table and JSON (experiments/bench/all.py).
+into one markdown table and JSON (experiments/bench/all.py); `python -m experiments.bench gpu --out=DIR`
+the GPU-efficiency rows within a time budget (experiments/bench/gpu.py).
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ from experiments import cli
 
 NAMES = (
   "all",
+  "gpu",
   "collect",
   "render",
   "train",

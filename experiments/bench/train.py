@@ -62,6 +62,7 @@ from act_jax import train as train_lib
 from envs_mjx import render as render_lib
 from envs_mjx import scene
 from experiments import cli, trace_reader
+from experiments.atomic_io import write_json_atomic
 from experiments.bench.common import (
   FP32_PRECISION,
   device_counts,
@@ -271,11 +272,11 @@ def _synthetic_data(config, nq: int, qpos0, mesh) -> data_lib.EpisodeData:
 
 
 def bench_models(
-  config, batch: int, dtype: str, steps: int, mx_render, nq: int, qpos0, counts, impls=('vmap',)
+  config, batch: int, dtype: str, steps: int, mx_render, nq: int, qpos0, counts, impls=('vmap',), on_row=None
 ) -> list[dict]:
   """Per N in COUNTS and implementation in IMPLS (act_jax.multi_model.MULTI_IMPLS): {'n', 'impl',
   't_multi' (s per N-model step), 't_separate' (s for N single-model steps), 'compile_s'}; 't_one'
-  (one model's step) is the same in every row."""
+  (one model's step) is the same in every row. ON_ROW(row) is called as each row is measured."""
   config = config.copy_and_resolve_references()
   with config.unlocked():
     config.batch_size = batch
@@ -326,6 +327,8 @@ def bench_models(
       compile_s = time.perf_counter() - t0
       t_multi = time_back_to_back(multi_c, (state, data, rngs), steps)
       rows.append(dict(n=n, impl=impl, t_multi=t_multi, t_separate=t_sep, t_one=t_one, compile_s=compile_s))
+      if on_row is not None:
+        on_row(rows[-1])
       del multi_c
     del state
   return rows
@@ -352,10 +355,24 @@ def parse_impls(text: str) -> list[str]:
 
 
 def run_models(a, counts, config, batches, dtypes, m, render) -> list[dict]:
-  """--num_models: the multi-model rows (bench_models) for every (dtype, batch) and implementation;
-  returns them, and prints which implementation was fastest at each N."""
+  """--num_models: the multi-model rows (bench_models) for every (dtype, batch) and implementation,
+  each printed (and written to --json) as soon as it is measured; returns them, and prints which
+  implementation was fastest at each N."""
   impls = parse_impls(a.multi_impls)
   out = []
+
+  def show(r, dtype, b):
+    n = r['n']
+    out.append(dict(r, dtype=dtype, batch=b))
+    print(
+      f'{dtype:12} {b:5d} {n:6d} {r["impl"]:>9} {1e3 * r["t_multi"]:9.1f} {1e3 * r["t_separate"]:11.1f} '
+      f'{n * b / r["t_multi"]:11.1f} {n * b / r["t_separate"]:10.1f} {r["t_separate"] / r["t_multi"]:8.2f} '
+      f'{r["t_multi"] / r["t_one"]:8.2f} {n * r["t_one"] / r["t_multi"]:13.2f} {r["compile_s"]:9.1f}',
+      flush=True,
+    )
+    if a.json:
+      write_json_atomic(a.json, out)
+
   print(
     f'{"dtype":12} {"batch":>5} {"models":>6} {"impl":>9} {"step_ms":>9} {"separate_ms":>11} {"per-model/s":>11} '
     f'{"separate/s":>10} {"speed-up":>8} {"x 1 step":>8} {"x 1 per-model":>13} {"compile_s":>9}',
@@ -364,21 +381,14 @@ def run_models(a, counts, config, batches, dtypes, m, render) -> list[dict]:
   for dtype in dtypes:
     for b in batches:
       try:
-        rows = bench_models(config, b, dtype, a.steps, render, m.nq, m.qpos0, counts, impls)
+        bench_models(
+          config, b, dtype, a.steps, render, m.nq, m.qpos0, counts, impls, lambda r: show(r, dtype, b)
+        )
       except Exception as e:  # pylint: disable=broad-except
         if is_out_of_memory(e):
           print(f'{dtype:12} {b:5d}  out of memory: the largest batch that fits is the row above', flush=True)
           break
         raise
-      for r in rows:
-        n = r['n']
-        out.append(dict(r, dtype=dtype, batch=b))
-        print(
-          f'{dtype:12} {b:5d} {n:6d} {r["impl"]:>9} {1e3 * r["t_multi"]:9.1f} {1e3 * r["t_separate"]:11.1f} '
-          f'{n * b / r["t_multi"]:11.1f} {n * b / r["t_separate"]:10.1f} {r["t_separate"] / r["t_multi"]:8.2f} '
-          f'{r["t_multi"] / r["t_one"]:8.2f} {n * r["t_one"] / r["t_multi"]:13.2f} {r["compile_s"]:9.1f}',
-          flush=True,
-        )
   best = {}
   for r in out:  # the fastest implementation per (dtype, batch, N)
     key = (r['dtype'], r['batch'], r['n'])
@@ -475,6 +485,7 @@ def define_flags() -> None:
     'vmap,conv_loop,unroll',
     'with --num_models: the implementations to time (act_jax.multi_model.MULTI_IMPLS: vmap, conv_loop, unroll)',
   )
+  flags.DEFINE_string('json', None, 'with --num_models: also write the rows to this JSON file')
   flags.DEFINE_float('peak_tflops', 0.0, 'peak FLOP/s for MFU on unknown devices')
   flags.DEFINE_integer(
     'devices',

@@ -38,6 +38,7 @@ OPTIONS = dict(
   demo_counts=(10, 25, 50, 100, 200, 500, 1000),
   bench_rows=('render', 'infer', 'train', 'collect', 'data'),
   seed_programs='separate',
+  multi_impl='auto',
   dry_run=False,
 )
 
@@ -65,11 +66,14 @@ DRY_PIPELINE = (
 )
 
 
-def seed_runs(seeds, task_dir: str, how: str = 'separate') -> list[tuple[str, str, tuple[str, ...]]]:
+def seed_runs(
+  seeds, task_dir: str, how: str = 'separate', multi_impl: str = 'auto'
+) -> list[tuple[str, str, tuple[str, ...]]]:
   """(label, training workdir, config overrides) per training program. 'separate': one program per seed
   in TASK_DIR/train_seed<S> (on one H200 one model's paper step takes 24.7 ms, 3 vmapped models 280.7 ms:
   separate programs train 3 seeds 3.3x faster); 'multi': all seeds as the models of one multi-model run in
-  TASK_DIR/train (experiments.eval then evaluates every model of the workdir on the same starts)."""
+  TASK_DIR/train (experiments.eval then evaluates every model of the workdir on the same starts), computed
+  by MULTI_IMPL (config.multi_impl: 'vmap', 'conv_loop', 'unroll' or 'auto')."""
   if how == 'separate':
     return [(f'seed{s}', os.path.join(task_dir, f'train_seed{s}'), (f'--config.seed={s}',)) for s in seeds]
   if how != 'multi':
@@ -77,6 +81,7 @@ def seed_runs(seeds, task_dir: str, how: str = 'separate') -> list[tuple[str, st
   overrides = (
     f'--config.num_models={len(seeds)}',
     f'--config.model_overrides=seed={",".join(map(str, seeds))}',
+    f'--config.multi_impl={multi_impl}',
   )
   return [('seeds', os.path.join(task_dir, 'train'), overrides)]
 
@@ -92,7 +97,7 @@ def main_runs(root, task, o) -> list:
     steps.pretrain(f'pretrain_{task}', data, backbone, o['config'], o['pretrain_steps'], [f'collect_{task}'],
                    ('--pretrain.batch_size=2', '--pretrain.eval_every=1') if dry else ()),
   ]  # fmt: skip
-  for label, workdir, overrides in seed_runs(o['seeds'], task_dir, o['seed_programs']):
+  for label, workdir, overrides in seed_runs(o['seeds'], task_dir, o['seed_programs'], o['multi_impl']):
     deps = [f'pretrain_{task}']
     for k in o['checkpoints']:
       name = f'train_{task}_{label}_{k}'
