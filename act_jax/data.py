@@ -28,6 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from act_jax import atomic_io
+from act_jax.datasets import episodes as episodes_lib
 from envs_mjx import constants
 
 STATE_DIM = constants.STATE_DIM  # the 14-dim ALOHA qpos/action
@@ -181,6 +182,14 @@ class EpisodeData:
     return self.qpos.shape[0]
 
 
+def _episode_label(i: int, ep: Mapping[str, Any]) -> str:
+  meta = ep.get('metadata') or {}
+  where = f'file {meta["file"]}' if meta.get('file') else None
+  if where is None and 'episode_index' in meta:
+    where = f'episode_index {int(meta["episode_index"])}'
+  return f'episode {i}' + (f' ({where})' if where else '')
+
+
 def validate_episodes(
   episodes: Sequence[Mapping[str, Any]],
   cameras: Sequence[str],
@@ -209,6 +218,12 @@ def validate_episodes(
         f'episode {i}: qpos has {t} steps but action has {len(ep["action"])}; '
         'every episode needs equally long, non-empty qpos and action arrays.'
       )
+  # The readers check this too (naming their files); here for episodes given in memory.
+  episodes_lib.check_finite(
+    episodes,
+    [_episode_label(i, ep) for i, ep in enumerate(episodes)],
+    'fix or drop that episode before training',
+  )
   if not need_images or not cameras:
     return 'none'
   stored = [set((ep.get('images') or {}).keys()) for ep in episodes]

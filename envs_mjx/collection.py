@@ -17,7 +17,6 @@ enough demos passed).
 from __future__ import annotations
 
 import glob
-import json
 import math
 import os
 import re
@@ -132,8 +131,11 @@ def run(
   validate.output_dir(out, '--out')
   staging, old = out + STAGING_SUFFIX, out + OLD_SUFFIX
   kw = dict(num_envs=num_envs, num_episodes=num_episodes, max_batches=max_batches, log=log)
+  # Checked before the lock is taken too: the lock file would be added to a folder that is refused.
+  _refuse_foreign(out, '--out')
   with folder_lock.hold(out, 'dataset folder'):
-    _refuse_foreign(out, '--out')
+    _refuse_foreign(out, '--out')  # again as OUT's only writer
+    dataset.remove_tfds_leftovers(out)  # of a write cut short (kill, Ctrl-C, a full disk)
     _finish_interrupted_swap(out, staging, old)
     if not dataset.holds_complete_dataset(out):
       return _collect_into(out, manifest, overwrite=overwrite, cameras=cameras, image_size=image_size, **kw)
@@ -147,8 +149,10 @@ def run(
         f'{out} already holds a complete {task} dataset: pass --overwrite to replace it (the old one '
         f'stays in place, readable, until the new one is complete), or choose another --out{pending}'
       )
+    _refuse_foreign(staging, 'the replacement folder')
     with folder_lock.hold(staging, 'replacement folder'):
       _refuse_foreign(staging, 'the replacement folder')
+      dataset.remove_tfds_leftovers(staging)
       generation = int((dataset.read_manifest(out) or {}).get('generation', 0)) + 1
       log(f'collecting the replacement in {staging}; {out} stays as it is until it is complete')
       summary = _collect_into(
@@ -211,8 +215,16 @@ def _collect_into(
   progress = os.path.join(out, dataset.PROGRESS_NAME)
   resumed = False
   if os.path.exists(os.path.join(progress, 'manifest.json')):
-    with open(os.path.join(progress, 'manifest.json')) as f:
-      old = json.load(f)
+    try:
+      old = dataset.load_json(
+        os.path.join(progress, 'manifest.json'),
+        f'it records the settings of the interrupted collection whose batches {progress} holds: rerun '
+        'with --overwrite to start that collection over',
+      )
+    except ValueError:
+      if not overwrite:
+        raise
+      old = {}  # damaged: started over below
     old.setdefault('demo_style', 'scripted')  # progress saved before styles were recorded
     if old == manifest:
       resumed = True
@@ -287,16 +299,16 @@ def _collect_into(
       n_paper += int(res['success'].sum())
       kept = n_strict
       missing = max(0, num_episodes - kept)
-      # This run's rate: after the first batch (which includes compiling) from the later ones.
-      timed = this_run[1:] or this_run
-      per_batch = max(sum(timed) / len(timed), 1e-6)
+      # This run's rate and ETA from its batches after the first, whose time includes compiling (minutes
+      # on a CPU, where a batch takes seconds): after the first batch there is no rate to go by yet.
       batches_left = math.ceil(missing / max(n_strict / attempted, 0.05) / batch) if missing else 0
-      eta = f', ETA {_fmt_s(batches_left * per_batch)}' if missing else ''
-      rate = (
-        f'{batch / per_batch:.1f} demos/s'
-        if len(this_run) > 1
-        else f'first batch {_fmt_s(this_run[0])} incl. compiling'
-      )
+      if len(this_run) > 1:
+        per_batch = max(sum(this_run[1:]) / (len(this_run) - 1), 1e-6)
+        rate = f'{batch / per_batch:.1f} demos/s'
+        eta = f', ETA {_fmt_s(batches_left * per_batch)}' if missing else ''
+      else:
+        rate = f'first batch {_fmt_s(this_run[0])} incl. compiling'
+        eta = ', ETA after the next batch' if missing else ''
       log(
         f'batch {len(saved) + len(this_run) - 1}: {attempted} demos simulated ({rate}), strict {n_strict}/{attempted}, '
         f'paper {n_paper}/{attempted}, kept {min(kept, num_episodes)}/{num_episodes}{eta}'

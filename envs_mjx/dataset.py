@@ -21,6 +21,7 @@ from typing import Iterable, Sequence
 import numpy as np
 import tensorflow_datasets as tfds
 
+from act_jax.datasets import episodes as episodes_lib
 from envs_mjx import constants as c
 
 BUILDER_NAME = "aloha_demos"
@@ -148,6 +149,39 @@ PROGRESS_NAME = "_progress"
 SUMMARY_NAME = "collect_summary.json"
 LOCK_NAME = ".act_jax.lock"
 _OWN_FILES = (MANIFEST_NAME, SUMMARY_NAME, LOCK_NAME)
+# TFDS's download folder: `download_and_prepare` creates DATA_DIR/downloads/extracted (empty: this builder
+# downloads nothing). write_dataset removes it when done; a write cut short (kill, Ctrl-C, a full disk)
+# leaves it behind, and then it counts as the collection's own (only while it holds nothing else).
+TFDS_DOWNLOADS = "downloads"
+_TFDS_DOWNLOAD_CHILDREN = ("extracted", "manual")
+
+
+def is_tfds_leftover(path: str) -> bool:
+  """PATH is the `downloads` folder TFDS leaves in a data_dir: empty, or holding only its empty
+  `extracted` / `manual` folders (no file: a folder of the user's, or with anything in it, is not)."""
+  if (
+    os.path.basename(os.path.normpath(path)) != TFDS_DOWNLOADS
+    or os.path.islink(path)
+    or not os.path.isdir(path)
+  ):
+    return False
+  for child in os.listdir(path):
+    sub = os.path.join(path, child)
+    if (
+      child not in _TFDS_DOWNLOAD_CHILDREN or os.path.islink(sub) or not os.path.isdir(sub) or os.listdir(sub)
+    ):
+      return False
+  return True
+
+
+def remove_tfds_leftovers(out_dir: str) -> None:
+  """Removes the empty `downloads` folder TFDS leaves in OUT_DIR (os.rmdir: never a file)."""
+  path = os.path.join(out_dir, TFDS_DOWNLOADS)
+  if not is_tfds_leftover(path):
+    return
+  for child in os.listdir(path):
+    os.rmdir(os.path.join(path, child))
+  os.rmdir(path)
 
 
 def _is_own_temporary(name: str, finals: Sequence[str]) -> bool:
@@ -162,7 +196,8 @@ def _is_own_temporary(name: str, finals: Sequence[str]) -> bool:
 def foreign_entries(out_dir: str) -> list[str]:
   """Paths (relative to OUT_DIR) of what is in OUT_DIR that this project did not write there as a
   dataset folder: the files a replacement (`collect --overwrite`) must never delete. [] for a folder
-  that is missing, empty or holds only a collection's files."""
+  that is missing, empty or holds only a collection's files (TFDS's empty `downloads` folder of an
+  interrupted write included, see is_tfds_leftover)."""
   if not os.path.isdir(out_dir):
     return []
   foreign = []
@@ -171,6 +206,8 @@ def foreign_entries(out_dir: str) -> list[str]:
     if name in _OWN_FILES or _is_own_temporary(name, _OWN_FILES):
       continue
     if name == PROGRESS_NAME and os.path.isdir(path):
+      continue
+    if is_tfds_leftover(path):
       continue
     if name == BUILDER_NAME and os.path.isdir(path):
       for task in sorted(os.listdir(path)):
@@ -194,8 +231,25 @@ def read_manifest(out_dir: str) -> dict | None:
   path = os.path.join(out_dir, MANIFEST_NAME)
   if not os.path.exists(path):
     return None
-  with open(path) as f:
-    return json.load(f)
+  return load_json(
+    path,
+    "it is experiments.collect's record of a complete collection: delete it and rerun the command "
+    "(a dataset beside it stays readable; pass --overwrite to collect a new one)",
+  )
+
+
+def load_json(path: str, what_to_do: str):
+  """The JSON value in PATH; a file that is not UTF-8 JSON (damaged, overwritten) is a ValueError naming
+  PATH and ending in `what_to_do`."""
+  with open(path, "rb") as f:
+    raw = f.read()
+  try:
+    return json.loads(raw.decode("utf-8"))
+  except UnicodeDecodeError as e:
+    problem = f"byte {raw[e.start]:#04x} at offset {e.start} is not UTF-8 text"
+  except json.JSONDecodeError as e:
+    problem = f"not valid JSON: {e}"
+  raise ValueError(f"{path} is damaged ({problem}); {what_to_do}.")
 
 
 def holds_complete_dataset(out_dir: str) -> bool:
@@ -250,7 +304,7 @@ def write_dataset(
     )
   finally:
     tfds.display_progress_bar(was_shown)
-  shutil.rmtree(os.path.join(out_dir, "downloads"), ignore_errors=True)
+  remove_tfds_leftovers(out_dir)
   return final
 
 
@@ -309,8 +363,18 @@ def _stack_steps(steps: Iterable[dict]) -> dict:
 def read_dataset(path: str) -> Dataset:
   """Loads every episode of a dataset written by `write_dataset` into numpy arrays."""
   folder = find_dataset(path)
+  redo = "collect the dataset again (python -m experiments.collect --overwrite)"
+  for name in ("dataset_info.json", "features.json"):  # TFDS's own error names neither file
+    if os.path.exists(os.path.join(folder, name)):
+      load_json(os.path.join(folder, name), redo)
   try:
     builder = tfds.builder_from_directory(folder)
+  except Exception as e:  # valid JSON that TFDS cannot parse (protobuf's ParseError, KeyError, ...)
+    raise ValueError(
+      f"the metadata of the dataset at {folder} (dataset_info.json, features.json) cannot be read "
+      f"({type(e).__name__}: {str(e)[:200]}); {redo}"
+    ) from e
+  try:
     source = builder.as_data_source()["train"]
     n = len(source)
     episodes = []
@@ -329,6 +393,14 @@ def read_dataset(path: str) -> Dataset:
   if n == 0:
     raise ValueError(f"the dataset at {folder} holds no episodes")
   episodes.sort(key=lambda e: int(e["metadata"]["episode_index"]))
+  episodes_lib.check_finite(
+    episodes,
+    [
+      f"episode {i} (episode_index {int(e['metadata']['episode_index'])}) of {folder}"
+      for i, e in enumerate(episodes)
+    ],
+    redo,
+  )
   obs_feat = builder.info.features["steps"]["observation"]
   cameras = tuple(obs_feat["images"].keys()) if "images" in obs_feat else ()
   image_size = tuple(obs_feat["images"][cameras[0]].shape[:2]) if cameras else None

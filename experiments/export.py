@@ -114,6 +114,13 @@ def _manifest_path(out: str, fmt: str) -> str:
   return os.path.join(out, hdf5.EXPORT_MANIFEST) if fmt == 'hdf5' else os.path.join(out, 'meta', 'info.json')
 
 
+def _episode_done(out: str, fmt: str, i: int, cameras, stats_dir: str) -> bool:
+  """Episode I of an export into OUT is complete (written under its final names)."""
+  if fmt == 'hdf5':
+    return os.path.exists(hdf5.episode_path(out, i))
+  return lerobot.episode_complete(out, i, cameras) and os.path.exists(os.path.join(stats_dir, f'{i}.json'))
+
+
 def run(
   dataset: str,
   fmt: str,
@@ -159,8 +166,7 @@ def run(
     if overwrite:
       shutil.rmtree(out)
     elif os.path.exists(progress):
-      with open(progress) as f:
-        old = json.load(f)
+      old = dataset_lib.load_json(progress, 'delete it and rerun with --overwrite to start the export over')
       if old != settings:
         raise ValueError(
           f'{out} holds an interrupted export with other settings {old}: rerun with those settings to '
@@ -183,78 +189,87 @@ def run(
   n = len(src.episodes)
   lengths = [len(ep['action']) for ep in src.episodes]
   t0, written = time.time(), 0
-  for i, ep in enumerate(src.episodes):
-    done = (
-      os.path.exists(hdf5.episode_path(out, i))
-      if fmt == 'hdf5'
-      else lerobot.episode_complete(out, i, cameras) and os.path.exists(os.path.join(stats_dir, f'{i}.json'))
-    )
-    if done:
-      continue
-    stored = ep.get('images') or {}
-    if render is None and not all(
-      cam in stored and tuple(stored[cam].shape[1:3]) == tuple(image_size) for cam in cameras
-    ):
-      render = _renderer(src.task, cameras, image_size)
-    images = _images(ep, cameras, image_size, render)
+  try:
+    for i, ep in enumerate(src.episodes):
+      if _episode_done(out, fmt, i, cameras, stats_dir):
+        continue
+      stored = ep.get('images') or {}
+      if render is None and not all(
+        cam in stored and tuple(stored[cam].shape[1:3]) == tuple(image_size) for cam in cameras
+      ):
+        render = _renderer(src.task, cameras, image_size)
+      images = _images(ep, cameras, image_size, render)
+      if fmt == 'hdf5':
+        hdf5.write_episode(
+          hdf5.episode_path(out, i),
+          qpos=ep['qpos'],
+          qvel=ep['qvel'],
+          action=ep['action'],
+          images=images,
+          sim=True,
+          task=src.task,
+          compress_quality=compress_quality or None,
+        )
+      else:
+        lerobot.write_episode(
+          out,
+          i,
+          first_index=int(sum(lengths[:i])),
+          qpos=ep['qpos'],
+          qvel=ep['qvel'],
+          action=ep['action'],
+          images=images,
+          fps=fps,
+          codec=codec,
+          crf=crf,
+        )
+        tmp = os.path.join(stats_dir, f'.{i}.json.tmp')
+        with open(tmp, 'w') as f:
+          json.dump(_image_stats(images), f)
+        os.replace(tmp, os.path.join(stats_dir, f'{i}.json'))
+      written += 1
+      rate = written / max(time.time() - t0, 1e-9)
+      left = n - i - 1
+      log(f'episode {i + 1}/{n} written: {rate:.2f} episodes/s, ETA {left / rate:.0f} s', flush=True)
+
     if fmt == 'hdf5':
-      hdf5.write_episode(
-        hdf5.episode_path(out, i),
-        qpos=ep['qpos'],
-        qvel=ep['qvel'],
-        action=ep['action'],
-        images=images,
-        sim=True,
-        task=src.task,
-        compress_quality=compress_quality or None,
+      manifest = dict(
+        settings, task=src.task, lengths=lengths, layout='tonyzhaozh/act record_sim_episodes.py'
       )
+      tmp = _manifest_path(out, fmt) + '.tmp'
+      with open(tmp, 'w') as f:
+        json.dump(manifest, f, indent=1)
+      os.replace(tmp, _manifest_path(out, fmt))
     else:
-      lerobot.write_episode(
+      parts = []
+      for i in range(n):
+        with open(os.path.join(stats_dir, f'{i}.json')) as f:
+          parts.append(json.load(f))
+      cat = lambda k: np.concatenate([np.asarray(ep[k], np.float32) for ep in src.episodes])
+      lerobot.write_meta(
         out,
-        i,
-        first_index=int(sum(lengths[:i])),
-        qpos=ep['qpos'],
-        qvel=ep['qvel'],
-        action=ep['action'],
-        images=images,
+        lengths=lengths,
+        task=src.task,
+        cameras=cameras,
+        image_size=image_size,
         fps=fps,
         codec=codec,
-        crf=crf,
+        states={
+          'observation.state': cat('qpos'),
+          'observation.velocity': cat('qvel'),
+          'action': cat('action'),
+        },
+        image_stats=_merge_image_stats(parts, cameras),
       )
-      tmp = os.path.join(stats_dir, f'.{i}.json.tmp')
-      with open(tmp, 'w') as f:
-        json.dump(_image_stats(images), f)
-      os.replace(tmp, os.path.join(stats_dir, f'{i}.json'))
-    written += 1
-    rate = written / max(time.time() - t0, 1e-9)
-    left = n - i - 1
-    log(f'episode {i + 1}/{n} written: {rate:.2f} episodes/s, ETA {left / rate:.0f} s', flush=True)
-
-  if fmt == 'hdf5':
-    manifest = dict(settings, task=src.task, lengths=lengths, layout='tonyzhaozh/act record_sim_episodes.py')
-    tmp = _manifest_path(out, fmt) + '.tmp'
-    with open(tmp, 'w') as f:
-      json.dump(manifest, f, indent=1)
-    os.replace(tmp, _manifest_path(out, fmt))
-  else:
-    parts = []
-    for i in range(n):
-      with open(os.path.join(stats_dir, f'{i}.json')) as f:
-        parts.append(json.load(f))
-    cat = lambda k: np.concatenate([np.asarray(ep[k], np.float32) for ep in src.episodes])
-    lerobot.write_meta(
-      out,
-      lengths=lengths,
-      task=src.task,
-      cameras=cameras,
-      image_size=image_size,
-      fps=fps,
-      codec=codec,
-      states={'observation.state': cat('qpos'), 'observation.velocity': cat('qvel'), 'action': cat('action')},
-      image_stats=_merge_image_stats(parts, cameras),
-    )
+    os.remove(progress)  # the export is complete (its manifest is written)
+  except KeyboardInterrupt:
+    done = sum(_episode_done(out, fmt, i, cameras, stats_dir) for i in range(n))
+    raise KeyboardInterrupt(
+      f'export interrupted: {done} of {n} episodes are complete in {out} and kept ({hdf5.EXPORT_PROGRESS} '
+      'there marks the export unfinished, so readers refuse the folder); rerun the same command without '
+      '--overwrite to resume it from the missing episodes (--overwrite would start over)'
+    ) from None
   shutil.rmtree(stats_dir, ignore_errors=True)
-  os.remove(progress)
   summary = dict(settings, out=os.path.abspath(out), written_this_call=written, wall_s=time.time() - t0)
   log(f'exported {n} episodes ({fmt}) to {out}; train on it with python -m experiments.train --dataset={out}')
   return summary

@@ -9,7 +9,9 @@ The frames come from `envs_mjx.render.render_qpos` on the episode's 'physics_qpo
 
 from __future__ import annotations
 
+import contextlib
 import os
+import re
 import time
 
 import imageio
@@ -56,6 +58,38 @@ def main(argv: list[str]) -> str:
   return _render_episode(args, height, width)
 
 
+def _writer_alive(pid: int) -> bool:
+  if pid == os.getpid():
+    return True
+  try:
+    os.kill(pid, 0)  # signal 0: only asks whether the process exists
+  except ProcessLookupError:
+    return False
+  except PermissionError:  # another user's live process
+    return True
+  return True
+
+
+def remove_stale_temporaries(path: str) -> list[str]:
+  """Removes the temporaries of PATH (`<root>.tmp-<pid><ext>`, act_jax.atomic_io.temporary_name) whose
+  writer process is gone; returns their paths.
+
+  A render killed mid-write leaves its temporary mp4 behind (the orphaned ffmpeg even finishes it into a
+  playable file). Only those of dead writers go: a live process (another render of the same --out) keeps
+  its temporary; a reused pid only delays a removal to a later run."""
+  folder = os.path.dirname(os.path.abspath(path))
+  root, ext = os.path.splitext(os.path.basename(path))
+  pattern = re.compile(re.escape(root) + r"\.tmp-(\d+)" + re.escape(ext) + "$")
+  removed = []
+  for name in sorted(os.listdir(folder)) if os.path.isdir(folder) else []:
+    m = pattern.match(name)
+    if m and not _writer_alive(int(m.group(1))):
+      with contextlib.suppress(FileNotFoundError):
+        os.remove(os.path.join(folder, name))
+        removed.append(os.path.join(folder, name))
+  return removed
+
+
 def _render_episode(args, height: int, width: int) -> str:
   ds = ds_lib.read_dataset(args.dataset)
   if not 0 <= args.episode < len(ds.episodes):
@@ -89,6 +123,8 @@ def _render_episode(args, height: int, width: int) -> str:
   pad = (-n) % args.batch
   q_all = np.concatenate([qpos, np.repeat(qpos[-1:], pad, 0)]) if pad else qpos
   os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
+  for stale in remove_stale_temporaries(args.out):
+    print(f"removed {stale}, left by an interrupted render")
   t0 = time.time()
   with (
     atomic_path(args.out) as tmp,  # the mp4 appears at --out only when complete

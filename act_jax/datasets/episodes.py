@@ -13,7 +13,7 @@ processes; each process opens its files on first use and keeps them open.
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Sequence
+from typing import Any, Mapping, Sequence
 
 import numpy as np
 
@@ -126,6 +126,48 @@ def check_episodes(episodes: Sequence[dict], state_dim: int, where: Sequence[str
           f'{size0[0]}x{size0[1]}; all cameras of a dataset must share one image size.'
         )
   return cams0 or ()
+
+
+# The per-step arrays that must hold finite numbers: a NaN or an infinity in a state or an action turns the
+# normalisation statistics, and with them every loss of training, into NaN.
+FINITE_FIELDS = ('qpos', 'qvel', 'action', 'physics_qpos')
+
+
+def first_non_finite(ep: Mapping[str, Any]) -> tuple[str, int, int, str] | None:
+  """(field, step, dimension, 'NaN' | 'inf' | '-inf') of the earliest non-finite value among the
+  FINITE_FIELDS an episode has (the earliest step; at one step, in FINITE_FIELDS order), or None.
+  Vectorised: one np.isfinite over each array."""
+  found = None
+  for key in FINITE_FIELDS:
+    if key not in ep:
+      continue
+    a = np.asarray(ep[key])
+    if a.dtype.kind not in 'fc' or a.ndim == 0:
+      continue
+    flat = a.reshape(len(a), -1)
+    bad = ~np.isfinite(flat)
+    rows = bad.any(axis=1)
+    if not rows.any():
+      continue
+    t = int(np.argmax(rows))
+    if found is None or t < found[1]:
+      d = int(np.argmax(bad[t]))
+      v = flat[t, d]
+      found = (key, t, d, 'NaN' if np.isnan(v) else ('inf' if v > 0 else '-inf'))
+  return found
+
+
+def check_finite(episodes: Sequence[Mapping[str, Any]], labels: Sequence[str], what_to_do: str) -> None:
+  """Raises a ValueError naming the first episode (labels[i], e.g. 'episode 3 (file episode_3.hdf5)'),
+  field and step where a state or an action is NaN or infinite; `what_to_do` ends the message."""
+  for i, ep in enumerate(episodes):
+    bad = first_non_finite(ep)
+    if bad is not None:
+      key, t, d, kind = bad
+      raise ValueError(
+        f'{labels[i]}: {key} has {kind} at step {t} (of {len(ep[key])}, dimension {d}); a dataset must '
+        f'hold finite states and actions (one NaN makes every training loss NaN): {what_to_do}.'
+      )
 
 
 def image_size_of(episodes: Sequence[dict]) -> tuple[int, int] | None:

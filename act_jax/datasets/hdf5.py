@@ -172,6 +172,11 @@ def read_folder(folder: str) -> episodes_lib.RecordedDataset:
     for k in ('qpos', 'action', 'qvel', 'effort'):
       if k in e:
         e[k] = episodes_lib.as_float(e[k])
+  episodes_lib.check_finite(
+    eps,
+    [f'episode {_EPISODE_RE.match(os.path.basename(p)).group(1)} (file {p})' for p in files],
+    'fix that file, or move it out of the folder to train without the episode',
+  )
   tasks = {e['metadata']['task'] for e in eps}
   compressed = any(getattr(f, 'compressed', False) for e in eps for f in e['images'].values())
   return episodes_lib.RecordedDataset(

@@ -25,6 +25,7 @@ files; lerobot's writer packs files up to a size), which makes export resumable 
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import fractions
 import glob
@@ -166,8 +167,11 @@ STATE_COLUMNS = ['observation.state', 'action', 'timestamp', 'frame_index', 'epi
 def _read_jsonl(path: str) -> list[dict]:
   if not os.path.exists(path):
     raise ValueError(f'{path}: missing; a LeRobot v2.x root holds meta/episodes.jsonl and meta/tasks.jsonl.')
-  with open(path) as f:
-    return [json.loads(line) for line in f if line.strip()]
+  try:
+    with open(path, encoding='utf-8') as f:
+      return [json.loads(line) for line in f if line.strip()]
+  except (UnicodeDecodeError, json.JSONDecodeError) as e:
+    raise ValueError(f'{path}: not valid JSON lines ({e}); restore it from a copy of the dataset.') from e
 
 
 def _episode_rows(root: str, version: str) -> list[dict]:
@@ -205,10 +209,13 @@ def read_root(root: str) -> episodes_lib.RecordedDataset:
     )
   info_path = os.path.join(root, 'meta', 'info.json')
   try:
-    with open(info_path) as f:
+    with open(info_path, encoding='utf-8') as f:
       info = json.load(f)
-  except json.JSONDecodeError as e:
-    raise ValueError(f'{info_path}: not valid JSON ({e}).') from e
+  except (UnicodeDecodeError, json.JSONDecodeError) as e:
+    raise ValueError(
+      f'{info_path}: not valid JSON ({e}); the dataset\'s metadata is damaged: restore meta/info.json '
+      'from a copy of the dataset (or export it again).'
+    ) from e
   version = info.get('codebase_version')
   if version not in VERSIONS:
     raise ValueError(
@@ -304,6 +311,11 @@ def read_root(root: str) -> episodes_lib.RecordedDataset:
     for k in ('qpos', 'action', 'qvel', 'effort'):
       if k in ep:
         ep[k] = episodes_lib.as_float(ep[k])
+  episodes_lib.check_finite(
+    eps,
+    [f'episode {e["metadata"]["episode_index"]} (file {e["metadata"]["file"]})' for e in eps],
+    're-record or repair that episode, or convert the dataset without it',
+  )
   names = sorted({t for e in eps for t in e['metadata']['tasks']} or set(tasks.values()))
   return episodes_lib.RecordedDataset(
     path=root,
@@ -328,14 +340,31 @@ def pick_codec(preferred: Sequence[str] = ('libsvtav1', 'libx264')) -> str:
   raise ValueError(f'none of the video encoders {list(preferred)} is in this PyAV build.')
 
 
+@contextlib.contextmanager
+def _quiet_encoder(codec: str) -> Iterator[None]:
+  """Around an encode: SVT-AV1 (libsvtav1) prints its banner, configuration and warnings (some 25 lines)
+  to stderr for every encoder it starts, past FFmpeg's and PyAV's logging; its SVT_LOG variable set to 1
+  keeps only its errors. SVT-AV1 reads it when the process's first encoder starts (every AV1 encode of
+  this project runs here). A SVT_LOG the user set is left as it is."""
+  if codec != 'libsvtav1' or 'SVT_LOG' in os.environ:
+    yield
+    return
+  os.environ['SVT_LOG'] = '1'  # errors only
+  try:
+    yield
+  finally:
+    os.environ.pop('SVT_LOG', None)
+
+
 def encode_video(path: str, frames: np.ndarray, fps: int, codec: str, crf: int = 30, gop: int = 2) -> None:
   """(T, H, W, 3) uint8 -> mp4 at `path` (yuv420p, frame i at i / fps), written to a temporary name first.
 
-  Defaults as lerobot's encode_video_frames: yuv420p, GOP 2, CRF 30.
+  Defaults as lerobot's encode_video_frames: yuv420p, GOP 2, CRF 30. The encoder's own log output
+  (SVT-AV1's banner) is silenced, errors excepted.
   """
   tmp = os.path.join(os.path.dirname(path), f'.{os.path.basename(path)}.tmp.mp4')
   t, h, w, _ = frames.shape
-  with av.open(tmp, 'w') as out:
+  with _quiet_encoder(codec), av.open(tmp, 'w') as out:
     s = out.add_stream(codec, rate=fps)
     s.width, s.height, s.pix_fmt = w, h, 'yuv420p'
     s.time_base = fractions.Fraction(1, fps)
