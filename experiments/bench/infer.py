@@ -70,6 +70,12 @@ def define_flags() -> None:
   flags.DEFINE_string('task', 'transfer_cube', 'evaluation task')
   flags.DEFINE_string('skip', '', 'comma list of parts to skip: latency,ensemble,step,eval')
   flags.DEFINE_integer('step_iters', 5, 'timed calls per component of the step breakdown')
+  flags.DEFINE_bool(
+    'step_closed_params',
+    False,
+    'step breakdown: also time the scan body with the parameters closed over (compile-time constants) '
+    'instead of passed as an argument',
+  )
   flags.DEFINE_string('json', None, 'also write the numbers to this JSON file')
 
 
@@ -195,9 +201,9 @@ def bench_step(pol, h: int, w: int, chunk_size: int) -> list[dict]:
   chunk = jnp.zeros((g, chunk_size, 14), jnp.float32)
   action = state.obs['qpos'].astype(jnp.float32)
 
-  def whole(state, buf):  # the scan body of a TE evaluation (query every step), record=False
+  def whole(params, state, buf):  # the scan body of a TE evaluation (query every step), record=False
     o = {'qpos': state.obs['qpos'].astype(jnp.float32), 'images': images(state.data, True)}
-    buf, a = ensemble.update(buf, pol.act(pol.params, o).astype(jnp.float32), jnp.int32(3))
+    buf, a = ensemble.update(buf, pol.act(params, o).astype(jnp.float32), jnp.int32(3))
     return jax.vmap(env.step)(state, a), buf
 
   parts = [
@@ -206,8 +212,11 @@ def bench_step(pol, h: int, w: int, chunk_size: int) -> list[dict]:
     ('policy query', jax.jit(pol.act), (pol.params, obs)),
     ('ensemble update', jax.jit(lambda b, c: ensemble.update(b, c, jnp.int32(3))), (buf, chunk)),
     ('env step (physics)', jax.jit(jax.vmap(env.step)), (state, action)),
-    ('whole step (new)', jax.jit(whole), (state, buf)),
+    # the parameters are an argument of the program, as in act_jax.evaluate's rollout
+    ('whole step (new)', jax.jit(whole), (pol.params, state, buf)),
   ]
+  if FLAGS.step_closed_params:  # the parameters closed over: constants folded into the program
+    parts.append(('whole, params const', jax.jit(functools.partial(whole, pol.params)), (state, buf)))
   rows = []
   print(f'one control step at {g} envs, {h}x{w}, {FLAGS.step_iters} timed calls each:', flush=True)
   for name, fn, args in parts:
