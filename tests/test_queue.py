@@ -315,7 +315,9 @@ def test_paper_plan_priorities_and_dependencies(tmp_path):
   with pytest.raises(ValueError, match='seed_programs'):
     queue_lib.load_plan(PAPER, str(tmp_path), {'seed_programs': 'vmap'})
   # priority: main runs, then ablations (from the same demos and backbone), then the bench rows
-  kinds = [n.split('_')[0] for n in queue_lib.topological_order(steps)]
+  order = queue_lib.topological_order(steps)
+  assert order[0] == 'bench_gpu' and by_name['bench_gpu'].args[:1] == ('gpu',)  # 0. the GPU rows first
+  kinds = [n.split('_')[0] for n in order[1:]]
   first_ablate, first_bench = kinds.index('ablate'), kinds.index('bench')
   assert all(k in ('collect', 'pretrain', 'train', 'eval') for k in kinds[:first_ablate])
   assert all(k == 'ablate' for k in kinds[first_ablate:first_bench]) and set(kinds[first_bench:]) == {'bench'}
@@ -328,7 +330,7 @@ def test_paper_plan_priorities_and_dependencies(tmp_path):
   (nd,) = [s for s in ablate if _flag(s, 'study') == 'num_demos']
   assert _flag(nd, 'values') == '10,25,50,100,200,500,1000' and _flag(nd, 'pipeline.dataset') is None
   assert all(s.time_limit_flag == '--pipeline.time_limit_s' for s in ablate)
-  assert [s.args[:2] for s in steps if s.module == 'experiments.bench'][0][0] == 'all'
+  assert [s.args[0] for s in steps if s.module == 'experiments.bench'][1:] == ['all'] * 5
   assert len(names) == len(set(names))
   # the dry run: the same structure at the tiny config, CPU sizes
   dry = queue_lib.load_plan(PAPER, str(tmp_path), {'dry_run': True})
@@ -381,7 +383,7 @@ def test_paper_plan_command_lines_parse(tmp_path, dry_run):
     if s.module == 'experiments.ablate':  # every study: their flags differ
       kind = s.name
     kinds.setdefault((s.module, kind), s)
-  assert len(kinds) == 5 + 5  # collect, pretrain, train, eval, bench all; five ablate studies
+  assert len(kinds) == 6 + 5  # collect, pretrain, train, eval, bench gpu, bench all; five ablate studies
   fv = flags.FLAGS
   for (module, _), s in kinds.items():
     name, args = (

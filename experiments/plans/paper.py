@@ -4,6 +4,9 @@
   python -m experiments.queue --plan=experiments/plans/paper.py --plan_set=dry_run=True \\
       --workdir=/tmp/paper_dry --time_limit_s=900      # the same steps at the tiny config, on a CPU
 
+0. The GPU-efficiency rows (`python -m experiments.bench gpu`, one call of `gpu_rows_budget_s`): the
+   multi-model implementations against separate programs, the 1,000-env evaluation, the renderer and
+   the query latency, so that the training below can use the fastest way to train its seeds.
 1. transfer_cube and insertion: 50 scripted demos, a sim-pretrained backbone (experiments.pretrain_backbone),
    the paper config trained once per seed of `seeds` (`seed_programs='separate'`, the faster on a GPU;
    'multi' trains them as the models of one multi-model program), evaluated at `checkpoints` (10,000 and 20,000 steps: the
@@ -39,6 +42,7 @@ OPTIONS = dict(
   bench_rows=('render', 'infer', 'train', 'collect', 'data'),
   seed_programs='separate',
   multi_impl='auto',
+  gpu_rows_budget_s=510,
   dry_run=False,
 )
 
@@ -153,12 +157,14 @@ def ablations(root, task, o) -> list:
 def get_plan(root: str, **o) -> list:
   if o['dry_run']:
     o = {**o, **DRY_RUN}
-  plan = []
+  extra = ('--backend=cpu',) if o['dry_run'] else ()
+  # 0. the GPU-efficiency rows first (experiments.bench gpu, one call), so that what follows can use
+  # the fastest multi-model implementation they find (seed_programs / multi_impl)
+  plan = [steps.bench_gpu('bench_gpu', os.path.join(root, 'bench', 'gpu'), o['gpu_rows_budget_s'], extra)]
   for task in o['tasks']:
     plan += main_runs(root, task, o)
   for task in o['ablation_tasks']:
     plan += ablations(root, task, o)
-  extra = ('--backend=cpu',) if o['dry_run'] else ()
   for row in o['bench_rows']:
     plan.append(steps.bench(f'bench_{row}', os.path.join(root, 'bench', row), [row], extra))
   return plan

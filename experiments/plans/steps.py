@@ -107,3 +107,12 @@ def bench(
   """`python -m experiments.bench all --rows=ROWS --out=OUT`; redone whole when stopped."""
   args = (f'--out={out}', f'--rows={",".join(rows)}', *extra)
   return Step(name, 'experiments.bench', ('all', *args), deps=tuple(deps), workdir=out, min_s=60)
+
+
+def bench_gpu(
+  name: str, out: str, budget_s: float, extra: Sequence[str] = (), deps: Sequence[str] = ()
+) -> Step:
+  """`python -m experiments.bench gpu --out=OUT --budget_s=BUDGET_S` (the GPU-efficiency rows within one
+  time-limited call); redone whole when stopped."""
+  args = ('gpu', f'--out={out}', f'--budget_s={budget_s:g}', *extra)
+  return Step(name, 'experiments.bench', args, deps=tuple(deps), workdir=out, min_s=budget_s + 30)
