@@ -37,7 +37,7 @@ from envs_mjx import constants  # noqa: E402
 from envs_mjx import render as R  # noqa: E402
 from envs_mjx import scene  # noqa: E402
 from envs_mjx.constants import parse_image_size  # noqa: E402
-from experiments import atomic_io  # noqa: E402
+from experiments import atomic_io, trace_reader  # noqa: E402
 
 FLAGS = flags.FLAGS
 PROG = "python -m experiments.bench render"
@@ -65,6 +65,12 @@ def define_flags() -> None:
   flags.DEFINE_integer("gl_frames", 50, "frames timed for the OpenGL baseline (0: skip it)")
   flags.DEFINE_integer("seed", 0, "seed of the random states")
   flags.DEFINE_string("json", None, "also write the rows to this JSON file")
+  flags.DEFINE_string(
+    "profile",
+    "",
+    "folder: also trace each renderer's timed calls with jax.profiler into FOLDER/<HxW>_b<batch>/<name>/ and "
+    "print where the device time goes by kernel (experiments.analysis.profile_trace)",
+  )
 
 
 def _sizes(text: str) -> list[tuple[int, int]]:
@@ -93,7 +99,14 @@ def make_states(m, n: int, seed: int = 0) -> np.ndarray:
 
 
 def bench_jax(
-  mx, states: np.ndarray, camera: str, height: int, width: int, repeats: int, kws: dict[str, dict]
+  mx,
+  states: np.ndarray,
+  camera: str,
+  height: int,
+  width: int,
+  repeats: int,
+  kws: dict[str, dict],
+  profile_dir: str | None = None,
 ) -> dict[str, tuple[float, float, float, np.ndarray]]:
   """Per renderer name of `kws` (its render_qpos keywords): (images/s, compile seconds, process CPU
   seconds per image, the images) of jit(vmap(render_qpos)) on `states`.
@@ -122,7 +135,25 @@ def bench_jax(
       wall[name] = min(wall[name], time.perf_counter() - t0)
       cpu[name] = min(cpu[name], time.process_time() - c0)
   n = states.shape[0]
+  for name, fn in fns.items() if profile_dir else ():
+    with jax.profiler.trace(os.path.join(profile_dir, name)):
+      jax.block_until_ready([fn(q) for _ in range(repeats)])
+    print_profile(os.path.join(profile_dir, name), repeats, f"{name} renderer, {n} x {height}x{width}")
   return {name: (n / wall[name], compile_s[name], cpu[name] / n, images[name]) for name in kws}
+
+
+def print_profile(folder: str, calls: int, what: str) -> None:
+  """Where a traced renderer's device time went, by kernel (a CPU trace without a device timeline says so)."""
+  try:
+    table = trace_reader.format_tables(
+      trace_reader.kernel_table(trace_reader.load_events(folder)), top=15, steps=calls
+    )
+  except ValueError as e:
+    table = f"no kernel table: {e}"
+  print(
+    f"profile of the {what} ({folder}, per call):\n" + "\n".join("  " + l for l in table.splitlines()),
+    flush=True,
+  )
 
 
 def bench_opengl(m, states: np.ndarray, camera: str, height: int, width: int) -> float:
@@ -190,7 +221,8 @@ def run() -> list[dict]:
     for b in batches:
       row = {"height": h, "width": w, "batch": b}
       images = {}
-      timed = bench_jax(mx, states[:b], FLAGS.camera, h, w, FLAGS.repeats, {n: kws[n] for n in which})
+      prof = os.path.join(FLAGS.profile, f"{h}x{w}_b{b}") if FLAGS.profile else None
+      timed = bench_jax(mx, states[:b], FLAGS.camera, h, w, FLAGS.repeats, {n: kws[n] for n in which}, prof)
       for name, (ips, comp, cpu, images[name]) in timed.items():
         row.update({f"{name}_img_s": ips, f"{name}_compile_s": comp, f"{name}_cpu_s_per_img": cpu})
       if len(images) == 2:
