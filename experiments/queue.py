@@ -4,6 +4,8 @@
       [--time_limit_s=3300] [--results=WORKDIR/results] [--plan_set=KEY=VALUE ...]
   python -m experiments.queue --plan=... --status        # done / running / paused / pending, with times
   python -m experiments.queue --plan=... --list          # the steps' command lines, nothing run
+  python -m experiments.queue --plan=... --unit=NAME [--restore_state=RESULTS/queue.json]
+      # one lease-sized unit on a fresh machine, from the state an earlier machine's results hold
   python -m experiments.queue --plan=experiments/plans/paper.py --plan_set=dry_run=True \\
       --workdir=/tmp/paper_dry --time_limit_s=600         # the paper's plan at the tiny config, on a CPU
 
@@ -21,6 +23,10 @@ WORKDIR/queue.json keeps every step's state (written atomically, one queue call 
 WORKDIR/logs/<step>.log its output. RESULTS/<step>/ receives the step's small files (JSON, markdown,
 PNG, CSV, metrics; no checkpoints) after every step, with RESULTS/queue.json and status.md: copy that
 one folder back after each call.
+
+A plan may group its steps into lease-sized units (experiments.queue_units: the steps that must share
+one machine, each with a time estimate); --status then lists the units, their estimates and what is
+done, and a call on a fresh machine given --restore_state runs again whatever an unfinished unit needs.
 """
 
 from __future__ import annotations
@@ -30,7 +36,7 @@ import signal
 
 from absl import flags
 
-from experiments import cli, queue_lib
+from experiments import cli, queue_lib, queue_units
 
 
 def define_flags() -> None:
@@ -48,6 +54,16 @@ def define_flags() -> None:
   flags.DEFINE_bool('list', False, 'print every step with its command line and exit')
   flags.DEFINE_bool('retry_failed', False, 'run failed steps again')
   flags.DEFINE_list('only', [], 'run only these steps (their dependencies must be done)')
+  flags.DEFINE_list(
+    'unit', [], "run only these lease-sized units' steps (see --status; experiments.queue_units)"
+  )
+  flags.DEFINE_string(
+    'restore_state',
+    None,
+    'a fresh queue folder starts from this state (RESULTS/queue.json copied back from an earlier machine): '
+    "finished units stay done, an unfinished unit's steps run again here",
+  )
+  flags.DEFINE_float('max_unit_s', queue_units.DEFAULT_LIMIT_S, "the longest a unit's estimate may be")
   flags.DEFINE_list('reset', [], 'mark these steps pending (their files stay; the commands resume or skip)')
   flags.DEFINE_bool('quiet', False, "do not echo the steps' output (it is still in WORKDIR/logs)")
 
@@ -65,6 +81,14 @@ def main(argv) -> int:
   results = f.results or os.path.join(workdir, 'results')
   steps = queue_lib.load_plan(f.plan, workdir, queue_lib.parse_options(f.plan_set))
   queue_lib.check_plan(steps, workdir)
+  queue_units.check_units(steps, f.max_unit_s)
+  only = list(f.only)
+  if f.unit:
+    known = {u.name: u for u in queue_units.units(steps)}
+    unknown = sorted(set(f.unit) - set(known))
+    if unknown:
+      raise ValueError(f'--unit names unknown unit(s) {unknown}; the plan has {sorted(known)}.')
+    only += [n for u in f.unit for n in known[u].steps]
   if f.time_limit_s is not None and f.time_limit_s <= 0:
     raise ValueError(f'--time_limit_s must be > 0, got {f.time_limit_s}.')
   if f.list:
@@ -73,6 +97,8 @@ def main(argv) -> int:
   if f.status:
     print(queue_lib.status_text(steps, workdir, results))
     return 0
+  if f.restore_state and queue_units.restore_state(workdir, f.restore_state):
+    print(f'[queue] started {workdir} from the state in {f.restore_state}', flush=True)
   if f.reset:
     queue_lib.reset_steps(steps, workdir, f.reset)
   signal.signal(signal.SIGTERM, _on_sigterm)
@@ -84,7 +110,7 @@ def main(argv) -> int:
     progress_every_s=f.progress_every_s,
     echo=not f.quiet,
     retry_failed=f.retry_failed,
-    only=tuple(f.only),
+    only=tuple(only),
   )
   return queue_lib.run_queue(steps, workdir, results, settings)
 

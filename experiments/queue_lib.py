@@ -45,6 +45,7 @@ from typing import Any, Callable, Iterable, Mapping, Sequence, TextIO
 
 from act_jax import folder_lock
 from act_jax.atomic_io import atomic_path, write_json_atomic, write_text_atomic
+from experiments import queue_units
 
 EXIT_DONE = 0
 EXIT_PAUSED = 3  # work remains: call again (the same convention as experiments.reproduce / ablate)
@@ -71,7 +72,8 @@ class Step:
   resumable: a step stopped at the time limit keeps its progress (paused, continued next call) rather
   than starting over; min_s: do not start the step with less than this many seconds left; done_when:
   {json path: {key: value}}: exit 0 means done only when every such field holds (for commands that
-  exit 0 when they paused, e.g. experiments.train); env: extra environment variables.
+  exit 0 when they paused, e.g. experiments.train); env: extra environment variables; units: the
+  lease-sized units the step serves and estimate_s its estimated seconds (experiments.queue_units).
   """
 
   name: str
@@ -86,6 +88,8 @@ class Step:
   min_s: float = 0.0
   done_when: Mapping[str, Mapping[str, Any]] | None = None
   env: Mapping[str, str] | None = None
+  units: tuple[str, ...] = ()
+  estimate_s: float | None = None
 
   def argv(self, time_limit_s: float | None = None) -> list[str]:
     """The command line; with `time_limit_s` (and a time_limit_flag) the limit is appended."""
@@ -390,7 +394,10 @@ def status_text(steps: Sequence[Step], plandir: str, results_dir: str) -> str:
   if calls:
     c = calls[-1]
     head += f"; {len(calls)} calls, the last {c.get('started', '?')} ({_fmt_s(c.get('seconds'))}, exit {c.get('exit')})"
-  return head + '\n\n' + status_table(rows)
+  text = head + '\n\n' + status_table(rows)
+  if queue_units.units(steps):
+    text += '\n\n' + queue_units.units_table(steps, state)
+  return text
 
 
 def write_status_files(steps: Sequence[Step], state: dict, results_dir: str) -> None:
@@ -539,6 +546,8 @@ def run_queue(
   with folder_lock.hold(plandir, 'queue folder'):
     state = load_state(plandir)
     _recover(state, steps, log)
+    for name in queue_units.reconcile(steps, state):  # a fresh machine: rerun what an unfinished unit needs
+      log(f'{name}: its files are not on this machine and a unit it serves is unfinished; running it again')
     entries = state['steps']
     if settings.retry_failed:
       for s in steps:

@@ -295,16 +295,16 @@ def test_paper_plan_priorities_and_dependencies(tmp_path):
     assert _flag(t, 'config').endswith('configs/paper.py') and 'backbone.npz' in _flag(
       t, 'config.backbone_weights'
     )
-    assert _flag(t, 'config.num_models') is None and t.workdir.endswith(
-      f'train_seed{_flag(t, "config.seed")}'
-    )
+    seed_dir = f'train_seed{_flag(t, "config.seed")}'
+    assert _flag(t, 'config.num_models') is None
+    assert t.workdir.endswith(seed_dir if k == 10_000 else f'{seed_dir}_{k}')
   assert sorted({_flag(t, 'config.seed') for t in trains}) == ['0', '1', '2']
   assert {(_flag(e, 'num_envs'), _flag(e, 'which')) for e in evals} == {('500', 'latest')}
   assert sum('--temporal_agg' in e.args for e in evals) == sum('--notemporal_agg' in e.args for e in evals)
-  # the 20,000-step run continues the 10,000-step workdir only after both evaluations of step 10,000
+  # the 20,000-step run is a unit of its own: a fresh workdir trained straight from the backbone
   t20 = by_name['train_insertion_seed1_20000']
-  assert set(t20.deps) == {f'eval_insertion_seed1_10000_{m}' for m in ('temporal_agg', 'open_loop')}
-  assert t20.workdir == by_name['train_insertion_seed1_10000'].workdir
+  assert t20.deps == ('pretrain_insertion',) and t20.units == ('insertion_seed1_20000',)
+  assert t20.workdir == by_name['train_insertion_seed1_10000'].workdir + '_20000'
   # seed_programs='multi': the seeds as the models of one multi-model program
   multi = queue_lib.load_plan(PAPER, str(tmp_path), {'seed_programs': 'multi', 'multi_impl': 'conv_loop'})
   mtrains = [s for s in multi if s.module == 'experiments.train']
@@ -314,13 +314,20 @@ def test_paper_plan_priorities_and_dependencies(tmp_path):
   } == {('3', 'seed=0,1,2', 'conv_loop')}
   with pytest.raises(ValueError, match='seed_programs'):
     queue_lib.load_plan(PAPER, str(tmp_path), {'seed_programs': 'vmap'})
-  # priority: main runs, then ablations (from the same demos and backbone), then the bench rows
+  # priority: the GPU rows; both tasks at 10,000 steps; the num_demos study; 20,000 steps; the other
+  # ablations (from the same demos and backbone); the bench rows
   order = queue_lib.topological_order(steps)
-  assert order[0] == 'bench_gpu' and by_name['bench_gpu'].args[:1] == ('gpu',)  # 0. the GPU rows first
-  kinds = [n.split('_')[0] for n in order[1:]]
-  first_ablate, first_bench = kinds.index('ablate'), kinds.index('bench')
-  assert all(k in ('collect', 'pretrain', 'train', 'eval') for k in kinds[:first_ablate])
-  assert all(k == 'ablate' for k in kinds[first_ablate:first_bench]) and set(kinds[first_bench:]) == {'bench'}
+  assert order[0] == 'bench_gpu' and by_name['bench_gpu'].args[:1] == ('gpu',)
+  nd_at = order.index('ablate_transfer_cube_num_demos')
+  assert all(
+    n.split('_')[0] in ('collect', 'pretrain', 'train', 'eval') and '20000' not in n for n in order[1:nd_at]
+  )
+  assert len([n for n in order[1:nd_at] if n.startswith('train')]) == 6
+  first_ablate = next(i for i, n in enumerate(order) if n.startswith('ablate') and i > nd_at)
+  assert all('20000' in n for n in order[nd_at + 1 : first_ablate])
+  kinds = [n.split('_')[0] for n in order[first_ablate:]]
+  first_bench = kinds.index('bench')
+  assert set(kinds[:first_bench]) == {'ablate'} and set(kinds[first_bench:]) == {'bench'}
   ablate = [s for s in steps if s.module == 'experiments.ablate']
   assert sorted(_flag(s, 'study') for s in ablate) == sorted(
     ['chunk_size', 'cvae', 'cvae', 'temporal_agg', 'num_demos']
@@ -334,9 +341,10 @@ def test_paper_plan_priorities_and_dependencies(tmp_path):
   assert len(names) == len(set(names))
   # the dry run: the same structure at the tiny config, CPU sizes
   dry = queue_lib.load_plan(PAPER, str(tmp_path), {'dry_run': True})
-  assert [s.name.rsplit('_', 1)[0] for s in dry if s.module == 'experiments.train'][:2] == [
-    'train_transfer_cube_seed0'
-  ] * 2
+  assert [s.name for s in dry if s.module == 'experiments.train'][:2] == [
+    'train_transfer_cube_seed0_20',
+    'train_transfer_cube_seed1_20',
+  ]
   assert all(_flag(s, 'config').endswith('configs/tiny.py') for s in dry if s.module == 'experiments.train')
   assert all('--backend=cpu' in s.args for s in dry if s.module == 'experiments.bench')
   assert {_flag(e, 'num_envs') for e in dry if e.module == 'experiments.eval'} == {'2'}

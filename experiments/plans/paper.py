@@ -17,12 +17,27 @@
    and num_demos (`demo_counts`; it collects its own demos, enough for the largest count).
 3. The performance rows: `python -m experiments.bench all`, one step per row.
 
+Lease-sized units (experiments.queue_units; `queue --status` lists them, `queue --unit=NAME` runs one):
+nothing but small result files outlives a GPU machine, so every chain that hands on demos, a backbone
+or a checkpoint is one unit, estimated from the measured speeds in MEASURED and checked to fit
+`queue --max_unit_s` (20 min). Each seed is its own unit, `TASK_seedS` (collect -> pretrain -> train to the first
+checkpoint -> both evaluations: transfer_cube 13.4 min, insertion 15.8 min); the demos and backbone
+are made again in every unit (the same seed-0 starts; about 5.3-5.7 min of each unit, which carrying
+them would save: the 50 state-only demos are about 7.5 MB a task, a backbone 45 MB in fp32, 22 MB in
+bf16, more than one returned file or the room a call's copied tree leaves beside the wheels). A later
+checkpoint (20,000 steps) is a unit of its own, `TASK_seedS_K`: a fresh workdir
+(TASK/train_seedS_K) trained straight to K, then both evaluations (16.0 and 18.4 min), since the
+first unit's checkpoints do not outlive its machine. The GPU rows are unit `gpu_rows`, each bench row
+at the end one unit; the ablation studies are multi-call pipelines, not yet cut into units.
+
 dry_run=True keeps the structure and shrinks every size (tiny config, 4 demos, 20 / 40 steps, 2
 rollouts of 20 steps, CPU bench sizes) so that the whole plan runs on a CPU.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import math
 import os
 
 from experiments.plans import steps
@@ -34,7 +49,7 @@ OPTIONS = dict(
   eval_envs=500,
   num_episodes=50,
   collect_envs=64,
-  pretrain_steps=3000,
+  pretrain_steps=4000,
   config='paper',
   ablation_tasks=('transfer_cube',),
   studies=('chunk_size', 'cvae', 'cvae_human', 'temporal_agg', 'num_demos'),
@@ -44,6 +59,19 @@ OPTIONS = dict(
   multi_impl='auto',
   gpu_rows_budget_s=510,
   dry_run=False,
+)
+
+# Measured speeds the unit estimates come from (one H100, the paper config; BUILD_NOTES "Headline" and
+# "Training speed"): the collect stage's 50 demos in 164 s; the headline chains' backbone pretraining
+# (4,000 steps) and 10,000 training steps and both 500-rollout evaluations, per task; the training
+# loop's steady 64 steps/s. A training run costs its fixed part (compile, start, the headline run's
+# time beyond 10,000 steps at the steady rate) plus its steps at the steady rate.
+MEASURED = dict(
+  collect_s_per_64_demos=164.0,
+  pretrain_s_per_4000_steps=dict(transfer_cube=154.0, insertion=176.5),
+  train_s_at_10000_steps=dict(transfer_cube=263.0, insertion=318.2),
+  train_steps_per_s=64.0,
+  both_evals_s_at_500_rollouts=dict(transfer_cube=223.0, insertion=286.9),
 )
 
 DRY_RUN = dict(
@@ -90,31 +118,70 @@ def seed_runs(
   return [('seeds', os.path.join(task_dir, 'train'), overrides)]
 
 
+def estimates(task: str, o) -> dict:
+  """Seconds per step kind for TASK from MEASURED (None for a dry run or a task not measured)."""
+  m = MEASURED
+  if o['dry_run'] or task not in m['train_s_at_10000_steps']:
+    return dict(collect=None, pretrain=None, train=lambda k: None, evaluate=None)
+  fixed = m['train_s_at_10000_steps'][task] - 10_000 / m['train_steps_per_s']
+  return dict(
+    collect=m['collect_s_per_64_demos'] * math.ceil(o['num_episodes'] / 64),
+    pretrain=m['pretrain_s_per_4000_steps'][task] * o['pretrain_steps'] / 4000,
+    train=lambda k: fixed + k / m['train_steps_per_s'],
+    evaluate=m['both_evals_s_at_500_rollouts'][task] / 2 * o['eval_envs'] / 500,
+  )
+
+
+def _later_unit(unit: str, o) -> bool:
+  return o['seed_programs'] == 'separate' and any(unit.endswith(f'_{k}') for k in o['checkpoints'][1:])
+
+
+def _in(step, units, estimate_s):
+  return dataclasses.replace(step, units=tuple(units), estimate_s=estimate_s)
+
+
 def main_runs(root, task, o) -> list:
-  """Priority 1 for one task: demos, backbone, per seed: train to each checkpoint, evaluate it in both modes."""
+  """Priority 1 for one task: demos, backbone, per seed: train to each checkpoint, evaluate it in both
+  modes. Separate seed programs: unit TASK_seedS trains to the first checkpoint, unit TASK_seedS_K a
+  fresh workdir straight to each later K; one multi-model program: one unit continuing its workdir."""
   task_dir = os.path.join(root, task)
   data = os.path.join(task_dir, 'data')
   backbone = os.path.join(task_dir, 'backbone', 'backbone.npz')
   dry = o['dry_run']
+  est = estimates(task, o)
+  runs = seed_runs(o['seeds'], task_dir, o['seed_programs'], o['multi_impl'])
+  separate = o['seed_programs'] == 'separate'
+  ks = o['checkpoints']
+  if separate:  # the first checkpoint of every seed first, then each later one
+    all_units = [
+      f'{task}_{label}' + ('' if i == 0 else f'_{k}') for i, k in enumerate(ks) for label, _, _ in runs
+    ]
+  else:
+    all_units = [f'{task}_{label}' for label, _, _ in runs]
   plan = [
-    steps.collect(f'collect_{task}', task, data, o['num_episodes'], o['collect_envs']),
-    steps.pretrain(f'pretrain_{task}', data, backbone, o['config'], o['pretrain_steps'], [f'collect_{task}'],
-                   ('--pretrain.batch_size=2', '--pretrain.eval_every=1') if dry else ()),
+    _in(steps.collect(f'collect_{task}', task, data, o['num_episodes'], o['collect_envs']), all_units,
+        est['collect']),
+    _in(steps.pretrain(f'pretrain_{task}', data, backbone, o['config'], o['pretrain_steps'], [f'collect_{task}'],
+                       ('--pretrain.batch_size=2', '--pretrain.eval_every=1') if dry else ()), all_units,
+        est['pretrain']),
   ]  # fmt: skip
-  for label, workdir, overrides in seed_runs(o['seeds'], task_dir, o['seed_programs'], o['multi_impl']):
-    deps = [f'pretrain_{task}']
-    for k in o['checkpoints']:
+  deps = {label: [f'pretrain_{task}'] for label, _, _ in runs}
+  for i, k in enumerate(ks):
+    for label, workdir, overrides in runs:
+      unit, wd = f'{task}_{label}', workdir
+      if separate and i > 0:  # its own unit: a fresh workdir trained straight to K
+        unit, wd, deps[label] = f'{unit}_{k}', f'{workdir}_{k}', [f'pretrain_{task}']
       name = f'train_{task}_{label}_{k}'
       over = (*overrides, f'--config.backbone_weights={backbone}', *(DRY_TRAIN if dry else ()))
-      plan.append(steps.train(name, data, workdir, o['config'], k, deps, over))
-      deps = []
+      train_s = est['train'](k) if separate else None
+      plan.append(_in(steps.train(name, data, wd, o['config'], k, deps[label], over), [unit], train_s))
+      deps[label] = []
       for mode in steps.EVAL_MODES:
-        out = os.path.join(workdir, 'eval', f'step{k}_{mode}')
+        out = os.path.join(wd, 'eval', f'step{k}_{mode}')
         ev = f'eval_{task}_{label}_{k}_{mode}'
-        plan.append(
-          steps.evaluate(ev, workdir, out, mode, o['eval_envs'], [name], k, DRY_EVAL if dry else ())
-        )
-        deps.append(ev)  # the next training continues this workdir only after both evaluations
+        step = steps.evaluate(ev, wd, out, mode, o['eval_envs'], [name], k, DRY_EVAL if dry else ())
+        plan.append(_in(step, [unit], est['evaluate']))
+        deps[label].append(ev)  # a training that continues this workdir starts only after both evaluations
   return plan
 
 
@@ -160,11 +227,26 @@ def get_plan(root: str, **o) -> list:
   extra = ('--backend=cpu',) if o['dry_run'] else ()
   # 0. the GPU-efficiency rows first (experiments.bench gpu, one call), so that what follows can use
   # the fastest multi-model implementation they find (seed_programs / multi_impl)
-  plan = [steps.bench_gpu('bench_gpu', os.path.join(root, 'bench', 'gpu'), o['gpu_rows_budget_s'], extra)]
+  plan = [
+    _in(steps.bench_gpu('bench_gpu', os.path.join(root, 'bench', 'gpu'), o['gpu_rows_budget_s'], extra),
+        ['gpu_rows'], None if o['dry_run'] else o['gpu_rows_budget_s'] + 30),
+  ]  # fmt: skip
+  # then, in the campaign's order: every task's seeds at the first checkpoint; the num_demos study;
+  # the later checkpoints (units of their own); the other ablations
+  later = []
   for task in o['tasks']:
-    plan += main_runs(root, task, o)
+    runs = main_runs(root, task, o)
+    first_units = {u for s in runs[:2] for u in s.units if not _later_unit(u, o)}
+    plan += [s for s in runs if not s.units or set(s.units) & first_units]
+    later += [s for s in runs if s.units and not set(s.units) & first_units]
+  first_studies = [s for s in o['studies'] if s == 'num_demos']
   for task in o['ablation_tasks']:
-    plan += ablations(root, task, o)
+    plan += ablations(root, task, {**o, 'studies': first_studies})
+  plan += later
+  for task in o['ablation_tasks']:
+    plan += ablations(root, task, {**o, 'studies': [s for s in o['studies'] if s not in first_studies]})
   for row in o['bench_rows']:
-    plan.append(steps.bench(f'bench_{row}', os.path.join(root, 'bench', row), [row], extra))
+    plan.append(
+      _in(steps.bench(f'bench_{row}', os.path.join(root, 'bench', row), [row], extra), [f'bench_{row}'], None)
+    )
   return plan
