@@ -13,36 +13,14 @@ The paired test is far more sensitive than comparing two Wilson intervals. Used 
 from __future__ import annotations
 
 import json
-import math
 import os
 
 import matplotlib
 import matplotlib.pyplot as plt
 import numpy as np
 
-
-def _write_json(path: str, obj) -> None:
-  """Whole-or-nothing: written beside PATH, then renamed over it."""
-  with open(f'{path}.tmp', 'w') as f:
-    json.dump(obj, f, indent=1)
-  os.replace(f'{path}.tmp', path)
-
-
-def mcnemar_exact_p(a_only: int, b_only: int) -> float:
-  """Two-sided exact McNemar p-value: 2 P(X <= min(a_only, b_only)), X ~ Binomial(a_only + b_only, 1/2),
-  capped at 1 (1 when there are no discordant envs)."""
-  if a_only < 0 or b_only < 0:
-    raise ValueError(f'discordant counts must be >= 0, got {a_only}, {b_only}.')
-  n, k = a_only + b_only, min(a_only, b_only)
-  if n == 0:
-    return 1.0
-  # Sum in log space: math.comb is exact, but 2**-n underflows a float for n > ~1070.
-  logs = [
-    math.lgamma(n + 1) - math.lgamma(i + 1) - math.lgamma(n - i + 1) - n * math.log(2.0) for i in range(k + 1)
-  ]
-  top = max(logs)
-  tail = math.exp(top) * sum(math.exp(v - top) for v in logs)
-  return min(1.0, 2.0 * tail)
+from act_jax.atomic_io import save_figure_atomic, write_json_atomic
+from act_jax.stats import mcnemar_exact_p
 
 
 def paired_table(a: np.ndarray, b: np.ndarray) -> dict:
@@ -130,7 +108,7 @@ def compare(path_a: str, path_b: str, out_dir: str | None = None) -> dict:
     )
   out_dir = out_dir or os.path.dirname(os.path.abspath(path_a))
   os.makedirs(out_dir, exist_ok=True)
-  _write_json(os.path.join(out_dir, 'compare.json'), out)
+  write_json_atomic(os.path.join(out_dir, 'compare.json'), out)
   _plot(os.path.join(out_dir, 'compare.png'), out)
   return out
 
@@ -153,9 +131,7 @@ def _plot(path: str, out: dict) -> None:
     fontsize=9,
   )
   fig.tight_layout()
-  root, ext = os.path.splitext(path)
-  fig.savefig(f'{root}.tmp{ext}', dpi=120)  # whole-or-nothing: written beside, then renamed
-  os.replace(f'{root}.tmp{ext}', path)
+  save_figure_atomic(fig, path, dpi=120)
   plt.close(fig)
 
 

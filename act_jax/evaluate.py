@@ -34,7 +34,6 @@ from envs_mjx import render as render_lib
 from envs_mjx import tasks
 
 PolicyFn = Callable[[Any, dict], jax.Array]
-MAX_STAGE = 4  # both ALOHA tasks have 4 reward stages
 
 
 @dataclasses.dataclass
@@ -244,7 +243,7 @@ def evaluate(
   strict_fn: Callable | None = None,
   render_fn: Callable | None = None,
   record: bool = True,
-  max_stage: int = MAX_STAGE,
+  max_stage: int = tasks.MAX_STAGE,
   verbose: bool = False,
 ) -> EvalResult:
   """Evaluate ``policy_fn`` on ``num_envs`` envs (or the given ``reset_keys``), ``group_size`` at a time.

@@ -49,7 +49,6 @@ from envs_mjx import tasks
 ENV_IDS = {'transfer_cube': 'ActJax/TransferCube-v0', 'insertion': 'ActJax/Insertion-v0'}
 DEFAULT_CAMERAS = ('top',)
 DEFAULT_IMAGE_SIZE = (480, 640)  # the original's camera resolution
-MAX_STAGE = 4
 RENDER_FPS = int(round(1.0 / c.DT))  # 50 Hz control
 
 RenderFn = Callable[
@@ -228,7 +227,7 @@ class _Settings:
 def _infos(out: dict, i: int | slice) -> dict[str, Any]:
   """info of env i (python scalars) or of a batch slice (numpy arrays)."""
   info = {
-    'is_success': out['max_reward'][i] >= MAX_STAGE,
+    'is_success': out['max_reward'][i] >= tasks.MAX_STAGE,
     'strict_success': out['strict_success'][i],
     'max_reward': out['max_reward'][i],
     'strict': out['strict'][i],
@@ -314,7 +313,7 @@ class AlohaVectorEnv(VectorEnv):
     self._batch.episodes = self._batch.episodes + restart.astype(np.int32)
     out = self._batch.run(a, restart)
     reward = np.where(restart, 0.0, out['reward'].astype(np.float64))
-    success = out['max_reward'] >= MAX_STAGE
+    success = out['max_reward'] >= tasks.MAX_STAGE
     terminated = ~restart & self.terminate_on_success & success
     truncated = ~restart & ~terminated & (out['step'] >= self.episode_len)
     self._autoreset = terminated | truncated
@@ -377,7 +376,7 @@ class AlohaGymEnv(gymnasium.Env):
       raise ValueError('call reset() before step().')
     a = _check_actions(action, (c.STATE_DIM,))
     out = self._batch.run(a[None], np.zeros(1, bool))
-    success = bool(out['max_reward'][0] >= MAX_STAGE)
+    success = bool(out['max_reward'][0] >= tasks.MAX_STAGE)
     terminated = self.terminate_on_success and success
     truncated = not terminated and bool(out['step'][0] >= self.episode_len)
     self._last_obs = out['obs']

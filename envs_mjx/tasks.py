@@ -130,6 +130,9 @@ def _xp(*values):
   return np if all(isinstance(v, (np.ndarray, np.generic, bool)) for v in values) else jp
 
 
+MAX_STAGE = 4  # both tasks' last reward stage; reaching it at any step is the paper's success
+
+
 def reward_stage(task: str, t: dict) -> jax.Array:
   """The original's reward stage 0..4 from the contact groups (works on numpy or jax booleans)."""
   jp = _xp(*t.values())  # pylint: disable=redefined-outer-name

@@ -21,9 +21,8 @@ import numpy as np
 
 from act_jax import compare
 from act_jax.ensemble import DEFAULT_M
+from envs_mjx import tasks
 from experiments.atomic_io import save_figure_atomic, write_json_atomic, write_text_atomic
-
-MAX_STAGE = 4
 
 
 def _parse_list(text: str, kind: type, flag: str) -> tuple:
@@ -90,13 +89,13 @@ def summarize(out_dir: str, sweep: Sequence[dict], results: Sequence[dict]) -> d
   if len(sweep) != len(results) or not results:
     raise ValueError('summarize needs one results dict per setting.')
   first = results[0]
-  base_ok = np.asarray(first['per_env']['max_reward']) >= MAX_STAGE
+  base_ok = np.asarray(first['per_env']['max_reward']) >= tasks.MAX_STAGE
   base_strict = first['per_env'].get('strict_success')
   rows = []
   for s, r in zip(sweep, results):
     if r['per_env']['env_id'] != first['per_env']['env_id'] or r['seed'] != first['seed']:
       raise ValueError('the settings of a sweep must evaluate the same envs (same seed and count).')
-    ok = np.asarray(r['per_env']['max_reward']) >= MAX_STAGE
+    ok = np.asarray(r['per_env']['max_reward']) >= tasks.MAX_STAGE
     row = {
       'label': s['label'],
       'execution': describe(s, r['chunk_size']),

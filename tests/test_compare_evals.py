@@ -8,7 +8,7 @@ from fractions import Fraction
 import numpy as np
 import pytest
 
-from act_jax import compare
+from act_jax import compare, stats
 from experiments import cli
 from experiments.analysis import compare_evals
 
@@ -25,15 +25,15 @@ def _exact_p(b, c):
 
 @pytest.mark.parametrize('b,c', [(1, 5), (0, 7), (4, 4), (12, 3), (350, 17), (600, 560), (2, 0)])
 def test_mcnemar_exact_p_equals_the_binomial_tail(b, c):
-  assert compare.mcnemar_exact_p(b, c) == pytest.approx(float(_exact_p(b, c)), rel=1e-9, abs=1e-300)
-  assert compare.mcnemar_exact_p(b, c) == compare.mcnemar_exact_p(c, b)
+  assert stats.mcnemar_exact_p(b, c) == pytest.approx(float(_exact_p(b, c)), rel=1e-9, abs=1e-300)
+  assert stats.mcnemar_exact_p(b, c) == stats.mcnemar_exact_p(c, b)
 
 
 def test_mcnemar_textbook_value_and_edge_cases():
-  assert compare.mcnemar_exact_p(1, 5) == pytest.approx(0.21875)  # 2 * (1 + 6) / 64
-  assert compare.mcnemar_exact_p(0, 0) == 1.0
+  assert stats.mcnemar_exact_p(1, 5) == pytest.approx(0.21875)  # 2 * (1 + 6) / 64
+  assert stats.mcnemar_exact_p(0, 0) == 1.0
   with pytest.raises(ValueError, match='>= 0'):
-    compare.mcnemar_exact_p(-1, 3)
+    stats.mcnemar_exact_p(-1, 3)
 
 
 def test_paired_table_counts():
