@@ -90,5 +90,10 @@ def main(argv: list[str]) -> None:
     raise ValueError(str(e)) from e
 
 
-if __name__ == "__main__":
+def console_main() -> None:
+  """The `act-jax-collect` console script (pyproject.toml): the same as `python -m experiments.collect`."""
   cli.run(main, define_flags)
+
+
+if __name__ == "__main__":
+  console_main()

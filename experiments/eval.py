@@ -97,5 +97,10 @@ def main(argv: Sequence[str]) -> dict:
   return checkpoint_eval.run(args)
 
 
-if __name__ == '__main__':
+def console_main() -> None:
+  """The `act-jax-eval` console script (pyproject.toml): the same as `python -m experiments.eval`."""
   cli.run(main, define_flags)
+
+
+if __name__ == '__main__':
+  console_main()

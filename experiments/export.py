@@ -292,5 +292,10 @@ def main(argv) -> None:
   )
 
 
-if __name__ == '__main__':
+def console_main() -> None:
+  """The `act-jax-export` console script (pyproject.toml): the same as `python -m experiments.export`."""
   cli.run(main, define_flags)
+
+
+if __name__ == '__main__':
+  console_main()

@@ -108,5 +108,10 @@ def main(argv):
     )
 
 
-if __name__ == '__main__':
+def console_main() -> None:
+  """The `act-jax-train` console script (pyproject.toml): the same as `python -m experiments.train`."""
   cli.run(main, define_flags)
+
+
+if __name__ == '__main__':
+  console_main()
