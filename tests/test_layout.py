@@ -67,3 +67,21 @@ def test_no_command_imports_another_command():
   assert not bad, 'commands importing commands (move the shared code into a library module):\n' + '\n'.join(
     bad
   )
+
+
+def test_the_libraries_never_import_the_commands_package():
+  """act_jax/ and envs_mjx/ are libraries: nothing in them imports experiments (commands, configs,
+  plans and their helpers sit above them)."""
+  bad = []
+  for package in ('act_jax', 'envs_mjx'):
+    for folder, dirs, files in os.walk(os.path.join(ROOT, package)):
+      dirs[:] = [d for d in dirs if d != '__pycache__']
+      for f in files:
+        if f.endswith('.py'):
+          path = os.path.join(folder, f)
+          name = os.path.relpath(path, ROOT)[: -len('.py')].replace(os.sep, '.')
+          tree = ast.parse(open(path).read(), path)
+          bad += [
+            f'{name} imports {m}' for m in sorted(_imported(tree, name)) if m.split('.')[0] == 'experiments'
+          ]
+  assert not bad, 'library modules importing experiments:\n' + '\n'.join(bad)
