@@ -24,9 +24,10 @@ import matplotlib
 import matplotlib.pyplot as plt
 import numpy as np
 
-from act_jax import evaluate, folder_lock, stats, validate
+from act_jax import ensemble, evaluate, folder_lock, stats, validate
 from act_jax import policy as policy_lib
 from envs_mjx import constants, registry, tasks
+from envs_mjx import env as env_lib
 from envs_mjx import render as render_lib
 from envs_mjx.constants import parse_image_size
 from experiments import eval_sweep
@@ -60,6 +61,52 @@ def settings(workdir: str, **overrides) -> types.SimpleNamespace:
   if unknown:
     raise TypeError(f'unknown evaluation settings {sorted(unknown)}')
   return types.SimpleNamespace(workdir=workdir, **{**DEFAULTS, **overrides})
+
+
+def reusable(
+  old: dict | None,
+  *,
+  step: int | None,
+  num_envs: int,
+  seed: int,
+  mode: str,
+  episode_len: int | None,
+  ensemble_m: float | None = None,
+  which: str = 'best',
+) -> bool:
+  """Whether a results.json (`old`, None when there is none) answers an evaluation request, so that a
+  rerun may reuse it: the same checkpoint (`which` at `step`), envs, seed and mode, the same episode
+  length (None: the env's default, which the results record as a number) and, for temporal_agg, the same
+  ensemble m (None: the default). The one rule of every caller that reuses evaluations (the pipeline,
+  the studies)."""
+  if not old or step is None:
+    return False
+  want_len = int(env_lib.default_config().episode_len if episode_len is None else episode_len)
+  ckpt = old.get('checkpoint') or {}
+  same = (
+    ckpt.get('step') == step
+    and ckpt.get('which', which) == which
+    and old.get('num_envs') == num_envs
+    and old.get('seed') == seed
+    and old.get('mode') == mode
+    and old.get('episode_len') == want_len
+  )
+  if same and mode == 'temporal_agg':
+    want_m = ensemble.DEFAULT_M if ensemble_m is None else float(ensemble_m)
+    same = old.get('ensemble_m') is not None and float(old['ensemble_m']) == want_m
+  if same and mode == 'open_loop':  # reused requests query every chunk (the default period)
+    same = old.get('query_period') in (None, old.get('chunk_size'))
+  return bool(same)
+
+
+def compile_note(group: int, episode_len: int, cameras: Sequence[str]) -> str:
+  """The line printed before an evaluation compiles (the first minutes of a run on a CPU show nothing
+  else): what compiles and about how long it takes."""
+  what = f'the policy, the MJX physics{" and the renderer" if cameras else ""}'
+  return (
+    f'compiling the rollout first ({what} of {group} envs x {episode_len} steps in one program: minutes on '
+    'a CPU, about a minute on a GPU; a rerun loads it from the compilation cache) ...'
+  )
 
 
 def _parse_size(s: str) -> tuple[int, int]:
@@ -355,6 +402,12 @@ def _run_one_locked(args: types.SimpleNamespace, ctx: dict, setting: dict, out_d
       f'{eval_sweep.describe(setting, pol.chunk_size)}, {args.num_envs} envs '
       f'(groups of {evaluate.group_size_for(min(args.group_size, args.num_envs), args.num_envs)}), cameras {cameras} at '
       f'{pol.image_size[0]}x{pol.image_size[1]}, device {ctx["device"]}',
+      flush=True,
+    )
+    print(
+      compile_note(
+        evaluate.group_size_for(min(args.group_size, args.num_envs), args.num_envs), episode_len, cameras
+      ),
       flush=True,
     )
 

@@ -109,6 +109,7 @@ def run(args: types.SimpleNamespace, dirs: Sequence[str]) -> dict:
         f'{args.num_envs} envs each ({envs_per_group} x {n} per group), device {jax.devices()[0].device_kind}',
         flush=True,
       )
+      print(checkpoint_eval.compile_note(envs_per_group * n, episode_len, cameras), flush=True)
     params = jax.tree.map(lambda *xs: jnp.stack(xs), *[p.params for p in pols])
     res = evaluate.evaluate(
       env,

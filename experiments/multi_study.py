@@ -419,17 +419,22 @@ def _evaluate(task: str, dirs: Sequence[str], out: str, mode: str, kw: dict) -> 
     part = list(dirs[a : a + cap])
     pout = os.path.join(out, f'models_{a}-{a + len(part) - 1}')
     paths = [os.path.join(pout, f'model_{i}', 'results.json') for i in range(len(part))]
-    if all(os.path.exists(p) for p in paths):
-      olds = [json.load(open(p)) for p in paths]  # noqa: SIM115
-      if all(
-        o['checkpoint']['step'] == _best_step(d)
-        and o['num_envs'] == kw['eval_envs']
-        and o['seed'] == kw['eval_seed']
-        for o, d in zip(olds, part)
-      ):
-        print(f'[eval] {mode}: reusing {pout}', flush=True)
-        results += olds
-        continue
+    olds = [pipeline.read_results(p) for p in paths]
+    if all(
+      checkpoint_eval.reusable(
+        o,
+        step=_best_step(d),
+        num_envs=kw['eval_envs'],
+        seed=kw['eval_seed'],
+        mode=mode,
+        episode_len=kw['eval_episode_len'],
+        ensemble_m=kw['ensemble_m'],
+      )
+      for o, d in zip(olds, part)
+    ):
+      print(f'[eval] {mode}: reusing {pout}', flush=True)
+      results += olds
+      continue
     args = checkpoint_eval.settings(
       part[0],
       task=task,

@@ -144,6 +144,15 @@ def run_train(
   )
 
 
+def read_results(path: str) -> dict | None:
+  """An evaluation's results.json, or None when there is none (or it is unreadable: evaluated again)."""
+  try:
+    with open(path) as f:
+      return json.load(f)
+  except (OSError, ValueError):
+    return None
+
+
 def run_eval(
   task: str,
   train_dir: str,
@@ -164,19 +173,18 @@ def run_eval(
   best_step = ckpt.best.latest_step()
   ckpt.close()
   results_path = os.path.join(out, 'results.json')
-  if os.path.exists(results_path):
-    with open(results_path) as f:
-      old = json.load(f)
-    if (
-      old['checkpoint']['step'] == best_step
-      and old['num_envs'] == num_envs
-      and old['seed'] == seed
-      and old['mode'] == mode
-      and (episode_len is None or old['episode_len'] == episode_len)
-      and (mode != 'temporal_agg' or old.get('ensemble_m') == ensemble_m)
-    ):
-      print(f'[eval] {mode}: reusing {results_path} (best step {best_step})', flush=True)
-      return old, True
+  old = read_results(results_path)
+  if checkpoint_eval.reusable(
+    old,
+    step=best_step,
+    num_envs=num_envs,
+    seed=seed,
+    mode=mode,
+    episode_len=episode_len,
+    ensemble_m=ensemble_m,
+  ):
+    print(f'[eval] {mode}: reusing {results_path} (best step {best_step})', flush=True)
+    return old, True
   args = checkpoint_eval.settings(
     train_dir,
     task=task,

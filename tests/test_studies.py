@@ -242,3 +242,115 @@ def test_chunk_size_study_end_to_end(tmp_path):
   table, _ = _run_study(tmp_path, 'chunk_size', '--values=1,5', '--pipeline.num_episodes=4')
   _check(table, ['chunk_1', 'chunk_5'])
   assert table['reference'] is None  # 100 is not among the variants: no McNemar
+
+
+def _eval_results(
+  step=5, num_envs=4, seed=1000, mode='temporal_agg', episode_len=400, ensemble_m=0.01, chunk=10
+):
+  """A results.json as experiments.checkpoint_eval writes it (the fields the reuse rule reads)."""
+  return {
+    'checkpoint': {'which': 'best', 'step': step},
+    'num_envs': num_envs,
+    'seed': seed,
+    'mode': mode,
+    'episode_len': episode_len,
+    'ensemble_m': ensemble_m if mode == 'temporal_agg' else None,
+    'query_period': None if mode == 'temporal_agg' else chunk,
+    'chunk_size': chunk,
+    'success': {'rate': 0.5},
+  }
+
+
+def test_a_study_rerun_with_other_evaluation_settings_evaluates_again(tmp_path, monkeypatch):
+  """multi_study._evaluate reuses a part's results.json only when checkpoint_eval.reusable says it
+  answers the request: another ensemble m or episode length (or mode) is evaluated again, and its new
+  numbers are what the study reports."""
+  dirs = [str(tmp_path / 'train' / f'model_{i}') for i in range(2)]
+  out = str(tmp_path / 'eval' / 'temporal_agg')
+  part = os.path.join(out, 'models_0-1')
+  for i in range(2):
+    os.makedirs(os.path.join(part, f'model_{i}'))
+    with open(os.path.join(part, f'model_{i}', 'results.json'), 'w') as f:
+      json.dump(_eval_results(), f)
+  monkeypatch.setattr(multi_study, '_best_step', lambda d: 5)
+  calls = []
+
+  def fake_run(args, part_dirs):  # what multi_eval.run writes: each model's results.json
+    calls.append(args)
+    for i in range(len(part_dirs)):
+      new = _eval_results(ensemble_m=float(args.ensemble_m), episode_len=args.episode_len or 400)
+      new['success'] = {'rate': 0.9}
+      with open(os.path.join(args.out, f'model_{i}', 'results.json'), 'w') as f:
+        json.dump(new, f)
+
+  monkeypatch.setattr(multi_study.multi_eval, 'run', fake_run)
+  kw = dict(
+    eval_envs=4,
+    eval_seed=1000,
+    eval_group_size=4,
+    num_videos=0,
+    video_size='240x320',
+    ensemble_m=0.01,
+    eval_episode_len=None,
+  )
+  res = multi_study._evaluate('transfer_cube', dirs, out, 'temporal_agg', kw)
+  assert calls == [] and [r['success']['rate'] for r in res] == [0.5, 0.5]  # same settings: reused
+  for change in (dict(ensemble_m=0.1), dict(eval_episode_len=200), dict(eval_envs=8)):
+    calls.clear()
+    res = multi_study._evaluate('transfer_cube', dirs, out, 'temporal_agg', dict(kw, **change))
+    assert len(calls) == 1, change
+    assert [r['success']['rate'] for r in res] == [0.9, 0.9], change
+    for i in range(2):  # the earlier settings' numbers are back for the next case
+      with open(os.path.join(part, f'model_{i}', 'results.json'), 'w') as f:
+        json.dump(_eval_results(), f)
+
+
+def test_one_reuse_rule_for_every_evaluation_caller(tmp_path, monkeypatch):
+  """checkpoint_eval.reusable: the same checkpoint, envs, seed, mode, episode length (None = the env's
+  400) and, with temporal_agg, ensemble m; the pipeline's run_eval applies it too (an evaluation with
+  --episode_len=100 is not reused for the default length)."""
+  from experiments import checkpoint_eval, pipeline  # noqa: PLC0415  (heavy: this test only)
+
+  req = dict(step=5, num_envs=4, seed=1000, mode='temporal_agg', episode_len=None, ensemble_m=0.01)
+  assert checkpoint_eval.reusable(_eval_results(), **req)
+  assert checkpoint_eval.reusable(_eval_results(episode_len=200), **dict(req, episode_len=200))
+  for old, change in [
+    (_eval_results(episode_len=100), {}),
+    (_eval_results(), dict(episode_len=100)),
+    (_eval_results(), dict(ensemble_m=0.1)),
+    (_eval_results(), dict(step=6)),
+    (_eval_results(), dict(seed=1)),
+    (_eval_results(), dict(num_envs=5)),
+    (_eval_results(), dict(mode='open_loop')),
+    (None, {}),
+  ]:
+    assert not checkpoint_eval.reusable(old, **dict(req, **change)), (old, change)
+  open_loop = dict(req, mode='open_loop', ensemble_m=None)
+  assert checkpoint_eval.reusable(_eval_results(mode='open_loop'), **open_loop)
+  assert not checkpoint_eval.reusable(dict(_eval_results(mode='open_loop'), query_period=5), **open_loop)
+
+  out = str(tmp_path / 'eval')
+  os.makedirs(out)
+  with open(os.path.join(out, 'results.json'), 'w') as f:
+    json.dump(_eval_results(episode_len=100), f)
+
+  class _Ckpt:
+    def __init__(self, d):
+      self.best = type('B', (), {'latest_step': staticmethod(lambda: 5)})()
+
+    def close(self):
+      pass
+
+  monkeypatch.setattr(pipeline.ckpt_lib, 'Checkpointer', _Ckpt)
+  ran = []
+  monkeypatch.setattr(pipeline.checkpoint_eval, 'run', lambda args: ran.append(args) or _eval_results())
+  res, reused = pipeline.run_eval(
+    'transfer_cube', 'train', out, 'temporal_agg', 4, 1000, 4, None, 0, '240x320', 0.01
+  )
+  assert not reused and len(ran) == 1
+  with open(os.path.join(out, 'results.json'), 'w') as f:
+    json.dump(_eval_results(), f)
+  res, reused = pipeline.run_eval(
+    'transfer_cube', 'train', out, 'temporal_agg', 4, 1000, 4, None, 0, '240x320', 0.01
+  )
+  assert reused and len(ran) == 1
