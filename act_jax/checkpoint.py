@@ -15,13 +15,26 @@ step, written (atomically) after orbax has finalised the save, the step's last f
 so bytes changed on disk afterwards (a bad disk, a partial copy, a stray write) are found instead of
 restored silently: training moves a corrupt step to `checkpoints/corrupt/` and resumes from the
 previous intact one, with a warning; `load_checkpoint` (evaluation) refuses a corrupt step.
+
+A save that fails (a full disk, a folder made read-only or removed) is one CheckpointSaveError (an
+OSError: one `error:` line from the command lines) that names the folder, the reason and, for a full
+disk, the space a checkpoint needs; it is raised at the first failed save (orbax writes in the
+background: `check_saves()`, called by training after every step, finds a failed save as soon as it
+ends). The failed step's files are removed and the saves in flight are waited for before it is raised,
+so the newest intact step stays the resume point and no background writer is left running. orbax's own
+ERROR log records (each with its traceback, many per failed save) are kept off the console while a
+Checkpointer is open: the error says it once.
 """
 
 from __future__ import annotations
 
+import errno
+import glob
 import hashlib
 import json
+import logging
 import os
+import re
 import shutil
 import sys
 import time
@@ -80,6 +93,93 @@ def config_differences(saved: Mapping[str, Any], current: Mapping[str, Any]) -> 
 
 class CorruptCheckpointError(ValueError):
   """A checkpoint step's files do not match its checksum manifest."""
+
+
+class CheckpointSaveError(OSError):
+  """A checkpoint could not be written; the message says where, why and where a rerun resumes
+  (`resume_step`; 0: none was saved)."""
+
+  resume_step: int = 0
+
+
+# An exception of a save that is the file system's doing, not a bug: an OSError, or the error text of
+# tensorstore (orbax's writer), e.g. 'RESOURCE_EXHAUSTED: Error writing ...: No space left on device
+# [os_error_code=28]'.
+_IO_FAILURE = re.compile(
+  r"RESOURCE_EXHAUSTED|PERMISSION_DENIED|NOT_FOUND|DATA_LOSS|UNAVAILABLE|os_error_code|\[Errno \d+\]"
+)
+_NO_SPACE = re.compile(r"No space left on device|Disk quota exceeded|os_error_code='?(28|122)\b")
+
+
+def _chain(e: BaseException) -> list[BaseException]:
+  out: list[BaseException] = []
+  while e is not None and e not in out:
+    out.append(e)
+    e = e.__cause__ or e.__context__
+  return out
+
+
+def _is_io_failure(e: BaseException) -> bool:
+  return any(isinstance(x, OSError) or _IO_FAILURE.search(str(x)) for x in _chain(e))
+
+
+def _is_no_space(e: BaseException) -> bool:
+  return any(
+    (isinstance(x, OSError) and x.errno in (errno.ENOSPC, errno.EDQUOT)) or _NO_SPACE.search(str(x))
+    for x in _chain(e)
+  )
+
+
+def _reason(e: BaseException) -> str:
+  """The first line of the innermost message (tensorstore's carries the file), at most 300 characters."""
+  for x in _chain(e):
+    if isinstance(x, OSError) and x.strerror:
+      return f'{x.strerror}{f" ({x.filename})" if x.filename else ""}'
+  text = (str(e).strip().splitlines() or [type(e).__name__])[0]
+  return text[:300]
+
+
+def _mb(n: float) -> str:
+  if n < 2**20:
+    return f'{n / 2**10:.0f} kB'
+  return f'{n / 2**20:.1f} MB' if n < 2**30 else f'{n / 2**30:.2f} GB'
+
+
+def _dir_bytes(path: str) -> int:
+  total = 0
+  for root, _, files in os.walk(path):
+    for f in files:
+      try:
+        total += os.path.getsize(os.path.join(root, f))
+      except OSError:
+        pass
+  return total
+
+
+def _tree_bytes(tree: Any) -> int:
+  return int(sum(getattr(x, 'nbytes', 0) for x in jax.tree.leaves(tree)))
+
+
+class _OrbaxErrorLogs(logging.Filter):
+  """Keeps orbax's ERROR log records off the console while a Checkpointer is open (`open` counts them):
+  a failed save logs one per background writer, each with its traceback, and CheckpointSaveError says
+  it once. Records held back are in `held` (close() warns with the first when no error was raised)."""
+
+  def __init__(self):
+    super().__init__()
+    self.open = 0
+    self.held: list[str] = []
+
+  def filter(self, record: logging.LogRecord) -> bool:
+    if self.open > 0 and record.levelno >= logging.ERROR and f'{os.sep}orbax{os.sep}' in record.pathname:
+      if len(self.held) < 100:
+        self.held.append(record.getMessage().splitlines()[0][:300] if record.getMessage() else '')
+      return False
+    return True
+
+
+_ORBAX_ERRORS = _OrbaxErrorLogs()
+logging.getLogger('absl').addFilter(_ORBAX_ERRORS)  # orbax logs through absl.logging
 
 
 def _step_files(step_dir: str) -> list[str]:
@@ -170,6 +270,9 @@ class Checkpointer:
     self.best = mgr('best', 1)
     self._unhashed: dict[str, list[int]] = {'latest': [], 'best': []}  # saved steps without a manifest
     self._checked: set[str] = set()  # step directories verified (or warned about) by this object
+    self._state_bytes = 0  # bytes of the last state saved (the space estimate when no step is on disk)
+    self._closed = False
+    _ORBAX_ERRORS.open += 1
 
   # ------------------------------------------------------------------ save
   def step_dir(self, which: str, step: int) -> str:
@@ -177,23 +280,106 @@ class Checkpointer:
 
   def _write_manifests(self, which: str) -> None:
     """Manifests of `which`'s finished saves (orbax's next save waits for the previous one anyway, so
-    finishing it here costs no extra wait); steps already deleted by max_to_keep are skipped."""
+    finishing it here costs no extra wait); steps already deleted by max_to_keep are skipped. A failed
+    save raises CheckpointSaveError (see _save_failed)."""
     mgr = self._mgr(which)
-    mgr.wait_until_finished()
+    try:
+      mgr.wait_until_finished()
+    except Exception as e:  # pylint: disable=broad-except
+      self._save_failed(which, self._unhashed[which], e)
+    self._hash_finished(which)
+
+  def _hash_finished(self, which: str) -> None:
     for step in self._unhashed[which]:
       step_dir = self.step_dir(which, step)
       if self.checksums and jax.process_index() == 0 and os.path.isdir(step_dir):
         write_manifest(step_dir)
     self._unhashed[which] = []
 
+  def _discard(self, which: str, steps) -> None:
+    """Removes what failed saves of `steps` left (the step folder, orbax's tmp folders): their files are
+    not to be trusted, and a rerun saves those steps again."""
+    for step in steps:
+      for path in [
+        self.step_dir(which, step),
+        *glob.glob(self.step_dir(which, step) + '.orbax-checkpoint-tmp*'),
+      ]:
+        if jax.process_index() == 0 and os.path.isdir(path):
+          shutil.rmtree(path, ignore_errors=True)
+    try:
+      self._mgr(which).reload()
+    except Exception:  # pylint: disable=broad-except  (a folder gone altogether: nothing to reload)
+      pass
+
+  def _settle(self) -> None:
+    """Waits for every save in flight; a failed one is discarded without raising (the caller is raising
+    an error already), a finished one gets its manifest."""
+    for which in ('latest', 'best'):
+      try:
+        self._mgr(which).wait_until_finished()
+      except Exception:  # pylint: disable=broad-except
+        self._discard(which, self._unhashed[which])
+        self._unhashed[which] = []
+      try:
+        self._hash_finished(which)
+      except OSError:  # a full disk: the step stays unverified (restore warns)
+        self._unhashed[which] = []
+
+  def _save_failed(self, which: str, steps, e: BaseException) -> None:
+    """Raises the error of failed saves of `steps` into `which`: CheckpointSaveError (the folder, the
+    reason, for a full disk the space a checkpoint needs, and the step a rerun resumes from) when the file
+    system failed, else `e` itself. The failed steps are removed and every other save in flight is waited
+    for first."""
+    steps = [int(s) for s in steps]
+    self._unhashed[which] = []
+    self._discard(which, steps)
+    self._settle()
+    _ORBAX_ERRORS.held.clear()
+    if not _is_io_failure(e):
+      raise e
+    folder = os.path.join(self.root, which)
+    what = f'the step-{max(steps)} checkpoint' if steps else 'a checkpoint'
+    try:
+      good = self.latest_step()
+    except Exception:  # pylint: disable=broad-except
+      good = None
+    resume = (
+      f'it resumes from step {good}, the last good checkpoint'
+      if good is not None
+      else 'it starts from step 0 (no checkpoint was saved)'
+    )
+    if _is_no_space(e):
+      on_disk = [self.step_dir(w, s) for w in ('latest', 'best') for s in self._mgr(w).all_steps()]
+      needed = max([self._state_bytes, *(_dir_bytes(d) for d in on_disk)])
+      try:
+        free = f'{_mb(shutil.disk_usage(self.root).free)} free there'
+      except OSError:
+        free = 'free space unknown'
+      error = CheckpointSaveError(
+        errno.ENOSPC,
+        f'cannot save {what} in {folder}: no space left on device ({free}; a checkpoint needs about '
+        f'{_mb(needed)}, twice that when a best checkpoint is saved at the same step). Free at least '
+        f'{_mb(2 * needed)} there or train into another folder, then rerun the same command: {resume}.',
+      )
+    else:
+      error = CheckpointSaveError(
+        f'cannot save {what} in {folder}: {_reason(e)}. Fix that (or train into another folder), then '
+        f'rerun the same command: {resume}.'
+      )
+    error.resume_step = int(good or 0)
+    raise error from None
+
   def _save(self, which: str, step: int, state, meta: Mapping[str, Any]) -> None:
     self._write_manifests(which)
-    self._mgr(which).save(
-      int(step),
-      args=ocp.args.Composite(
-        state=ocp.args.StandardSave(state.checkpoint_tree()), meta=ocp.args.JsonSave(dict(meta))
-      ),
-    )
+    tree = state.checkpoint_tree()
+    self._state_bytes = _tree_bytes(tree)
+    try:
+      self._mgr(which).save(
+        int(step),
+        args=ocp.args.Composite(state=ocp.args.StandardSave(tree), meta=ocp.args.JsonSave(dict(meta))),
+      )
+    except Exception as e:  # pylint: disable=broad-except
+      self._save_failed(which, [int(step)], e)
     self._unhashed[which].append(int(step))
     if not self.async_save:
       self._write_manifests(which)
@@ -204,15 +390,50 @@ class Checkpointer:
   def save_best(self, step: int, state, meta: Mapping[str, Any]) -> None:
     self._save('best', step, state, meta)
 
+  def check_saves(self) -> None:
+    """Raises CheckpointSaveError as soon as a save written in the background has failed; never waits
+    for one still being written. A save found finished gets its manifest. Training calls it after every
+    step, so that it stops at the first failed save instead of training on without a resume point."""
+    for which in ('latest', 'best'):
+      if self._unhashed[which] and not self._mgr(which).is_saving_in_progress():
+        self._write_manifests(which)
+
   def wait(self) -> None:
     """Blocks until every save is on disk with its manifest."""
     self._write_manifests('latest')
     self._write_manifests('best')
 
   def close(self) -> None:
-    self.wait()
-    self.latest.close()
-    self.best.close()
+    """Waits for the saves (raising a failed one's error), then closes the managers."""
+    if self._closed:
+      return
+    try:
+      self.wait()
+    finally:
+      self._close_managers()
+    if _ORBAX_ERRORS.held and _ORBAX_ERRORS.open == 0:
+      _warn(f'orbax logged an error that did not fail a save or restore: {_ORBAX_ERRORS.held[0]}')
+    if _ORBAX_ERRORS.open == 0:
+      _ORBAX_ERRORS.held.clear()
+
+  def abort(self) -> None:
+    """close() after an error elsewhere: waits for the saves in flight without raising (a failed one is
+    removed), then closes. No background writer is left to fail at interpreter exit."""
+    if self._closed:
+      return
+    try:
+      self._settle()
+    finally:
+      self._close_managers()
+
+  def _close_managers(self) -> None:
+    self._closed = True
+    _ORBAX_ERRORS.open -= 1
+    for mgr in (self.latest, self.best):
+      try:
+        mgr.close()
+      except Exception:  # pylint: disable=broad-except  (their errors were raised or reported already)
+        pass
 
   # ------------------------------------------------------------------ verification
   def _quarantine(self, which: str, step: int) -> str:

@@ -15,7 +15,8 @@ class MetricsWriter:
   """Appends {'step', metrics...} rows to workdir/metrics.jsonl and TB events to workdir/tb.
 
   On resume from step s, rows with step > s (written after the last checkpoint by a run
-  that was then killed) are dropped, so the file matches the resumed trajectory.
+  that was then killed, or stopped by a failed save) are dropped, so the file matches the resumed
+  trajectory.
   """
 
   def __init__(self, workdir: str, *, resume_step: int = 0, tensorboard: bool = True):
@@ -37,11 +38,36 @@ class MetricsWriter:
     if not self.enabled:
       return
     row = {'step': int(step), **{k: float(v) for k, v in metrics.items()}}
-    self._f.write(json.dumps(row) + '\n')
-    self._f.flush()
+    try:
+      self._f.write(json.dumps(row) + '\n')
+      self._f.flush()
+    except OSError as e:  # a full disk: the error names the file (a bare write error names none)
+      raise OSError(e.errno, e.strerror or str(e), self.path) from None
     if self._tb is not None:
       for k, v in metrics.items():
         self._tb.add_scalar(k, float(v), int(step))
+
+  def truncate_after(self, step: int) -> None:
+    """Drops the rows past `step` from metrics.jsonl in place and closes the file: a run stopped by a
+    failed checkpoint save keeps only the rows its last good checkpoint stands behind. Needs no free space
+    (the file is only shortened; rows still buffered are dropped). close() still closes the rest."""
+    if not self.enabled:
+      return
+    try:
+      self._f.close()  # a flush that fails on a full disk drops the buffered rows: past `step` anyway
+    except OSError:
+      pass
+    keep = 0
+    with open(self.path, 'rb') as f:
+      for line in f:
+        try:
+          row_step = json.loads(line).get('step', 0) if line.strip() else 0
+        except ValueError:  # a row cut short by the full disk: the end of what was written
+          break
+        if row_step > step:
+          break
+        keep += len(line)
+    os.truncate(self.path, keep)
 
   def close(self) -> None:
     if not self.enabled:

@@ -59,7 +59,7 @@ MODEL_DIR = 'model_{}'
 # AUTO_IMPL[backend]: the implementation `python -m experiments.bench train --num_models=...` measured
 # fastest there (BUILD_NOTES, "Multi-model training"); 'vmap' where none was measured.
 MULTI_IMPLS = ('auto', 'vmap', 'conv_loop', 'unroll')
-AUTO_IMPL = {'cpu': 'vmap'}
+AUTO_IMPL = {'cpu': 'conv_loop'}
 # override field -> the hp key of act_jax.train.make_model_step that carries it as a traced value
 _HP_OF_FIELD = {
   'lr': 'lr',
@@ -626,57 +626,70 @@ def train_loop(
   end_step = config.num_steps if max_steps is None else min(config.num_steps, start_step + max_steps)
   saved_at = start_step
   acc_dev, n_acc, t_last = None, 0, time.time()
-  for step in range(start_step, end_step):
-    state, metrics = train_step(state, train_data, rngs)
-    acc_dev = metrics if acc_dev is None else jax.tree.map(jnp.add, acc_dev, metrics)
-    n_acc += 1
-    done = step + 1
-    if done % config.log_every == 0 or done == config.num_steps:
-      host = jax.device_get(acc_dev)
-      acc = [{k: float(v[i]) / n_acc for k, v in host.items()} for i in range(n_models)]
-      now = time.time()
-      rate = n_acc / max(now - t_last, 1e-9)
-      acc_dev, n_acc, t_last = None, 0, now
-      for i, a in enumerate(acc):
-        if not np.isfinite(a['loss']):
-          raise FloatingPointError(
-            f'training loss of model {i} ({dirs[i]}) became {a["loss"]} at step {done}; lower its '
-            'learning rate or enable --config.grad_clip_norm.'
-          )
-        writers[i].write(done, {**{f'train/{k}': v for k, v in a.items()}, 'train/steps_per_s': rate})
-      if bar is not None:
-        bar.set_postfix(loss=f'{np.mean([a["loss"] for a in acc]):.4f} (mean)', refresh=False)
-    if done % config.eval_every == 0 or done == config.num_steps:
-      last_val = evaluate(eval_step, state, val_data, prog.num_val_batches, val_rngs)
-      improved = []
-      for i, v in enumerate(last_val):
-        writers[i].write(done, {f'val/{k}': x for k, x in v.items()})
-        improved.append(v['loss'] < best[i])
-        if improved[i]:
-          best[i] = v['loss']
-      if any(improved):
-        host = jax.device_get(state)
-        for i, ck in enumerate(ckpts):
+  try:
+    for step in range(start_step, end_step):
+      state, metrics = train_step(state, train_data, rngs)
+      for ck in ckpts:  # a save that failed in the background stops training here, at the first one
+        ck.check_saves()
+      acc_dev = metrics if acc_dev is None else jax.tree.map(jnp.add, acc_dev, metrics)
+      n_acc += 1
+      done = step + 1
+      if done % config.log_every == 0 or done == config.num_steps:
+        host = jax.device_get(acc_dev)
+        acc = [{k: float(v[i]) / n_acc for k, v in host.items()} for i in range(n_models)]
+        now = time.time()
+        rate = n_acc / max(now - t_last, 1e-9)
+        acc_dev, n_acc, t_last = None, 0, now
+        for ck in ckpts:  # no row past a failed save: a save still being written (rare by now) is waited for
+          ck.wait()
+        for i, a in enumerate(acc):
+          if not np.isfinite(a['loss']):
+            raise train_lib.NonFiniteLossError(
+              f'model {i} ({dirs[i]}): {train_lib.train_loss_message(a["loss"], done, loaded[i], False)}'
+            )
+          writers[i].write(done, {**{f'train/{k}': v for k, v in a.items()}, 'train/steps_per_s': rate})
+        if bar is not None:
+          bar.set_postfix(loss=f'{np.mean([a["loss"] for a in acc]):.4f} (mean)', refresh=False)
+      if done % config.eval_every == 0 or done == config.num_steps:
+        last_val = evaluate(eval_step, state, val_data, prog.num_val_batches, val_rngs)
+        for i, v in enumerate(last_val):  # before anything is written or saved for this step
+          if not np.isfinite(v['loss']):
+            raise train_lib.NonFiniteLossError(
+              f'model {i} ({dirs[i]}): {train_lib.val_loss_message(v["loss"], done, loaded[i], False)}'
+            )
+        improved = []
+        for i, v in enumerate(last_val):
+          writers[i].write(done, {f'val/{k}': x for k, x in v.items()})
+          improved.append(v['loss'] < best[i])
           if improved[i]:
-            ck.save_best(done, unstack(host, i), progress_meta(i, done, val_loss=last_val[i]['loss']))
-    if done % config.checkpoint_every == 0 or done == config.num_steps:
+            best[i] = v['loss']
+        if any(improved):
+          host = jax.device_get(state)
+          for i, ck in enumerate(ckpts):
+            if improved[i]:
+              ck.save_best(done, unstack(host, i), progress_meta(i, done, val_loss=last_val[i]['loss']))
+      if done % config.checkpoint_every == 0 or done == config.num_steps:
+        save_latest(done)
+        saved_at = done
+      if bar is not None:
+        bar.update(1)
+      if (
+        time_limit_s is not None and time.time() - t_call > time_limit_s
+      ) or train_lib.STOP_REQUESTED.is_set():
+        break
+    done = int(np.asarray(jax.device_get(state.step))[0])
+    if saved_at < done < config.num_steps:  # stopped between checkpoints: save so that a rerun continues here
       save_latest(done)
-      saved_at = done
     if bar is not None:
-      bar.update(1)
-    if (
-      time_limit_s is not None and time.time() - t_call > time_limit_s
-    ) or train_lib.STOP_REQUESTED.is_set():
-      break
-  done = int(np.asarray(jax.device_get(state.step))[0])
-  if saved_at < done < config.num_steps:  # stopped between checkpoints: save so that a rerun continues here
-    save_latest(done)
-  if bar is not None:
-    bar.close()
-  for ck in ckpts:
-    ck.wait()
-  for w in writers:
-    w.close()
+      bar.close()
+    for ck in ckpts:
+      ck.wait()
+    for w in writers:
+      w.close()
+  except BaseException as e:  # an error or a second Ctrl-C: no background save or writer is left running
+    train_lib.drop_rows_past_the_resume_point(e, writers)
+    train_lib.close_after_error(ckpts, [bar, *writers])
+    raise
   complete = done >= config.num_steps
   summaries = []
   for i, d in enumerate(dirs):

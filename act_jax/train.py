@@ -620,6 +620,107 @@ def evaluate(eval_step, state, val_data, config, rng) -> dict[str, float]:
   return sums
 
 
+def close_after_error(ckpts, others) -> None:
+  """What a training loop holds open, closed on its way out with an error (or a second Ctrl-C): the
+  progress bar, input pipeline and metrics writers in `others` (None entries skipped), then each
+  Checkpointer of `ckpts` by abort(): the saves in flight are waited for (a failed one removed), so the
+  newest intact checkpoint is the resume point and nothing writes on while the interpreter exits. Errors
+  on closing (a full disk) are not raised over the first."""
+  for close in [getattr(o, 'close', None) for o in others] + [c.abort for c in ckpts]:
+    if close is not None:
+      try:
+        close()
+      except Exception:  # pylint: disable=broad-except
+        pass
+
+
+def drop_rows_past_the_resume_point(e: BaseException, writers) -> None:
+  """After a failed checkpoint save (`e` a CheckpointSaveError): the rows of each metrics writer of
+  `writers` (None entries skipped) past the step a rerun resumes from are dropped, so that no
+  metrics.jsonl holds a row that no checkpoint stands behind. (A multi-model run resumes all its models
+  from the newest step they all have: the failed model's last good one.)"""
+  if not isinstance(e, ckpt_lib.CheckpointSaveError):
+    return
+  for writer in writers:
+    if writer is not None:
+      try:
+        writer.truncate_after(e.resume_step)
+      except OSError:  # the file gone too: the rerun's MetricsWriter drops them
+        pass
+
+
+class NonFiniteLossError(FloatingPointError, ValueError):
+  """The training or validation loss became NaN or infinite. A ValueError: bad data is its usual cause,
+  so the command lines print its message as one `error:` line."""
+
+
+def _nonfinite_episodes(split: 'data_lib.EpisodeData') -> dict[str, list[int]]:
+  """{field: indices of the episodes holding NaN or infinite values} of a device-resident split."""
+  out = {}
+  for field in ('qpos', 'action', 'physics_qpos'):
+    x = getattr(split, field, None)
+    if x is None:
+      continue
+    x = np.asarray(jax.device_get(x))
+    bad = np.flatnonzero(~np.isfinite(x.reshape(x.shape[0], -1)).all(axis=1))
+    if bad.size:
+      out[field] = bad.tolist()
+  return out
+
+
+def _data_note(loaded, split: str, streamed: bool) -> tuple[bool | None, str]:
+  """(whether the data is known to hold non-finite values — None when it cannot be checked here, a
+  recorded dataset streamed from disk —, a phrase saying where)."""
+  stats = loaded.stats
+  if not all(
+    np.isfinite(np.asarray(getattr(stats, f))).all()
+    for f in ('qpos_mean', 'qpos_std', 'action_mean', 'action_std')
+  ):
+    return True, 'the normalisation statistics of the training data are NaN or infinite'
+  if streamed:
+    return None, ''
+  ids = np.asarray(loaded.train_ids if split == 'train' else loaded.val_ids)
+  bad = _nonfinite_episodes(loaded.train if split == 'train' else loaded.val)
+  if not bad:
+    return False, ''
+  where = '; '.join(
+    f'{field} of episode(s) {[int(ids[i]) if i < len(ids) else i for i in idx][:8]}'
+    for field, idx in bad.items()
+  )
+  return (
+    True,
+    f'the {"training" if split == "train" else "validation"} data holds NaN or infinite values ({where})',
+  )
+
+
+def train_loss_message(loss: float, step: int, loaded, streamed: bool) -> str:
+  """Why a non-finite training loss at `step` happened and what to do: the data first, the learning rate
+  only when the data is known to be finite."""
+  bad, where = _data_note(loaded, 'train', streamed)
+  head = f'training loss became {loss} at step {step}'
+  if bad:
+    return f'{head}: {where}; fix or remove those episodes of the dataset and train into a new --workdir.'
+  if bad is None:
+    return (
+      f'{head}: check the dataset for NaN or infinite values first (a recorded dataset is read as it '
+      'is); if it is finite, lower --config.lr or enable --config.grad_clip_norm.'
+    )
+  return f'{head} on finite data (training diverged): lower --config.lr or enable --config.grad_clip_norm.'
+
+
+def val_loss_message(loss: float, step: int, loaded, streamed: bool) -> str:
+  """The error of a non-finite validation loss at `step` (the run would otherwise finish without a
+  best checkpoint, every validation loss NaN)."""
+  bad, where = _data_note(loaded, 'val', streamed)
+  head = f'validation loss became {loss} at step {step}'
+  if bad:
+    return f'{head}: {where}; fix or remove those episodes of the dataset and train into a new --workdir.'
+  return (
+    f'{head} while the training loss is finite: check the validation episodes of the dataset for NaN or '
+    'infinite values; if they are finite, lower --config.lr or enable --config.grad_clip_norm.'
+  )
+
+
 # Set by the first Ctrl-C (SIGINT) of a training call (act_jax.training): the loop stops after the
 # current step and saves.
 STOP_REQUESTED = threading.Event()
@@ -700,215 +801,235 @@ def train_loop(
   else:
     os.makedirs(workdir, exist_ok=True)
   ckpt = ckpt_lib.Checkpointer(workdir)
-  config_json = config_to_json(config)
-  ckpt.check_compatible(config_json)  # raises a clear error for a workdir of another config
+  writer = bar = train_iter = None
+  try:
+    config_json = config_to_json(config)
+    ckpt.check_compatible(config_json)  # raises a clear error for a workdir of another config
 
-  rng = jax.random.PRNGKey(config.seed)
-  state = create_train_state(config, jax.random.fold_in(rng, 100), model)
-  restored = ckpt.restore_latest(state)
-  best_val = math.inf
-  stale = 0  # validations in a row without a new best (early stopping)
-  if restored is not None:
-    state, meta = restored
-    best_val = float(meta.get('best_val_loss', math.inf))
-    stale = int(meta.get('stale_validations', 0))
-    saved_stats = data_lib.NormStats.from_dict(meta['norm_stats'])
-    if not all(
-      np.allclose(getattr(saved_stats, f), getattr(loaded.stats, f), atol=1e-6)
-      for f in ('qpos_mean', 'qpos_std', 'action_mean', 'action_std')
-    ):
-      raise ValueError(
-        f'workdir {workdir!r} was trained on a dataset with other normalisation stats '
-        'than --dataset; use the same dataset to resume or a new --workdir.'
-      )
-  elif int(config.get('backbone_bn_calibration', 0)) > 0 and not config.get('backbone_weights', ''):
-    calib = loaded.train
-    if recorded is not None:
-      calib = input_pipeline.reference_batch(
-        loaded.train,
-        seed=config.seed * 10 + _CALIBRATE,
-        batch_size=int(config.backbone_bn_calibration),
-        chunk_size=config.model.chunk_size,
-        step=0,
-        mode='uniform',
-      )
-    state = calibrate_backbone(config, state, calib, render_fn, jax.random.fold_in(rng, _CALIBRATE))
-  start_step = int(state.step)
-  loaded.stats.save(os.path.join(workdir, 'norm_stats.json'))
-  atomic_io.write_json_atomic(os.path.join(workdir, 'config.json'), config_json)
+    rng = jax.random.PRNGKey(config.seed)
+    state = create_train_state(config, jax.random.fold_in(rng, 100), model)
+    restored = ckpt.restore_latest(state)
+    best_val = math.inf
+    stale = 0  # validations in a row without a new best (early stopping)
+    if restored is not None:
+      state, meta = restored
+      best_val = float(meta.get('best_val_loss', math.inf))
+      stale = int(meta.get('stale_validations', 0))
+      # The best validation a best checkpoint stands behind: a failed save of `best` (a full disk) leaves
+      # the previous one, and a later validation that beats that one is to be saved.
+      try:
+        on_disk = ckpt.read_meta('best')
+      except ValueError:  # an unreadable best checkpoint: the next validation that beats meta's replaces it
+        on_disk = {}
+      if on_disk is not None:
+        best_val = max(best_val, float(on_disk.get('val_loss', best_val)))
+      else:
+        best_val = math.inf
+      saved_stats = data_lib.NormStats.from_dict(meta['norm_stats'])
+      if not all(
+        np.allclose(getattr(saved_stats, f), getattr(loaded.stats, f), atol=1e-6)
+        for f in ('qpos_mean', 'qpos_std', 'action_mean', 'action_std')
+      ):
+        raise ValueError(
+          f'workdir {workdir!r} was trained on a dataset with other normalisation stats '
+          'than --dataset; use the same dataset to resume or a new --workdir.'
+        )
+    elif int(config.get('backbone_bn_calibration', 0)) > 0 and not config.get('backbone_weights', ''):
+      calib = loaded.train
+      if recorded is not None:
+        calib = input_pipeline.reference_batch(
+          loaded.train,
+          seed=config.seed * 10 + _CALIBRATE,
+          batch_size=int(config.backbone_bn_calibration),
+          chunk_size=config.model.chunk_size,
+          step=0,
+          mode='uniform',
+        )
+      state = calibrate_backbone(config, state, calib, render_fn, jax.random.fold_in(rng, _CALIBRATE))
+    start_step = int(state.step)
+    loaded.stats.save(os.path.join(workdir, 'norm_stats.json'))
+    atomic_io.write_json_atomic(os.path.join(workdir, 'config.json'), config_json)
 
-  state = replicate(state, mesh)
-  if recorded is None:
-    train_data = data_lib.put_replicated(loaded.train, NamedSharding(mesh, P()))
-    val_data = data_lib.put_replicated(loaded.val, NamedSharding(mesh, P()))
-  else:  # fixed validation batches read once; training batches streamed from disk by worker processes
-    train_data = None
-    val_data = [
-      input_pipeline.reference_batch(
-        loaded.val,
-        seed=config.seed * 10 + _VAL,
-        batch_size=config.get('val_batch_size', config.batch_size),
-        chunk_size=config.model.chunk_size,
-        step=i,
-      )
-      for i in range(config.num_val_batches)
-    ]
-  train_step = jit_train_step(
-    make_train_step(config, loss_fn=loss_fn, render_fn=render_fn, mesh=mesh),
-    mesh,
-    batch_input=recorded is not None,
-  )
-  eval_cfg = config.copy_and_resolve_references()
-  with eval_cfg.unlocked():
-    eval_cfg.data.episode_sampling = 'epoch'
-    eval_cfg.batch_size = config.get('val_batch_size', config.batch_size)
-  eval_step = jit_eval_step(make_eval_step(eval_cfg, loss_fn=loss_fn, render_fn=render_fn, mesh=mesh), mesh)
-  val_rng = jax.random.fold_in(rng, _VAL)
-
-  writer = metrics_io.MetricsWriter(
-    workdir, resume_step=start_step, tensorboard=config.get('tensorboard', True)
-  )
-  if jax.process_index() == 0:
-    print(
-      f'act-jax train: {count_params(state.params):,} params, {len(loaded.train_ids)} train / '
-      f'{len(loaded.val_ids)} val episodes, images: {loaded.image_source}, '
-      f'devices: {mesh.devices.size} x {jax.devices()[0].device_kind}, start step {start_step}',
-      flush=True,
+    state = replicate(state, mesh)
+    if recorded is None:
+      train_data = data_lib.put_replicated(loaded.train, NamedSharding(mesh, P()))
+      val_data = data_lib.put_replicated(loaded.val, NamedSharding(mesh, P()))
+    else:  # fixed validation batches read once; training batches streamed from disk by worker processes
+      train_data = None
+      val_data = [
+        input_pipeline.reference_batch(
+          loaded.val,
+          seed=config.seed * 10 + _VAL,
+          batch_size=config.get('val_batch_size', config.batch_size),
+          chunk_size=config.model.chunk_size,
+          step=i,
+        )
+        for i in range(config.num_val_batches)
+      ]
+    train_step = jit_train_step(
+      make_train_step(config, loss_fn=loss_fn, render_fn=render_fn, mesh=mesh),
+      mesh,
+      batch_input=recorded is not None,
     )
-    if start_step < config.num_steps:
+    eval_cfg = config.copy_and_resolve_references()
+    with eval_cfg.unlocked():
+      eval_cfg.data.episode_sampling = 'epoch'
+      eval_cfg.batch_size = config.get('val_batch_size', config.batch_size)
+    eval_step = jit_eval_step(make_eval_step(eval_cfg, loss_fn=loss_fn, render_fn=render_fn, mesh=mesh), mesh)
+    val_rng = jax.random.fold_in(rng, _VAL)
+
+    writer = metrics_io.MetricsWriter(
+      workdir, resume_step=start_step, tensorboard=config.get('tensorboard', True)
+    )
+    if jax.process_index() == 0:
       print(
-        'compiling the train step first (on a CPU minutes, on a GPU about a minute; a rerun loads it '
-        'from the compilation cache); the step rate and ETA count this call\'s steps only',
+        f'act-jax train: {count_params(state.params):,} params, {len(loaded.train_ids)} train / '
+        f'{len(loaded.val_ids)} val episodes, images: {loaded.image_source}, '
+        f'devices: {mesh.devices.size} x {jax.devices()[0].device_kind}, start step {start_step}',
         flush=True,
       )
-  bar = None
-  if progress and jax.process_index() == 0:
-    bar = tqdm.tqdm(total=config.num_steps, initial=start_step, dynamic_ncols=True, unit='step')
-
-  # The last validation and training-window metrics travel in the checkpoint meta, so a call that
-  # resumes (or reruns a finished training) reports the latest ones even if it validates nothing.
-  last_val: dict[str, float] = dict(meta.get('last_val') or {}) if restored is not None else {}
-  acc: dict[str, float] = dict(meta.get('last_train') or {}) if restored is not None else {}
-  meta = {
-    'norm_stats': loaded.stats.to_dict(),
-    'config': config_json,
-    'task': loaded.task,
-    'train_episodes': loaded.sampled_ids.tolist(),
-    'val_episodes': loaded.val_ids.tolist(),
-  }
-  acc_dev, n_acc = None, 0  # on-device running sums over the logging window (no host sync)
-  t_last = time.time()
-  early_stopped = stale >= patience > 0
-  end_step = start_step if early_stopped else config.num_steps
-  if max_steps is not None:
-    end_step = min(end_step, start_step + max_steps)
-  saved_at = start_step
-  train_iter = None
-  if recorded is not None:
-    train_iter = input_pipeline.batches(
-      loaded.train,
-      seed=config.seed * 10 + _SAMPLE,
-      batch_size=config.batch_size,
-      chunk_size=config.model.chunk_size,
-      first_step=start_step,
-      last_step=max(end_step, start_step),
-      mode=config.data.episode_sampling,
-      options=input_pipeline.options_from_config(config.data),
-    )
-  wait_s = 0.0  # host time spent waiting for the input pipeline over the logging window
-
-  def progress_meta(done: int, **extra) -> dict:  # meta of a save at step `done`
-    return dict(
-      meta,
-      step=done,
-      best_val_loss=best_val,
-      stale_validations=stale,
-      last_val=last_val,
-      last_train=acc,
-      **extra,
-    )
-
-  for step in range(start_step, end_step):
-    if train_iter is not None:
-      t_wait = time.time()
-      train_data = next(train_iter)
-      wait_s += time.time() - t_wait
-    state, metrics = train_step(state, train_data, rng)
-    acc_dev = metrics if acc_dev is None else jax.tree.map(jnp.add, acc_dev, metrics)
-    n_acc += 1
-    done = step + 1
-    if done % config.log_every == 0 or done == config.num_steps:
-      acc = {k: float(v) / n_acc for k, v in jax.device_get(acc_dev).items()}
-      now = time.time()
-      row = {f'train/{k}': v for k, v in acc.items()}
-      row['train/steps_per_s'] = n_acc / max(now - t_last, 1e-9)
-      if train_iter is not None:
-        row['train/data_wait_frac'] = wait_s / max(now - t_last, 1e-9)
-        wait_s = 0.0
-      acc_dev, n_acc, t_last = None, 0, now
-      if not np.isfinite(acc['loss']):
-        raise FloatingPointError(
-          f'training loss became {acc["loss"]} at step {done}; lower '
-          '--config.lr or enable --config.grad_clip_norm.'
+      if start_step < config.num_steps:
+        print(
+          'compiling the train step first (on a CPU minutes, on a GPU about a minute; a rerun loads it '
+          'from the compilation cache); the step rate and ETA count this call\'s steps only',
+          flush=True,
         )
-      writer.write(done, row)
-      if bar is not None:
+    bar = None
+    if progress and jax.process_index() == 0:
+      bar = tqdm.tqdm(total=config.num_steps, initial=start_step, dynamic_ncols=True, unit='step')
+
+    # The last validation and training-window metrics travel in the checkpoint meta, so a call that
+    # resumes (or reruns a finished training) reports the latest ones even if it validates nothing.
+    last_val: dict[str, float] = dict(meta.get('last_val') or {}) if restored is not None else {}
+    acc: dict[str, float] = dict(meta.get('last_train') or {}) if restored is not None else {}
+    meta = {
+      'norm_stats': loaded.stats.to_dict(),
+      'config': config_json,
+      'task': loaded.task,
+      'train_episodes': loaded.sampled_ids.tolist(),
+      'val_episodes': loaded.val_ids.tolist(),
+    }
+    acc_dev, n_acc = None, 0  # on-device running sums over the logging window (no host sync)
+    t_last = time.time()
+    early_stopped = stale >= patience > 0
+    end_step = start_step if early_stopped else config.num_steps
+    if max_steps is not None:
+      end_step = min(end_step, start_step + max_steps)
+    saved_at = start_step
+    train_iter = None
+    if recorded is not None:
+      train_iter = input_pipeline.batches(
+        loaded.train,
+        seed=config.seed * 10 + _SAMPLE,
+        batch_size=config.batch_size,
+        chunk_size=config.model.chunk_size,
+        first_step=start_step,
+        last_step=max(end_step, start_step),
+        mode=config.data.episode_sampling,
+        options=input_pipeline.options_from_config(config.data),
+      )
+    wait_s = 0.0  # host time spent waiting for the input pipeline over the logging window
+
+    def progress_meta(done: int, **extra) -> dict:  # meta of a save at step `done`
+      return dict(
+        meta,
+        step=done,
+        best_val_loss=best_val,
+        stale_validations=stale,
+        last_val=last_val,
+        last_train=acc,
+        **extra,
+      )
+
+    for step in range(start_step, end_step):
+      if train_iter is not None:
+        t_wait = time.time()
+        train_data = next(train_iter)
+        wait_s += time.time() - t_wait
+      state, metrics = train_step(state, train_data, rng)
+      ckpt.check_saves()  # a save that failed in the background stops training here, at the first one
+      acc_dev = metrics if acc_dev is None else jax.tree.map(jnp.add, acc_dev, metrics)
+      n_acc += 1
+      done = step + 1
+      logged = validated = False
+      if done % config.log_every == 0 or done == config.num_steps:
+        acc = {k: float(v) / n_acc for k, v in jax.device_get(acc_dev).items()}
+        now = time.time()
+        row = {f'train/{k}': v for k, v in acc.items()}
+        row['train/steps_per_s'] = n_acc / max(now - t_last, 1e-9)
+        if train_iter is not None:
+          row['train/data_wait_frac'] = wait_s / max(now - t_last, 1e-9)
+          wait_s = 0.0
+        acc_dev, n_acc, t_last = None, 0, now
+        if not np.isfinite(acc['loss']):
+          raise NonFiniteLossError(train_loss_message(acc['loss'], done, loaded, recorded is not None))
+        ckpt.wait()  # no row past a failed save: a save still being written (rare by now) is waited for
+        writer.write(done, row)
+        logged = True
+      if done % config.eval_every == 0 or done == config.num_steps:
+        last_val = evaluate(eval_step, state, val_data, eval_cfg, val_rng)
+        if not np.isfinite(last_val['loss']):  # before anything is written or saved for this step
+          raise NonFiniteLossError(val_loss_message(last_val['loss'], done, loaded, recorded is not None))
+        validated = True
+        writer.write(done, {f'val/{k}': v for k, v in last_val.items()})
+        improved = last_val['loss'] < best_val
+        if improved:
+          best_val = last_val['loss']
+        stale = 0 if improved else stale + 1
+        early_stopped = stale >= patience > 0
+        meta_now = progress_meta(done, val_loss=last_val['loss'])
+        if improved:
+          ckpt.save_best(done, state, meta_now)
+        if done % config.checkpoint_every == 0 or done == config.num_steps or early_stopped:
+          ckpt.save_latest(done, state, meta_now)
+          saved_at = done
+      elif done % config.checkpoint_every == 0:
+        ckpt.save_latest(done, state, progress_meta(done))
+        saved_at = done
+      if bar is not None and (logged or validated):  # after the validation: val= is this step's
         bar.set_postfix(
-          loss=f'{acc["loss"]:.4f}',
+          loss=f'{acc["loss"]:.4f}' if 'loss' in acc else '-',
           val=f'{last_val["loss"]:.4f}' if 'loss' in last_val else '-',  # '-' until the first validation
           refresh=False,
         )
-    if done % config.eval_every == 0 or done == config.num_steps:
-      last_val = evaluate(eval_step, state, val_data, eval_cfg, val_rng)
-      writer.write(done, {f'val/{k}': v for k, v in last_val.items()})
-      improved = last_val['loss'] < best_val
-      if improved:
-        best_val = last_val['loss']
-      stale = 0 if improved else stale + 1
-      early_stopped = stale >= patience > 0
-      meta_now = progress_meta(done, val_loss=last_val['loss'])
-      if improved:
-        ckpt.save_best(done, state, meta_now)
-      if done % config.checkpoint_every == 0 or done == config.num_steps or early_stopped:
-        ckpt.save_latest(done, state, meta_now)
-        saved_at = done
-    elif done % config.checkpoint_every == 0:
+      if bar is not None:
+        bar.update(1)
+      if early_stopped:
+        if jax.process_index() == 0:
+          print(
+            f'early stop at step {done}: {stale} validations without improvement '
+            f'(best validation loss {best_val:.5f})',
+            flush=True,
+          )
+        break
+      if (time_limit_s is not None and time.time() - t_call > time_limit_s) or STOP_REQUESTED.is_set():
+        break
+    done = int(state.step)
+    if done > saved_at and done < config.num_steps and not early_stopped:
+      # Stopped by max_steps / time_limit_s between checkpoints: save so that a rerun continues here.
       ckpt.save_latest(done, state, progress_meta(done))
-      saved_at = done
     if bar is not None:
-      bar.update(1)
-    if early_stopped:
-      if jax.process_index() == 0:
-        print(
-          f'early stop at step {done}: {stale} validations without improvement '
-          f'(best validation loss {best_val:.5f})',
-          flush=True,
-        )
-      break
-    if (time_limit_s is not None and time.time() - t_call > time_limit_s) or STOP_REQUESTED.is_set():
-      break
-  done = int(state.step)
-  if done > saved_at and done < config.num_steps and not early_stopped:
-    # Stopped by max_steps / time_limit_s between checkpoints: save so that a rerun continues here.
-    ckpt.save_latest(done, state, progress_meta(done))
-  if bar is not None:
-    bar.close()
-  if train_iter is not None:  # stops the input pipeline's worker processes
-    train_iter.close()
-  ckpt.wait()
-  writer.close()
-  summary = {
-    'final_step': done,
-    'best_val_loss': best_val,
-    'last_val': last_val,
-    'last_train': acc,
-    'complete': done >= config.num_steps or early_stopped,
-    'early_stopped': early_stopped,
-    'steps_this_call': done - start_step,
-    'call_s': time.time() - t_call,
-  }
-  if jax.process_index() == 0:
-    metrics_io.plot_curves(os.path.join(workdir, 'metrics.jsonl'), os.path.join(workdir, 'loss_curves.png'))
-    atomic_io.write_json_atomic(os.path.join(workdir, 'summary.json'), summary)
-  ckpt.close()
-  return summary
+      bar.close()
+    if train_iter is not None:  # stops the input pipeline's worker processes
+      train_iter.close()
+    ckpt.wait()
+    writer.close()
+    summary = {
+      'final_step': done,
+      'best_val_loss': best_val,
+      'last_val': last_val,
+      'last_train': acc,
+      'complete': done >= config.num_steps or early_stopped,
+      'early_stopped': early_stopped,
+      'steps_this_call': done - start_step,
+      'call_s': time.time() - t_call,
+    }
+    if jax.process_index() == 0:
+      metrics_io.plot_curves(os.path.join(workdir, 'metrics.jsonl'), os.path.join(workdir, 'loss_curves.png'))
+      atomic_io.write_json_atomic(os.path.join(workdir, 'summary.json'), summary)
+    ckpt.close()
+    return summary
+  except BaseException as e:  # an error or a second Ctrl-C: no background save or writer is left running
+    drop_rows_past_the_resume_point(e, [writer])
+    close_after_error([ckpt], [bar, train_iter, writer])
+    raise

@@ -32,8 +32,9 @@ def _last_saved_step(workdir: str) -> int | None:
 
 def _first_interrupt_stops_the_loop():
   """SIGINT handler for a training call: the first Ctrl-C asks the loop to stop after its step (it then
-  saves a checkpoint), a second one interrupts at once. Returns the previous handler (None where
-  handlers cannot be set: not the main thread)."""
+  saves a checkpoint), a second one interrupts at once. experiments.cli runs this handler for SIGTERM
+  too (signum then says which signal came). Returns the previous handler (None where handlers cannot be
+  set: not the main thread)."""
   if threading.current_thread() is not threading.main_thread():
     return None
 
@@ -41,8 +42,10 @@ def _first_interrupt_stops_the_loop():
     if train_lib.STOP_REQUESTED.is_set():
       raise KeyboardInterrupt
     train_lib.STOP_REQUESTED.set()
+    what = 'terminated (SIGTERM)' if signum == signal.SIGTERM else 'interrupt'
+    again = 'another SIGTERM or Ctrl-C' if signum == signal.SIGTERM else 'Ctrl-C again'
     print(
-      '\ninterrupt: stopping after this step and saving a checkpoint (Ctrl-C again to stop at once)',
+      f'\n{what}: stopping after this step and saving a checkpoint ({again} to stop at once)',
       file=sys.stderr,
       flush=True,
     )

@@ -13,8 +13,15 @@ commands can be imported by one process), a `main(argv)` that reads `flags.FLAGS
 - an `OSError` (a file that cannot be read or written) is `error: <what> <path>: <reason>`, exit 2;
 - Ctrl-C is one line and exit 130 (a command that wants to save its work catches KeyboardInterrupt
   first);
+- SIGTERM (what schedulers, `kill` and preemptible machines send) is Ctrl-C: it runs the SIGINT handler
+  in force (training's: stop after this step and save), or raises KeyboardInterrupt where there is
+  none; a second one, like a second Ctrl-C, stops at once;
+- a `--config` file that does not compile or raises while loading is one `error:` line naming the file
+  and line;
 - absl's and JAX's INFO logging is off (absl's default verbosity, WARNING); `--verbosity=0` brings it
-  back; `--help` shows the command's module docstring and its flags.
+  back; `--help` shows the command's module docstring and its flags, and exits 0;
+- video writers (imageio-ffmpeg) start ffmpeg without a Python `preexec_fn`, so no fork of the
+  multithreaded JAX process happens (JAX warns "os.fork() was called ..." at every such fork).
 
 `call(module, argv)` runs a command inside the calling process (tests): same flags and parsing, but
 errors propagate as exceptions; `run_captured(module, argv)` runs it in-process with the whole
@@ -27,7 +34,10 @@ import contextlib
 import io
 import os
 import re
+import signal
 import sys
+import threading
+import traceback
 import types
 from typing import Any, Callable, Iterator, NamedTuple, Sequence
 
@@ -36,6 +46,10 @@ from ml_collections import config_flags
 
 EXIT_BAD_INPUT = 2
 EXIT_INTERRUPTED = 130
+
+# absl's help flags print the usage and exit with status 1 (app.HelpFlag and its kin); asking for help
+# is no failure.
+HELP_FLAGS = ('help', '?', 'helpshort', 'helpfull', 'helpxml')
 
 Main = Callable[[list[str]], Any]
 
@@ -87,17 +101,41 @@ def _config_override_error(e: Exception, argv: Sequence[str]) -> str | None:
   return f'--{flag}: the config has no field {field!r}{suffix}'
 
 
-def _check_config_files(fv: flags.FlagValues, argv: Sequence[str]) -> None:
-  """A `--config=FILE` (any ml_collections config-file flag) that does not exist as one ValueError
-  (ml_collections defers the failure to the first use of the config, with a traceback)."""
+def _config_file_paths(fv: flags.FlagValues, argv: Sequence[str]) -> dict[str, str]:
+  """{flag name: the file} of every ml_collections config-file flag (`--config=FILE[:ARGS]`)."""
+  out = {}
   for name in list(fv):
     flag = fv[name]
     if not isinstance(getattr(flag, 'parser', None), config_flags.config_flags.ConfigFileFlagParser):
       continue
     given = [a.split('=', 1)[1] for a in argv if a.startswith((f'--{name}=', f'-{name}='))]
     path = (given[-1] if given else flag.default) or ''
-    if isinstance(path, str) and path and not os.path.exists(path.split(':', 1)[0]):
-      raise ValueError(f'--{name}: config file {path.split(":", 1)[0]} does not exist.')
+    if isinstance(path, str) and path:
+      out[name] = path.split(':', 1)[0]
+  return out
+
+
+def _config_file_error(e: Exception, fv: flags.FlagValues, argv: Sequence[str]) -> str | None:
+  """The one-line message for a config file that does not compile (SyntaxError) or raises while it is
+  loaded (`--config: FILE line N: ZeroDivisionError: ...`), or None when `e` did not come from one."""
+  files = {os.path.realpath(p): name for name, p in _config_file_paths(fv, argv).items()}
+  if isinstance(e, SyntaxError) and e.filename and os.path.realpath(e.filename) in files:
+    name = files[os.path.realpath(e.filename)]
+    return f'--{name}: {e.filename} line {e.lineno}: {type(e).__name__}: {e.msg}'
+  frames = [f for f in traceback.extract_tb(e.__traceback__) if os.path.realpath(f.filename) in files]
+  if not frames:
+    return None
+  last = frames[-1]
+  name = files[os.path.realpath(last.filename)]
+  return f'--{name}: {last.filename} line {last.lineno}: {type(e).__name__}: {_one_line(e)}'
+
+
+def _check_config_files(fv: flags.FlagValues, argv: Sequence[str]) -> None:
+  """A `--config=FILE` (any ml_collections config-file flag) that does not exist as one ValueError
+  (ml_collections defers the failure to the first use of the config, with a traceback)."""
+  for name, path in _config_file_paths(fv, argv).items():
+    if not os.path.exists(path):
+      raise ValueError(f'--{name}: config file {path} does not exist.')
 
 
 def _define_and_parse(
@@ -116,19 +154,72 @@ def _define_and_parse(
       for flag in flags.FLAGS.flags_by_module_dict().get(module_name, []):
         flags.FLAGS.register_key_flag_for_module(argv[0], flag)
     rest = flags.FLAGS(argv)
+  except SystemExit as e:
+    if e.code == 1 and _asks_for_help(argv):  # absl printed the usage asked for
+      raise SystemExit(0) from None
+    raise
   except flags.Error as e:
     raise ValueError(_one_line(e)) from e
   except (KeyError, AttributeError) as e:
-    message = _config_override_error(e, argv)
+    message = _config_override_error(e, argv) or _config_file_error(e, flags.FLAGS, argv)
     if message is None:
       raise
     raise ValueError(message) from e
+  except Exception as e:  # a --config file that does not compile, or raises while it is loaded
+    message = _config_file_error(e, flags.FLAGS, argv)
+    if message is None:
+      raise
+    raise ValueError(message) from None
   _check_config_files(flags.FLAGS, argv)
   if flags.FLAGS['verbosity'].using_default_value:
     # app.run raises absl's default to INFO: JAX's backend probing, MuJoCo's device lines, orbax's
     # saves. WARNING unless --verbosity says otherwise (--verbosity=0: INFO).
     flags.FLAGS.verbosity = -1
   return rest
+
+
+def _asks_for_help(argv: Sequence[str]) -> bool:
+  """Whether the command line holds one of absl's help flags (before a `--`)."""
+  for a in argv[1:]:
+    if a == '--':
+      return False
+    if a.startswith('-') and a.lstrip('-').split('=', 1)[0] in HELP_FLAGS:
+      return True
+  return False
+
+
+def _sigterm_as_ctrl_c(signum, frame) -> None:
+  """SIGTERM handler of a command: what Ctrl-C does. The SIGINT handler in force runs (training's asks
+  the loop to stop after its step and save; a second signal stops at once); where SIGINT has Python's
+  default (or no) handler, KeyboardInterrupt is raised, the path every command already takes on Ctrl-C."""
+  handler = signal.getsignal(signal.SIGINT)
+  if callable(handler) and handler is not signal.default_int_handler:
+    handler(signum, frame)
+    return
+  raise KeyboardInterrupt('terminated (SIGTERM)')
+
+
+@contextlib.contextmanager
+def _sigterm_is_ctrl_c() -> Iterator[None]:
+  """Installs _sigterm_as_ctrl_c for the block (main thread only; the previous handler comes back). A
+  command that sets its own SIGTERM handler inside (experiments.queue) keeps it."""
+  if threading.current_thread() is not threading.main_thread():
+    yield
+    return
+  previous = signal.signal(signal.SIGTERM, _sigterm_as_ctrl_c)
+  try:
+    yield
+  finally:
+    signal.signal(signal.SIGTERM, previous)
+
+
+def _no_fork_for_ffmpeg() -> None:
+  """imageio-ffmpeg starts ffmpeg with `preexec_fn=os.setpgrp` (so that a Ctrl-C reaches Python only),
+  which makes subprocess fork the process and run Python in the child: in a process where JAX runs
+  threads, that fork can deadlock, and JAX warns "os.fork() was called ..." at each one. Its documented
+  switch turns the preexec_fn off (ffmpeg then starts by vfork/exec, and a terminal Ctrl-C reaches it
+  too: the command stops either way, and its videos are written atomically)."""
+  os.environ.setdefault('IMAGEIO_FFMPEG_NO_PREVENT_SIGINT', '1')
 
 
 def _usage_doc(main: Main) -> None:
@@ -151,6 +242,7 @@ def run(
   `on_parsed` is called once the flags are parsed (run_captured notes the command's flags there)."""
   argv = list(sys.argv if argv is None else argv)
   _usage_doc(main)
+  _no_fork_for_ffmpeg()
   saved_argv, sys.argv = sys.argv, argv  # ml_collections reads --config.FIELD overrides from sys.argv
   try:
     try:
@@ -180,7 +272,8 @@ def run(
       print(str(e) or 'interrupted', file=sys.stderr)
       sys.exit(EXIT_INTERRUPTED)
 
-  app.run(guarded, argv=argv, flags_parser=lambda _: rest)
+  with _sigterm_is_ctrl_c():
+    app.run(guarded, argv=argv, flags_parser=lambda _: rest)
 
 
 @contextlib.contextmanager

@@ -82,11 +82,57 @@ def _mappings_and_rss() -> tuple[int, int]:
   return maps, rss
 
 
-def pytest_configure(config):  # pylint: disable=unused-argument
+def pytest_configure(config):
   """The test process uses the session's compilation cache too (before anything compiles)."""
   from experiments import compile_cache  # noqa: PLC0415  (imports JAX: after the env vars above)
 
   compile_cache.enable(SESSION_CACHE or 'none')
+  config.addinivalue_line(
+    'markers',
+    'opengl: compares with MuJoCo\'s OpenGL renderer through OSMesa (apt package libosmesa6); skipped where '
+    'it is absent, a failure with ACT_JAX_REQUIRE_GL=1',
+  )
+
+
+# The renderer-agreement tests need MuJoCo's OpenGL renderer through OSMesa (the apt package libosmesa6,
+# which a pip install does not bring). Where it is absent they are skipped with one line naming the
+# package; ACT_JAX_REQUIRE_GL=1 (CI, which installs it) makes that a failure, so that a broken install
+# cannot pass as skipped tests.
+REQUIRE_GL_VAR = 'ACT_JAX_REQUIRE_GL'
+
+
+def osmesa_missing() -> str | None:
+  """Why the OpenGL reference renderer cannot run here (None when it can): libOSMesa or PyOpenGL absent."""
+  import ctypes.util  # noqa: PLC0415  (only for the OpenGL tests)
+  import importlib.util  # noqa: PLC0415  (only for the OpenGL tests)
+
+  if ctypes.util.find_library('OSMesa') is None:
+    return 'OpenGL reference renderer unavailable: libOSMesa not found (apt-get install -y libosmesa6)'
+  if importlib.util.find_spec('OpenGL') is None:
+    return 'OpenGL reference renderer unavailable: PyOpenGL not installed (pip install PyOpenGL)'
+  return None
+
+
+def opengl_gate(missing: str | None, environ=os.environ) -> None:
+  """Skips the running test when `missing` says why OpenGL cannot run, or fails it when REQUIRE_GL_VAR
+  is set (to anything but '', '0', 'false', 'no')."""
+  if missing is None:
+    return
+  if environ.get(REQUIRE_GL_VAR, '').strip().lower() not in ('', '0', 'false', 'no'):
+    pytest.fail(f'{missing}; {REQUIRE_GL_VAR} is set, so this is a failure', pytrace=False)
+  pytest.skip(missing)
+
+
+_OSMESA_MISSING: list = []  # computed once per process, on the first OpenGL test
+
+
+@pytest.hookimpl(tryfirst=True)
+def pytest_runtest_setup(item):
+  """The `opengl` mark: skip (or, with REQUIRE_GL_VAR, fail) before any fixture is built."""
+  if item.get_closest_marker('opengl') is not None:
+    if not _OSMESA_MISSING:
+      _OSMESA_MISSING.append(osmesa_missing())
+    opengl_gate(_OSMESA_MISSING[0])
 
 
 @pytest.fixture(autouse=True)

@@ -1,8 +1,10 @@
 """The shared command-line entry (experiments/cli.py): one `error:` line and exit 2 for bad input, 130
 for Ctrl-C, quiet logging, --help from the module docstring; and cli.call for in-process runs."""
 
+import glob
 import importlib
 import os
+import signal
 import subprocess
 import sys
 import textwrap
@@ -46,6 +48,19 @@ TOY = textwrap.dedent('''
         return {'results': 1}
       if mode == 'paused':
         return 3
+      if mode in ('wait', 'save'):  # waits for a signal; 'save': a command whose Ctrl-C saves first
+        import signal, sys, time
+        stop = []
+        if mode == 'save':
+          signal.signal(signal.SIGINT, lambda signum, frame: stop.append(signum))
+        print('ready', flush=True)
+        t0 = time.time()
+        while not stop and time.time() - t0 < 60:
+          time.sleep(0.01)
+        if stop:
+          print(f'saved after signal {stop[0]}', flush=True)
+          raise KeyboardInterrupt('interrupted: saved; rerun to resume')
+        return 4
       print(f'ran with batch_size {flags.FLAGS.config.batch_size}')
 
 
@@ -185,7 +200,7 @@ def test_bench_help_lists_the_benchmarks_own_flags():
     text=True,
     timeout=300,
   )
-  assert '--size:' in r.stdout, r.stdout + r.stderr
+  assert r.returncode == 0 and '--size:' in r.stdout, r.stdout + r.stderr
   assert 'Try --helpfull' in r.stdout
 
 
@@ -222,3 +237,78 @@ def test_run_captured_behaves_as_the_command_line(toy, tmp_path_factory, monkeyp
     assert got.stdout == want.stdout, args
     assert got.stderr.strip().splitlines()[-1:] == want.stderr.strip().splitlines()[-1:], args
   assert 'mode' not in flags.FLAGS  # its flags are gone: the next command can define them again
+
+
+def test_help_exits_0(toy):
+  """absl's help flags exit with status 1; asking for help is no failure."""
+  for flag in ('--help', '--helpfull', '-?'):
+    r = toy(flag)
+    assert r.returncode == 0 and '--mode' in r.stdout, (flag, r.returncode, r.stderr[-2000:])
+
+
+def _command_modules() -> list[str]:
+  """Every command of the project: the modules under experiments/ with define_flags and main."""
+  out = []
+  for path in sorted(glob.glob(os.path.join(ROOT, 'experiments', '**', '*.py'), recursive=True)):
+    with open(path, encoding='utf-8') as f:
+      src = f.read()
+    if '\ndef define_flags(' in src and '\ndef main(' in src:
+      out.append(os.path.relpath(path, ROOT)[: -len('.py')].replace(os.sep, '.'))
+  return out
+
+
+def test_help_exits_0_on_every_command(capsys):
+  """`python -m experiments.X --help; echo $?` printed 1 (absl's help flags exit 1), on every command; the
+  bench dispatcher exited 2 for `python -m experiments.bench --help`."""
+  modules = _command_modules()
+  assert {'experiments.train', 'experiments.eval', 'experiments.bench.train'} <= set(modules), modules
+  for name in modules:
+    r = cli.run_captured(importlib.import_module(name), ['--help'])
+    assert r.returncode == 0 and '--' in r.stdout, (name, r.returncode, r.stderr[-2000:])
+  from experiments.bench import __main__ as bench  # noqa: PLC0415  (the dispatcher: no flags of its own)
+
+  capsys.readouterr()
+  bench.main(['bench', '--help'])  # returns (exit 0) instead of sys.exit(2)
+  assert 'python -m experiments.bench NAME' in capsys.readouterr().out
+
+
+def _start_waiting(toy_dir: str, mode: str) -> subprocess.Popen:
+  env = dict(os.environ, PYTHONPATH=os.pathsep.join([ROOT, toy_dir]))
+  proc = subprocess.Popen(
+    [sys.executable, os.path.join(toy_dir, 'toy_cmd.py'), f'--mode={mode}'],
+    stdout=subprocess.PIPE,
+    stderr=subprocess.PIPE,
+    text=True,
+    env=env,
+  )
+  assert proc.stdout.readline() == 'ready\n'
+  return proc
+
+
+def test_sigterm_is_ctrl_c(toy):
+  """SIGTERM (a scheduler's, a preemption's) takes the Ctrl-C path: exit 130 with the command's message;
+  a command whose SIGINT handler saves gets that handler run (training's: stop after this step, save)."""
+  toy_dir = os.path.dirname(toy('--mode=ok').args[1])
+  proc = _start_waiting(toy_dir, 'wait')
+  proc.send_signal(signal.SIGTERM)
+  out, err = proc.communicate(timeout=60)
+  assert proc.returncode == 130 and err.strip().splitlines() == ['terminated (SIGTERM)'], (
+    proc.returncode,
+    err,
+  )
+  proc = _start_waiting(toy_dir, 'save')
+  proc.send_signal(signal.SIGTERM)
+  out, err = proc.communicate(timeout=60)
+  assert proc.returncode == 130, (proc.returncode, err)
+  assert out == f'saved after signal {int(signal.SIGTERM)}\n', out
+  assert err.strip().splitlines() == ['interrupted: saved; rerun to resume'], err
+
+
+def test_config_file_errors_are_one_line_with_the_file_and_line(toy, tmp_path):
+  bad = tmp_path / 'bad_config.py'
+  bad.write_text('import ml_collections\n\n\ndef get_config(:\n  pass\n')
+  line = _one_error_line(toy(f'--config={bad}'))
+  assert line.startswith(f'error: --config: {bad} line 4: SyntaxError: '), line
+  bad.write_text('def get_config():\n  return 1 / 0\n')
+  line = _one_error_line(toy(f'--config={bad}'))
+  assert line.startswith(f'error: --config: {bad} line 2: ZeroDivisionError: division by zero'), line

@@ -231,6 +231,7 @@ def _check_agreement(ours: dict, ref: dict, what: str, rgb_tol: float = 8.0) -> 
 
 # --------------------------------------------------------------------------------------------------
 @pytest.mark.slow
+@pytest.mark.opengl
 def test_opengl_agreement_own_scene(own):
   m, mx, _ = own
   f = renderer(mx, H, W, **STD)
@@ -245,6 +246,7 @@ def test_opengl_agreement_own_scene(own):
 
 
 @pytest.mark.slow
+@pytest.mark.opengl
 @pytest.mark.parametrize("task", ["transfer_cube", "insertion"])
 def test_opengl_agreement_aloha(task):
   scene = pytest.importorskip("envs_mjx.scene")
@@ -283,6 +285,7 @@ MATERIAL_XML = """
 
 
 @pytest.mark.slow
+@pytest.mark.opengl
 def test_opengl_agreement_materials_and_spotlight():
   """Material colour/specular/emission, a geom rgba overriding its material, a material with alpha 0
   (invisible) and a spotlight cone, against OpenGL."""

@@ -31,7 +31,11 @@ NAMES = (
 
 def main(argv: list[str]) -> None:
   """argv: the process's arguments (argv[1] the benchmark's name). Every benchmark runs through cli.run
-  (its `define_flags`, absl flags, the shared error convention)."""
+  (its `define_flags`, absl flags, the shared error convention). `--help` (no name) prints this module's
+  docstring and exits 0."""
+  if len(argv) == 2 and argv[1].lstrip("-") in cli.HELP_FLAGS:
+    print(f"{__doc__.strip()}\n\nbenchmarks: {', '.join(NAMES)}")
+    return
   if len(argv) < 2 or argv[1] not in NAMES:
     got = f" (got {argv[1]!r})" if len(argv) > 1 else ""
     print(
