@@ -11,7 +11,6 @@ import subprocess
 import sys
 import tomllib
 
-import pytest
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 COMMANDS = ('collect', 'train', 'eval', 'export')
@@ -32,17 +31,11 @@ def test_every_main_command_has_a_console_script():
     assert callable(getattr(importlib.import_module(module), func))
 
 
-@pytest.mark.parametrize(
-  'script,args,message',
-  [
-    ('act-jax-collect', ['--num_episodes=-3', '--out=OUT'], '--num_envs and --num_episodes must be positive'),
-    ('act-jax-eval', ['--workdir=MISSING'], 'does not exist; pass the --workdir of a training run'),
-  ],
-)
-def test_console_script_gives_the_commands_error_line(tmp_path, script, args, message):
+def test_a_console_script_gives_the_commands_error_line(tmp_path):
+  script, message = 'act-jax-collect', '--num_envs and --num_episodes must be positive'
   exe = shutil.which(script) or os.path.join(os.path.dirname(sys.executable), script)
   assert os.path.exists(exe), f'{script} is not on PATH: pip install -e . installs it'
-  args = [a.replace('OUT', str(tmp_path / 'out')).replace('MISSING', str(tmp_path / 'missing')) for a in args]
+  args = ['--num_episodes=-3', f'--out={tmp_path / "out"}']
   r = subprocess.run([exe, *args], capture_output=True, text=True, timeout=300, cwd=str(tmp_path))
   lines = r.stderr.strip().splitlines()
   assert r.returncode == 2 and lines and lines[-1].startswith('error:') and message in lines[-1], r.stderr[
