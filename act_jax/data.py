@@ -391,14 +391,12 @@ def make_render_fn(
   height: int,
   width: int,
   rays_per_step: int | None = None,
-  geom_loop: str = 'vectorized',
 ) -> Callable[[jax.Array], jax.Array]:
   """(B, nq) physics qpos -> (B, N_cam, H, W, 3) uint8 via envs_mjx.render.render_qpos.
 
   rays_per_step: rays the renderer casts per step over the whole batch (None: the backend's default
   of `envs_mjx.render.block_size_for`; 0: fixed blocks of MIN_BLOCK_SIZE rays per image, the
-  renderer's own default). geom_loop: the renderer's loop order over geoms (`envs_mjx.render.render`);
-  the images are the same either way, only speed and compile time differ.
+  renderer's own default). The renderer is the default culled one (`envs_mjx.render.render`).
   """
   from envs_mjx import render as render_lib  # noqa: PLC0415  (heavy: mujoco.mjx, about 1.3 s; cameras only)
 
@@ -407,12 +405,9 @@ def make_render_fn(
 
   def one(q, block_size):  # (nq,) -> (N_cam, H, W, 3)
     if multi is not None and len(cameras) > 1:
-      return multi(mx, q, cameras, height, width, block_size=block_size, geom_loop=geom_loop)
+      return multi(mx, q, cameras, height, width, block_size=block_size)
     return jnp.stack(
-      [
-        render_lib.render_qpos(mx, q, c, height, width, block_size=block_size, geom_loop=geom_loop)
-        for c in cameras
-      ]
+      [render_lib.render_qpos(mx, q, c, height, width, block_size=block_size) for c in cameras]
     )
 
   def render_batch(qpos: jax.Array) -> jax.Array:  # (B, nq) -> (B, N_cam, H, W, 3)

@@ -587,24 +587,17 @@ def make_scene_render_fn(config, task: str) -> Callable:
   # the scene and renderer (mujoco, mujoco.mjx: about 1.5 s to import) serve camera configs only
   from mujoco import mjx  # noqa: PLC0415  (heavy, camera configs only)
 
-  from envs_mjx import render as render_lib  # noqa: PLC0415  (heavy, camera configs only)
   from envs_mjx import scene  # noqa: PLC0415  (heavy, camera configs only)
 
   if not task:
     raise ValueError('the dataset names no task, so the scene to render cannot be built.')
 
-  geom_loop = config.data.get('geom_loop', 'vectorized')
-  if geom_loop not in render_lib.GEOM_LOOPS:
-    raise ValueError(
-      f'config.data.geom_loop={geom_loop!r}: choose one of {", ".join(render_lib.GEOM_LOOPS)}.'
-    )
   mx = mjx.put_model(scene.make_model(task))
   return data_lib.make_render_fn(
     mx,
     tuple(config.model.camera_names),
     config.data.image_height,
     config.data.image_width,
-    geom_loop=geom_loop,
   )
 
 

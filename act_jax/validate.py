@@ -148,7 +148,7 @@ MODEL_OVERRIDE_FIELDS = {
 _OVERRIDE_ALIASES = {'cvae': 'use_cvae', **{v: k for k, v in MODEL_OVERRIDE_FIELDS.items()}}
 # fields that set array shapes (or the program's structure): a per-model value needs its own program
 _SHAPE_FIELDS = ('model.', 'data.image_height', 'data.image_width', 'data.object_state', 'batch_size')
-_SHAPE_FIELDS_EXACT = ('val_batch_size', 'num_val_batches', 'data.geom_loop', 'data.episode_sampling')
+_SHAPE_FIELDS_EXACT = ('val_batch_size', 'num_val_batches', 'data.episode_sampling')
 _AUGMENTATIONS = ('none', 'crop_resize', 'brightness')  # act_jax.data.AUGMENTATIONS
 
 

@@ -278,20 +278,17 @@ def test_make_render_fn_stacks_cameras_in_order(monkeypatch):
   cams = ('top', 'angle', 'left_wrist')
   code = {c: i for i, c in enumerate(cams)}
 
-  block_sizes, loops = [], []
+  block_sizes = []
 
-  def fake_one(mx, q, cam, h, w, block_size, geom_loop):  # image value = 10 * camera index + qpos[0]
+  def fake_one(mx, q, cam, h, w, block_size):  # image value = 10 * camera index + qpos[0]
     block_sizes.append(block_size)
-    loops.append(geom_loop)
     return jnp.full((h, w, 3), 10 * code[cam], jnp.uint8) + q[0].astype(jnp.uint8)
 
   monkeypatch.setattr(render_lib, 'render_qpos', fake_one)
   monkeypatch.setattr(
     render_lib,
     'render_qpos_cameras',
-    lambda mx, q, cs, h, w, block_size, geom_loop: jnp.stack(
-      [fake_one(mx, q, c, h, w, block_size, geom_loop) for c in cs]
-    ),
+    lambda mx, q, cs, h, w, block_size: jnp.stack([fake_one(mx, q, c, h, w, block_size) for c in cs]),
   )
   q = jnp.array([[1.0, 0.0], [2.0, 0.0]])
   for cameras in (cams, ('angle',)):
@@ -300,7 +297,4 @@ def test_make_render_fn_stacks_cameras_in_order(monkeypatch):
     for b in range(2):
       for n, cam in enumerate(cameras):
         assert (out[b, n] == 10 * code[cam] + b + 1).all()
-  assert set(loops) == {'vectorized'}  # the default loop order reaches the renderer
-  data_lib.make_render_fn(None, cams, 4, 5, geom_loop='unrolled')(q)
-  assert loops[-1] == 'unrolled'
   assert set(block_sizes) == {4 * 5}  # the renderer is given a block size: here the whole 4x5 image

@@ -58,7 +58,6 @@ def test_collect_export_hdf5_train_evaluate_three_cameras(tmp_path):
     '--config.log_every=2',
     '--config.eval_every=2',
     '--config.checkpoint_every=2',
-    '--config.data.geom_loop=vectorized',
   ]
   _cli(
     'experiments.train',

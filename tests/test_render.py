@@ -576,24 +576,6 @@ def test_batch_render_fn_images_do_not_depend_on_the_block_size():
   np.testing.assert_array_equal(np.asarray(fixed), np.asarray(spread))
 
 
-@pytest.mark.integration
-def test_batch_render_fn_passes_the_geom_loop_through(own):
-  """make_render_fn(geom_loop='unrolled') (the paper config's loop order) gives the same images.
-
-  On the small scene with every primitive type, an invisible and a hidden-group geom: the unrolled
-  program has one copy of the per-geom code per geom, and the ALOHA scene's took minutes to compile
-  on 2 cores (the loop order does not depend on the scene)."""
-  m, mx, _ = own
-  q = np.tile(m.qpos0[None].astype(np.float32), (2, 1))
-  q[:, -2:] += 0.3 * np.random.default_rng(1).normal(size=(2, 2))  # the two arm hinges
-  vec = jax.jit(data_lib.make_render_fn(mx, ("top",), 48, 64))(q)
-  unr = jax.jit(data_lib.make_render_fn(mx, ("top",), 48, 64, geom_loop="unrolled"))(q)
-  assert (np.asarray(vec) > 0).any()
-  np.testing.assert_allclose(np.asarray(vec, np.int32), np.asarray(unr, np.int32), atol=1)
-  with pytest.raises(ValueError, match="geom_loop"):
-    jax.jit(data_lib.make_render_fn(mx, ("top",), 8, 8, geom_loop="loop"))(q)
-
-
 # --------------------------------------------------------------------------------------------------
 # Culling (tiles with candidate lists) against the full loop over geoms (culling=False).
 # The two compute the same (ray, geom) arithmetic, but XLA fuses and vectorises the two programs

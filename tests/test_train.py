@@ -537,26 +537,6 @@ def test_state_only_dataset_renders_scene_in_graph(tmp_path):
   assert images.shape == (2, 1, *HW, 3) and images.dtype == np.uint8 and images.std() > 1.0
 
 
-def test_config_geom_loop_reaches_the_renderer_and_bad_values_are_refused(monkeypatch):
-  """config.data.geom_loop picks the renderer's loop order for training (the renderer's tests check that
-  both orders give the same images)."""
-  seen = {}
-  monkeypatch.setattr(data_lib, 'make_render_fn', lambda *a, **kw: seen.update(kw) or 'render_fn')
-  config = tiny_config()
-  with config.unlocked():
-    config.data.geom_loop = 'unrolled'
-    assert train_lib.make_scene_render_fn(config, 'transfer_cube') == 'render_fn'
-    assert seen['geom_loop'] == 'unrolled'
-    config.data.geom_loop = 'sideways'
-    with pytest.raises(ValueError, match='geom_loop'):
-      train_lib.make_scene_render_fn(config, 'transfer_cube')
-  # the paper config trains with the unrolled loop (faster on an H100), the CPU presets with the vectorized
-  assert train_lib.make_scene_render_fn(paper.get_config(), 'transfer_cube') == 'render_fn'
-  assert seen['geom_loop'] == 'unrolled'
-  assert train_lib.make_scene_render_fn(tiny_config(), 'transfer_cube') == 'render_fn'
-  assert seen['geom_loop'] == 'vectorized'
-
-
 class _BackboneAndHead(nn.Module):
   """ACT's parameter layout in miniature: the real ResNet-18 named 'backbone' and a head ('rest')."""
 

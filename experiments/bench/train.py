@@ -3,7 +3,6 @@
   python -m experiments.bench train [--config=paper|tiny|PATH] [--batches=8,64,128]
       [--dtypes=float32,bfloat16] [--steps=10] [--height=H --width=W] [--peak_tflops=X]
       [--rays_per_step=0,4194304]   (renderer block sizes to compare, one row each)
-      [--geom_loop=vectorized,unrolled]   (renderer loop orders to compare, one row each)
       [--profile=DIR]   (trace each row's steps; prints device time by kernel and category)
       [--set KEY=VALUE ...]   (config overrides for every row, e.g. --set model.maxpool_impl=strided_max)
       [--variants='base;KEY=VALUE,KEY=VALUE;...']   (config variants to compare, one row group each)
@@ -59,7 +58,6 @@ from mujoco import mjx
 from act_jax import data as data_lib
 from act_jax import multi_model
 from act_jax import train as train_lib
-from envs_mjx import render as render_lib
 from envs_mjx import scene
 from experiments import cli, trace_reader
 from experiments.atomic_io import write_json_atomic
@@ -443,12 +441,6 @@ def define_flags() -> None:
     "backend's, see envs_mjx.render.block_size_for; 0: fixed 8192-ray blocks per image, "
     'the earlier behaviour)',
   )
-  flags.DEFINE_string(
-    'geom_loop',
-    '',
-    'comma-separated renderer loop orders over geoms (vectorized, unrolled), one row each '
-    "(default: the config's data.geom_loop, what training uses)",
-  )
   flags.DEFINE_bool(
     'fold_bn', False, 'fold the frozen batch norms into their convolutions (config.model.fold_frozen_bn)'
   )
@@ -525,17 +517,13 @@ def main(argv: list[str]) -> None:
   dtypes = [d for d in a.dtypes.split(',') if d]
   m = scene.make_model('transfer_cube')
   rays = [int(r) for r in a.rays_per_step.split(',') if r] or [None]
-  loops = [g for g in a.geom_loop.split(',') if g] or [config.data.get('geom_loop', 'vectorized')]
-  if any(g not in render_lib.GEOM_LOOPS for g in loops):
-    raise ValueError(f'--geom_loop takes {" and/or ".join(render_lib.GEOM_LOOPS)}, got {a.geom_loop!r}')
-  variants = [(r, g) for r in rays for g in loops]
   mx = mjx.put_model(m)
   renders = {}
 
-  def render_fn(cfg, r, g):  # one per (cameras, image size, rays, loop), shared by the config variants
-    key = (tuple(cfg.model.camera_names), cfg.data.image_height, cfg.data.image_width, r, g)
+  def render_fn(cfg, r):  # one per (cameras, image size, rays), shared by the config variants
+    key = (tuple(cfg.model.camera_names), cfg.data.image_height, cfg.data.image_width, r)
     if key not in renders:
-      renders[key] = data_lib.make_render_fn(mx, key[0], key[1], key[2], rays_per_step=r, geom_loop=g)
+      renders[key] = data_lib.make_render_fn(mx, key[0], key[1], key[2], rays_per_step=r)
     return renders[key]
 
   kind = jax.devices()[0].device_kind
@@ -549,7 +537,7 @@ def main(argv: list[str]) -> None:
   if set_overrides:
     print(f'config overrides (every row): {", ".join(set_overrides)}', flush=True)
   if counts:
-    run_models(a, counts, config, batches, dtypes, m, render_fn(config, rays[0], loops[0]))
+    run_models(a, counts, config, batches, dtypes, m, render_fn(config, rays[0]))
     return
   if a.variants:
     for label, overrides, _ in variant_configs:
@@ -567,11 +555,9 @@ def main(argv: list[str]) -> None:
     raise ValueError(f'--devices={a.devices} but only {jax.device_count()} devices are visible')
   base = None
   for (label, _, vconfig), dtype in ((v, dt) for v in variant_configs for dt in dtypes):
-    for (r_step, loop), b_dev, d in ((v, b, d) for v in variants for b in batches for d in counts):
-      render = render_fn(vconfig, r_step, loop)
+    for r_step, b_dev, d in ((r, b, d) for r in rays for b in batches for d in counts):
+      render = render_fn(vconfig, r_step)
       r_name = 'default' if r_step is None else str(r_step)
-      if len(loops) > 1:
-        r_name += '/' + loop[0]  # v: vectorized, u: unrolled
       b = b_dev * max(d, 1)
       try:
         row = f'{dtype}_b{b}_{r_name.replace("/", "-")}'

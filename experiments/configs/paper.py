@@ -33,7 +33,6 @@ def training_config(model: ml_collections.ConfigDict) -> ml_collections.ConfigDi
   c.data.loader_workers = -1
   c.data.loader_threads = 2
   c.data.loader_prefetch = 4
-  c.data.geom_loop = 'vectorized'  # renderer loop order over geoms for in-graph rendering: 'vectorized' | 'unrolled' (same images)
   # Train on the first n episodes of the training split only (0 = all), normalised with their stats;
   # the arrays keep every episode, so models with other n can share one program (num_models).
   c.data.num_train_episodes = 0
@@ -83,9 +82,4 @@ def training_config(model: ml_collections.ConfigDict) -> ml_collections.ConfigDi
 
 
 def get_config() -> ml_collections.ConfigDict:
-  c = training_config(model_lib.default_config())
-  # The training step's rendering at 480x640: the unrolled geom loop gives the same images in 1.7-1.8 ms
-  # instead of 2.8 ms for 8 frames on an H100 (10.7 % of a 16.6 ms step; BUILD_NOTES, sessions 10 and 15).
-  # training_config (the tiny preset, the tests) keeps 'vectorized', which compiles faster on the CPU.
-  c.data.geom_loop = 'unrolled'
-  return c
+  return training_config(model_lib.default_config())
