@@ -11,9 +11,9 @@ Runs, each as its own process (experiments.bench NAME, like `bench all`), in thi
   render   the culled renderer, top camera, batch 256 at 480x640 and 240x320: images/s (bench render)
   latency  one policy query at batch 1, paper model, 480x640: median ms (bench infer, latency part)
 and prints one table, the device named in its title, with each row's target beside it. --budget_s
-bounds the whole command: each run gets what is left as its timeout, and a run that would start with
-less than --min_run_s left is reported as not run, so the command ends inside one time-limited call
-with every finished row written. DIR/gpu.md (the table) and DIR/gpu.json (every run's record) are
+bounds the whole command: each run's timeout is what is left minus the shares (SHARES) of the rows
+after it, at least its own share, and a run that would get less than --min_run_s is reported as not
+run, so the command ends inside one time-limited call with every finished row written. DIR/gpu.md (the table) and DIR/gpu.json (every run's record) are
 rewritten after every run; DIR/<run>.log holds each run's output. On a CPU backend the runs take
 small sizes (a smoke test of the command, not a measurement). Exit 0 when every row ran, 1 otherwise.
 """
@@ -41,7 +41,7 @@ RUNS = {
     'multi',
     'train',
     ('--config=paper', '--num_models=3', '--batches=8', '--dtypes=float32', '--steps=5',
-     '--multi_impls=conv_loop,unroll,vmap'),
+     '--multi_impls=conv_loop,vmap,unroll'),
     ('--config=tiny', '--num_models=2', '--batches=2', '--dtypes=float32', '--steps=1', '--height=32',
      '--width=32', '--set=model.hidden_dim=16', '--set=model.dim_feedforward=32', '--set=model.chunk_size=4',
      '--multi_impls=vmap,unroll'),
@@ -70,6 +70,11 @@ RUNS = {
     ('--skip=ensemble,step,eval', '--latency_iters=3', *_PAPER_TINY, '--image_size=32x40'),
   ),
 }  # fmt: skip
+# Each row's share of --budget_s: a row may run as long as the budget left minus the shares of the rows
+# after it (never less than its own share), so a slow compile cannot leave the later rows no time,
+# and what an early row leaves unused goes to the next. Sized from one H200's times: the 3-model
+# program compiles in about 117 s per implementation, the 1,000-env evaluation in about 127 s.
+SHARES = {'multi': 0.42, 'eval': 0.36, 'render': 0.11, 'latency': 0.11}
 # (row, what, target) of the table; the values come from summary()
 TARGETS = {
   'multi': '3 models <= 1.5x one model\'s step, and faster than 3 separate programs',
@@ -87,6 +92,14 @@ def define_flags() -> None:
   flags.DEFINE_float('budget_s', 510.0, 'seconds the whole command may take (each run: what is left)')
   flags.DEFINE_float('min_run_s', 45.0, 'a run with less than this left is not started')
   flags.DEFINE_multi_string('extra', [], 'RUN=FLAGS: flags appended to one run (repeatable)')
+
+
+def allowed_s(rows: list[str], i: int, left: float, budget_s: float) -> float:
+  """Seconds row ROWS[i] may run with LEFT of BUDGET_S left: LEFT minus the shares of the rows after
+  it, at least its own share, at most LEFT (shares: SHARES, normalised over ROWS)."""
+  total = sum(SHARES[r] for r in rows)
+  reserved = sum(SHARES[r] for r in rows[i + 1 :]) / total * budget_s
+  return min(left, max(SHARES[rows[i]] / total * budget_s, left - reserved))
 
 
 def device_name() -> str:
@@ -174,14 +187,15 @@ def main(argv: list[str]) -> int:
   log = lambda m: print(f'[bench gpu] {m}', flush=True)
   log(f'{device}: {sizes.upper()} sizes; rows {", ".join(f.rows)}; budget {f.budget_s:.0f} s')
   records: list[dict] = []
-  for name in f.rows:
+  for i, name in enumerate(f.rows):
     run = RUNS[name]
     left = f.budget_s - (time.time() - t0)
-    if left < f.min_run_s:
+    allowed = allowed_s(f.rows, i, left, f.budget_s)
+    if allowed < f.min_run_s:
       records.append(dict(run=name, status='not run', seconds=0.0, error=f'{left:.0f} s of the budget left'))
     else:
       args = [*(run.cpu if sizes == 'cpu' else run.gpu), *extra.get(name, [])]
-      rec = bench_all.run_one(run, args, f.out, left, log)
+      rec = bench_all.run_one(run, args, f.out, allowed, log)
       partial = os.path.join(f.out, f'{name}.json')
       if rec['status'] != 'ok' and name == 'multi' and os.path.exists(partial):
         with open(partial) as fh:  # bench train writes each row as it is measured: keep what finished
