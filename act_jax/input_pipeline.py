@@ -134,11 +134,11 @@ def default_options() -> PipelineOptions:
 def options_from_config(data_config) -> PipelineOptions:
   """config.data.loader_workers (-1: `default_options`), loader_threads, loader_prefetch."""
   auto = default_options()
-  workers = int(data_config.get('loader_workers', -1))
+  workers = int(data_config.loader_workers)
   return PipelineOptions(
     workers=auto.workers if workers < 0 else workers,
-    threads=int(data_config.get('loader_threads', auto.threads)),
-    prefetch=int(data_config.get('loader_prefetch', auto.prefetch)),
+    threads=int(data_config.loader_threads),
+    prefetch=int(data_config.loader_prefetch),
   )
 
 

@@ -63,7 +63,7 @@ MATMUL_PRECISIONS = ('default', 'tensorfloat32', 'float32')
 
 def precision_scope(config: ml_collections.ConfigDict):
   """Context manager applying config.matmul_precision to everything traced inside it."""
-  p = config.get('matmul_precision', 'default')
+  p = config.matmul_precision
   return contextlib.nullcontext() if p == 'default' else jax.default_matmul_precision(p)
 
 
@@ -135,15 +135,15 @@ def validate_config(config: ml_collections.ConfigDict) -> None:
     )
   if not 0.0 <= float(config.dropout) < 1.0:
     raise ValueError(f'config.dropout must be in [0, 1), got {config.dropout}.')
-  if config.get('matmul_precision', 'default') not in MATMUL_PRECISIONS:
+  if config.matmul_precision not in MATMUL_PRECISIONS:
     raise ValueError(
       f'config.matmul_precision must be one of {MATMUL_PRECISIONS}, got {config.matmul_precision!r}.'
     )
   if config.dtype not in _DTYPES:
     raise ValueError(f'config.dtype must be one of {sorted(_DTYPES)}, got {config.dtype!r}.')
-  if config.get('maxpool_impl', 'reduce_window') not in MAXPOOL_IMPLS:
+  if config.maxpool_impl not in MAXPOOL_IMPLS:
     raise ValueError(f'config.maxpool_impl must be one of {MAXPOOL_IMPLS}, got {config.maxpool_impl!r}.')
-  if config.get('conv_impl', 'auto') not in CONV_IMPLS:
+  if config.conv_impl not in CONV_IMPLS:
     raise ValueError(f'config.conv_impl must be one of {CONV_IMPLS}, got {config.conv_impl!r}.')
 
 
@@ -283,11 +283,11 @@ class ACT(nn.Module):
     x = x.reshape((bsz * n_cam, height, width, 3))  # (B*N, H, W, 3)
     feat = ResNet18(
       dtype=dtype,
-      fold_bn=bool(cfg.get('fold_frozen_bn', False)),
-      stem_space_to_depth=bool(cfg.get('stem_space_to_depth', False)),
-      maxpool_impl=cfg.get('maxpool_impl', 'reduce_window'),
-      stem_relu_after_pool=bool(cfg.get('stem_relu_after_pool', False)),
-      conv_impl=cfg.get('conv_impl', 'auto'),
+      fold_bn=bool(cfg.fold_frozen_bn),
+      stem_space_to_depth=bool(cfg.stem_space_to_depth),
+      maxpool_impl=cfg.maxpool_impl,
+      stem_relu_after_pool=bool(cfg.stem_relu_after_pool),
+      conv_impl=cfg.conv_impl,
       name='backbone',
     )(x)  # (B*N, h, w, 512)
     feat = nn.Conv(

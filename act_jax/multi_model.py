@@ -48,6 +48,7 @@ from jax.sharding import NamedSharding, PartitionSpec as P
 from act_jax import atomic_io
 from act_jax import backbone as backbone_lib
 from act_jax import checkpoint as ckpt_lib
+from act_jax import config_compat
 from act_jax import convert
 from act_jax import data as data_lib
 from act_jax import metrics_io
@@ -157,7 +158,7 @@ def model_dirs(workdir: str) -> list[str] | None:
     return None
   try:
     with open(path) as f:
-      n = int(json.load(f).get('num_models', 1) or 1)
+      n = int(config_compat.upgrade(json.load(f)).num_models or 1)
   except (OSError, ValueError, TypeError, AttributeError):
     return None
   return [model_dir(workdir, i) for i in range(n)] if n > 1 else None
@@ -208,7 +209,7 @@ def initial_variables(
     own = jax.device_get(_init_batched(cfg_off, _module_for(model, cfg_off), keys[np.asarray(off)]))
     for j, i in enumerate(off):
       out[i] = _merge(out[i], unstack(own, j))
-  weights = prog.get('backbone_weights', '')
+  weights = prog.backbone_weights
   if weights:  # the same file for every model, as each single run loads it
     if not os.path.exists(weights):
       raise ValueError(
@@ -306,7 +307,7 @@ def make_multi_train_step(
   """`train_step(state, data, rngs) -> (state, metrics)` of N models: make_model_step mapped over the
   leading model axis of the state, the rng keys (N, 2), hp and (per_model_data) the normalised arrays,
   by IMPL (resolve_impl; default prog.multi_impl)."""
-  impl = resolve_impl(impl or prog.get('multi_impl', 'auto'))
+  impl = resolve_impl(impl or prog.multi_impl)
   step = train_lib.make_model_step(prog, loss_fn=loss_fn, render_fn=render_fn, mesh=mesh)
   hp_dev = {k: jnp.asarray(v) for k, v in hp.items()}
 
@@ -329,7 +330,7 @@ def make_multi_eval_step(
 ) -> Callable:
   """`eval_step(state, val_data, rngs, index) -> metrics (N,)`: make_eval_step mapped over the models
   (IMPL as make_multi_train_step's)."""
-  impl = resolve_impl(impl or eval_cfg.get('multi_impl', 'auto'))
+  impl = resolve_impl(impl or eval_cfg.multi_impl)
   step = train_lib.make_eval_step(eval_cfg, loss_fn=loss_fn, render_fn=render_fn, mesh=mesh)
   hp_dev = {k: jnp.asarray(v) for k, v in hp.items() if k in ('use_cvae', 'kl_weight')}
 
@@ -390,7 +391,7 @@ def load_data(
         train_ratio=c0.data.train_ratio,
         need_images=bool(cams),
         dataset=dataset,
-        object_state=bool(c0.data.get('object_state', False)),
+        object_state=bool(c0.data.object_state),
         num_train_episodes=n,
       )
   loaded = [by_n[train_lib.num_sampled(c) or 0] for c in configs]
@@ -448,7 +449,8 @@ def check_run_config(workdir: str, config_json: dict) -> None:
     return
   with open(path) as f:
     saved = json.load(f)
-  was, now = int(saved.get('num_models', 1) or 1), int(config_json.get('num_models', 1))
+  was = int(config_compat.upgrade(saved).num_models or 1)
+  now = int(config_compat.upgrade(config_json).num_models)
   trained = os.path.isdir(os.path.join(workdir, 'checkpoints')) or any(
     os.path.isdir(os.path.join(model_dir(workdir, i), 'checkpoints')) for i in range(was)
   )
@@ -533,7 +535,7 @@ def train_loop(
           'same dataset to resume or a new --workdir.'
         )
     state = state.replace_from_tree(stack(trees))
-  elif int(prog.get('backbone_bn_calibration', 0)) > 0 and not prog.get('backbone_weights', ''):
+  elif int(prog.backbone_bn_calibration) > 0 and not prog.backbone_weights:
     trees = []
     for i, (c, l) in enumerate(zip(configs, loaded)):  # each model as its single run calibrates
       own = train_lib.state_from_variables(c, variables[i], _module_for(model, c))
@@ -561,7 +563,7 @@ def train_loop(
   eval_cfg = prog.copy_and_resolve_references()
   with eval_cfg.unlocked():
     eval_cfg.data.episode_sampling = 'epoch'
-    eval_cfg.batch_size = prog.get('val_batch_size', prog.batch_size)
+    eval_cfg.batch_size = prog.val_batch_size
   rep = NamedSharding(mesh, P())
   eval_step = jax.jit(
     make_multi_eval_step(
@@ -571,8 +573,7 @@ def train_loop(
     out_shardings=rep,
   )
   writers = [
-    metrics_io.MetricsWriter(d, resume_step=start_step, tensorboard=config.get('tensorboard', True))
-    for d in dirs
+    metrics_io.MetricsWriter(d, resume_step=start_step, tensorboard=config.tensorboard) for d in dirs
   ]
   if jax.process_index() == 0:
     varying = ', '.join(f'{f}={[_get(c, f) for c in configs]}' for f in varying_fields(configs))

@@ -27,6 +27,7 @@ import ml_collections
 import numpy as np
 
 from act_jax import checkpoint as ckpt_lib
+from act_jax import config_compat
 from act_jax import data as data_lib
 from act_jax import ensemble
 from act_jax import model as model_lib
@@ -49,6 +50,7 @@ class Policy:
   step: int
   workdir: str | None = None
   which: str | None = None
+  object_state: bool = False  # the policy reads true object poses appended to qpos (config.data.object_state)
 
   def __call__(self, obs: Mapping[str, jax.Array]) -> jax.Array:
     return self.act(self.params, obs)
@@ -69,11 +71,11 @@ def policy_params(variables: Any, stats) -> dict[str, Any]:
 
 @functools.lru_cache(maxsize=16)
 def _cached_act_fn(model_config_json: str, bf16: bool, object_state: bool = False) -> ActFn:
-  cfg = ml_collections.ConfigDict(json.loads(model_config_json))
+  cfg = config_compat.upgrade_model(ml_collections.ConfigDict(json.loads(model_config_json)))
   if 'camera_names' in cfg:
     cfg.camera_names = tuple(cfg.camera_names)
   with cfg.unlocked():
-    cfg.dtype = 'bfloat16' if bf16 else cfg.get('dtype', 'float32')
+    cfg.dtype = 'bfloat16' if bf16 else cfg.dtype
   net = model_lib.ACT(cfg)
   cams = tuple(cfg.camera_names)
 
@@ -126,12 +128,11 @@ def make_act_fn(
 def _checkpoint_task(meta: Mapping[str, Any], config: ml_collections.ConfigDict) -> str | None:
   """The training dataset's task, from the checkpoint metadata or config, if recorded there."""
   dataset = meta.get('dataset')
-  data_cfg = config.get('data', None)
   for task in (
     meta.get('task'),
     dataset.get('task') if isinstance(dataset, Mapping) else None,
-    data_cfg.get('task', None) if data_cfg is not None else None,
-    config.get('task', None),
+    config.data.task if 'task' in config.data else None,
+    config.task if 'task' in config else None,
   ):
     if isinstance(task, str) and task:
       return task
@@ -162,29 +163,31 @@ def load_policy(workdir: str, *, which: str = 'best', step: int | None = None, b
       f'the checkpoint in {workdir!r} has no model config in its metadata; it was not '
       'written by act_jax.train.'
     )
-  model_cfg = config.model
-  variables = {'params': ck['params'], **(ck['model_state'] or {})}
-  variables = jax.tree.map(jnp.asarray, variables)
-  data_cfg = config.get('data', None)
-  if data_cfg is None or 'image_height' not in data_cfg:
+  if 'data' not in config or 'image_height' not in config.data:
     raise ValueError(
       f'the checkpoint config in {workdir!r} does not record the training image size '
       '(config.data.image_height/width).'
     )
+  config = config_compat.upgrade(config)  # a run from before a config key existed
+  model_cfg = config.model
+  variables = {'params': ck['params'], **(ck['model_state'] or {})}
+  variables = jax.tree.map(jnp.asarray, variables)
   stats = ck['norm_stats']
-  act = make_act_fn(model_cfg, bf16=bf16, object_state=bool(data_cfg.get('object_state', False)))
+  object_state = bool(config.data.object_state)
+  act = make_act_fn(model_cfg, bf16=bf16, object_state=object_state)
   return Policy(
     act=act,
     params=policy_params(variables, stats),
     config=config,
     stats=stats,
     cameras=tuple(model_cfg.camera_names),
-    image_size=(int(data_cfg.image_height), int(data_cfg.image_width)),
+    image_size=(int(config.data.image_height), int(config.data.image_width)),
     chunk_size=int(model_cfg.chunk_size),
     task=_checkpoint_task(ck['meta'], config),
     step=int(ck['step']),
     workdir=os.path.abspath(workdir),
     which=which,
+    object_state=object_state,
   )
 
 
@@ -277,8 +280,7 @@ class RobotPolicy:
     self.temporal_agg = bool(temporal_agg)
     self.m = float(m)
     self.action_dim = int(np.shape(policy.stats.action_mean)[0])
-    data_cfg = policy.config.get('data', None)
-    self.object_state = bool(data_cfg.get('object_state', False)) if data_cfg is not None else False
+    self.object_state = bool(policy.object_state)
     self.qpos_dim = 14 if self.object_state else int(np.shape(policy.stats.qpos_mean)[0])
     self._new_buffer = (
       (lambda: ensemble.init(policy.chunk_size, self.action_dim, m=self.m))

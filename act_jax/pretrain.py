@@ -35,6 +35,7 @@ import ml_collections
 import numpy as np
 import optax
 
+from act_jax import config_compat
 from act_jax import backbone as backbone_lib
 from act_jax import data as data_lib
 from act_jax import model as model_lib
@@ -302,6 +303,7 @@ def pretrain_backbone(
   {'params': ..., 'frozen_bn': ...} for :func:`act_jax.convert.export_resnet18`.
   """
   check_config(cfg)
+  act_config = config_compat.upgrade(act_config)
   task = loaded.task
   train_sampler = make_frame_sampler(loaded.train, task, cfg.move_prob)
   val_sampler = make_frame_sampler(loaded.val, task, cfg.move_prob)
@@ -313,7 +315,7 @@ def pretrain_backbone(
     num_keypoints=cfg.num_keypoints,
     head_hidden=cfg.head_hidden,
     dtype=jnp.dtype(act_config.model.dtype),
-    conv_impl=act_config.model.get('conv_impl', 'auto'),
+    conv_impl=act_config.model.conv_impl,
   )
   precision = model_lib.precision_scope(act_config.model)
   rng = jax.random.PRNGKey(cfg.seed)

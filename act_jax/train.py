@@ -95,7 +95,7 @@ BACKBONE_TRAIN_FROM = BACKBONE_STAGES + ('none',)
 
 def backbone_train_from(config: ml_collections.ConfigDict) -> str:
   """The first trained backbone stage ('stem' .. 'layer4', or 'none' = backbone frozen)."""
-  value = str(config.get('backbone_train_from', 'stem'))
+  value = str(config.backbone_train_from)
   if value not in BACKBONE_TRAIN_FROM:
     raise ValueError(
       f'config.backbone_train_from={value!r} is not one of {", ".join(BACKBONE_TRAIN_FROM)} '
@@ -106,7 +106,7 @@ def backbone_train_from(config: ml_collections.ConfigDict) -> str:
 
 def dropout_rng_impl(config: ml_collections.ConfigDict) -> str:
   """config.dropout_rng_impl, checked ('threefry' when the config predates the field)."""
-  impl = str(config.get('dropout_rng_impl', 'threefry'))
+  impl = str(config.dropout_rng_impl)
   if impl not in DROPOUT_RNG_IMPLS:
     raise ValueError(f'config.dropout_rng_impl={impl!r} is not one of {", ".join(DROPOUT_RNG_IMPLS)}.')
   return impl
@@ -186,12 +186,10 @@ def make_optimizer(
 def check_state_dim(config, width: int) -> None:
   """The model's state_dim must be the width of the observation the data gives (14 joints, +3 per
   object with config.data.object_state)."""
-  state_dim = int(config.model.get('state_dim', data_lib.STATE_DIM))
+  state_dim = int(config.model.state_dim)
   if state_dim != width:
     hint = (
-      ' (14 joints + 3 per object, since config.data.object_state is on)'
-      if config.data.get('object_state', False)
-      else ''
+      ' (14 joints + 3 per object, since config.data.object_state is on)' if config.data.object_state else ''
     )
     raise ValueError(
       f'config.model.state_dim is {state_dim} but the observation has {width} '
@@ -206,8 +204,8 @@ def num_cameras(config) -> int:
 def dummy_inputs(config, batch_size: int = 1) -> tuple[jax.Array, ...]:
   k, n = config.model.chunk_size, num_cameras(config)
   h, w = config.data.image_height, config.data.image_width
-  state_dim = config.model.get('state_dim', data_lib.STATE_DIM)
-  action_dim = config.model.get('action_dim', data_lib.STATE_DIM)
+  state_dim = config.model.state_dim
+  action_dim = config.model.action_dim
   return (
     jnp.zeros((batch_size, state_dim), jnp.float32),
     jnp.zeros((batch_size, n, h, w, 3), jnp.float32),
@@ -255,7 +253,7 @@ def create_train_state(config: ml_collections.ConfigDict, rng: jax.Array, model=
   """Initialises parameters and the AdamW state."""
   model = default_model(config) if model is None else model
   variables = init_variables(config, rng, model)
-  weights = config.get('backbone_weights', '')
+  weights = config.backbone_weights
   if weights:  # e.g. torchvision's ImageNet resnet18-f37072fd.pth, as the original starts from
     if not os.path.exists(weights):
       raise ValueError(
@@ -383,7 +381,7 @@ def hp_augmentations(config) -> tuple[str, ...]:
 
 def num_sampled(config) -> int | None:
   """config.data.num_train_episodes as sample_batch's num_sampled (None: every training episode)."""
-  n = int(config.data.get('num_train_episodes', 0) or 0)
+  n = int(config.data.num_train_episodes or 0)
   return n or None
 
 
@@ -567,7 +565,7 @@ def replicate(tree, mesh: Mesh):
 def check_batch_divisible(config, mesh: Mesh) -> None:
   n = mesh.devices.size
   for key in ('batch_size', 'val_batch_size'):
-    b = config.get(key, config.batch_size)
+    b = config[key]
     if b % n:
       raise ValueError(
         f'{key} {b} is not divisible by the {n} devices of the data-parallel mesh; '
@@ -740,7 +738,7 @@ def train_loop(
   if max_steps is not None and max_steps <= 0:
     raise ValueError(f'max_steps must be positive, got {max_steps}.')
   t_call = time.time()
-  patience = int(config.get('early_stop_patience', 0))
+  patience = int(config.early_stop_patience)
   cams = tuple(config.model.camera_names)
   recorded = None  # an hdf5 folder or LeRobot root: sampled and read on the host (act_jax.input_pipeline)
   if dataset is None:
@@ -752,7 +750,7 @@ def train_loop(
   if recorded is not None:
     from act_jax import input_pipeline  # noqa: PLC0415  (heavy: grain, recorded datasets only)
 
-    if config.data.get('object_state', False):
+    if config.data.object_state:
       raise ValueError(
         f'{dataset_dir}: config.data.object_state needs simulator states, which recorded data lacks.'
       )
@@ -780,7 +778,7 @@ def train_loop(
       train_ratio=config.data.train_ratio,
       need_images=bool(cams),
       dataset=dataset,
-      object_state=bool(config.data.get('object_state', False)),
+      object_state=bool(config.data.object_state),
       num_train_episodes=num_sampled(config) or 0,
     )
   check_state_dim(config, loaded.train.qpos.shape[-1])
@@ -827,7 +825,7 @@ def train_loop(
           f'workdir {workdir!r} was trained on a dataset with other normalisation stats '
           'than --dataset; use the same dataset to resume or a new --workdir.'
         )
-    elif int(config.get('backbone_bn_calibration', 0)) > 0 and not config.get('backbone_weights', ''):
+    elif int(config.backbone_bn_calibration) > 0 and not config.backbone_weights:
       calib = loaded.train
       if recorded is not None:
         calib = input_pipeline.reference_batch(
@@ -853,7 +851,7 @@ def train_loop(
         input_pipeline.reference_batch(
           loaded.val,
           seed=config.seed * 10 + _VAL,
-          batch_size=config.get('val_batch_size', config.batch_size),
+          batch_size=config.val_batch_size,
           chunk_size=config.model.chunk_size,
           step=i,
         )
@@ -867,13 +865,11 @@ def train_loop(
     eval_cfg = config.copy_and_resolve_references()
     with eval_cfg.unlocked():
       eval_cfg.data.episode_sampling = 'epoch'
-      eval_cfg.batch_size = config.get('val_batch_size', config.batch_size)
+      eval_cfg.batch_size = config.val_batch_size
     eval_step = jit_eval_step(make_eval_step(eval_cfg, loss_fn=loss_fn, render_fn=render_fn, mesh=mesh), mesh)
     val_rng = jax.random.fold_in(rng, _VAL)
 
-    writer = metrics_io.MetricsWriter(
-      workdir, resume_step=start_step, tensorboard=config.get('tensorboard', True)
-    )
+    writer = metrics_io.MetricsWriter(workdir, resume_step=start_step, tensorboard=config.tensorboard)
     if jax.process_index() == 0:
       print(
         f'act-jax train: {count_params(state.params):,} params, {len(loaded.train_ids)} train / '

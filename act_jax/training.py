@@ -16,7 +16,7 @@ from typing import Any, Callable
 
 import ml_collections
 
-from act_jax import folder_lock, multi_model, validate
+from act_jax import config_compat, folder_lock, multi_model, validate
 from act_jax import train as train_lib
 
 
@@ -78,10 +78,11 @@ def train_and_evaluate(
   Ctrl-C stops after the current step, saves the latest checkpoint and raises TrainingInterrupted, whose
   message says how to resume (a second Ctrl-C stops at once; the message then names the last checkpoint).
   """
+  config = config_compat.upgrade(config)  # a config file or saved config from before a key existed
   validate.train_config(config)
   validate.output_dir(workdir, '--workdir')
   loop, ckpt_dir = train_lib.train_loop, workdir
-  if int(config.get('num_models', 1)) > 1:  # N models in one program, WORKDIR/model_<i>/ each
+  if int(config.num_models) > 1:  # N models in one program, WORKDIR/model_<i>/ each
     loop, ckpt_dir = multi_model.train_loop, multi_model.model_dir(workdir, 0)
   elif os.path.isfile(os.path.join(workdir, 'config.json')):  # not one model in a multi-model workdir
     multi_model.check_run_config(workdir, train_lib.config_to_json(config))

@@ -113,7 +113,7 @@ def run(args: types.SimpleNamespace, dirs: Sequence[str]) -> dict:
     params = jax.tree.map(lambda *xs: jnp.stack(xs), *[p.params for p in pols])
     res = evaluate.evaluate(
       env,
-      stacked_policy(p0.act, n, multi_model.resolve_impl(p0.config.get('multi_impl', 'auto'))),
+      stacked_policy(p0.act, n, multi_model.resolve_impl(p0.config.multi_impl)),
       params,
       chunk_size=p0.chunk_size,
       reset_keys=jnp.repeat(keys, n, axis=0),  # env e of model i at e * n + i

@@ -18,7 +18,7 @@ from typing import Any
 import jax
 
 from act_jax import checkpoint as ckpt_lib
-from act_jax import compare, folder_lock, pretrain, validate
+from act_jax import compare, config_compat, folder_lock, pretrain, validate
 from act_jax import training
 from envs_mjx import collection, constants, dataset
 from experiments import backbone_pretraining, checkpoint_eval
@@ -41,7 +41,7 @@ def pretrain_settings(config, pretrain_steps: int, pretrain_config=None):
     raise ValueError(f'--pipeline.pretrain_steps must be >= 0, got {pretrain_steps}.')
   if not pretrain_steps:
     return None
-  if config.get('backbone_weights', ''):
+  if config.backbone_weights:
     raise ValueError(
       '--pipeline.pretrain_steps and --config.backbone_weights both choose the starting backbone; pass one of them.'
     )
@@ -246,10 +246,10 @@ def backbone_line(pretrain_stage: dict | None, train_dir: str) -> str | None:
   config_path = os.path.join(train_dir, 'config.json')
   if os.path.exists(config_path):
     with open(config_path) as f:
-      train_config = json.load(f)
-    if not (train_config.get('model') or {}).get('camera_names', True):
+      train_config = config_compat.upgrade(json.load(f))
+    if 'camera_names' in train_config.model and not train_config.model.camera_names:
       return None  # a state-only policy has no image backbone
-    weights = train_config.get('backbone_weights', '') or ''
+    weights = train_config.backbone_weights or ''
   if pre is None and weights:
     summary = backbone_pretraining.summary_path(weights)
     if os.path.exists(summary):

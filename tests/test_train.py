@@ -17,6 +17,7 @@ import pytest
 
 from act_jax import backbone as backbone_lib
 from act_jax import checkpoint as ckpt_lib
+from act_jax import config_compat
 from act_jax import data as data_lib
 from act_jax import train as train_lib
 from act_jax import training
@@ -85,7 +86,7 @@ def tiny_config(**kw):
   c.tensorboard = True
   for k, v in kw.items():
     c[k] = v
-  return c
+  return config_compat.upgrade(c)  # the stand-in model config is hand-built: the keys it lacks filled
 
 
 def make_episodes(n=6, t_len=20, nq=5, seed=0, cams=('top',)):

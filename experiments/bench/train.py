@@ -530,7 +530,7 @@ def main(argv: list[str]) -> None:
   print(
     f'bench_train: config={a.config} images {config.data.image_height}x{config.data.image_width} '
     f'cameras {tuple(config.model.camera_names)} chunk {config.model.chunk_size} hidden '
-    f'{config.model.hidden_dim}, frozen BN {"folded" if config.model.get("fold_frozen_bn") else "separate"}; '
+    f'{config.model.hidden_dim}, frozen BN {"folded" if config.model.fold_frozen_bn else "separate"}; '
     f'{jax.device_count()} x {kind} ({jax.default_backend()})',
     flush=True,
   )
