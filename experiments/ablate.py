@@ -52,7 +52,7 @@ from ml_collections import config_flags
 
 from act_jax import folder_lock, validate
 from experiments import cli, compile_cache, multi_study, pipeline
-from experiments.atomic_io import save_figure_atomic, write_json_atomic, write_text_atomic
+from act_jax.atomic_io import save_figure_atomic, write_json_atomic, write_text_atomic
 
 _CONFIG_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), 'configs')
 # study -> (config field, the paper's values, parser of one --values entry, what the paper found;

@@ -17,7 +17,7 @@ import numpy as np
 from act_jax import convert, metrics_io, pretrain
 from act_jax import data as data_lib
 from act_jax import train as train_lib
-from experiments import atomic_io
+from act_jax import atomic_io
 
 
 def _format(row: dict) -> str:

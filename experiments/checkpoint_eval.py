@@ -31,7 +31,7 @@ from envs_mjx import env as env_lib
 from envs_mjx import render as render_lib
 from envs_mjx.constants import parse_image_size
 from experiments import eval_sweep
-from experiments.atomic_io import atomic_path, save_figure_atomic, write_json_atomic
+from act_jax.atomic_io import atomic_path, save_figure_atomic, write_json_atomic
 
 # The flags' defaults, for callers that run an evaluation as a library (settings(**overrides)).
 DEFAULTS = dict(

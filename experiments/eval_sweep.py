@@ -22,7 +22,7 @@ import numpy as np
 from act_jax import compare
 from act_jax.ensemble import DEFAULT_M
 from envs_mjx import tasks
-from experiments.atomic_io import save_figure_atomic, write_json_atomic, write_text_atomic
+from act_jax.atomic_io import save_figure_atomic, write_json_atomic, write_text_atomic
 
 
 def _parse_list(text: str, kind: type, flag: str) -> tuple:

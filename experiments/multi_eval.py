@@ -29,7 +29,7 @@ from act_jax import evaluate, folder_lock, multi_model
 from act_jax import policy as policy_lib
 from envs_mjx import constants, registry
 from experiments import checkpoint_eval, eval_sweep
-from experiments.atomic_io import write_json_atomic
+from act_jax.atomic_io import write_json_atomic
 
 
 def stacked_policy(act, n: int, impl: str = 'vmap'):

@@ -36,13 +36,12 @@ import numpy as np
 
 from act_jax import checkpoint as ckpt_lib
 from act_jax import folder_lock, multi_model, stats, validate
-from envs_mjx import constants
+from envs_mjx import constants, tasks
 from experiments import checkpoint_eval, multi_eval, pipeline
-from experiments.atomic_io import save_figure_atomic, write_json_atomic, write_text_atomic
+from act_jax.atomic_io import save_figure_atomic, write_json_atomic, write_text_atomic
 
 MODES = pipeline.EVAL_MODES
 MIN_CALL_S = 30.0  # below this much time left, a program's training is not started (the rerun does)
-MAX_STAGE = 4  # the paper metric: the task's last reward stage reached at any step
 
 # study -> what it varies. kind: 'override' (a per-model field of one program), 'program' (a field that
 # changes shapes: one program per value), 'none' (the paper configuration only). reference: the variant
@@ -194,7 +193,7 @@ def plan(config, study: str, values: Sequence, seeds: int) -> list[dict]:
 def _outcomes(res: dict, metric: str) -> dict[int, bool]:
   pe = res['per_env']
   if metric == 'success':
-    ok = np.asarray(pe['max_reward']) >= MAX_STAGE
+    ok = np.asarray(pe['max_reward']) >= tasks.MAX_STAGE
   else:
     ok = np.asarray(pe['strict_success'], bool)
   return dict(zip((int(e) for e in pe['env_id']), (bool(x) for x in ok)))

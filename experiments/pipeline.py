@@ -23,7 +23,7 @@ from act_jax import training
 from envs_mjx import collection, constants, dataset
 from experiments import backbone_pretraining, checkpoint_eval
 from experiments.analysis import failure_analysis
-from experiments.atomic_io import write_json_atomic, write_text_atomic
+from act_jax.atomic_io import write_json_atomic, write_text_atomic
 
 STAGES = ('collect', 'pretrain', 'train', 'eval', 'report')
 EVAL_MODES = ('temporal_agg', 'open_loop')

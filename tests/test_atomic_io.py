@@ -1,4 +1,4 @@
-"""experiments.atomic_io: outputs appear whole or not at all."""
+"""act_jax.atomic_io: outputs appear whole or not at all."""
 
 import json
 import os
@@ -7,7 +7,7 @@ import matplotlib
 import matplotlib.pyplot as plt
 import pytest
 
-from experiments import atomic_io
+from act_jax import atomic_io
 
 
 def test_json_and_text_replace_whole_files(tmp_path):

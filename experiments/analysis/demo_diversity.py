@@ -32,7 +32,8 @@ from act_jax import folder_lock
 from envs_mjx import collect, native, scene, scripted, tasks
 from envs_mjx import constants as c
 from envs_mjx import demo_style
-from experiments import atomic_io, cli
+from act_jax import atomic_io
+from experiments import cli
 
 METRICS = (  # (key, label, unit)
   ('time_to_grasp', 'time to grasp (stage >= 1)', 'steps'),

@@ -30,7 +30,8 @@ from act_jax import evaluate
 from act_jax import policy as policy_lib
 from envs_mjx import dataset as dataset_lib
 from envs_mjx import registry, scene
-from experiments import atomic_io, cli, compile_cache
+from act_jax import atomic_io
+from experiments import cli, compile_cache
 
 
 @dataclasses.dataclass(frozen=True)

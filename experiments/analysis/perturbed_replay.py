@@ -29,7 +29,7 @@ from envs_mjx import constants as c
 from envs_mjx import dataset as dataset_lib
 from experiments import cli, compile_cache
 from act_jax.compare import paired_table
-from experiments.atomic_io import write_json_atomic
+from act_jax.atomic_io import write_json_atomic
 
 ARM_JOINTS = np.r_[0:6, 7:13]  # the 14-dim joint action without the two grippers
 

@@ -21,7 +21,7 @@ from absl import flags
 from act_jax import data as data_lib
 from envs_mjx import dataset as dataset_lib
 from experiments import cli
-from experiments.atomic_io import write_json_atomic
+from act_jax.atomic_io import write_json_atomic
 
 
 def phase_errors(train_qpos: Sequence[np.ndarray], val_qpos: Sequence[np.ndarray]) -> list[np.ndarray]:

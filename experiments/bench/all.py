@@ -42,7 +42,7 @@ from typing import Any, Callable
 from absl import flags
 
 from experiments import cli
-from experiments.atomic_io import write_json_atomic, write_text_atomic
+from act_jax.atomic_io import write_json_atomic, write_text_atomic
 
 ROWS = ('render', 'infer', 'train', 'collect', 'data')
 

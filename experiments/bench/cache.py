@@ -29,7 +29,7 @@ import time
 from absl import flags
 
 from experiments import cli
-from experiments.atomic_io import write_json_atomic
+from act_jax.atomic_io import write_json_atomic
 
 MODES = ('off', 'cold', 'warm')
 

@@ -37,7 +37,7 @@ import numpy as np
 from act_jax import ensemble, evaluate, model as model_lib, policy as policy_lib
 from envs_mjx import registry, render as render_lib
 from envs_mjx.constants import parse_image_size
-from experiments import atomic_io
+from act_jax import atomic_io
 
 FLAGS = flags.FLAGS
 PROG = 'python -m experiments.bench infer'

@@ -60,7 +60,7 @@ from act_jax import multi_model
 from act_jax import train as train_lib
 from envs_mjx import scene
 from experiments import cli, trace_reader
-from experiments.atomic_io import write_json_atomic
+from act_jax.atomic_io import write_json_atomic
 from experiments.bench.common import (
   FP32_PRECISION,
   device_counts,
