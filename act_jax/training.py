@@ -32,7 +32,7 @@ def _last_saved_step(workdir: str) -> int | None:
 
 def _first_interrupt_stops_the_loop():
   """SIGINT handler for a training call: the first Ctrl-C asks the loop to stop after its step (it then
-  saves a checkpoint), a second one interrupts at once. experiments.cli runs this handler for SIGTERM
+  saves a checkpoint), a second one interrupts at once. experiments.lib.cli runs this handler for SIGTERM
   too (signum then says which signal came). Returns the previous handler (None where handlers cannot be
   set: not the main thread)."""
   if threading.current_thread() is not threading.main_thread():

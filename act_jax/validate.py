@@ -1,7 +1,7 @@
 """Bad input caught before any work: output paths, sizes and training configs.
 
 Every check raises ValueError with one message that says what was wrong and what to pass instead
-(`experiments.cli` prints it as `error: ...` and exits 2), so a command fails in its first second, not
+(`experiments.lib.cli` prints it as `error: ...` and exits 2), so a command fails in its first second, not
 after minutes of compiling or collecting.
 """
 

@@ -1,4 +1,4 @@
-"""act-jax: experiments (the command lines, `python -m experiments.NAME`, and their helpers).
+"""act-jax: experiments (the command lines, `python -m experiments.NAME`; the code they share is in experiments/lib/).
 
 Importing the package makes MuJoCo MJX's import quiet: its optional NVIDIA Warp backend prints
 "Failed to import warp: No module named 'warp'" (and the same for mujoco_warp) on stdout when Warp is

@@ -7,7 +7,7 @@
   python -m experiments.ablate --study=chunk_size [--values=1,10,50,100]
       [--pipeline.seeds=3]   # training seeds per variant
 
-By default (experiments/multi_study.py) every variant is trained with --pipeline.seeds training seeds,
+By default (experiments/lib/multi_study.py) every variant is trained with --pipeline.seeds training seeds,
 the variants of a study as the models of ONE multi-model program where their shapes agree (one program
 per chunk size), all evaluated on the same starts with and without temporal ensembling; the table
 WORKDIR/<study>.json/.md/.png gives per variant and mode the paper metric and strict success with Wilson
@@ -51,7 +51,7 @@ from absl import flags
 from ml_collections import config_flags
 
 from act_jax import folder_lock, validate
-from experiments import cli, compile_cache, multi_study, pipeline
+from experiments.lib import cli, compile_cache, multi_study, pipeline
 from act_jax.atomic_io import save_figure_atomic, write_json_atomic, write_text_atomic
 
 _CONFIG_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), 'configs')

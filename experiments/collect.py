@@ -30,7 +30,7 @@ from absl import flags
 
 from envs_mjx import collection
 from envs_mjx import constants as c
-from experiments import cli, compile_cache
+from experiments.lib import cli, compile_cache
 
 
 def define_flags() -> None:

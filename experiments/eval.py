@@ -11,13 +11,13 @@ successful and failed rollouts and a PNG of the joint targets of one rollout. Ou
 
 A comma-separated ``--ensemble_m`` (with ``--temporal_agg``) or ``--query_period`` runs one evaluation
 per value on the same start states, each in OUT/<label>/, and writes the comparison table
-OUT/sweep.json, sweep.md and sweep.png (``experiments.eval_sweep``). The evaluation itself is
-``experiments/checkpoint_eval.py``.
+OUT/sweep.json, sweep.md and sweep.png (``experiments.lib.eval_sweep``). The evaluation itself is
+``experiments/lib/checkpoint_eval.py``.
 
 A workdir of a multi-model training run (``--config.num_models=N``: WORKDIR/model_<i>/) is evaluated
 as a whole: all N models in one vmapped program on the same start states, each model's results in
 OUT/model_<i>/ and the per-model table with the mean +- sd in OUT/results.json
-(``experiments/multi_eval.py``).
+(``experiments/lib/multi_eval.py``).
 """
 
 from __future__ import annotations
@@ -27,7 +27,7 @@ from typing import Sequence
 from absl import flags
 
 from act_jax import multi_model
-from experiments import checkpoint_eval, cli, compile_cache, multi_eval
+from experiments.lib import checkpoint_eval, cli, compile_cache, multi_eval
 
 
 def define_flags() -> None:

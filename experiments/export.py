@@ -29,7 +29,7 @@ from act_jax.datasets import hdf5, lerobot
 from envs_mjx import constants as c
 from envs_mjx import dataset as dataset_lib
 from envs_mjx import registry
-from experiments import cli, compile_cache
+from experiments.lib import cli, compile_cache
 
 FLAGS = flags.FLAGS
 FORMATS = ('hdf5', 'lerobot')

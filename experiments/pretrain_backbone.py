@@ -20,7 +20,7 @@ from absl import flags
 from ml_collections import config_flags
 
 from act_jax import pretrain
-from experiments import backbone_pretraining, cli, compile_cache
+from experiments.lib import backbone_pretraining, cli, compile_cache
 
 _CONFIG_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), 'configs')
 

@@ -10,7 +10,7 @@
       --workdir=/tmp/paper_dry --time_limit_s=600         # the paper's plan at the tiny config, on a CPU
 
 A plan file is a Python module whose get_plan(root, **options) returns the steps
-(experiments.queue_lib.Step: a command module and its flags, dependencies, workdir, result globs);
+(experiments.lib.queue_lib.Step: a command module and its flags, dependencies, workdir, result globs);
 --plan_set overrides the options it declares in OPTIONS (values are Python literals). Each call runs
 the next pending steps as subprocesses, in dependency order, until the plan is done or --time_limit_s
 comes near: a step that takes a time limit (training, reproduce, ablate) gets what is left less
@@ -24,7 +24,7 @@ WORKDIR/logs/<step>.log its output. RESULTS/<step>/ receives the step's small fi
 PNG, CSV, metrics; no checkpoints) after every step, with RESULTS/queue.json and status.md: copy that
 one folder back after each call.
 
-A plan may group its steps into lease-sized units (experiments.queue_units: the steps that must share
+A plan may group its steps into lease-sized units (experiments.lib.queue_units: the steps that must share
 one machine, each with a time estimate); --status then lists the units, their estimates and what is
 done, and a call on a fresh machine given --restore_state runs again whatever an unfinished unit needs.
 """
@@ -36,7 +36,7 @@ import signal
 
 from absl import flags
 
-from experiments import cli, queue_lib, queue_units
+from experiments.lib import cli, queue_lib, queue_units
 
 
 def define_flags() -> None:
@@ -55,7 +55,7 @@ def define_flags() -> None:
   flags.DEFINE_bool('retry_failed', False, 'run failed steps again')
   flags.DEFINE_list('only', [], 'run only these steps (their dependencies must be done)')
   flags.DEFINE_list(
-    'unit', [], "run only these lease-sized units' steps (see --status; experiments.queue_units)"
+    'unit', [], "run only these lease-sized units' steps (see --status; experiments.lib.queue_units)"
   )
   flags.DEFINE_string(
     'restore_state',

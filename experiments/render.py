@@ -27,7 +27,7 @@ from envs_mjx import dataset as ds_lib
 from envs_mjx import render as R
 from envs_mjx import scene
 from envs_mjx.constants import parse_image_size
-from experiments import cli, compile_cache
+from experiments.lib import cli, compile_cache
 
 
 def define_flags() -> None:

@@ -23,7 +23,7 @@ runnable on its own (--pipeline.stages) and each skipped when its output already
 
 WORKDIR/stages.json keeps every stage's status and accumulated wall time across invocations. The
 command exits 0 when everything asked for is done and 3 when training paused at a limit (rerun it).
-The stages themselves are experiments/pipeline.py.
+The stages themselves are experiments/lib/pipeline.py.
 """
 
 from __future__ import annotations
@@ -33,7 +33,7 @@ import os
 from absl import flags
 from ml_collections import config_flags
 
-from experiments import cli, compile_cache, pipeline
+from experiments.lib import cli, compile_cache, pipeline
 
 CONFIG_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), 'configs')
 

@@ -27,7 +27,7 @@ from ml_collections import config_flags
 
 from act_jax import training
 from act_jax import validate
-from experiments import cli, compile_cache
+from experiments.lib import cli, compile_cache
 
 _CONFIG_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), 'configs')
 

@@ -84,7 +84,7 @@ def _mappings_and_rss() -> tuple[int, int]:
 
 def pytest_configure(config):
   """The test process uses the session's compilation cache too (before anything compiles)."""
-  from experiments import compile_cache  # noqa: PLC0415  (imports JAX: after the env vars above)
+  from experiments.lib import compile_cache  # noqa: PLC0415  (imports JAX: after the env vars above)
 
   compile_cache.enable(SESSION_CACHE or 'none')
   config.addinivalue_line(

@@ -9,7 +9,8 @@ import sys
 
 import pytest
 
-from experiments import ablate, pipeline
+from experiments import ablate
+from experiments.lib import pipeline
 from experiments.configs import tiny
 
 

@@ -12,7 +12,7 @@ import sys
 import pytest
 from absl import flags
 
-from experiments import cli
+from experiments.lib import cli
 from experiments.bench import all as bench_all
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))

@@ -4,7 +4,7 @@ import jax
 import numpy as np
 import pytest
 
-from experiments import cli
+from experiments.lib import cli
 from experiments.bench import backbone as bench_backbone
 
 

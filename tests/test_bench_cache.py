@@ -7,7 +7,7 @@ import os
 
 import pytest
 
-from experiments import cli
+from experiments.lib import cli
 from experiments.bench import cache as bench_cache
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -17,7 +17,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 _PROBE = r'''
 import argparse, json, os, sys
 import jax, jax.numpy as jnp
-from experiments import compile_cache
+from experiments.lib import compile_cache
 p = argparse.ArgumentParser(); p.add_argument('--out'); a = p.parse_args()
 compile_cache.enable(None)
 jax.config.update('jax_persistent_cache_min_compile_time_secs', 0.0)

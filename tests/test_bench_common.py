@@ -5,7 +5,7 @@ import time
 
 import pytest
 
-from experiments import cli
+from experiments.lib import cli
 from experiments.bench import collect as bench_collect
 from experiments.bench import common
 

@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import pytest
 
 from act_jax.backbone import ResNet18
-from experiments import cli
+from experiments.lib import cli
 from experiments.bench import conv as bench_conv
 
 

@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import pytest
 
 from act_jax import train as train_lib
-from experiments import cli, trace_reader
+from experiments.lib import cli, trace_reader
 from experiments.bench import common
 from experiments.bench import train as bench_train
 

@@ -1,4 +1,4 @@
-"""The shared command-line entry (experiments/cli.py): one `error:` line and exit 2 for bad input, 130
+"""The shared command-line entry (experiments/lib/cli.py): one `error:` line and exit 2 for bad input, 130
 for Ctrl-C, quiet logging, --help from the module docstring; and cli.call for in-process runs."""
 
 import glob
@@ -14,16 +14,16 @@ import pytest
 from absl import flags
 
 import experiments
-from experiments import cli
+from experiments.lib import cli
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 TOY = textwrap.dedent('''
-    """Toy command: prints what --mode asks for (a test of experiments/cli.py)."""
+    """Toy command: prints what --mode asks for (a test of experiments/lib/cli.py)."""
     import os
     from absl import flags, logging
     from ml_collections import config_flags
-    from experiments import cli
+    from experiments.lib import cli
 
 
     def define_flags():

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from act_jax import compare, stats
-from experiments import cli
+from experiments.lib import cli
 from experiments.analysis import compare_evals
 
 RESULTS = os.path.join(

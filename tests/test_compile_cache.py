@@ -1,4 +1,4 @@
-"""The command lines' persistent compilation cache (experiments/compile_cache.py)."""
+"""The command lines' persistent compilation cache (experiments/lib/compile_cache.py)."""
 
 from __future__ import annotations
 
@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 
 from envs_mjx import collect
-from experiments import cli as cli_lib
-from experiments import compile_cache
+from experiments.lib import cli as cli_lib
+from experiments.lib import compile_cache
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -22,7 +22,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 _SNIPPET = r'''
 import sys
 import jax, jax.numpy as jnp
-from experiments import compile_cache
+from experiments.lib import compile_cache
 used = compile_cache.enable(None)
 jax.config.update('jax_persistent_cache_min_compile_time_secs', 0.0)
 f = jax.jit(lambda x: jnp.sin(x) @ jnp.cos(x).T + 3.0)

@@ -10,7 +10,7 @@ import tensorflow_datasets as tfds
 from envs_mjx import collect
 from envs_mjx import dataset
 from envs_mjx import collection
-from experiments import cli
+from experiments.lib import cli
 from experiments import collect as collect_cmd
 
 

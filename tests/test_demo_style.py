@@ -23,7 +23,7 @@ from envs_mjx import native
 from envs_mjx import scene
 from envs_mjx import scripted
 from envs_mjx import tasks
-from experiments import cli
+from experiments.lib import cli
 from experiments import collect as collect_cmd
 from experiments.analysis import demo_diversity
 import test_dataset as td  # fake collection batches (tests only)

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from act_jax import compare
-from experiments import eval_sweep
+from experiments.lib import eval_sweep
 
 SWEEP = os.path.join(
   os.path.dirname(__file__), '..', 'docs', 'results', 'transfer_cube_lrb4_h100_2026-12-13', 'sweep'

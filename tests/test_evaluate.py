@@ -14,7 +14,7 @@ from flax import struct
 
 from act_jax import evaluate
 from envs_mjx import collect, constants, registry
-from experiments import checkpoint_eval, cli
+from experiments.lib import checkpoint_eval, cli
 from experiments import eval as eval_cli
 
 

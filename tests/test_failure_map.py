@@ -9,7 +9,7 @@ import pytest
 from act_jax import data as data_lib
 from act_jax import evaluate
 from envs_mjx import registry
-from experiments import cli
+from experiments.lib import cli
 from experiments.analysis import failure_analysis, failure_map
 
 

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from envs_mjx import collect, constants, dataset, scene
-from experiments import cli
+from experiments.lib import cli
 from experiments.analysis import grasp_probe
 
 

@@ -85,3 +85,14 @@ def test_the_libraries_never_import_the_commands_package():
             f'{name} imports {m}' for m in sorted(_imported(tree, name)) if m.split('.')[0] == 'experiments'
           ]
   assert not bad, 'library modules importing experiments:\n' + '\n'.join(bad)
+
+
+def test_every_module_at_the_top_of_experiments_is_a_command():
+  """experiments/*.py are the commands users run (`python -m experiments.NAME`); the code they share
+  lives in experiments/lib/ (and the config files, plans, bench and analysis packages beside it)."""
+  top = sorted(f[: -len('.py')] for f in os.listdir(EXPERIMENTS) if f.endswith('.py') and f != '__init__.py')
+  assert {'collect', 'train', 'eval', 'export', 'queue'} <= set(top)
+  helpers = [n for n in top if not _is_command(ast.parse(open(os.path.join(EXPERIMENTS, f'{n}.py')).read()))]
+  assert not helpers, (
+    f'modules at experiments/ that are no command (move them to experiments/lib/): {helpers}'
+  )

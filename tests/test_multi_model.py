@@ -19,7 +19,7 @@ from act_jax import policy as policy_lib
 from act_jax import train as train_lib
 from act_jax import training
 from envs_mjx import collect, registry
-from experiments import checkpoint_eval, cli, multi_eval
+from experiments.lib import checkpoint_eval, cli, multi_eval
 from experiments import eval as eval_cli
 from experiments.bench import train as bench_train
 from experiments.configs import tiny

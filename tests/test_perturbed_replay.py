@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from envs_mjx import scene
-from experiments import cli
+from experiments.lib import cli
 from experiments.analysis import perturbed_replay
 
 

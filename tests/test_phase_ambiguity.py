@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from experiments import cli
+from experiments.lib import cli
 from experiments.analysis import phase_ambiguity
 
 

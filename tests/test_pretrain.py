@@ -17,7 +17,7 @@ from act_jax import pretrain
 from act_jax import train as train_lib
 from envs_mjx import dataset as ds_lib
 from envs_mjx import scene
-from experiments import backbone_pretraining
+from experiments.lib import backbone_pretraining
 from experiments.configs import tiny
 
 

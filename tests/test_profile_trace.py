@@ -8,7 +8,7 @@ import jax
 import jax.numpy as jnp
 import pytest
 
-from experiments import cli, trace_reader
+from experiments.lib import cli, trace_reader
 from experiments.analysis import profile_trace
 
 GPU, HOST = 7, 1

@@ -1,4 +1,4 @@
-"""The experiment queue (experiments/queue_lib.py, python -m experiments.queue) on cheap fake steps
+"""The experiment queue (experiments/lib/queue_lib.py, python -m experiments.queue) on cheap fake steps
 (tests/queue_fake_step.py: units of sleep with saved progress), and the real tiny plan in the
 integration tier."""
 
@@ -16,7 +16,7 @@ import time
 import pytest
 from absl import flags
 
-from experiments import cli, queue_lib
+from experiments.lib import cli, queue_lib
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 FAKE = os.path.join(ROOT, 'tests', 'queue_fake_step.py')
@@ -24,7 +24,7 @@ FAKE = os.path.join(ROOT, 'tests', 'queue_fake_step.py')
 PLAN = textwrap.dedent(
   f'''
   import os, sys
-  from experiments.queue_lib import Step
+  from experiments.lib.queue_lib import Step
 
   FAKE = {FAKE!r}
   OPTIONS = dict(units=6, unit_s=0.25, fail=False, check_units=8, eval_s=0.5)

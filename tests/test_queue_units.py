@@ -1,4 +1,4 @@
-"""Lease-sized units of a queue plan (experiments.queue_units): checks, the paper plan's units, and the
+"""Lease-sized units of a queue plan (experiments.lib.queue_units): checks, the paper plan's units, and the
 chain of fresh machines: a unit finished on one machine stays done, an unfinished unit on the next
 machine reruns the shared steps whose files did not travel, and `--status` shows units and estimates."""
 
@@ -12,8 +12,8 @@ import textwrap
 
 import pytest
 
-from experiments import queue_lib, queue_units
-from experiments.queue_lib import Step
+from experiments.lib import queue_lib, queue_units
+from experiments.lib.queue_lib import Step
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 FAKE = os.path.join(ROOT, 'tests', 'queue_fake_step.py')
@@ -23,7 +23,7 @@ PAPER = os.path.join(ROOT, 'experiments', 'plans', 'paper.py')
 PLAN = textwrap.dedent(
   f'''
   import os, sys
-  from experiments.queue_lib import Step
+  from experiments.lib.queue_lib import Step
 
   FAKE = {FAKE!r}
   OPTIONS = dict(train_estimate_s=300.0)

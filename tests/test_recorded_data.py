@@ -21,7 +21,7 @@ from act_jax import input_pipeline as ip
 from act_jax import training
 from act_jax.datasets import hdf5, lerobot
 from envs_mjx import dataset as dataset_lib
-from experiments import cli
+from experiments.lib import cli
 from experiments import export
 from experiments.bench import data as bench_data
 import test_train as tt  # stand-in model and config (tests only)

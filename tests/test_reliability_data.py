@@ -26,7 +26,7 @@ from act_jax.datasets import hdf5, lerobot
 from envs_mjx import collect
 from envs_mjx import collection
 from envs_mjx import dataset
-from experiments import cli
+from experiments.lib import cli
 from experiments import export
 import test_dataset as td  # fake collection batches (tests only)
 

@@ -26,7 +26,7 @@ from act_jax import metrics_io
 from act_jax import train as train_lib
 from act_jax import training
 from envs_mjx import dataset as ds_lib
-from experiments import checkpoint_eval, cli
+from experiments.lib import checkpoint_eval, cli
 from experiments import train as train_cmd
 import conftest  # the OpenGL gate (tests only)
 import test_train as tt  # stand-in model and config (tests only)
@@ -136,7 +136,8 @@ SIGTERM_SCRIPT = textwrap.dedent(
   sys.path[:0] = [{root!r}, {tests!r}]
   import test_train as tt
   from act_jax import train as train_lib
-  from experiments import cli, train
+  from experiments import train
+  from experiments.lib import cli
   train_lib.default_model = lambda c: tt.TinyACT(c.model)
   train_lib.default_loss = lambda: tt.tiny_loss
   cli.run(train.main, train.define_flags, argv=['train', *sys.argv[1:]])
@@ -437,7 +438,7 @@ def test_render_and_eval_videos_start_ffmpeg_without_a_fork(tmp_path, monkeypatc
   """imageio-ffmpeg's default preexec_fn makes subprocess fork the (multithreaded) JAX process, and JAX
   warns "os.fork() was called ... will likely lead to a deadlock" at each video: experiments.render (the
   ray caster replaced by a flat picture) and the evaluation's video writer, in a process set up by
-  experiments.cli, write their mp4 with no such fork."""
+  experiments.lib.cli, write their mp4 with no such fork."""
   import warnings  # noqa: PLC0415  (this test only)
 
   import imageio.v3 as iio  # noqa: PLC0415  (this test only)

@@ -148,7 +148,7 @@ from envs_mjx import constants  # noqa: E402
 from envs_mjx import dataset as ds_lib  # noqa: E402
 from envs_mjx import render as R  # noqa: E402
 from envs_mjx import scene as scene_lib  # noqa: E402
-from experiments import cli  # noqa: E402
+from experiments.lib import cli  # noqa: E402
 from experiments import render as render_cli  # noqa: E402
 
 H, W = 120, 160

@@ -13,7 +13,7 @@ import pytest
 from act_jax import pretrain
 from envs_mjx import dataset as ds_lib
 from envs_mjx import scene
-from experiments import pipeline
+from experiments.lib import pipeline
 from experiments.configs import tiny
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))

@@ -26,7 +26,7 @@ from act_jax import training
 from envs_mjx import collect
 from envs_mjx import dataset
 from envs_mjx import collection as collect_cli
-from experiments import cli
+from experiments.lib import cli
 from experiments import train as train_cmd
 import test_dataset as td  # fake collection batches (tests only)
 import test_train as tt  # stand-in model and config (tests only)

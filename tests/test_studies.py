@@ -1,4 +1,4 @@
-"""experiments.multi_study: study definitions, the table's maths on synthetic results, flag errors, and
+"""experiments.lib.multi_study: study definitions, the table's maths on synthetic results, flag errors, and
 (integration tier) each study end to end on the tiny config."""
 
 from __future__ import annotations
@@ -14,7 +14,7 @@ import pytest
 from scipy import stats as sps
 
 from act_jax import multi_model, validate
-from experiments import multi_study
+from experiments.lib import multi_study
 from experiments.configs import tiny
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -247,7 +247,7 @@ def test_chunk_size_study_end_to_end(tmp_path):
 def _eval_results(
   step=5, num_envs=4, seed=1000, mode='temporal_agg', episode_len=400, ensemble_m=0.01, chunk=10
 ):
-  """A results.json as experiments.checkpoint_eval writes it (the fields the reuse rule reads)."""
+  """A results.json as experiments.lib.checkpoint_eval writes it (the fields the reuse rule reads)."""
   return {
     'checkpoint': {'which': 'best', 'step': step},
     'num_envs': num_envs,
@@ -309,7 +309,7 @@ def test_one_reuse_rule_for_every_evaluation_caller(tmp_path, monkeypatch):
   """checkpoint_eval.reusable: the same checkpoint, envs, seed, mode, episode length (None = the env's
   400) and, with temporal_agg, ensemble m; the pipeline's run_eval applies it too (an evaluation with
   --episode_len=100 is not reused for the default length)."""
-  from experiments import checkpoint_eval, pipeline  # noqa: PLC0415  (heavy: this test only)
+  from experiments.lib import checkpoint_eval, pipeline  # noqa: PLC0415  (heavy: this test only)
 
   req = dict(step=5, num_envs=4, seed=1000, mode='temporal_agg', episode_len=None, ensemble_m=0.01)
   assert checkpoint_eval.reusable(_eval_results(), **req)

@@ -23,7 +23,8 @@ from act_jax import train as train_lib
 from act_jax import training
 from envs_mjx import dataset as ds_lib
 from envs_mjx import scene
-from experiments import cli, train
+from experiments import train
+from experiments.lib import cli
 from experiments.configs import paper
 
 HW = (8, 10)

@@ -20,7 +20,7 @@ from typing import Sequence
 from absl import flags
 
 from act_jax.compare import compare, format_table
-from experiments import cli
+from experiments.lib import cli
 
 
 def define_flags() -> None:

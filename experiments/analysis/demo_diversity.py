@@ -33,7 +33,7 @@ from envs_mjx import collect, native, scene, scripted, tasks
 from envs_mjx import constants as c
 from envs_mjx import demo_style
 from act_jax import atomic_io
-from experiments import cli
+from experiments.lib import cli
 
 METRICS = (  # (key, label, unit)
   ('time_to_grasp', 'time to grasp (stage >= 1)', 'steps'),

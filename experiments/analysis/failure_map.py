@@ -18,7 +18,7 @@ from typing import Sequence
 
 from absl import flags
 
-from experiments import cli
+from experiments.lib import cli
 from experiments.analysis import failure_analysis
 
 

@@ -31,7 +31,7 @@ from act_jax import policy as policy_lib
 from envs_mjx import dataset as dataset_lib
 from envs_mjx import registry, scene
 from act_jax import atomic_io
-from experiments import cli, compile_cache
+from experiments.lib import cli, compile_cache
 
 
 @dataclasses.dataclass(frozen=True)

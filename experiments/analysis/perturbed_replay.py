@@ -27,7 +27,7 @@ from absl import flags
 from envs_mjx import collect, native, registry, scene, tasks
 from envs_mjx import constants as c
 from envs_mjx import dataset as dataset_lib
-from experiments import cli, compile_cache
+from experiments.lib import cli, compile_cache
 from act_jax.compare import paired_table
 from act_jax.atomic_io import write_json_atomic
 

@@ -20,7 +20,7 @@ from absl import flags
 
 from act_jax import data as data_lib
 from envs_mjx import dataset as dataset_lib
-from experiments import cli
+from experiments.lib import cli
 from act_jax.atomic_io import write_json_atomic
 
 

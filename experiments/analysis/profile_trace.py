@@ -15,8 +15,8 @@ from typing import Sequence
 
 from absl import flags
 
-from experiments import cli
-from experiments.trace_reader import format_tables, kernel_table, load_events
+from experiments.lib import cli
+from experiments.lib.trace_reader import format_tables, kernel_table, load_events
 
 
 def define_flags() -> None:

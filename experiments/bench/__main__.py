@@ -11,7 +11,7 @@ from __future__ import annotations
 import importlib
 import sys
 
-from experiments import cli
+from experiments.lib import cli
 
 NAMES = (
   "all",

@@ -41,7 +41,7 @@ from typing import Any, Callable
 
 from absl import flags
 
-from experiments import cli
+from experiments.lib import cli
 from act_jax.atomic_io import write_json_atomic, write_text_atomic
 
 ROWS = ('render', 'infer', 'train', 'collect', 'data')

@@ -25,7 +25,7 @@ import jax.numpy as jnp
 from absl import flags
 
 from act_jax.backbone import ResNet18
-from experiments import cli
+from experiments.lib import cli
 from experiments.bench.common import (
   FP32_PRECISION,
   init_backbone,

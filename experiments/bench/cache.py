@@ -28,7 +28,7 @@ import time
 
 from absl import flags
 
-from experiments import cli
+from experiments.lib import cli
 from act_jax.atomic_io import write_json_atomic
 
 MODES = ('off', 'cold', 'warm')

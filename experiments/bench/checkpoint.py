@@ -25,7 +25,7 @@ from absl import flags
 
 from act_jax import checkpoint as ckpt_lib
 from act_jax import train as train_lib
-from experiments import cli
+from experiments.lib import cli
 
 
 def _dir_bytes(path: str) -> int:

@@ -28,7 +28,7 @@ from absl import flags
 from act_jax import atomic_io
 from envs_mjx import collect, native, scripted, tasks
 from envs_mjx import constants as c
-from experiments import cli
+from experiments.lib import cli
 from experiments.bench.common import StallWatchdog, device_counts, scaling_efficiency
 
 PHYSICS_STEPS_PER_DEMO = 2 * c.EPISODE_LEN * c.N_SUBSTEPS  # EE rollout + joint replay

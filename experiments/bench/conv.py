@@ -21,7 +21,7 @@ import numpy as np
 from absl import flags
 
 from act_jax.backbone import CONV_IMPLS, RESNET18_STAGES, ResNet18, conv2d
-from experiments import cli
+from experiments.lib import cli
 from act_jax.atomic_io import write_json_atomic
 from experiments.bench.common import init_backbone, time_back_to_back
 

@@ -33,7 +33,7 @@ from act_jax import input_pipeline as ip
 from act_jax import train as train_lib
 from act_jax.datasets import hdf5, lerobot
 from envs_mjx import constants
-from experiments import cli
+from experiments.lib import cli
 
 
 def define_flags() -> None:

@@ -29,7 +29,7 @@ from typing import Any
 
 from absl import flags
 
-from experiments import cli
+from experiments.lib import cli
 from act_jax.atomic_io import write_json_atomic, write_text_atomic
 from experiments.bench import all as bench_all
 

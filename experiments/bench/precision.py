@@ -14,7 +14,7 @@ import jax
 import jax.numpy as jnp
 from absl import flags
 
-from experiments import cli
+from experiments.lib import cli
 from experiments.bench.common import time_back_to_back
 
 

@@ -38,7 +38,7 @@ from envs_mjx import render as R  # noqa: E402
 from envs_mjx import scene  # noqa: E402
 from envs_mjx.constants import parse_image_size  # noqa: E402
 from act_jax import atomic_io  # noqa: E402
-from experiments import trace_reader  # noqa: E402
+from experiments.lib import trace_reader  # noqa: E402
 
 FLAGS = flags.FLAGS
 PROG = "python -m experiments.bench render"

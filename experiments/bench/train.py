@@ -59,7 +59,7 @@ from act_jax import data as data_lib
 from act_jax import multi_model
 from act_jax import train as train_lib
 from envs_mjx import scene
-from experiments import cli, trace_reader
+from experiments.lib import cli, trace_reader
 from act_jax.atomic_io import write_json_atomic
 from experiments.bench.common import (
   FP32_PRECISION,

@@ -1,4 +1,4 @@
-"""Settings of the reproduce and ablate pipelines (experiments/pipeline.py), one file for both commands.
+"""Settings of the reproduce and ablate pipelines (experiments/lib/pipeline.py), one file for both commands.
 
   python -m experiments.reproduce --pipeline.task=insertion --pipeline.eval_envs=100
   python -m experiments.ablate --study=chunk_size --pipeline.time_limit_s=540 --pipeline.pretrain_steps=4000

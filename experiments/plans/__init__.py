@@ -1,1 +1,1 @@
-"""Plans for `python -m experiments.queue --plan=experiments/plans/NAME.py` (see experiments/queue_lib.py)."""
+"""Plans for `python -m experiments.queue --plan=experiments/plans/NAME.py` (see experiments/lib/queue_lib.py)."""

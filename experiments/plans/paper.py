@@ -17,7 +17,7 @@
    and num_demos (`demo_counts`; it collects its own demos, enough for the largest count).
 3. The performance rows: `python -m experiments.bench all`, one step per row.
 
-Lease-sized units (experiments.queue_units; `queue --status` lists them, `queue --unit=NAME` runs one):
+Lease-sized units (experiments.lib.queue_units; `queue --status` lists them, `queue --unit=NAME` runs one):
 nothing but small result files outlives a GPU machine, so every chain that hands on demos, a backbone
 or a checkpoint is one unit, estimated from the measured speeds in MEASURED and checked to fit
 `queue --max_unit_s` (20 min). Each seed is its own unit, `TASK_seedS` (collect -> pretrain -> train to the first

@@ -1,4 +1,4 @@
-"""Builders of queue steps (experiments.queue_lib.Step) for the act-jax commands, shared by the plans.
+"""Builders of queue steps (experiments.lib.queue_lib.Step) for the act-jax commands, shared by the plans.
 
 Each builder returns one step running `python -m experiments.<command>` with the flags that make it
 resumable or redoable by the queue: training takes the call's time limit and counts as done only once
@@ -10,7 +10,7 @@ from __future__ import annotations
 import os
 from typing import Sequence
 
-from experiments.queue_lib import Step
+from experiments.lib.queue_lib import Step
 
 CONFIG_DIR = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), 'configs')
 EVAL_MODES = ('temporal_agg', 'open_loop')

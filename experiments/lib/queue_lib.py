@@ -45,7 +45,7 @@ from typing import Any, Callable, Iterable, Mapping, Sequence, TextIO
 
 from act_jax import folder_lock
 from act_jax.atomic_io import atomic_path, write_json_atomic, write_text_atomic
-from experiments import queue_units
+from experiments.lib import queue_units
 
 EXIT_DONE = 0
 EXIT_PAUSED = 3  # work remains: call again (the same convention as experiments.reproduce / ablate)
@@ -73,7 +73,7 @@ class Step:
   than starting over; min_s: do not start the step with less than this many seconds left; done_when:
   {json path: {key: value}}: exit 0 means done only when every such field holds (for commands that
   exit 0 when they paused, e.g. experiments.train); env: extra environment variables; units: the
-  lease-sized units the step serves and estimate_s its estimated seconds (experiments.queue_units).
+  lease-sized units the step serves and estimate_s its estimated seconds (experiments.lib.queue_units).
   """
 
   name: str

@@ -6,7 +6,7 @@ per group), and writes ``results.json`` (paper metric = stage 4 at any step, str
 metric, both with Wilson 95 % intervals; the original's "Reward >= r" table; mean return; timing), mp4
 videos of a few successful and failed rollouts and a PNG of the joint targets of one rollout. A
 comma-separated ``ensemble_m`` or ``query_period`` runs one evaluation per value on the same start
-states and writes the sweep's table (experiments.eval_sweep). Used by `python -m experiments.eval`
+states and writes the sweep's table (experiments.lib.eval_sweep). Used by `python -m experiments.eval`
 and the reproduce pipeline.
 """
 
@@ -30,7 +30,7 @@ from envs_mjx import constants, registry, tasks
 from envs_mjx import env as env_lib
 from envs_mjx import render as render_lib
 from envs_mjx.constants import parse_image_size
-from experiments import eval_sweep
+from experiments.lib import eval_sweep
 from act_jax.atomic_io import atomic_path, save_figure_atomic, write_json_atomic
 
 # The flags' defaults, for callers that run an evaluation as a library (settings(**overrides)).

@@ -11,7 +11,7 @@ Studies (`STUDIES`):
 - chunk_size: changes the arrays' shapes, so one program per chunk size, each with its S seeds.
 
 Layout under WORKDIR: data[_<style>][_<episodes>]/ (the demos, collected once), <study>/<program>/train
-(a multi-model workdir), <study>/<program>/eval/<mode>/models_<a>-<b>/ (experiments.multi_eval output;
+(a multi-model workdir), <study>/<program>/eval/<mode>/models_<a>-<b>/ (experiments.lib.multi_eval output;
 on the CPU at most constants.CPU_MAX_BATCH models per evaluation program), and the table
 <study>.json / .md / .png (<study>_<style> for non-scripted demos).
 
@@ -37,7 +37,7 @@ import numpy as np
 from act_jax import checkpoint as ckpt_lib
 from act_jax import folder_lock, multi_model, stats, validate
 from envs_mjx import constants, tasks
-from experiments import checkpoint_eval, multi_eval, pipeline
+from experiments.lib import checkpoint_eval, multi_eval, pipeline
 from act_jax.atomic_io import save_figure_atomic, write_json_atomic, write_text_atomic
 
 MODES = pipeline.EVAL_MODES

@@ -29,7 +29,7 @@ from typing import TYPE_CHECKING, Callable, Mapping, Sequence
 from act_jax.atomic_io import write_json_atomic
 
 if TYPE_CHECKING:  # queue_lib imports this module; the Step type is only named here
-  from experiments import queue_lib
+  from experiments.lib import queue_lib
 
 STATE_FILE = 'queue.json'  # queue_lib.STATE_FILE
 DEFAULT_LIMIT_S = 1200.0  # a unit must fit in 20 minutes of one machine

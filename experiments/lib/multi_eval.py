@@ -28,7 +28,7 @@ import numpy as np
 from act_jax import evaluate, folder_lock, multi_model
 from act_jax import policy as policy_lib
 from envs_mjx import constants, registry
-from experiments import checkpoint_eval, eval_sweep
+from experiments.lib import checkpoint_eval, eval_sweep
 from act_jax.atomic_io import write_json_atomic
 
 

@@ -21,7 +21,7 @@ from act_jax import checkpoint as ckpt_lib
 from act_jax import compare, config_compat, folder_lock, pretrain, validate
 from act_jax import training
 from envs_mjx import collection, constants, dataset
-from experiments import backbone_pretraining, checkpoint_eval
+from experiments.lib import backbone_pretraining, checkpoint_eval
 from experiments.analysis import failure_analysis
 from act_jax.atomic_io import write_json_atomic, write_text_atomic
 
