@@ -41,6 +41,8 @@ def test_an_older_config_gets_what_older_runs_used_and_is_not_changed():
   assert model_only.matmul_precision == 'default'
 
 
+# writes a checkpoint and compiles a policy query: the integration tier
+@pytest.mark.integration
 def test_a_policy_loads_from_a_checkpoint_written_before_keys_existed(
   tmp_path, write_tiny_checkpoint, monkeypatch
 ):
