@@ -50,7 +50,7 @@ from experiments.lib import queue_units
 EXIT_DONE = 0
 EXIT_PAUSED = 3  # work remains: call again (the same convention as experiments.reproduce / ablate)
 EXIT_FAILED = 1  # nothing more can run: a step failed (see --status) and the rest depends on it
-STATE_FILE = 'queue.json'
+STATE_FILE = queue_units.STATE_FILE  # WORKDIR/queue.json, the state of every step
 # Files copied from a step's workdir into RESULTS/<step>/ (matched against the file name).
 DEFAULT_RESULTS = ('*.json', '*.jsonl', '*.md', '*.png', '*.csv', '*.txt')
 # Folders never copied from (checkpoints, TensorBoard event files, a collection's unfinished batches).

@@ -17,7 +17,7 @@
    and num_demos (`demo_counts`; it collects its own demos, enough for the largest count).
 3. The performance rows: `python -m experiments.bench all`, one step per row.
 
-Lease-sized units (experiments.lib.queue_units; `queue --status` lists them, `queue --unit=NAME` runs one):
+Machine-sized units (experiments.lib.queue_units; `queue --status` lists them, `queue --unit=NAME` runs one):
 nothing but small result files outlives a GPU machine, so every chain that hands on demos, a backbone
 or a checkpoint is one unit, estimated from the measured speeds in MEASURED and checked to fit
 `queue --max_unit_s` (20 min). Each seed is its own unit, `TASK_seedS` (collect -> pretrain -> train to the first
@@ -132,18 +132,15 @@ def estimates(task: str, o) -> dict:
   )
 
 
-def _later_unit(unit: str, o) -> bool:
-  return o['seed_programs'] == 'separate' and any(unit.endswith(f'_{k}') for k in o['checkpoints'][1:])
-
-
 def _in(step, units, estimate_s):
   return dataclasses.replace(step, units=tuple(units), estimate_s=estimate_s)
 
 
-def main_runs(root, task, o) -> list:
+def main_runs(root, task, o) -> tuple[list, list]:
   """Priority 1 for one task: demos, backbone, per seed: train to each checkpoint, evaluate it in both
   modes. Separate seed programs: unit TASK_seedS trains to the first checkpoint, unit TASK_seedS_K a
-  fresh workdir straight to each later K; one multi-model program: one unit continuing its workdir."""
+  fresh workdir straight to each later K; one multi-model program: one unit continuing its workdir.
+  Returns (the steps up to the first checkpoint, the steps of the later checkpoints' own units)."""
   task_dir = os.path.join(root, task)
   data = os.path.join(task_dir, 'data')
   backbone = os.path.join(task_dir, 'backbone', 'backbone.npz')
@@ -165,8 +162,10 @@ def main_runs(root, task, o) -> list:
                        ('--pretrain.batch_size=2', '--pretrain.eval_every=1') if dry else ()), all_units,
         est['pretrain']),
   ]  # fmt: skip
+  later = []
   deps = {label: [f'pretrain_{task}'] for label, _, _ in runs}
   for i, k in enumerate(ks):
+    out_steps = later if separate and i > 0 else plan
     for label, workdir, overrides in runs:
       unit, wd = f'{task}_{label}', workdir
       if separate and i > 0:  # its own unit: a fresh workdir trained straight to K
@@ -174,15 +173,15 @@ def main_runs(root, task, o) -> list:
       name = f'train_{task}_{label}_{k}'
       over = (*overrides, f'--config.backbone_weights={backbone}', *(DRY_TRAIN if dry else ()))
       train_s = est['train'](k) if separate else None
-      plan.append(_in(steps.train(name, data, wd, o['config'], k, deps[label], over), [unit], train_s))
+      out_steps.append(_in(steps.train(name, data, wd, o['config'], k, deps[label], over), [unit], train_s))
       deps[label] = []
       for mode in steps.EVAL_MODES:
         out = os.path.join(wd, 'eval', f'step{k}_{mode}')
         ev = f'eval_{task}_{label}_{k}_{mode}'
         step = steps.evaluate(ev, wd, out, mode, o['eval_envs'], [name], k, DRY_EVAL if dry else ())
-        plan.append(_in(step, [unit], est['evaluate']))
+        out_steps.append(_in(step, [unit], est['evaluate']))
         deps[label].append(ev)  # a training that continues this workdir starts only after both evaluations
-  return plan
+  return plan, later
 
 
 def ablations(root, task, o) -> list:
@@ -235,10 +234,9 @@ def get_plan(root: str, **o) -> list:
   # the later checkpoints (units of their own); the other ablations
   later = []
   for task in o['tasks']:
-    runs = main_runs(root, task, o)
-    first_units = {u for s in runs[:2] for u in s.units if not _later_unit(u, o)}
-    plan += [s for s in runs if not s.units or set(s.units) & first_units]
-    later += [s for s in runs if s.units and not set(s.units) & first_units]
+    first, rest = main_runs(root, task, o)
+    plan += first
+    later += rest
   first_studies = [s for s in o['studies'] if s == 'num_demos']
   for task in o['ablation_tasks']:
     plan += ablations(root, task, {**o, 'studies': first_studies})
