@@ -5,7 +5,7 @@
   python -m experiments.queue --plan=... --status        # done / running / paused / pending, with times
   python -m experiments.queue --plan=... --list          # the steps' command lines, nothing run
   python -m experiments.queue --plan=... --unit=NAME [--restore_state=RESULTS/queue.json]
-      # one lease-sized unit on a fresh machine, from the state an earlier machine's results hold
+      # one machine-sized unit on a fresh machine, from the state an earlier machine's results hold
   python -m experiments.queue --plan=experiments/plans/paper.py --plan_set=dry_run=True \\
       --workdir=/tmp/paper_dry --time_limit_s=600         # the paper's plan at the tiny config, on a CPU
 
@@ -24,7 +24,7 @@ WORKDIR/logs/<step>.log its output. RESULTS/<step>/ receives the step's small fi
 PNG, CSV, metrics; no checkpoints) after every step, with RESULTS/queue.json and status.md: copy that
 one folder back after each call.
 
-A plan may group its steps into lease-sized units (experiments.lib.queue_units: the steps that must share
+A plan may group its steps into machine-sized units (experiments.lib.queue_units: the steps that must share
 one machine, each with a time estimate); --status then lists the units, their estimates and what is
 done, and a call on a fresh machine given --restore_state runs again whatever an unfinished unit needs.
 """
@@ -55,7 +55,7 @@ def define_flags() -> None:
   flags.DEFINE_bool('retry_failed', False, 'run failed steps again')
   flags.DEFINE_list('only', [], 'run only these steps (their dependencies must be done)')
   flags.DEFINE_list(
-    'unit', [], "run only these lease-sized units' steps (see --status; experiments.lib.queue_units)"
+    'unit', [], "run only these machine-sized units' steps (see --status; experiments.lib.queue_units)"
   )
   flags.DEFINE_string(
     'restore_state',

@@ -1,9 +1,9 @@
-"""Lease-sized units of a queue plan: groups of steps that must run on one machine, each with a time estimate.
+"""Machine-sized units of a queue plan: groups of steps that must run on one machine, each with a time estimate.
 
-A machine lent for a limited time (a GPU lease, a preemptible job) keeps nothing when it goes back but
+A machine lent for a limited time (a rented GPU, a preemptible job) keeps nothing when it goes back but
 the small result files copied off it. A chain of steps that hands a checkpoint or a dataset on (collect
 -> pretrain -> train -> evaluate) is therefore one *unit*: it must finish on the machine it started on,
-and a lease that ends mid-unit loses only that unit. A plan names each step's units (`Step.units`, a step
+and a machine lost mid-unit loses only that unit. A plan names each step's units (`Step.units`, a step
 such as a task's demo collection may serve several) and its estimated seconds (`Step.estimate_s`, from
 measured speeds; the plan file says which).
 
@@ -31,7 +31,7 @@ from act_jax.atomic_io import write_json_atomic
 if TYPE_CHECKING:  # queue_lib imports this module; the Step type is only named here
   from experiments.lib import queue_lib
 
-STATE_FILE = 'queue.json'  # queue_lib.STATE_FILE
+STATE_FILE = 'queue.json'  # the queue's state in its folder (queue_lib reads the name from here)
 DEFAULT_LIMIT_S = 1200.0  # a unit must fit in 20 minutes of one machine
 
 
